@@ -1,0 +1,53 @@
+"""fleetctl: run a decentralized containment law on a fleet of differential-drive robots.
+
+The public surface: what adapters may use (the two interfaces, their base classes,
+the data types, the clocks and the errors) and the small scripting API.
+"""
+
+from fleetctl._adapters import (
+    AdapterContext,
+    PoseSource,
+    PoseSourceBase,
+    RobotLink,
+    RobotLinkBase,
+)
+from fleetctl._types import EMPTY_FRAME, BodyPose, PoseFrame, RobotStatus
+from fleetctl.clock import Clock, MonotonicClock, SimClock
+from fleetctl.errors import (
+    AdapterError,
+    AdapterNotFound,
+    ClosedError,
+    ConfigError,
+    FleetError,
+    LinkError,
+    LinkTimeout,
+    PoseSourceError,
+    SafetyStop,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EMPTY_FRAME",
+    "AdapterContext",
+    "AdapterError",
+    "AdapterNotFound",
+    "BodyPose",
+    "Clock",
+    "ClosedError",
+    "ConfigError",
+    "FleetError",
+    "LinkError",
+    "LinkTimeout",
+    "MonotonicClock",
+    "PoseFrame",
+    "PoseSource",
+    "PoseSourceBase",
+    "PoseSourceError",
+    "RobotLink",
+    "RobotLinkBase",
+    "RobotStatus",
+    "SafetyStop",
+    "SimClock",
+    "__version__",
+]

@@ -1,0 +1,79 @@
+"""fleetctl's exceptions.
+
+    FleetError
+    ├── ConfigError            a fleet file is invalid (carries every problem found)
+    ├── AdapterError           an adapter cannot be found, loaded or used
+    │   ├── AdapterNotFound    no adapter registered under that name
+    │   ├── LinkError          a robot link failed (carries robot_id)
+    │   │   └── LinkTimeout    ... by not answering in time (also a TimeoutError)
+    │   ├── PoseSourceError    a pose source failed
+    │   └── ClosedError        an adapter was used after close()
+    └── SafetyStop             the safety layer stopped the fleet (carries reason)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+class FleetError(Exception):
+    """Base of every error fleetctl raises on purpose."""
+
+
+@dataclass(frozen=True)
+class ConfigProblem:
+    """One problem in a fleet file: where it is and what is wrong."""
+
+    file: str
+    line: int | None
+    key: str
+    message: str
+
+    def __str__(self) -> str:
+        where = f"{self.file}:{self.line}" if self.line else self.file
+        return f"{where}: {self.key or '<root>'}: {self.message}"
+
+
+class ConfigError(FleetError):
+    """A fleet file is invalid; ``problems`` lists each problem, one per line."""
+
+    def __init__(self, problems: list[ConfigProblem]):
+        self.problems = problems
+        super().__init__("\n".join(str(p) for p in problems))
+
+
+class AdapterError(FleetError):
+    """An adapter cannot be found, loaded or used."""
+
+
+class AdapterNotFound(AdapterError, LookupError):
+    """No adapter is registered under the requested name."""
+
+
+class PoseSourceError(AdapterError):
+    """A pose source failed."""
+
+
+class ClosedError(AdapterError):
+    """An adapter was used after it was closed."""
+
+
+class LinkError(AdapterError):
+    """A robot link failed."""
+
+    def __init__(self, message: str, robot_id: str | None = None):
+        self.robot_id = robot_id
+        super().__init__(f"{robot_id}: {message}" if robot_id else message)
+
+
+class LinkTimeout(LinkError, TimeoutError):
+    """A robot did not answer in time."""
+
+
+class SafetyStop(FleetError):
+    """The safety layer stopped robots; ``reason`` says why."""
+
+    def __init__(self, reason: str, robot_ids: tuple[str, ...] = ()):
+        self.reason = reason
+        self.robot_ids = robot_ids
+        super().__init__(reason)
