@@ -1,0 +1,187 @@
+"""A fleet's plan before it runs: W, the desired configuration, the a-priori velocity
+bounds and the conditions C1–C5 of control-law.md §4.6 and §5.3.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial.distance import pdist
+
+from fleetctl.config import Fleet
+from fleetctl.law import ContainmentLaw
+from fleetctl.reference import trajectory_point
+
+#: C4: at most six agents fit in an activation disc when d + w < d / (2 sin(π/7)).
+C4_FACTOR = 1 / (2 * math.sin(math.pi / 7))
+
+
+@dataclass(frozen=True)
+class Condition:
+    name: str
+    holds: bool
+    detail: str
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What ``fleetctl check`` prints and what the verdict checks against."""
+
+    W: np.ndarray
+    row_sums: np.ndarray
+    delta_min: float
+    delta_min_t: float
+    m_dot_max: float
+    bounds: dict[str, float]  # U_r per robot id, m/s
+    conditions: list[Condition] = field(default_factory=list)
+
+    @property
+    def w_valid(self) -> bool:
+        return bool(np.all(self.W >= -1e-12) and np.allclose(self.row_sums, 1.0, atol=1e-12))
+
+
+def desired_configuration(law: ContainmentLaw, t: float) -> np.ndarray:
+    """z*(t): main leader on m(t), leaders at their formation offsets, followers at W z_L*."""
+    g = law.graph
+    ref = trajectory_point(law.fleet.trajectory, t)
+    z = np.full((g.n, 2), np.nan)
+    z[g.main] = ref.p
+    c, _ = law.formation_at(t, ref, ref.heading)
+    # Place each secondary leader from an already placed neighbour (the vectors are consistent).
+    for _ in range(len(g.leaders)):
+        for e, (i, j) in enumerate(zip(g.leader_dst, g.leader_src)):
+            if np.isnan(z[i, 0]) and not np.isnan(z[j, 0]):
+                z[i] = z[j] + c[e]
+    if len(g.followers):
+        z[g.followers] = law.W @ z[g.leaders]
+    return z
+
+
+def _horizon(fleet: Fleet) -> float:
+    periods = [getattr(fleet.trajectory, "period", 0.0), getattr(fleet.formation.scaling, "period", 0.0)]
+    return max([fleet.duration_s or 0.0, *periods]) or 60.0
+
+
+def plan(fleet: Fleet, samples_hz: float | None = None) -> Plan:
+    """Evaluate the fleet's plan over its horizon (duration or one lap), sampled at the loop rate."""
+    law = ContainmentLaw(fleet)
+    g = law.graph
+    ts = np.arange(0.0, _horizon(fleet) + 1e-9, 1.0 / (samples_hz or fleet.rate_hz))
+    delta, delta_t, m_dot, c_dot = math.inf, 0.0, 0.0, np.zeros(len(g.leader_dst))
+    for t in ts:
+        ref = trajectory_point(fleet.trajectory, t)
+        m_dot = max(m_dot, float(np.hypot(*ref.v)))
+        if len(g.leader_dst):
+            _, cd = law.formation_at(t, ref, ref.heading)
+            c_dot = np.maximum(c_dot, np.hypot(cd[:, 0], cd[:, 1]))
+        dmin = float(pdist(desired_configuration(law, t)).min()) if g.n > 1 else math.inf
+        if dmin < delta:
+            delta, delta_t = dmin, float(t)
+    bounds = _velocity_bounds(fleet, law, m_dot, c_dot)
+    W = law.W
+    result = Plan(W, W.sum(axis=1), delta, delta_t, m_dot, bounds)
+    result.conditions.extend(_conditions(fleet, result))
+    return result
+
+
+def _velocity_bounds(fleet: Fleet, law: ContainmentLaw, m_dot: float, c_dot: np.ndarray) -> dict[str, float]:
+    """U_r of §4.6: a-priori bounds on ‖ν_r‖ with tanh saturation and nominal feed-forward."""
+    g, k = law.graph, fleet.gains
+    r2 = math.sqrt(2.0)
+    U = np.zeros(g.n)
+    U[g.main] = m_dot + r2 * k.k_m
+    for e, i in enumerate(g.leader_dst):  # leader-centred: one edge per secondary leader
+        U[i] = max(U[i], U[g.main] + c_dot[e] + r2 * k.k_f)
+    if len(g.followers):
+        leader_set = set(g.leaders.tolist())
+        n_leaders = np.zeros(g.n)
+        for i, j in zip(g.follower_dst, g.follower_src):
+            n_leaders[i] += j in leader_set
+        fewest = n_leaders[g.followers].min()
+        u_f = U[g.leaders].max() + (r2 * k.k_c / fewest if fewest > 0 else math.inf)
+        U[g.followers] = u_f
+    return {rid: float(U[i]) for i, rid in enumerate(g.ids)}
+
+
+def _beta_star(d: float, w: float, q: float) -> float:
+    return math.sqrt(((d + w) ** 2 + q * d * d) / (1 + q))
+
+
+def _conditions(fleet: Fleet, p: Plan) -> list[Condition]:
+    a = fleet.avoidance
+    d, w, eps, rho_max = a.d, a.w, a.epsilon, a.rho_max
+    top = sorted(p.bounds.values(), reverse=True)
+    pair = top[0] + top[1] if len(top) > 1 else top[0]
+    out = [
+        Condition(
+            "C1 convergence",
+            d + w < p.delta_min,
+            f"d + w = {d + w:.4f} m {'<' if d + w < p.delta_min else '≥'} δ_min = {p.delta_min:.4f} m"
+            f" (at t = {p.delta_min_t:.2f} s)",
+        )
+    ]
+    c2 = 2 * eps * rho_max > pair
+    out.append(
+        Condition(
+            "C2 two agents",
+            c2,
+            f"2 ε ρ_max = {2 * eps * rho_max:.2f} {'>' if c2 else '≤'} U_r + U_s = {pair:.2f} m/s"
+            + (f"; β* = {_beta_star(d, w, pair / (2 * eps)):.4f} m" if c2 else ""),
+        )
+    )
+    one_sided = (2 - math.sqrt(2)) * eps
+    c3 = w < d and eps * rho_max > pair and one_sided * rho_max > pair
+    out.append(
+        Condition(
+            "C3 three agents",
+            c3,
+            f"w = {w:.3f} {'<' if w < d else '≥'} d = {d:.3f}; ε ρ_max = {eps * rho_max:.2f}, "
+            f"(2−√2) ε ρ_max = {one_sided * rho_max:.2f} vs U_r + U_s = {pair:.2f}"
+            + (
+                f"; collinear β* = {_beta_star(d, w, pair / eps):.4f} m, "
+                f"one-sided β* = {_beta_star(d, w, pair / one_sided):.4f} m"
+                if c3
+                else ""
+            ),
+        )
+    )
+    c4_w = d * (C4_FACTOR - 1)
+    out.append(
+        Condition(
+            "C4 six neighbours",
+            w < c4_w,
+            f"w = {w:.4f} m {'<' if w < c4_w else '≥'} {c4_w:.4f} m (= 0.152 d): "
+            + ("at most 6 agents in any activation disc" if w < c4_w else "crowd bound not established"),
+        )
+    )
+    step = pair / fleet.rate_hz
+    margin = (_beta_star(d, w, pair / (2 * eps)) if c2 else d) - d
+    start = _initial_min_distance(fleet)
+    spread = start is not None and start >= d + w
+    out.append(
+        Condition(
+            "C5 sampling",
+            step < margin or spread,
+            f"a-priori step (U_r + U_s) Δt = {step:.4f} m vs margin β* − d = {margin:.4f} m; "
+            + ("no complete start poses" if start is None else f"closest start pair {start:.4f} m")
+            + f" {'≥' if spread else '<'} d + w",
+        )
+    )
+    return out
+
+
+def _initial_min_distance(fleet: Fleet) -> float | None:
+    """Smallest distance between the simulated start front points (None if incomplete)."""
+    points = []
+    for r in fleet.robots:
+        start = fleet.sim.initial.get(r.id)
+        if start is None:
+            return None
+        if start.front is not None:
+            points.append(start.front)
+        else:
+            l = fleet.limit(r, "l")
+            points.append((start.axis[0] + l * math.cos(start.theta), start.axis[1] + l * math.sin(start.theta)))
+    return float(pdist(np.array(points)).min()) if len(points) > 1 else None

@@ -1,0 +1,359 @@
+"""The fleet file: YAML → validated pydantic models.
+
+Every problem is reported with the file, the line and the key path, one per line
+(:class:`fleetctl.errors.ConfigError`). Units are SI; vectors are ``[x, y]`` in metres.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from enum import Enum
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
+
+from fleetctl.errors import ConfigError, ConfigProblem
+
+Vec2 = tuple[float, float]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class Role(str, Enum):
+    main_leader = "main_leader"
+    leader = "leader"
+    follower = "follower"
+
+
+class Robot(_Model):
+    """One robot of the fleet."""
+
+    id: str = Field(description="Unique name, e.g. R1.")
+    role: Role
+    body: str | None = Field(None, description="Pose-source body (name or id); defaults to id.")
+    link: str = Field("loop://", description="Robot-link URL: /dev/ttyUSB0, socket://host:8101, loop://.")
+    l: PositiveFloat | None = Field(None, description="Front-point distance, m (default: fleet's).")
+    v_max: PositiveFloat | None = Field(None, description="Speed limit, m/s (default: fleet's).")
+    w_max: PositiveFloat | None = Field(None, description="Turn-rate limit, rad/s (default: fleet's).")
+    enabled: bool = True
+
+    @field_validator("body", mode="before")
+    @classmethod
+    def _body_as_text(cls, value: Any) -> Any:
+        return str(value) if isinstance(value, int) else value
+
+    @property
+    def body_key(self) -> str:
+        return self.body if self.body is not None else self.id
+
+
+class Limits(_Model):
+    """Fleet-wide defaults for robots that do not set their own."""
+
+    l: PositiveFloat = Field(0.15, description="Front-point distance, m.")
+    v_max: PositiveFloat | None = Field(None, description="m/s; none = unlimited.")
+    w_max: PositiveFloat | None = Field(None, description="rad/s; none = unlimited.")
+
+
+class Lemniscate(_Model):
+    """Lemniscate of Gerono: m(t) = c + [a sin ωτ, b sin ωτ cos ωτ], τ = t − start_time."""
+
+    kind: Literal["lemniscate"]
+    center: Vec2 = (0.0, 0.0)
+    a: PositiveFloat
+    b: PositiveFloat
+    period: PositiveFloat = Field(description="Lap time T, s (ω = 2π/T).")
+    start_time: float = 0.0
+
+
+class Circle(_Model):
+    """Circle of the given radius, counter-clockwise, starting at angle ``phase``."""
+
+    kind: Literal["circle"]
+    center: Vec2 = (0.0, 0.0)
+    radius: PositiveFloat
+    period: PositiveFloat
+    phase: float = 0.0
+    start_time: float = 0.0
+
+
+class Line(_Model):
+    """Straight line from ``start`` along ``direction`` at ``speed``."""
+
+    kind: Literal["line"]
+    start: Vec2 = (0.0, 0.0)
+    direction: Vec2 = (1.0, 0.0)
+    speed: PositiveFloat
+    start_time: float = 0.0
+
+    @field_validator("direction")
+    @classmethod
+    def _nonzero(cls, value: Vec2) -> Vec2:
+        if math.hypot(*value) == 0:
+            raise ValueError("direction must be a non-zero vector")
+        return value
+
+
+Trajectory = Annotated[Lemniscate | Circle | Line, Field(discriminator="kind")]
+
+
+class ConstantScale(_Model):
+    kind: Literal["constant"]
+    value: PositiveFloat = 1.0
+
+
+class CosineScale(_Model):
+    """s(t) = 1 + amplitude (1 − cos(2π t / period))."""
+
+    kind: Literal["cosine"]
+    amplitude: NonNegFloat
+    period: PositiveFloat
+
+
+class PiecewiseLinearScale(_Model):
+    """s(t) interpolated between (t, s) points, held constant outside them."""
+
+    kind: Literal["piecewise_linear"]
+    points: list[tuple[float, PositiveFloat]] = Field(min_length=1)
+
+    @field_validator("points")
+    @classmethod
+    def _increasing(cls, points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+        times = [t for t, _ in points]
+        if any(b <= a for a, b in zip(times, times[1:])):
+            raise ValueError("times must be strictly increasing")
+        return points
+
+
+Scaling = Annotated[ConstantScale | CosineScale | PiecewiseLinearScale, Field(discriminator="kind")]
+
+
+class Rotation(str, Enum):
+    trajectory_heading = "trajectory_heading"
+    main_leader_heading = "main_leader_heading"
+    none = "none"
+
+
+class Formation(_Model):
+    rotation: Rotation = Rotation.trajectory_heading
+    scaling: Scaling = ConstantScale(kind="constant")
+
+
+class Gains(_Model):
+    k_m: PositiveFloat = Field(description="Main leader tracking gain, m/s.")
+    k_f: PositiveFloat = Field(description="Secondary leader formation gain, m/s.")
+    k_c: PositiveFloat = Field(description="Follower containment gain, m/s.")
+
+
+class Avoidance(_Model):
+    """Unstable-focus repulsive field, active for d < β < d + w."""
+
+    enabled: bool = True
+    d: PositiveFloat = Field(0.2, description="Safety distance between front points, m.")
+    epsilon: PositiveFloat = Field(0.5, description="Field gain ε, m/s.")
+    w: PositiveFloat = Field(0.1, description="Width of the activation annulus, m.")
+    rho_max: PositiveFloat = Field(50.0, description="Cap of the scalar weight ρ.")
+
+
+class Safety(_Model):
+    """The safety gate between the law and the links."""
+
+    pose_timeout_s: PositiveFloat = Field(0.2, description="A pose older than this stops its robot, s.")
+
+
+class Adapter(_Model):
+    """Which adapter to use and its own settings (validated by the adapter's model)."""
+
+    kind: str = "sim"
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
+class InitialPose(_Model):
+    """A simulated robot's start: its front point or its wheel-axis point, and heading."""
+
+    front: Vec2 | None = None
+    axis: Vec2 | None = None
+    theta: float = 0.0
+
+    @model_validator(mode="after")
+    def _one_point(self) -> InitialPose:
+        if (self.front is None) == (self.axis is None):
+            raise ValueError("give exactly one of 'front' or 'axis'")
+        return self
+
+
+class Sim(_Model):
+    """The simulated pose source and robots: start poses and mocap imperfections."""
+
+    initial: dict[str, InitialPose] = Field(default_factory=dict)
+    noise_m: NonNegFloat = Field(0.0, description="Std. dev. of position noise, m.")
+    noise_rad: NonNegFloat = Field(0.0, description="Std. dev. of heading noise, rad.")
+    latency_s: NonNegFloat = Field(0.0, description="Mocap latency, s.")
+    loss: float = Field(0.0, ge=0.0, lt=1.0, description="Probability a frame is lost.")
+    seed: int = 0
+
+
+class Fleet(_Model):
+    """A whole fleet file."""
+
+    version: Literal[1] = 1
+    name: str
+    rate_hz: PositiveFloat = Field(100.0, description="Control loop rate, Hz.")
+    duration_s: PositiveFloat | None = Field(None, description="Default run length, s.")
+    limits: Limits = Limits()
+    robots: list[Robot] = Field(min_length=1)
+    graph: dict[str, list[str] | dict[str, Vec2 | PositiveFloat]] = Field(
+        description="Per robot, the neighbours it listens to: a leader maps its neighbour to "
+        "the formation vector c_ji (m, trajectory frame); a follower lists its neighbours "
+        "(weight 1) or maps them to weights."
+    )
+    trajectory: Trajectory
+    formation: Formation = Formation()
+    gains: Gains
+    avoidance: Avoidance = Avoidance()
+    safety: Safety = Safety()
+    feedforward: Literal["nominal", "measured"] = "nominal"
+    followers: Literal["decentralized", "exact"] = "decentralized"
+    pose_source: Adapter = Adapter()
+    robot_link: Adapter = Adapter()
+    sim: Sim = Sim()
+
+    def robot(self, robot_id: str) -> Robot:
+        return next(r for r in self.robots if r.id == robot_id)
+
+    def limit(self, robot: Robot, name: str) -> float | None:
+        """A robot's own limit ``l``, ``v_max`` or ``w_max``, else the fleet's."""
+        own = getattr(robot, name)
+        return own if own is not None else getattr(self.limits, name)
+
+
+# ---------------------------------------------------------------------- loading
+
+
+def _line_index(node: yaml.Node, path: tuple = ()) -> Iterator[tuple[tuple, int]]:
+    """(key path, 1-based line) for every node of a composed YAML document."""
+    yield path, node.start_mark.line + 1
+    if isinstance(node, yaml.MappingNode):
+        for key, value in node.value:
+            yield (*path, key.value), key.start_mark.line + 1
+            yield from _line_index(value, (*path, key.value))
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            yield from _line_index(item, (*path, i))
+
+
+def _normalise(path: tuple) -> tuple:
+    return tuple(str(p) for p in path)
+
+
+def _line_of(lines: dict[tuple, int], loc: tuple) -> int | None:
+    """The line of the deepest part of ``loc`` present in the file."""
+    loc = _normalise(loc)
+    for n in range(len(loc), -1, -1):
+        if loc[:n] in lines:
+            return lines[loc[:n]]
+    return None
+
+
+def _clean_loc(loc: tuple) -> tuple:
+    """Drop pydantic's union-branch tags (e.g. 'lemniscate', 'list[str]') from a path."""
+    return tuple(p for p in loc if isinstance(p, int) or "[" not in str(p) and p not in _TAGS)
+
+
+_TAGS = {"lemniscate", "circle", "line", "constant", "cosine", "piecewise_linear", "float"}
+
+
+def _problems(exc: ValidationError, file: str, lines: dict[tuple, int]) -> list[ConfigProblem]:
+    problems, seen = [], set()
+    for err in exc.errors(include_url=False):
+        loc = _clean_loc(err["loc"])
+        key = _key(loc)
+        msg = err["msg"].removeprefix("Value error, ")
+        if (key, msg) in seen:
+            continue
+        seen.add((key, msg))
+        problems.append(ConfigProblem(file, _line_of(lines, loc), key, msg))
+    return problems
+
+
+def parse_fleet(text: str, file: str = "<string>") -> tuple[Fleet, dict[tuple, int]]:
+    """Validate fleet YAML ``text``; returns the fleet and its key-path → line index."""
+    try:
+        node = yaml.compose(text, Loader=yaml.SafeLoader)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = mark.line + 1 if mark else None
+        raise ConfigError([ConfigProblem(file, line, "", f"invalid YAML: {exc.problem or exc}")]) from None
+    if not isinstance(data, dict):
+        raise ConfigError([ConfigProblem(file, 1, "", "a fleet file is a mapping of keys")])
+    lines = {_normalise(p): ln for p, ln in _line_index(node)}
+    try:
+        fleet = Fleet.model_validate(data)
+    except ValidationError as exc:
+        raise ConfigError(_problems(exc, file, lines)) from None
+    problems = [ConfigProblem(file, _line_of(lines, loc), _key(loc), msg) for loc, msg in _semantic_problems(fleet)]
+    if problems:
+        raise ConfigError(problems)
+    return fleet, lines
+
+
+def _key(loc: tuple) -> str:
+    return ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
+
+
+def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
+    """Problems pydantic cannot see: the graph, and each adapter's own settings."""
+    from fleetctl._adapters import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter
+    from fleetctl.errors import AdapterError
+    from fleetctl.graph import graph_problems
+
+    problems = graph_problems(fleet)
+    for section, group in (("pose_source", POSE_SOURCE_GROUP), ("robot_link", ROBOT_LINK_GROUP)):
+        adapter: Adapter = getattr(fleet, section)
+        try:
+            validate_settings(load_adapter(group, adapter.kind), adapter.settings)
+        except AdapterError as exc:
+            problems.append(((section, "kind"), str(exc)))
+        except ValidationError as exc:
+            for err in exc.errors(include_url=False):
+                problems.append(((section, "settings", *err["loc"]), err["msg"]))
+    return problems
+
+
+def validate_settings(adapter_cls: type, settings: Any) -> Any:
+    """An adapter's settings as its own ``Settings`` model (or a plain dict if it has none)."""
+    model = getattr(adapter_cls, "Settings", None)
+    if model is None or isinstance(settings, model):
+        return settings
+    return model.model_validate(settings or {})
+
+
+def load_fleet(path: str | Path) -> Fleet:
+    """Load and validate a fleet file; raises ConfigError naming file, line and key."""
+    return load_fleet_with_source(path)[0]
+
+
+def load_fleet_with_source(path: str | Path) -> tuple[Fleet, str, dict[tuple, int]]:
+    """Like load_fleet, also returning the file's text and its line index."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ConfigError([ConfigProblem(str(path), None, "", exc.strerror or str(exc))]) from None
+    fleet, lines = parse_fleet(text, str(path))
+    return fleet, text, lines

@@ -1,0 +1,74 @@
+"""Unicycle kinematics: front point, decoupling matrix, u → (v, w) with limits, exact arcs.
+
+control-law.md §1. Arrays are vectorised over robots: x, y, theta, l, v, w have shape (n,),
+points and velocities shape (n, 2).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def front_point(x: np.ndarray, y: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """z = [x + l cos θ, y + l sin θ], m."""
+    return np.stack([x + l * np.cos(theta), y + l * np.sin(theta)], axis=-1)
+
+
+def axis_point(z: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """The wheel-axis midpoint of a robot whose front point is z."""
+    return z - np.stack([l * np.cos(theta), l * np.sin(theta)], axis=-1)
+
+
+def decoupling(theta: float, l: float) -> np.ndarray:
+    """A(θ) = [[cos θ, −l sin θ], [sin θ, l cos θ]]: ż = A(θ) [v, w]ᵀ."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -l * s], [s, l * c]])
+
+
+def decoupling_inverse(theta: float, l: float) -> np.ndarray:
+    """A(θ)⁻¹ = [[cos θ, sin θ], [−sin θ / l, cos θ / l]]."""
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, s], [-s / l, c / l]])
+
+
+def unicycle_command(
+    u: np.ndarray, theta: np.ndarray, l: np.ndarray, v_max: np.ndarray, w_max: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Map front-point velocities u (n×2, m/s) to (v m/s, w rad/s) through A(θ)⁻¹.
+
+    Limits (inf = none) are met by scaling u as a whole, so its direction is kept.
+    Returns (v, w, u_applied, saturated).
+    """
+    c, s = np.cos(theta), np.sin(theta)
+    v = c * u[:, 0] + s * u[:, 1]
+    w = (-s * u[:, 0] + c * u[:, 1]) / l
+    with np.errstate(divide="ignore", invalid="ignore"):
+        k = np.minimum(1.0, np.minimum(v_max / np.abs(v), w_max / np.abs(w)))
+    k = np.nan_to_num(k, nan=1.0, posinf=1.0)
+    saturated = k < 1.0
+    return v * k, w * k, u * k[:, None], saturated
+
+
+def integrate_arc(
+    x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact unicycle motion over dt at constant (v, w): a circular arc (a segment if w = 0)."""
+    th1 = theta + w * dt
+    small = np.abs(w * dt) < 1e-9
+    w_safe = np.where(small, 1.0, w)
+    dx_arc = v / w_safe * (np.sin(th1) - np.sin(theta))
+    dy_arc = -v / w_safe * (np.cos(th1) - np.cos(theta))
+    # Second-order series near w = 0 (avoids 0/0, keeps the arc's curvature).
+    mid = theta + 0.5 * w * dt
+    dx_line = v * dt * np.cos(mid)
+    dy_line = v * dt * np.sin(mid)
+    return (
+        x + np.where(small, dx_line, dx_arc),
+        y + np.where(small, dy_line, dy_arc),
+        th1,
+    )
+
+
+def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:
+    """Angle in [−π, π)."""
+    return (np.asarray(theta) + np.pi) % (2 * np.pi) - np.pi

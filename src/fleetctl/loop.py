@@ -1,0 +1,189 @@
+"""The fixed-rate control loop.
+
+Each tick: newest poses → the law → (v, w) with limits → safety gate → links → sinks.
+Deadlines advance by one period from the previous deadline on the loop's clock (never
+``sleep(period)``), so compute time does not accumulate as drift; lateness and compute
+time are measured every tick. Whatever ends the loop (duration, operator stop, an error),
+every link is told to stop and is closed.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import structlog
+
+from fleetctl._adapters import PoseSource, RobotLink
+from fleetctl.clock import Clock
+from fleetctl.config import Fleet
+from fleetctl.errors import FleetError
+from fleetctl.kinematics import front_point, unicycle_command
+from fleetctl.law import ContainmentLaw
+from fleetctl.records import Event, RunInfo, Sink, TickRecord
+
+log = structlog.get_logger(__name__)
+
+
+class ControlLoop:
+    """Runs one fleet on one pose source and one link per robot, at ``fleet.rate_hz``."""
+
+    def __init__(
+        self,
+        fleet: Fleet,
+        source: PoseSource,
+        links: Mapping[str, RobotLink],
+        clock: Clock,
+        sinks: Sequence[Sink] = (),
+        info: RunInfo | None = None,
+    ):
+        self.fleet = fleet
+        self.source = source
+        self.links = links
+        self.clock = clock
+        self.sinks = list(sinks)
+        self.info = info
+        self.law = ContainmentLaw(fleet)
+        self.ids = self.law.graph.ids
+        n = len(self.ids)
+        robots = [fleet.robot(rid) for rid in self.ids]
+        self.bodies = [r.body_key for r in robots]
+        self.l = np.array([fleet.limit(r, "l") for r in robots])
+        self.v_max = np.array([fleet.limit(r, "v_max") or math.inf for r in robots])
+        self.w_max = np.array([fleet.limit(r, "w_max") or math.inf for r in robots])
+        self.period_ns = round(1e9 / fleet.rate_hz)
+        self.pose_timeout_s = fleet.safety.pose_timeout_s
+        self._pose = np.zeros((n, 3))
+        self._pose_ns = np.full(n, -(2**62), dtype=np.int64)
+        self._seen = np.zeros(n, dtype=bool)
+        self._lost = np.zeros(n, dtype=bool)
+        self._stop_request: str | None = None
+        self.t0_ns = 0
+        self.ticks = 0
+
+    # ------------------------------------------------------------------ control
+
+    def request_stop(self, reason: str) -> None:
+        """Ask the loop to stop at its next tick (safe from a signal handler)."""
+        self._stop_request = reason
+        interrupt = getattr(self.clock, "interrupt", None)
+        if interrupt:
+            interrupt()
+
+    def run(self, duration_s: float | None) -> str:
+        """Run until ``duration_s`` (None: until stopped); returns why it stopped."""
+        last_tick = None if duration_s is None else round(duration_s * self.fleet.rate_hz)
+        self.t0_ns = deadline = self.clock.now_ns()
+        reason = "duration"
+        try:
+            while last_tick is None or self.ticks <= last_tick:
+                if self._stop_request:
+                    reason = self._stop_request
+                    break
+                self._tick(deadline)
+                deadline += self.period_ns
+                self.clock.sleep_until(deadline)
+        except KeyboardInterrupt:
+            reason = "interrupted"
+        except BaseException as exc:
+            reason = f"error: {type(exc).__name__}: {exc}"
+            raise
+        finally:
+            self.stop_all(reason)
+        return reason
+
+    def stop_all(self, reason: str) -> None:
+        """Command every robot to stop, then close every link; never raises."""
+        for rid, link in self.links.items():
+            try:
+                link.stop()
+            except Exception as exc:  # a failing link must not keep the others moving
+                log.warning("stop failed", robot=rid, error=str(exc))
+        for rid, link in self.links.items():
+            try:
+                link.close()
+            except Exception as exc:
+                log.warning("close failed", robot=rid, error=str(exc))
+        self._emit_event(Event(self._t(), "stop", reason))
+        for sink in self.sinks:
+            _call(sink, "on_stop", reason)
+
+    # ------------------------------------------------------------------ one tick
+
+    def _t(self) -> float:
+        return (self.clock.now_ns() - self.t0_ns) * 1e-9
+
+    def _tick(self, deadline_ns: int) -> None:
+        start_ns = self.clock.now_ns()
+        work_start = time.perf_counter_ns()  # compute time is real time, even on a sim clock
+        t = (deadline_ns - self.t0_ns) * 1e-9
+        frame = self.source.latest()
+        valid, age = self._update_poses(frame, start_ns)
+        x, y, th = self._pose.T
+        z = front_point(x, y, th, self.l)
+        out = self.law.compute(t, z, th, active=self._seen)
+        v, w, u, saturated = unicycle_command(out.u, th, self.l, self.v_max, self.w_max)
+        stopped = ~valid | self._lost
+        v, w = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w)
+        self.law.note_main_turn_rate(w[self.law.graph.main])
+        self._send(v, w)
+        compute_s = (time.perf_counter_ns() - work_start) * 1e-9
+        record = TickRecord(
+            tick=self.ticks,
+            t=t,
+            t_ns=deadline_ns,
+            ref_p=out.reference.p,
+            ref_v=out.reference.v,
+            pose=self._pose.copy(),
+            pose_valid=valid,
+            pose_age_s=age,
+            front=z,
+            target=out.target,
+            nominal=out.nominal,
+            repulsive=out.repulsive,
+            u=u,
+            v=v,
+            w=w,
+            saturated=saturated & ~stopped,
+            stopped=stopped,
+            lateness_s=(start_ns - deadline_ns) * 1e-9,
+            compute_s=compute_s,
+            frame=frame,
+        )
+        for sink in self.sinks:
+            _call(sink, "on_tick", record)
+        self.ticks += 1
+
+    def _update_poses(self, frame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Take every tracked body's pose; a robot is valid if its pose is fresh and tracked."""
+        for k, body in enumerate(self.bodies):
+            pose = frame.bodies.get(body)
+            if pose is not None and pose.valid and frame.capture_ns > self._pose_ns[k]:
+                self._pose[k] = (pose.x, pose.y, pose.theta)
+                self._pose_ns[k] = frame.capture_ns
+                self._seen[k] = True
+        age = (now_ns - self._pose_ns) * 1e-9
+        return self._seen & (age <= self.pose_timeout_s), age
+
+    def _send(self, v: np.ndarray, w: np.ndarray) -> None:
+        for k, rid in enumerate(self.ids):
+            if self._lost[k]:
+                continue
+            try:
+                self.links[rid].send(v[k], w[k])
+            except FleetError as exc:
+                self._lost[k] = True
+                self._emit_event(Event(self._t(), "link_lost", str(exc), (rid,), "error"))
+
+    def _emit_event(self, event: Event) -> None:
+        log.info(event.kind, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
+        for sink in self.sinks:
+            _call(sink, "on_event", event)
+
+
+def _call(sink, method: str, *args) -> None:
+    fn = getattr(sink, method, None)
+    if fn is not None:
+        fn(*args)
