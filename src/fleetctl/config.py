@@ -281,6 +281,8 @@ def _problems(exc: ValidationError, file: str, lines: dict[tuple, int]) -> list[
     problems, seen = [], set()
     for err in exc.errors(include_url=False):
         loc = _clean_loc(err["loc"])
+        if err["type"] in ("union_tag_invalid", "union_tag_not_found"):
+            loc = (*loc, "kind")  # the discriminator key is what is wrong
         key = _key(loc)
         msg = err["msg"].removeprefix("Value error, ")
         if (key, msg) in seen:
@@ -301,7 +303,9 @@ def parse_fleet(text: str, file: str = "<string>") -> tuple[Fleet, dict[tuple, i
         raise ConfigError([ConfigProblem(file, line, "", f"invalid YAML: {exc.problem or exc}")]) from None
     if not isinstance(data, dict):
         raise ConfigError([ConfigProblem(file, 1, "", "a fleet file is a mapping of keys")])
-    lines = {_normalise(p): ln for p, ln in _line_index(node)}
+    lines: dict[tuple, int] = {}
+    for p, ln in _line_index(node):
+        lines.setdefault(_normalise(p), ln)  # a key's own line before its value's
     try:
         fleet = Fleet.model_validate(data)
     except ValidationError as exc:

@@ -75,10 +75,11 @@ def graph_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
     for k, rid in enumerate(ids):
         if ids.index(rid) != k:
             problems.append((("robots", k, "id"), f"duplicate robot id {rid!r}"))
-    mains = [r.id for r in fleet.robots if r.role is Role.main_leader]
-    if len(mains) != 1:
-        found = ", ".join(mains) if mains else "none"
-        problems.append((("robots",), f"exactly one robot must be main_leader (found: {found})"))
+    mains = [k for k, r in enumerate(fleet.robots) if r.role is Role.main_leader]
+    found = ", ".join(fleet.robots[k].id for k in mains) or "none"
+    for k in mains[1:] if mains else [None]:
+        where = ("robots",) if k is None else ("robots", k, "role")
+        problems.append((where, f"exactly one robot must be main_leader (found: {found})"))
     for rid in fleet.sim.initial:
         if rid not in roles:
             problems.append((("sim", "initial", rid), f"unknown robot {rid!r}"))
