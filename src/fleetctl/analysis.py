@@ -8,10 +8,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.distance import pdist
 
 from fleetctl.config import Fleet
-from fleetctl.law import ContainmentLaw
+from fleetctl.law import ContainmentLaw, pairwise_distances
 from fleetctl.reference import trajectory_point
 
 #: C4: at most six agents fit in an activation disc when d + w < d / (2 sin(π/7)).
@@ -64,11 +63,11 @@ def _horizon(fleet: Fleet) -> float:
     return max([fleet.duration_s or 0.0, *periods]) or 60.0
 
 
-def plan(fleet: Fleet, samples_hz: float | None = None) -> Plan:
-    """Evaluate the fleet's plan over its horizon (duration or one lap), sampled at the loop rate."""
+def plan(fleet: Fleet, samples_hz: float = 20.0) -> Plan:
+    """Evaluate the fleet's plan over its horizon (duration or one lap), sampled at ``samples_hz``."""
     law = ContainmentLaw(fleet)
     g = law.graph
-    ts = np.arange(0.0, _horizon(fleet) + 1e-9, 1.0 / (samples_hz or fleet.rate_hz))
+    ts = np.arange(0.0, _horizon(fleet) + 1e-9, 1.0 / samples_hz)
     delta, delta_t, m_dot, c_dot = math.inf, 0.0, 0.0, np.zeros(len(g.leader_dst))
     for t in ts:
         ref = trajectory_point(fleet.trajectory, t)
@@ -76,7 +75,7 @@ def plan(fleet: Fleet, samples_hz: float | None = None) -> Plan:
         if len(g.leader_dst):
             _, cd = law.formation_at(t, ref, ref.heading)
             c_dot = np.maximum(c_dot, np.hypot(cd[:, 0], cd[:, 1]))
-        dmin = float(pdist(desired_configuration(law, t)).min()) if g.n > 1 else math.inf
+        dmin = float(pairwise_distances(desired_configuration(law, t)).min()) if g.n > 1 else math.inf
         if dmin < delta:
             delta, delta_t = dmin, float(t)
     bounds = _velocity_bounds(fleet, law, m_dot, c_dot)
@@ -184,4 +183,4 @@ def _initial_min_distance(fleet: Fleet) -> float | None:
         else:
             l = fleet.limit(r, "l")
             points.append((start.axis[0] + l * math.cos(start.theta), start.axis[1] + l * math.sin(start.theta)))
-    return float(pdist(np.array(points)).min()) if len(points) > 1 else None
+    return float(pairwise_distances(np.array(points)).min()) if len(points) > 1 else None

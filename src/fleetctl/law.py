@@ -70,6 +70,13 @@ def repulsion(z: np.ndarray, avoid: Avoidance, active: np.ndarray | None = None)
     return psi
 
 
+def pairwise_distances(z: np.ndarray) -> np.ndarray:
+    """‖z_r − z_s‖ for r < s, in ``np.triu_indices`` order (like scipy's pdist)."""
+    r, s = np.triu_indices(len(z), 1)
+    d = z[r] - z[s]
+    return np.hypot(d[:, 0], d[:, 1])
+
+
 def _sum_by(dst: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
     """Row sums of ``values`` (E×2) grouped by ``dst`` into an (n×2) array."""
     return np.stack(
