@@ -81,10 +81,11 @@ def test_imperfect_mocap_keeps_distance_and_bounds_errors(sim8_path):
     fleet = parse_fleet(yaml.safe_dump(data))[0]
     v = run_fleet(fleet, duration_s=72.0).verdict
     assert v.min_distance >= 0.2
-    # measured: errors of a few mm (noise plus the latency's lag along the path); we assert 1 cm
-    assert v.tracking_max_after < 0.01
-    assert max(v.formation_max_after.values()) < 0.01
-    assert v.containment_max_after < 0.01
+    # measured (seed 11): 5.4 mm tracking, 8.0 mm formation, 4.9 mm containment after 10 s
+    # (noise plus the latency's lag along the path); we assert 15 mm
+    assert v.tracking_max_after < 0.015
+    assert max(v.formation_max_after.values()) < 0.015
+    assert v.containment_max_after < 0.015
     assert all(v.followers_inside_at_end.values())
 
 

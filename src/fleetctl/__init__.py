@@ -28,7 +28,6 @@ from fleetctl.errors import (
 __version__ = "0.1.0"
 
 __all__ = [
-    "EMPTY_FRAME",
     "AdapterContext",
     "AdapterError",
     "AdapterNotFound",
@@ -36,6 +35,7 @@ __all__ = [
     "Clock",
     "ClosedError",
     "ConfigError",
+    "EMPTY_FRAME",
     "FleetError",
     "LinkError",
     "LinkTimeout",

@@ -150,7 +150,10 @@ class ControlLoop:
             stopped=stopped,
             lateness_s=(start_ns - deadline_ns) * 1e-9,
             compute_s=compute_s,
+            now_ns=start_ns,
             frame=frame,
+            link_status={rid: link.status() for rid, link in self.links.items()},
+            source_status=dict(getattr(self.source, "status", dict)()),
         )
         for sink in self.sinks:
             _call(sink, "on_tick", record)

@@ -56,7 +56,10 @@ class TickRecord:
     stopped: np.ndarray
     lateness_s: float
     compute_s: float
-    frame: Any = None  # the PoseFrame the tick used
+    now_ns: int = 0  # clock ns at which the tick's work started
+    frame: Any = None  # the PoseFrame the tick used, as the pose source delivered it
+    link_status: dict = field(default_factory=dict)  # robot id -> RobotStatus
+    source_status: dict = field(default_factory=dict)  # the pose source's counters
 
 
 @dataclass(frozen=True, slots=True)

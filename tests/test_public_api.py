@@ -1,0 +1,34 @@
+"""The public surface stays small and honest; the core never imports an adapter."""
+
+import subprocess
+import sys
+
+import fleetctl
+
+
+def test_all_is_sorted_and_exported():
+    assert list(fleetctl.__all__) == sorted(fleetctl.__all__)
+    for name in fleetctl.__all__:
+        assert hasattr(fleetctl, name), name
+
+
+def test_core_imports_no_adapter():
+    code = (
+        "import sys, fleetctl, fleetctl.cli, fleetctl.runtime, fleetctl.loop, fleetctl.law, fleetctl.recording;"
+        "print([m for m in sys.modules if m.startswith('fleetctl_adapters') or m.startswith('tools')])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_adapters_are_found_by_entry_point_and_unknown_names_list_the_known():
+    import pytest
+
+    from fleetctl._adapters import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, available, load_adapter
+    from fleetctl.errors import AdapterNotFound
+
+    assert {"sim", "natnet"} <= set(available(POSE_SOURCE_GROUP))
+    assert {"sim", "aria"} <= set(available(ROBOT_LINK_GROUP))
+    assert load_adapter(POSE_SOURCE_GROUP, "sim").__name__ == "SimPoseSource"
+    with pytest.raises(AdapterNotFound, match="known: .*sim"):
+        load_adapter(ROBOT_LINK_GROUP, "carrier-pigeon")
