@@ -1,0 +1,54 @@
+"""ARIA robot link: drives MobileRobots AmigoBots (``amigo``, ``amigo-sh``) over the
+ARIA client-server protocol, through any pyserial URL (serial port or ``socket://``).
+
+Registered as the ``aria`` robot link. The packet API (framing, checksum, receiver,
+SIP decoding) is exported too, for tools and tests.
+"""
+
+from fleetctl_adapters.aria.link import AriaRobotLink, LinkCounters
+from fleetctl_adapters.aria.odometry import OdometryTracker
+from fleetctl_adapters.aria.packet import (
+    Command,
+    PacketType,
+    checksum,
+    command,
+    decode_command,
+    decode_vel2,
+    frame,
+    verify,
+    vel2,
+    vel2_word,
+)
+from fleetctl_adapters.aria.receiver import PacketReceiver, ReceiverStats
+from fleetctl_adapters.aria.settings import AriaSettings
+from fleetctl_adapters.aria.sip import Identity, RobotConfig, Sip, parse_config, parse_sip, parse_sync2
+from fleetctl_adapters.aria.units import AMIGO, AMIGO_SH, RobotModel, model_for_subclass
+
+__all__ = [
+    "AMIGO",
+    "AMIGO_SH",
+    "AriaRobotLink",
+    "AriaSettings",
+    "Command",
+    "Identity",
+    "LinkCounters",
+    "OdometryTracker",
+    "PacketReceiver",
+    "PacketType",
+    "ReceiverStats",
+    "RobotConfig",
+    "RobotModel",
+    "Sip",
+    "checksum",
+    "command",
+    "decode_command",
+    "decode_vel2",
+    "frame",
+    "model_for_subclass",
+    "parse_config",
+    "parse_sip",
+    "parse_sync2",
+    "verify",
+    "vel2",
+    "vel2_word",
+]
