@@ -18,7 +18,7 @@ import structlog
 
 from fleetctl import __version__
 from fleetctl.analysis import Plan, plan
-from fleetctl.config import Fleet, load_fleet_with_source
+from fleetctl.config import Adapter, Fleet, load_fleet_with_source
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.metrics import Verdict
 
@@ -162,9 +162,11 @@ class _Progress:
 @click.option("--record", "record_path", type=click.Path(dir_okay=False), default=None,
               help="MCAP file (default: logs/<UTC time>.mcap).")
 @click.option("--no-record", is_flag=True, help="Do not record.")
+@click.option("--poses-from", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="Take the poses from a recording (open loop), through the replay pose source.")
 @limits_option
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict as JSON.")
-def run(fleet_path, dry_run, duration, realtime, record_path, no_record, limits, as_json) -> None:
+def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, as_json) -> None:
     """Run a fleet, then print the verdict of control-law.md §7."""
     from fleetctl.recording import Recorder, default_path
     from fleetctl.runtime import run_fleet
@@ -173,7 +175,8 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, limits,
     sinks = [] if no_record else [Recorder(record_path or default_path())]
     duration = duration if duration is not None else fleet.duration_s
     sinks.append(_Progress(duration))
-    result = run_fleet(fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks)
+    poses = Adapter(kind="replay", settings={"path": poses_from}) if poses_from else None
+    result = run_fleet(fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses)
     v = result.verdict
     if as_json:
         out = v.to_dict() | {"reason": result.reason, "record": str(result.record_path) if result.record_path else None}

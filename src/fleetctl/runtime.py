@@ -26,7 +26,7 @@ from fleetctl._adapters import (
 )
 from fleetctl.analysis import Plan, plan
 from fleetctl.clock import Clock, MonotonicClock, SimClock
-from fleetctl.config import Fleet, load_fleet_with_source, validate_settings
+from fleetctl.config import Adapter, Fleet, load_fleet_with_source, validate_settings
 from fleetctl.loop import ControlLoop
 from fleetctl.metrics import Metrics, Verdict
 from fleetctl.records import RunInfo, Sink
@@ -54,11 +54,15 @@ def with_limits(fleet: Fleet, v_max: float | None, w_max: float | None) -> Fleet
 
 
 def open_adapters(
-    fleet: Fleet, clock: Clock, dry_run: bool, shared: dict | None = None
+    fleet: Fleet, clock: Clock, dry_run: bool, shared: dict | None = None, poses: Adapter | None = None
 ) -> tuple[PoseSource, dict[str, RobotLink], AdapterContext, tuple[str, str]]:
-    """Construct the pose source and one link per robot (sim ones for a dry run)."""
+    """Construct the pose source and one link per robot (sim ones for a dry run).
+
+    ``poses`` replaces the pose source (e.g. ``Adapter(kind="replay", settings={"path": ...})``).
+    """
     context = AdapterContext(fleet=fleet, clock=clock, shared=shared or {})
     src_cfg = fleet.pose_source if not dry_run else fleet.pose_source.model_copy(update={"kind": "sim", "settings": {}})
+    src_cfg = poses or src_cfg
     link_cfg = fleet.robot_link if not dry_run else fleet.robot_link.model_copy(update={"kind": "sim", "settings": {}})
     src_cls = load_adapter(POSE_SOURCE_GROUP, src_cfg.kind)
     link_cls = load_adapter(ROBOT_LINK_GROUP, link_cfg.kind)
@@ -94,6 +98,7 @@ def run_fleet(
     sinks: Sequence[Sink] = (),
     shared: dict | None = None,
     on_loop: Callable[[ControlLoop], None] | None = None,
+    poses: Adapter | None = None,
 ) -> RunResult:
     """Run a validated fleet and return its verdict.
 
@@ -103,7 +108,7 @@ def run_fleet(
     clock: Clock = SimClock() if dry_run and not realtime else MonotonicClock()
     the_plan = plan(fleet)
     metrics = Metrics(bounds=the_plan.bounds)
-    source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared)
+    source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
     loop = ControlLoop(fleet, source, links, clock, [metrics, *sinks])
     info = RunInfo(
         fleet=fleet,
