@@ -169,10 +169,58 @@ class Avoidance(_Model):
     rho_max: PositiveFloat = Field(50.0, description="Cap of the scalar weight ρ.")
 
 
-class Safety(_Model):
-    """The safety gate between the law and the links."""
+Policy = Literal["continue", "hold_all", "stop_all"]
 
-    pose_timeout_s: PositiveFloat = Field(0.2, description="A pose older than this stops its robot, s.")
+
+class Geofence(_Model):
+    """The arena: a box (``min``, ``max``) or a convex ``polygon``, shrunk by ``margin``."""
+
+    min: Vec2 | None = None
+    max: Vec2 | None = None
+    polygon: list[Vec2] | None = None
+    margin: NonNegFloat = Field(0.1, description="m kept from the bounds.")
+    lookahead_s: NonNegFloat = Field(0.2, description="A robot whose front point would leave within this time is stopped, s.")
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> Geofence:
+        box = self.min is not None and self.max is not None
+        if box == (self.polygon is not None) or (self.min is None) != (self.max is None):
+            raise ValueError("give either min and max (a box) or polygon")
+        if self.polygon is not None and len(self.polygon) < 3:
+            raise ValueError("a polygon needs at least 3 points")
+        return self
+
+
+class Preflight(_Model):
+    """The simulation a real run makes first, from the poses measured at start."""
+
+    enabled: bool = True
+    duration_s: PositiveFloat | None = Field(None, description="s simulated (default: the run's duration).")
+    max_saturation_s: PositiveFloat = Field(2.0, description="Longest tolerated continuous saturation of a robot, s.")
+
+
+class Safety(_Model):
+    """The safety gate between the law and the links. Policies say what the *other*
+    robots do: ``continue``; ``hold_all`` (all commanded to zero while it lasts);
+    ``stop_all`` (all stopped and the run ends)."""
+
+    pose_timeout_s: PositiveFloat = Field(0.2, description="A pose older than this (or untracked) stops its robot, s.")
+    pose_resume_s: NonNegFloat = Field(0.5, description="Fresh-pose time before a stale robot resumes, s.")
+    on_stale_pose: Policy = "continue"
+    hard_distance_m: PositiveFloat | None = Field(
+        None, description="Measured front-point distance that e-stops a pair, m (default 0.75 d)."
+    )
+    on_hard_distance: Literal["pair", "all"] = "pair"
+    geofence: Geofence | None = None
+    on_link_lost: Policy = "hold_all"
+    link_resume: Literal["operator", "auto"] = Field("operator", description="How a reconnected robot resumes.")
+    link_resume_s: NonNegFloat = Field(2.0, description="With auto: healthy time before resuming, s.")
+    overrun_s: PositiveFloat = Field(0.02, description="Lateness that counts as an overrun, s.")
+    overrun_ticks: int = Field(5, ge=1, description="Consecutive overruns that hold all.")
+    battery_warn_v: PositiveFloat | None = Field(11.5, description="Battery warning, V.")
+    battery_stop_v: PositiveFloat | None = Field(11.0, description="Battery that stops the robot, V.")
+    stop_on_stall: bool = True
+    preflight: Preflight = Preflight()
 
 
 class Adapter(_Model):
@@ -327,6 +375,9 @@ def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
     from fleetctl.graph import graph_problems
 
     problems = graph_problems(fleet)
+    hard = fleet.safety.hard_distance_m
+    if hard is not None and hard >= fleet.avoidance.d:
+        problems.append((("safety", "hard_distance_m"), f"must be below the law's d = {fleet.avoidance.d:g} m"))
     for section, group in (("pose_source", POSE_SOURCE_GROUP), ("robot_link", ROBOT_LINK_GROUP)):
         adapter: Adapter = getattr(fleet, section)
         try:

@@ -23,6 +23,7 @@ from fleetctl.errors import FleetError
 from fleetctl.kinematics import front_point, unicycle_command
 from fleetctl.law import ContainmentLaw
 from fleetctl.records import Event, RunInfo, Sink, TickRecord
+from fleetctl.safety import GateInput, SafetyGate
 
 log = structlog.get_logger(__name__)
 
@@ -58,7 +59,10 @@ class ControlLoop:
         self._pose = np.zeros((n, 3))
         self._pose_ns = np.full(n, -(2**62), dtype=np.int64)
         self._seen = np.zeros(n, dtype=bool)
-        self._lost = np.zeros(n, dtype=bool)
+        self._tracked = np.zeros(n, dtype=bool)
+        self._frame_ns = -(2**62)
+        self._send_failed = np.zeros(n, dtype=bool)
+        self.safety = SafetyGate(fleet, self.ids, self.v_max, self.w_max, self.l)
         self._stop_request: str | None = None
         self.t0_ns = 0
         self.ticks = 0
@@ -125,10 +129,18 @@ class ControlLoop:
         z = front_point(x, y, th, self.l)
         out = self.law.compute(t, z, th, active=self._seen)
         v, w, u, saturated = unicycle_command(out.u, th, self.l, self.v_max, self.w_max)
-        stopped = ~valid | self._lost
-        v, w = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w)
+        statuses = [link.status() for link in self.links.values()]
+        decision = self.safety.check(
+            GateInput(t, np.where(self._seen[:, None], z, np.nan), th, v, w, valid, statuses,
+                      self._send_failed, (start_ns - deadline_ns) * 1e-9)
+        )
+        v, w, stopped = decision.v, decision.w, decision.stopped
         self.law.note_main_turn_rate(w[self.law.graph.main])
-        self._send(v, w)
+        self._send(v, w, decision.estop)
+        for event in decision.events:
+            self._emit_event(event)
+        if decision.end_reason:
+            self.request_stop(decision.end_reason)
         compute_s = (time.perf_counter_ns() - work_start) * 1e-9
         record = TickRecord(
             tick=self.ticks,
@@ -152,7 +164,7 @@ class ControlLoop:
             compute_s=compute_s,
             now_ns=start_ns,
             frame=frame,
-            link_status={rid: link.status() for rid, link in self.links.items()},
+            link_status=dict(zip(self.ids, statuses)),
             source_status=dict(getattr(self.source, "status", dict)()),
         )
         for sink in self.sinks:
@@ -160,25 +172,36 @@ class ControlLoop:
         self.ticks += 1
 
     def _update_poses(self, frame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Take every tracked body's pose; a robot is valid if its pose is fresh and tracked."""
+        """Take every body's newest pose. A robot is valid if its pose is fresh and tracked;
+        a body the newest frame marks untracked is invalid at once, not after the timeout."""
+        newer = frame.capture_ns > self._frame_ns
+        if newer:
+            self._frame_ns = frame.capture_ns
         for k, body in enumerate(self.bodies):
             pose = frame.bodies.get(body)
-            if pose is not None and pose.valid and frame.capture_ns > self._pose_ns[k]:
+            if not newer or pose is None:
+                continue
+            self._tracked[k] = pose.valid
+            if pose.valid:
                 self._pose[k] = (pose.x, pose.y, pose.theta)
                 self._pose_ns[k] = frame.capture_ns
                 self._seen[k] = True
         age = (now_ns - self._pose_ns) * 1e-9
-        return self._seen & (age <= self.pose_timeout_s), age
+        return self._seen & self._tracked & (age <= self.pose_timeout_s), age
 
-    def _send(self, v: np.ndarray, w: np.ndarray) -> None:
+    def _send(self, v: np.ndarray, w: np.ndarray, estop: list[int]) -> None:
+        """Send every command; a link that fails is reported to the gate next tick."""
         for k, rid in enumerate(self.ids):
-            if self._lost[k]:
-                continue
+            link = self.links[rid]
             try:
-                self.links[rid].send(v[k], w[k])
+                if k in estop and hasattr(link, "estop"):
+                    link.estop()
+                link.send(v[k], w[k])
+                self._send_failed[k] = False
             except FleetError as exc:
-                self._lost[k] = True
-                self._emit_event(Event(self._t(), "link_lost", str(exc), (rid,), "error"))
+                if not self._send_failed[k]:
+                    log.warning("send failed", robot=rid, error=str(exc))
+                self._send_failed[k] = True
 
     def _emit_event(self, event: Event) -> None:
         log.info(event.kind, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
