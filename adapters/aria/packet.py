@@ -24,8 +24,9 @@ ARG_NEGINT = 0x1B
 ARG_STR = 0x2B
 #: Integer arguments are 16-bit magnitudes; -32768 cannot be sent as a magnitude.
 INT_ARG_MAX = 32767
-#: ARIA refuses string arguments longer than this.
-STR_ARG_MAX = 199
+#: ARIA refuses strings over 199 characters; with command, type and length bytes a
+#: string must also fit a MAX_COUNT frame, which leaves 195.
+STR_ARG_MAX = MAX_PAYLOAD - 3
 #: VEL2 wheel counts are signed bytes; ARIA sends +128 as -128, so stop at 127.
 VEL2_COUNT_MAX = 127
 
