@@ -31,7 +31,7 @@ from fleetctl_adapters.natnet.layout import (
     cstring_end,
     layout_for,
 )
-from fleetctl_adapters.natnet.protocol import DecodeError, MessageId, Version, split_header
+from fleetctl_adapters.natnet.protocol import HEADER, DecodeError, Version, split_header
 
 Span = tuple[int, int, int]  # (offset of the first item, item count, byte count or -1)
 
@@ -126,27 +126,34 @@ def decode_frame(datagram: bytes, version: tuple[int, ...] | Layout) -> FrameOfD
     :raises DecodeError: on any datagram that does not fit the layout exactly.
     """
     lay = version if isinstance(version, Layout) else layout_for(version)
-    msg_id, _ = split_header(datagram)
-    if msg_id != MessageId.FRAMEOFDATA:
+    if type(datagram) is not bytes:
+        datagram = bytes(datagram)
+    if len(datagram) < 4 or datagram[0] != 7 or datagram[1] != 0 or \
+            len(datagram) != 4 + HEADER.unpack_from(datagram)[1]:
+        msg_id, _ = split_header(datagram)  # raises the precise error
         raise DecodeError("garbage", f"message id {msg_id} is not a frame of data")
-    data = bytes(datagram)
     try:
         if lay.byte_counts:
-            return _decode_counted(data, lay)
-        return _decode_plain(data, lay)
+            return _decode_counted(datagram, lay)
+        return _decode_plain(datagram, lay)
     except struct.error as exc:  # a fixed-size read ran past the end
         raise DecodeError("truncated", str(exc)) from None
 
 
 def _decode_plain(d: bytes, lay: Layout) -> FrameOfData:
-    """Before 4.1: no byte counts, so every section is walked."""
+    """Before 4.1: no byte counts, so every section is walked.
+
+    Empty sections (the usual case) skip the helper calls; every count is still
+    checked against the bytes left before it is used.
+    """
     end = len(d)
     frame_number, n = I32X2.unpack_from(d, 4)
     ms = (12, n, -1)
-    off = _skip_marker_sets(d, 12, end, n)
+    off = _skip_marker_sets(d, 12, end, n) if n else 12
     (n,) = I32.unpack_from(d, off)
     off += 4
-    check_count(n, off, end, 12, "other marker")
+    if n < 0 or 12 * n > end - off:
+        check_count(n, off, end, 12, "other marker")
     om = (off, n, -1)
     off += 12 * n
     (n,) = I32.unpack_from(d, off)
@@ -155,21 +162,23 @@ def _decode_plain(d: bytes, lay: Layout) -> FrameOfData:
     if lay.skeletons:
         (n,) = I32.unpack_from(d, off)
         sk = (off + 4, n, -1)
-        off = _skip_skeletons(d, off + 4, end, n, lay)
+        off = _skip_skeletons(d, off + 4, end, n, lay) if n else off + 4
     if lay.labeled:
         (n,) = I32.unpack_from(d, off)
         off += 4
-        check_count(n, off, end, lay.lm_struct.size, "labeled marker")
+        size = lay.lm_struct.size
+        if n < 0 or size * n > end - off:
+            check_count(n, off, end, size, "labeled marker")
         lm = (off, n, -1)
-        off += lay.lm_struct.size * n
+        off += size * n
     if lay.force_plates:
         (n,) = I32.unpack_from(d, off)
         fp = (off + 4, n, -1)
-        off = _skip_analog(d, off + 4, end, n)
+        off = _skip_analog(d, off + 4, end, n) if n else off + 4
     if lay.devices:
         (n,) = I32.unpack_from(d, off)
         dv = (off + 4, n, -1)
-        off = _skip_analog(d, off + 4, end, n)
+        off = _skip_analog(d, off + 4, end, n) if n else off + 4
     return _finish(d, off, lay, frame_number, bodies, (ms, om, sk, None, lm, fp, dv))
 
 
@@ -221,7 +230,8 @@ def _read_bodies(
 ) -> tuple[tuple[RigidBody, ...], int]:
     """(rigid bodies, offset after them)."""
     if not lay.rb_markers:
-        check_count(n, off, end, 38, "rigid body")
+        if n < 0 or 38 * n > end - off:
+            check_count(n, off, end, 38, "rigid body")
         if n == 1:  # the common lab case, without the slice
             t = RIGID_BODY.unpack_from(d, off)
             return (RigidBody(t[0], t[1:4], t[4:8], t[8], t[9] & 0xFFFF),), off + 38
