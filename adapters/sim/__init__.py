@@ -13,15 +13,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fleetctl import AdapterContext, BodyPose, PoseFrame, PoseSourceBase, RobotLinkBase, RobotStatus
+from fleetctl import (
+    INITIAL_POSES_KEY,
+    AdapterContext,
+    BodyPose,
+    PoseFrame,
+    PoseSourceBase,
+    RobotLinkBase,
+    RobotStatus,
+)
 from fleetctl.errors import ConfigError, ConfigProblem
 from fleetctl.kinematics import axis_point, integrate_arc
 
 __all__ = ["SimPoseSource", "SimRobotLink", "SimWorld"]
 
 _WORLD_KEY = "sim.world"
-#: Preflight and tests may put {robot id: (x, y, theta)} here to start from measured poses.
-INITIAL_KEY = "sim.initial_poses"
 
 
 @dataclass
@@ -47,7 +53,7 @@ class SimWorld:
     @staticmethod
     def _initial(context: AdapterContext) -> np.ndarray:
         fleet = context.fleet
-        given = context.shared.get(INITIAL_KEY)
+        given = context.shared.get(INITIAL_POSES_KEY)
         rows = []
         missing = []
         for r in fleet.robots:
@@ -163,7 +169,6 @@ class SimRobotLink(RobotLinkBase):
             return RobotStatus()
         k = self._world.index[self.robot_id]
         x, y, th = self._world.pose[k]
-        v, w = self._world.cmd[k]
         return RobotStatus(
             connected=not self.closed,
             link_age_s=0.0,

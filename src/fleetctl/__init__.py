@@ -5,6 +5,7 @@ the data types, the clocks and the errors) and the small scripting API.
 """
 
 from fleetctl._adapters import (
+    INITIAL_POSES_KEY,
     AdapterContext,
     PoseSource,
     PoseSourceBase,
@@ -37,6 +38,7 @@ __all__ = [
     "ConfigError",
     "EMPTY_FRAME",
     "FleetError",
+    "INITIAL_POSES_KEY",
     "LinkError",
     "LinkTimeout",
     "MonotonicClock",

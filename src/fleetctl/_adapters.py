@@ -21,6 +21,10 @@ from fleetctl._types import PoseFrame, RobotStatus
 from fleetctl.clock import Clock
 from fleetctl.errors import AdapterError, AdapterNotFound, ClosedError
 
+#: ``AdapterContext.shared`` key: {robot id: (x, y, theta)} start poses for a simulated run
+#: (a preflight starts its simulation from the poses measured in the lab).
+INITIAL_POSES_KEY = "sim.initial_poses"
+
 POSE_SOURCE_GROUP = "fleetctl.pose_sources"
 ROBOT_LINK_GROUP = "fleetctl.robot_links"
 

@@ -1,7 +1,8 @@
 """The ``fleetctl`` command line.
 
 Exit status: 0 success (every claim holds), 1 a runtime error, 2 a bad fleet file or
-usage, 3 the run finished but a claim of the verdict failed, 130 stopped by the operator.
+usage, 3 the run finished but a claim of the verdict failed, 4 the preflight refused the
+run (or ``check --simulate`` found it unsafe), 130 stopped by the operator.
 """
 
 from __future__ import annotations
@@ -21,8 +22,10 @@ from fleetctl.analysis import Plan, plan
 from fleetctl.config import Adapter, Fleet, load_fleet_with_source
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.metrics import Verdict
+from fleetctl.preflight import PreflightRefused
+from fleetctl.preflight import simulate as simulate_fleet
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_REFUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
 
 
 def _default_fleet() -> str:
@@ -50,6 +53,10 @@ class _Cli(click.Group):
             for problem in exc.problems:
                 click.echo(f"error: {problem}", err=True)
             ctx.exit(EXIT_CONFIG)
+        except PreflightRefused as exc:
+            click.echo(str(exc.verdict), err=True)
+            click.echo("refused: fix the fleet or the robots' start, or run with --force", err=True)
+            ctx.exit(EXIT_REFUSED)
         except FleetError as exc:
             if ctx.obj and ctx.obj.get("debug"):
                 raise
@@ -92,10 +99,17 @@ def _load(path: str, limits) -> tuple[Fleet, str]:
 @main.command()
 @fleet_option
 @limits_option
-def check(fleet_path: str, limits) -> None:
+@click.option("--simulate", is_flag=True, help="Also run the preflight simulation from sim.initial.")
+@click.option("--duration", type=float, default=None, help="Seconds to simulate (default: the fleet's).")
+def check(fleet_path: str, limits, simulate: bool, duration) -> None:
     """Validate a fleet file and print its plan: robots, graph, W, δ_min and C1–C5."""
     fleet, _ = _load(fleet_path, limits)
     click.echo(format_plan(fleet, plan(fleet)))
+    if simulate:
+        verdict = simulate_fleet(fleet, duration_s=duration)
+        click.echo("\n" + str(verdict))
+        if not verdict.safe:
+            sys.exit(EXIT_REFUSED)
 
 
 def format_plan(fleet: Fleet, p: Plan) -> str:
@@ -165,8 +179,9 @@ class _Progress:
 @click.option("--poses-from", type=click.Path(exists=True, dir_okay=False), default=None,
               help="Take the poses from a recording (open loop), through the replay pose source.")
 @limits_option
+@click.option("--force", is_flag=True, help="Run even if the preflight refuses (recorded as a warning).")
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict as JSON.")
-def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, as_json) -> None:
+def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, force, as_json) -> None:
     """Run a fleet, then print the verdict of control-law.md §7."""
     from fleetctl.recording import Recorder, default_path
     from fleetctl.runtime import run_fleet
@@ -176,7 +191,9 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     duration = duration if duration is not None else fleet.duration_s
     sinks.append(_Progress(duration))
     poses = Adapter(kind="replay", settings={"path": poses_from}) if poses_from else None
-    result = run_fleet(fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses)
+    result = run_fleet(
+        fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses, force=force
+    )
     v = result.verdict
     if as_json:
         out = v.to_dict() | {"reason": result.reason, "record": str(result.record_path) if result.record_path else None}

@@ -67,12 +67,14 @@ class Verdict:
     max_v: float
     max_w: float
     saturated_s: dict[str, float]
+    saturated_longest_s: dict[str, float]
     lateness_p50_ms: float
     lateness_p99_ms: float
     lateness_max_ms: float
     compute_p50_ms: float
     compute_p99_ms: float
     claims: list[Claim] = field(default_factory=list)
+    events: list[dict] = field(default_factory=list)
 
     @property
     def ok(self) -> bool:
@@ -91,6 +93,11 @@ class Metrics:
         self.transient_s = transient_s
         self.bounds = bounds
         self._rows: list[dict] = []
+        self._events: list[dict] = []
+
+    def on_event(self, event) -> None:
+        self._events.append({"t": event.t, "kind": event.kind, "reason": event.reason,
+                             "robots": list(event.robots), "level": event.level})
 
     def on_start(self, info: RunInfo) -> None:
         self.info = info
@@ -164,12 +171,14 @@ class Metrics:
             max_v=max(r["v"] for r in rows),
             max_w=max(r["w"] for r in rows),
             saturated_s={rid: float(sat[:, i].sum() * dt) for i, rid in enumerate(ids)},
+            saturated_longest_s={rid: _longest_run(sat[:, i]) * dt for i, rid in enumerate(ids)},
             lateness_p50_ms=float(np.percentile(late, 50)),
             lateness_p99_ms=float(np.percentile(late, 99)),
             lateness_max_ms=float(late.max()),
             compute_p50_ms=float(np.percentile(comp, 50)),
             compute_p99_ms=float(np.percentile(comp, 99)),
         )
+        v.events = list(self._events)
         if claims:
             v.claims = self._claims(v, all(r["nu_ok"] for r in rows))
         return v
@@ -212,6 +221,15 @@ class Metrics:
         if self.U is not None:
             out.append(Claim("bounded controls", nu_ok, "‖ν_i‖ ≤ U_i at every tick" + ("" if nu_ok else ": violated")))
         return out
+
+
+def _longest_run(flags: np.ndarray) -> int:
+    """Length of the longest run of True in ``flags``."""
+    best = run = 0
+    for f in flags:
+        run = run + 1 if f else 0
+        best = max(best, run)
+    return best
 
 
 def _since(t: np.ndarray, inside: np.ndarray) -> float | None:

@@ -29,7 +29,8 @@ from fleetctl.clock import Clock, MonotonicClock, SimClock
 from fleetctl.config import Adapter, Fleet, load_fleet_with_source, validate_settings
 from fleetctl.loop import ControlLoop
 from fleetctl.metrics import Metrics, Verdict
-from fleetctl.records import RunInfo, Sink
+from fleetctl.errors import PoseSourceError
+from fleetctl.records import Event, RunInfo, Sink
 
 log = structlog.get_logger(__name__)
 
@@ -99,11 +100,13 @@ def run_fleet(
     shared: dict | None = None,
     on_loop: Callable[[ControlLoop], None] | None = None,
     poses: Adapter | None = None,
+    force: bool = False,
 ) -> RunResult:
     """Run a validated fleet and return its verdict.
 
     A dry run uses the simulated adapters and, unless ``realtime``, a simulated clock that
-    runs as fast as the machine allows; otherwise the fleet's adapters on the wall clock.
+    runs as fast as the machine allows; otherwise the fleet's adapters on the wall clock,
+    after a preflight simulation from the measured poses (refused unless ``force``).
     """
     clock: Clock = SimClock() if dry_run and not realtime else MonotonicClock()
     the_plan = plan(fleet)
@@ -126,10 +129,16 @@ def run_fleet(
     running = False
     try:
         source.start()
+        check = None
+        if not dry_run and fleet.safety.preflight.enabled:
+            check = _preflight(fleet, source, clock, duration, force)
         for link in links.values():
             link.connect()
         for sink in loop.sinks:
             getattr(sink, "on_start", lambda _i: None)(info)
+        if check is not None:
+            kind, level = ("preflight", "info") if check.safe else ("preflight_forced", "warning")
+            loop._emit_event(Event(0.0, kind, str(check), level=level))
         if on_loop:
             on_loop(loop)
         with _operator_stop(loop):
@@ -141,6 +150,30 @@ def run_fleet(
         source.close()
     record = next((getattr(s, "path", None) for s in sinks if getattr(s, "path", None)), None)
     return RunResult(reason, metrics.verdict(), the_plan, record, loop.ticks)
+
+
+def measured_poses(fleet: Fleet, source: PoseSource, clock: Clock, timeout_s: float = 5.0) -> dict:
+    """{robot id: (x, y, theta)} from the first frame in which every robot is tracked."""
+    deadline = clock.now_ns() + int(timeout_s * 1e9)
+    missing = [r.id for r in fleet.robots]
+    while clock.now_ns() < deadline:
+        frame = source.latest()
+        poses = {r.id: frame.bodies.get(r.body_key) for r in fleet.robots}
+        missing = [rid for rid, p in poses.items() if p is None or not p.valid]
+        if not missing:
+            return {rid: (p.x, p.y, p.theta) for rid, p in poses.items()}
+        clock.sleep_until(clock.now_ns() + 10_000_000)
+    raise PoseSourceError(f"no tracked pose within {timeout_s:g} s for {', '.join(missing)}")
+
+
+def _preflight(fleet: Fleet, source: PoseSource, clock: Clock, duration: float | None, force: bool):
+    from fleetctl.preflight import PreflightRefused, simulate
+
+    verdict = simulate(fleet, measured_poses(fleet, source, clock), duration)
+    log.info("preflight", safe=verdict.safe, findings=verdict.findings)
+    if not verdict.safe and not force:
+        raise PreflightRefused(verdict)
+    return verdict
 
 
 def run(
