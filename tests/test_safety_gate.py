@@ -1,0 +1,154 @@
+"""The safety gate's rules, tick by tick: who is stopped, why, and what the others do."""
+
+import numpy as np
+import pytest
+import yaml
+
+from fleetctl import RobotStatus
+from fleetctl.config import parse_fleet
+from fleetctl.safety import GateInput, SafetyGate, inside_fence
+
+OK = RobotStatus(connected=True, link_age_s=0.05, battery_v=12.5, motors_enabled=True)
+N = 4
+
+
+def _gate(lab4_path, **safety):
+    data = yaml.safe_load(lab4_path.read_text())
+    data["safety"] = safety
+    fleet = parse_fleet(yaml.safe_dump(data))[0]
+    inf = np.full(N, np.inf)
+    return SafetyGate(fleet, [r.id for r in fleet.robots], np.full(N, 0.5), np.full(N, 2.0), np.full(N, 0.15)), fleet
+
+
+def _input(t, fresh=(True,) * N, z=None, v=0.3, w=0.5, statuses=None, failed=None, late=0.0, theta=None):
+    z = np.array([[-0.9, -1.0], [-0.3, -1.0], [0.3, -1.0], [0.9, -1.0]]) if z is None else np.asarray(z, float)
+    return GateInput(
+        t=t, z=z, theta=np.full(N, np.pi / 2) if theta is None else np.asarray(theta, float),
+        v=np.full(N, v), w=np.full(N, w), fresh=np.array(fresh), statuses=statuses or [OK] * N,
+        send_failed=np.zeros(N, bool) if failed is None else np.array(failed), lateness_s=late,
+    )
+
+
+def _run(gate, inputs):
+    return [gate.check(i) for i in inputs]
+
+
+def test_stale_pose_stops_only_that_robot_then_resumes_after_fresh_time(lab4_path):
+    gate, _ = _gate(lab4_path, pose_resume_s=0.3)
+    d0 = gate.check(_input(0.0))
+    assert not d0.stopped.any() and np.allclose(d0.v, 0.3)
+    d1 = gate.check(_input(0.01, fresh=(True, False, True, True)))
+    assert d1.stopped.tolist() == [False, True, False, False]
+    assert d1.v[1] == 0.0 and d1.w[1] == 0.0 and d1.v[0] == 0.3
+    assert [(e.kind, e.robots) for e in d1.events] == [("stale_pose", ("R2",))]
+    # fresh again: held until 0.3 s of fresh poses
+    ts = np.arange(0.02, 0.40, 0.01)
+    decisions = _run(gate, [_input(t) for t in ts])
+    resumed = next(t for t, d in zip(ts, decisions) if not d.stopped[1])
+    assert resumed == pytest.approx(0.02 + 0.3, abs=0.011)
+    assert any(e.kind == "resume" for d in decisions for e in d.events)
+
+
+@pytest.mark.parametrize("policy", ["hold_all", "stop_all"])
+def test_stale_pose_policies(lab4_path, policy):
+    gate, _ = _gate(lab4_path, on_stale_pose=policy)
+    gate.check(_input(0.0))
+    d = gate.check(_input(0.01, fresh=(True, False, True, True)))
+    if policy == "hold_all":
+        assert d.stopped.all() and d.end_reason is None
+        assert any(e.kind == "hold_all" for e in d.events)
+    else:
+        assert d.end_reason and "R2" in d.end_reason
+
+
+def test_no_pose_at_all_stops_every_robot(lab4_path):
+    gate, _ = _gate(lab4_path)
+    gate.check(_input(0.0))
+    d = gate.check(_input(0.01, fresh=(False,) * N))
+    assert d.stopped.all() and np.all(d.v == 0) and np.all(d.w == 0)
+
+
+def test_hard_distance_estops_the_pair_and_latches(lab4_path):
+    gate, fleet = _gate(lab4_path)  # default hard limit 0.75 d = 0.15 m
+    z = [[-0.9, -1.0], [0.0, 0.0], [0.14, 0.0], [0.9, -1.0]]
+    d = gate.check(_input(0.0, z=z))
+    assert d.stopped.tolist() == [False, True, True, False] and d.estop == [1, 2]
+    z_far = [[-0.9, -1.0], [0.0, 0.0], [0.5, 0.0], [0.9, -1.0]]
+    later = gate.check(_input(0.01, z=z_far))
+    assert later.stopped.tolist() == [False, True, True, False] and later.estop == []  # latched, sent once
+    gate_all, _ = _gate(lab4_path, on_hard_distance="all")
+    d = gate_all.check(_input(0.0, z=z))
+    assert d.stopped.all() and d.end_reason
+
+
+def test_geofence_stops_a_robot_that_would_leave(lab4_path):
+    fence = {"min": [-2.0, -1.2], "max": [2.0, 2.0], "margin": 0.05, "lookahead_s": 1.0}
+    gate, _ = _gate(lab4_path, geofence=fence)
+    theta = [np.pi / 2, np.pi / 2, -np.pi / 2, np.pi / 2]  # R3 faces the fence at y = -1.2
+    d = gate.check(_input(0.0, v=0.3, w=0.0, theta=theta))
+    assert d.stopped.tolist() == [False, False, True, False]
+    assert any(e.kind == "geofence" and e.robots == ("R3",) for e in d.events)
+    # turned around, it may move again
+    d = gate.check(_input(0.01, v=0.3, w=0.0))
+    assert not d.stopped.any()
+
+
+def test_polygon_fence_in_either_orientation():
+    from fleetctl.config import Geofence
+
+    square = [(0, 0), (2, 0), (2, 2), (0, 2)]
+    pts = np.array([[1, 1], [0.05, 1], [3, 1], [1, 1.95]])
+    for poly in (square, square[::-1]):
+        fence = Geofence(polygon=poly, margin=0.1)
+        assert inside_fence(pts, fence).tolist() == [True, False, False, False]
+
+
+def test_lost_link_marks_robot_lost_holds_others_and_resumes_by_rule(lab4_path):
+    gate, _ = _gate(lab4_path, link_resume="auto", link_resume_s=0.5)
+    gate.check(_input(0.0))
+    lost = RobotStatus(connected=False, lost=True)
+    d = gate.check(_input(0.01, statuses=[OK, lost, OK, OK]))
+    assert d.stopped.all()  # default policy hold_all
+    assert {e.kind for e in d.events} >= {"link_lost", "hold_all"}
+    ts = np.arange(0.02, 0.8, 0.01)
+    decisions = _run(gate, [_input(t) for t in ts])
+    back = next(t for t, d in zip(ts, decisions) if not d.stopped.any())
+    assert back == pytest.approx(0.02 + 0.5, abs=0.011)
+
+
+def test_operator_confirms_a_reconnected_robot(lab4_path):
+    gate, _ = _gate(lab4_path, on_link_lost="continue")
+    gate.check(_input(0.0))
+    d = gate.check(_input(0.01, failed=[False, False, True, False]))
+    assert d.stopped.tolist() == [False, False, True, False]
+    for t in np.arange(0.02, 3.0, 0.1):
+        assert gate.check(_input(t)).stopped[2]  # healthy, but waits for the operator
+    gate.confirm_resume("R3")
+    assert not gate.check(_input(3.0)).stopped.any()
+
+
+def test_repeated_overruns_hold_all(lab4_path):
+    gate, _ = _gate(lab4_path, overrun_s=0.02, overrun_ticks=3)
+    late = [gate.check(_input(0.01 * k, late=0.05)).stopped.all() for k in range(3)]
+    assert late == [False, False, True]
+    on_time = [gate.check(_input(0.1 + 0.01 * k)).stopped.all() for k in range(3)]
+    assert on_time == [True, True, False]
+
+
+def test_battery_warns_then_stops_and_stall_stops(lab4_path):
+    gate, _ = _gate(lab4_path)
+    low = RobotStatus(connected=True, battery_v=11.3)
+    flat = RobotStatus(connected=True, battery_v=10.8)
+    stalled = RobotStatus(connected=True, battery_v=12.5, stalled=True)
+    d = gate.check(_input(0.0, statuses=[low, OK, OK, OK]))
+    assert not d.stopped.any() and [e.kind for e in d.events] == ["battery_low"]
+    d = gate.check(_input(0.01, statuses=[flat, OK, OK, stalled]))
+    assert d.stopped.tolist() == [True, False, False, True]
+    d = gate.check(_input(0.02))
+    assert d.stopped.tolist() == [True, False, False, False]  # a flat battery stays stopped
+
+
+def test_commands_never_exceed_limits(lab4_path):
+    gate, _ = _gate(lab4_path)
+    d = gate.check(_input(0.0, v=3.0, w=-9.0))
+    assert np.all(np.abs(d.v) <= 0.5) and np.all(np.abs(d.w) <= 2.0)
