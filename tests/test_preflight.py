@@ -1,0 +1,68 @@
+"""Preflight: a real run first simulates the fleet from the measured poses and refuses a
+predicted collision; --force runs it anyway, with a recorded warning."""
+
+import json
+
+import pytest
+import yaml
+from click.testing import CliRunner
+from mcap.reader import make_reader
+
+from fleetctl.cli import EXIT_REFUSED, main
+from fleetctl.config import parse_fleet
+from fleetctl.preflight import simulate
+
+COLLIDING = {
+    "name": "collide2",
+    "rate_hz": 50,
+    "duration_s": 6,
+    "robots": [{"id": "R1", "role": "follower"}, {"id": "R2", "role": "main_leader"}],
+    # a follower whose only neighbour is the main leader converges onto it
+    "graph": {"R1": ["R2"]},
+    "trajectory": {"kind": "line", "start": [0.0, 0.0], "direction": [1.0, 0.0], "speed": 0.1},
+    "gains": {"k_m": 1.0, "k_f": 2.0, "k_c": 3.0},
+    "avoidance": {"enabled": False},
+    "sim": {"initial": {"R1": {"front": [1.0, 0.5], "theta": 3.1}, "R2": {"front": [0.0, 0.0], "theta": 0.0}}},
+}
+
+
+@pytest.fixture
+def colliding(tmp_path):
+    path = tmp_path / "collide2.yaml"
+    path.write_text(yaml.safe_dump(COLLIDING))
+    return path
+
+
+def test_simulation_predicts_the_collision(colliding):
+    verdict = simulate(parse_fleet(colliding.read_text())[0])
+    assert not verdict.safe
+    assert any("collision predicted: R1–R2" in f for f in verdict.findings)
+    assert verdict.verdict.min_distance < 0.2
+
+
+def test_safe_fleet_passes(lab4_path):
+    verdict = simulate(parse_fleet(lab4_path.read_text())[0], duration_s=10)
+    assert verdict.safe and verdict.findings == []
+
+
+def test_check_simulate_reports_unsafe(colliding):
+    result = CliRunner().invoke(main, ["check", "--fleet", str(colliding), "--simulate"])
+    assert result.exit_code == EXIT_REFUSED
+    assert "REFUSED" in result.output and "collision predicted" in result.output
+
+
+def test_run_refuses_then_force_runs_with_a_recorded_warning(colliding, tmp_path):
+    record = tmp_path / "forced.mcap"
+    refused = CliRunner().invoke(main, ["run", "--fleet", str(colliding), "--duration", "1", "--no-record"])
+    assert refused.exit_code == EXIT_REFUSED, refused.output
+    assert "collision predicted" in refused.output and "--force" in refused.output
+
+    forced = CliRunner().invoke(
+        main, ["run", "--fleet", str(colliding), "--duration", "1", "--force", "--record", str(record)]
+    )
+    assert forced.exit_code in (0, 3), forced.output
+    with record.open("rb") as f:
+        events = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/fleet/events"]
+    forced_events = [e for e in events if e["kind"] == "preflight_forced"]
+    assert forced_events and forced_events[0]["level"] == "warning"
+    assert "collision predicted" in forced_events[0]["reason"]
