@@ -212,3 +212,50 @@ def real_v3_content() -> dict:
         "timecode": tc, "subframe": sub, "timestamp": ts,
         "mid": mid, "received": rcv, "transmit": tx, "params": params,
     }
+
+
+# ---------------------------------------------------------------------- loopback helpers
+
+
+def wait_for(predicate, timeout: float = 5.0, what: str = "condition") -> None:
+    """Poll ``predicate`` until true; fail the test after ``timeout`` seconds."""
+    import threading
+    import time
+
+    deadline = time.monotonic() + timeout
+    pause = threading.Event()
+    while not predicate():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+        pause.wait(0.005)
+
+
+def loopback_multicast_problem(group: str = "239.255.42.99") -> str | None:
+    """None if this machine's loopback carries multicast (probed with an ephemeral
+    port, TTL 0, interface 127.0.0.1), else why not."""
+    import select
+    import socket
+
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        tx.bind(("127.0.0.1", 0))
+        tx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        port = tx.getsockname()[1]
+        rx.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        rx.bind(("", port))
+        rx.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                      socket.inet_aton(group) + socket.inet_aton("127.0.0.1"))
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+        tx.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+        for _ in range(3):
+            tx.sendto(b"probe", (group, port))
+            if select.select([rx], [], [], 0.5)[0]:
+                return None if rx.recv(16) == b"probe" else "unexpected datagram"
+        return "a multicast datagram sent on 127.0.0.1 never arrived"
+    except OSError as exc:
+        return f"loopback multicast unavailable: {exc}"
+    finally:
+        tx.close()
+        rx.close()

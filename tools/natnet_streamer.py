@@ -31,6 +31,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -229,6 +230,16 @@ def planar_to_mocap(x: float, y: float, theta: float, up_axis: str = "y",
 # ---------------------------------------------------------------- the server
 
 
+class SentFrame(NamedTuple):
+    """A sent frame: number, host monotonic ns of its mid-exposure and of its
+    sending, and the body states it carried."""
+
+    frame_number: int
+    mid_ns: int
+    send_ns: int
+    bodies: list[BodyState]
+
+
 @dataclass
 class _Client:
     address: tuple[str, int]
@@ -287,6 +298,8 @@ class NatNetStreamer:
         self._frames_made = 0
         self.frames_sent = 0
         self.feed_errors = 0
+        #: The latest frames sent, for tests: their true mid-exposure and send times.
+        self.sent: deque[SentFrame] = deque(maxlen=100_000)
         self.requests: list[int] = []  # message ids received, in order (bounded)
 
     # ---------------------------------------------------------- public controls
@@ -296,10 +309,12 @@ class NatNetStreamer:
         self._cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._cmd.bind((self.address, self._ports[0]))
         self._data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        # Frames leave from the data port itself, so port 0 reserves a free one that
-        # clients can share (SO_REUSEADDR on both sides).
-        self._data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # Frames leave from the data port itself. Port 0 reserves a truly free port
+        # (SO_REUSEADDR set only after the bind) that clients can still share.
+        if self._ports[1]:
+            self._data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self._data.bind((self.address, self._ports[1]))
+        self._data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         if self.multicast:
             self._data.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
                                   socket.inet_aton(self.address))
@@ -485,13 +500,16 @@ class NatNetStreamer:
             self._next_frame += 1
         mid = self.server_ticks(mid_ns)
         received = mid + int(self.camera_latency_s * self.clock_frequency)
+        send_ns = time.monotonic_ns()
         content = FrameContent(
             frame_number=number, bodies=bodies, timestamp=self._frames_made / self.rate_hz,
-            mid_exposure=mid, data_received=received, transmit=max(self.server_ticks(), received),
-            software_latency=latency_s,
+            mid_exposure=mid, data_received=received,
+            transmit=max(self.server_ticks(send_ns), received), software_latency=latency_s,
         )
         self._frames_made += 1
-        self._send_data(encode_frame(self.version, content))
+        datagram = encode_frame(self.version, content)
+        self.sent.append(SentFrame(number, mid_ns, send_ns, bodies))
+        self._send_data(datagram)
         self.frames_sent += 1
 
     def _states(self, poses: Mapping[str, MocapPose | tuple[float, float, float]]) -> list[BodyState]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import selectors
 import socket
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -149,7 +150,7 @@ class NatNetClient:
         data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-            if hasattr(socket, "SO_REUSEPORT"):  # several clients on one host (macOS/BSD)
+            if sys.platform != "linux" and hasattr(socket, "SO_REUSEPORT"):  # macOS/BSD need it
                 data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
             _set_rcvbuf(data, endpoints.receive_buffer)
             # Bind on any address: on Linux a socket bound to the NIC's own address
