@@ -240,3 +240,7 @@ def format_verdict(fleet: Fleet, v: Verdict, reason: str) -> str:
     lines += [f"  [{'ok' if c.holds else 'FAIL'}] {c.name}: {c.detail}" for c in v.claims]
     lines.append("verdict: " + ("every claim holds" if v.ok else "a claim FAILED"))
     return "\n".join(lines)
+
+
+from fleetctl.replay_cli import replay as _replay  # noqa: E402 - registered last, beside the other commands
+main.add_command(_replay)

@@ -41,6 +41,7 @@ import socket
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -169,6 +170,9 @@ CHANNELS: dict[str, tuple[str, dict]] = {
     FRONT_TOPIC: ("foxglove.PosesInFrame", foxglove.SCHEMAS["foxglove.PosesInFrame"]),
 }
 
+#: The RobotStatus fields the safety gate reads: a change of any is recorded at once.
+GATE_STATUS_FIELDS = ("connected", "lost", "battery_v", "stalled", "motors_enabled")
+
 _COMPRESSION = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}
 
 
@@ -213,6 +217,7 @@ class Recorder:
         self.path = Path(path)
         self.stats = RecorderStats()
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._overflow: deque = deque()  # events are never dropped: they wait here
         self._options = dict(
             chunk_size=chunk_size, flush_s=flush_s, visual_hz=visual_hz, status_hz=status_hz,
             compression=_COMPRESSION[compression],
@@ -233,9 +238,9 @@ class Recorder:
     def on_start(self, info: RunInfo) -> None:
         """Open the file and write its header, config and metadata; start the writer."""
         session = _Session(self.path, info, self.stats, **self._options)
-        self._thread = threading.Thread(target=session.drain, args=(self._queue,), name="fleetctl-recorder", daemon=True)
+        self._thread = threading.Thread(target=session.drain, args=(self._queue, self._overflow), name="fleetctl-recorder", daemon=True)
         self._thread.start()
-        self._put(("event", Event(0.0, "start", _start_reason(info)), 0))
+        self._put_event(Event(0.0, "start", _start_reason(info), data={"by": "recorder"}))
 
     def on_tick(self, record: TickRecord) -> None:
         """Hand the record over (O(1), never blocks: a full queue drops it)."""
@@ -244,7 +249,7 @@ class Recorder:
 
     def on_event(self, event: Event) -> None:
         if self._thread is not None:
-            self._put(("event", event, self._ticks))
+            self._put_event(event)
 
     def on_stop(self, reason: str) -> None:
         """Finish the file (summary and index) after the last record; waits up to 10 s."""
@@ -264,6 +269,12 @@ class Recorder:
             self._queue.put_nowait(item)
         except queue.Full:
             self.stats.dropped += 1
+
+    def _put_event(self, event: Event) -> None:
+        try:
+            self._queue.put_nowait(("event", event, self._ticks))
+        except queue.Full:
+            self._overflow.append(("event", event, self._ticks))  # deque.append never blocks
 
 
 def _start_reason(info: RunInfo) -> str:
@@ -339,7 +350,7 @@ class _Session:
 
     # -------------------------------------------------------------- the thread
 
-    def drain(self, items: queue.Queue) -> None:
+    def drain(self, items: queue.Queue, overflow: deque) -> None:
         """Write queued records until the stop item; always finishes the file."""
         cpu0, reason = time.thread_time(), "recorder failed"
         last_flush = time.monotonic()
@@ -349,6 +360,8 @@ class _Session:
                     kind, payload, tick = items.get(timeout=self.flush_s)
                 except queue.Empty:
                     kind = None
+                while overflow:
+                    self.event(*overflow.popleft()[1:])
                 if kind == "stop":
                     reason = payload
                     break
@@ -408,7 +421,9 @@ class _Session:
         self._note_drops(t)
 
     def _status(self, rec: TickRecord) -> None:
-        flags = tuple((s.connected, s.lost, s.stalled, s.motors_enabled) for s in rec.link_status.values())
+        # Written on any change of what the safety gate reads, so a replay can rebuild
+        # every tick's gate input from the decimated channel.
+        flags = tuple(tuple(getattr(s, f) for f in GATE_STATUS_FIELDS) for s in rec.link_status.values())
         due = self.status_every and rec.tick % self.status_every == 0
         if due or flags != self.link_flags:
             self.link_flags = flags

@@ -1,0 +1,136 @@
+"""``fleetctl replay LOG.mcap``: audit a recorded session.
+
+Exit status as ``fleetctl run``: 0 every claim holds (and, with ``--recompute``, the law
+reproduces every recorded command), 1 an unreadable file, 3 a claim failed or a command
+differs.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import click
+import numpy as np
+
+EXIT_OK, EXIT_CLAIM = 0, 3
+
+
+@click.command("replay")
+@click.argument("log_path", metavar="LOG.mcap", type=click.Path(exists=True, dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--plots", "plots_dir", type=click.Path(file_okay=False), default=None,
+              help="Write trajectories, errors, controls and distances PNG plots into this folder.")
+@click.option("--recompute", is_flag=True,
+              help="Feed the recorded poses through the control law again and compare the commands.")
+@click.option("--show", "listed", type=int, default=10, show_default=True,
+              help="With --recompute: differences listed in full.")
+def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int) -> None:
+    """Audit a recording: metrics and verdict, safety events, plots, re-computation."""
+    from fleetctl import replay as rp
+
+    rec = rp.read_recording(log_path)
+    s = rp.series(rec)
+    v = rp.verdict(rec, s)
+    out = rp.report(rec, s, v)
+    again = rp.recompute(rec, listed=max(listed, 0)) if recompute else None
+    if again is not None:
+        out["recompute"] = again.to_dict()
+    if plots_dir:
+        from fleetctl.plots import write_plots
+
+        avoid = rec.fleet.avoidance
+        out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.w, plots_dir)]
+    if as_json:
+        click.echo(json.dumps(out, indent=2, default=_json_default))
+    else:
+        click.echo(format_report(rec, out, v, again))
+    failed = not v.ok or (again is not None and not again.identical)
+    sys.exit(EXIT_CLAIM if failed else EXIT_OK)
+
+
+def _json_default(obj):
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, tuple):
+        return list(obj)
+    raise TypeError(type(obj))
+
+
+def format_report(rec, out: dict, v, again) -> str:
+    """The report as text: file, session, timing, the verdict, recompute, events, plots."""
+    from fleetctl.cli import format_verdict
+
+    lines = _header(out)
+    lines.append(format_verdict(rec.fleet, v, out["stop_reason"] or "no stop recorded"))
+    if again is not None:
+        lines += _recompute_lines(again)
+    lines += _event_lines(out["events"])
+    if out.get("plots"):
+        lines.append("plots: " + ", ".join(out["plots"]))
+    return "\n".join(lines)
+
+
+def _header(out: dict) -> list[str]:
+    ses, ticks = out["session"], out["ticks"]
+    state = "complete" if out["complete"] else f"TRUNCATED ({out['truncation']}); read what was whole"
+    mode = "dry run" if ses["dry_run"] else "lab run"
+    rate = out["rate_hz"]
+    achieved = f"{rate['achieved']:.2f} Hz" if rate["achieved"] is not None else "n/a"
+    late, comp = out["lateness_ms"], out["compute_ms"]
+    gaps = f"{ticks['missing']} missing" if ticks["missing"] else "none missing"
+    return [
+        f"recording {out['file']} ({out['size_bytes'] / 1e6:.2f} MB): {state}",
+        f"session: {ses['fleet']}, {mode}, poses {ses['pose_source']}, links {ses['robot_link']}; "
+        f"fleetctl {ses['fleetctl_version']} on {ses['host']}, started {ses['started_utc']}",
+        "robots: " + ", ".join(f"{r['id']} ({r['role']})" for r in out["robots"]),
+        f"ticks: {ticks['recorded']} ({ticks['first']}–{ticks['last']}), {gaps}; "
+        f"recorder dropped {ticks['recorder_dropped']}",
+        f"duration {out['duration_s']:.2f} s; rate {achieved} achieved (nominal {rate['nominal']:g} Hz), "
+        f"{out['overruns']} ticks later than a period",
+        f"lateness p50/p90/p99/max {late['p50']:.3f} / {late['p90']:.3f} / {late['p99']:.3f} / {late['max']:.3f} ms; "
+        f"compute p50/p99/max {comp['p50']:.3f} / {comp['p99']:.3f} / {comp['max']:.3f} ms",
+        _saturation(out["verdict"]),
+        "",
+    ]
+
+
+def _saturation(v: dict) -> str:
+    total, longest = v["saturated_s"], v.get("saturated_longest_s", {})
+    hit = [rid for rid, s in total.items() if s > 0]
+    if not hit:
+        return "control saturation: none"
+    return "control saturation (total, longest): " + ", ".join(
+        f"{rid} {total[rid]:.2f} s, {longest.get(rid, 0.0):.2f} s" for rid in hit
+    )
+
+
+def _recompute_lines(again) -> list[str]:
+    head = f"recompute: {again.ticks} ticks, {again.commands} commands through the control law: "
+    if again.identical:
+        lines = [head + "identical to the recorded ones, bit for bit"]
+    else:
+        lines = [head + f"{again.differing} differ"]
+        for rid, st in again.per_robot.items():
+            if st["differing_ticks"]:
+                lines.append(
+                    f"  {rid:<6} {st['differing_ticks']} ticks from tick {st['first_tick']}, "
+                    f"max |Δv| {st['max_abs_dv']:.3e} m/s, max |Δw| {st['max_abs_dw']:.3e} rad/s"
+                )
+        for d in again.first:
+            lines.append(
+                f"  tick {d.tick} (t = {d.t:.3f} s) {d.robot}: recorded v={d.recorded[0]!r} w={d.recorded[1]!r}, "
+                f"recomputed v={d.recomputed[0]!r} w={d.recomputed[1]!r}"
+            )
+        lines += [f"  event {e}" for e in again.event_differences]
+    if again.incomplete:
+        lines.append(f"  note: {again.incomplete}")
+    return lines
+
+
+def _event_lines(events: list[dict]) -> list[str]:
+    lines = [f"events ({len(events)}):"]
+    for e in events:
+        robots = f" [{', '.join(e['robots'])}]" if e.get("robots") else ""
+        lines.append(f"  t = {e['t']:8.3f} s  tick {e['tick']:<6} {e['level']:<7} {e['kind']}: {e['reason']}{robots}")
+    return lines
