@@ -34,6 +34,7 @@ from fleetctl_adapters.natnet.layout import (
 from fleetctl_adapters.natnet.protocol import HEADER, DecodeError, Version, split_header
 
 Span = tuple[int, int, int]  # (offset of the first item, item count, byte count or -1)
+_new = tuple.__new__
 
 
 class FrameOfData(NamedTuple):
@@ -233,13 +234,13 @@ def _read_bodies(
         if n < 0 or 38 * n > end - off:
             check_count(n, off, end, 38, "rigid body")
         if n == 1:  # the common lab case, without the slice
-            t = RIGID_BODY.unpack_from(d, off)
-            return (RigidBody(t[0], t[1:4], t[4:8], t[8], t[9] & 0xFFFF),), off + 38
+            i, x, y, z, qx, qy, qz, qw, e, p = RIGID_BODY.unpack_from(d, off)
+            return (_new(RigidBody, (i, (x, y, z), (qx, qy, qz, qw), e, p, None)),), off + 38
         stop = off + 38 * n
-        bodies = tuple(
-            [RigidBody(t[0], t[1:4], t[4:8], t[8], t[9] & 0xFFFF)
-             for t in RIGID_BODY.iter_unpack(memoryview(d)[off:stop])]
-        )
+        # tuple.__new__ skips the NamedTuple's Python-level __new__: a third faster per body
+        bodies = tuple([_new(RigidBody, (i, (x, y, z), (qx, qy, qz, qw), e, p, None))
+                        for i, x, y, z, qx, qy, qz, qw, e, p
+                        in RIGID_BODY.iter_unpack(memoryview(d)[off:stop])])
         return bodies, stop
     check_count(n, off, end, 36, "rigid body")
     out = []

@@ -17,7 +17,8 @@ I32X2 = struct.Struct("<ii")
 I32X3 = struct.Struct("<iii")
 XYZ = struct.Struct("<3f")
 #: A rigid body from 3.0 on: id, x y z, qx qy qz qw, mean error, params (38 bytes).
-RIGID_BODY = struct.Struct("<i3f4ffh")
+#: The int16 params are read as unsigned bits.
+RIGID_BODY = struct.Struct("<i3f4ffH")
 #: The head of a 2.x rigid body: id, x y z, qx qy qz qw (its marker list follows).
 RIGID_BODY_HEAD = struct.Struct("<i3f4f")
 F32 = struct.Struct("<f")
