@@ -116,5 +116,20 @@ class RawClient:
         for f in frames:
             self.sock.sendall(f)
 
+    def recv_for(self, seconds: float) -> bytes:
+        """Everything that arrives within ``seconds``."""
+        data = b""
+        deadline = time.monotonic() + seconds
+        while (left := deadline - time.monotonic()) > 0:
+            self.sock.settimeout(left)
+            try:
+                chunk = self.sock.recv(4096)
+            except TimeoutError:
+                break
+            if not chunk:
+                break
+            data += chunk
+        return data
+
     def close(self) -> None:
         self.sock.close()

@@ -865,6 +865,9 @@ _HELP = """commands (robot numbers start at 1):
   quit"""
 
 
+_CONSOLE_VERBS = {"pose", "log", "drop", "restore", "silent", "delay", "corrupt", "stall", "battery"}
+
+
 def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
     """Run one console command; return its output, or None to quit."""
     words = line.split()
@@ -875,6 +878,8 @@ def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
         return None
     if verb == "help":
         return _HELP
+    if verb not in _CONSOLE_VERBS:
+        return f"unknown command {verb!r}; try help"
     robots = fleet.robots if verb == "pose" and not args else [fleet[int(args[0]) - 1]]
     rest = args[1:]
     if verb == "pose":
@@ -893,8 +898,6 @@ def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
         "stall": lambda: r.stall(None if rest[0] == "none" else rest[0]),
         "battery": lambda: r.set_battery(float(rest[0])),
     }
-    if verb not in actions:
-        return f"unknown command {verb!r}; try help"
     out = actions[verb]()
     return out if isinstance(out, str) else "ok"
 

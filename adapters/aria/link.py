@@ -70,7 +70,7 @@ class AriaRobotLink(RobotLinkBase):
         super().__init__(str(robot.id))
         self.settings = settings if isinstance(settings, AriaSettings) else AriaSettings.model_validate(settings or {})
         self.url = str(robot.link)
-        self._robot_limits = (getattr(robot, "v_max", None), getattr(robot, "w_max", None))
+        self._robot_limits = _robot_limits(robot, context)
         self._context = context
         self._log = log.bind(robot=self.robot_id)
         self.counters = LinkCounters()
@@ -86,8 +86,7 @@ class AriaRobotLink(RobotLinkBase):
         self._setpoint_rate = RateMeter(1.0)
         self._warned: set[str] = set()
         self._reset_status()
-        self._budget = self._make_budget(AMIGO_SH, 0.1)
-        self._check_command_rate()
+        self._budget = self._make_budget(AMIGO_SH, 0.1)  # until the robot says what it is
 
     # -- RobotLinkBase hooks ------------------------------------------------------
 
@@ -387,6 +386,15 @@ class AriaRobotLink(RobotLinkBase):
 
 
 CLOSE_ON_LOSS = command(Command.CLOSE, 1)
+
+
+def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:
+    """(v_max m/s, w_max rad/s) of the robot, falling back on the fleet's limits when
+    the context carries a fleet config (``fleet.limit(robot, name)``)."""
+    limit = getattr(getattr(context, "fleet", None), "limit", None)
+    if callable(limit):
+        return limit(robot, "v_max"), limit(robot, "w_max")
+    return getattr(robot, "v_max", None), getattr(robot, "w_max", None)
 
 
 def _compose(base: tuple[float, float, float], rel: tuple[float, float, float]) -> tuple[float, float, float]:
