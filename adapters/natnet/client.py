@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import selectors
 import socket
+import struct
 import sys
 import threading
 import time
@@ -85,7 +86,6 @@ class NatNetClient:
         self.callback_errors = 0
         self.datagrams = 0
         self.ignored = 0
-        self.modeldefs = 0
         self.memberships: list[tuple[str, str]] = []
 
     # ------------------------------------------------------------ setup (caller's thread)
@@ -110,20 +110,22 @@ class NatNetClient:
         The connection options ask for the latest bitstream (all zeros).
         """
         payload = encode_sender(CLIENT_NAME, CLIENT_VERSION, CLIENT_NATNET, bitstream=(0, 0, 0, 0))
-        reply = self._request(packet(MessageId.CONNECT, payload), ServerInfo, timeout_s)
+        reply = self._request(packet(MessageId.CONNECT, payload), MessageId.SERVERINFO,
+                              ServerInfo, timeout_s)
         return reply  # type: ignore[return-value]
 
     def fetch_model_definitions(self, timeout_s: float) -> ModelDefinitions | None:
         """NAT_REQUEST_MODELDEF until NAT_MODELDEF arrives (None if not in time)."""
         self._last_modeldef_request = time.monotonic()
-        reply = self._request(packet(MessageId.REQUEST_MODELDEF), ModelDefinitions, timeout_s)
+        reply = self._request(packet(MessageId.REQUEST_MODELDEF), MessageId.MODELDEF,
+                              ModelDefinitions, timeout_s)
         return reply  # type: ignore[return-value]
 
-    def _request(self, request: bytes, reply_type: type, timeout_s: float) -> object | None:
-        """Send ``request`` every RETRY_S until a valid ``reply_type`` message comes back.
-
-        Anything else arriving meanwhile (e.g. unicast frames) is decoded and dropped.
-        """
+    def _request(self, request: bytes, msg_id: int, reply_type: type,
+                 timeout_s: float) -> object | None:
+        """Send ``request`` every RETRY_S until a valid ``reply_type`` (message ``msg_id``)
+        comes back; anything else arriving meanwhile is dropped."""
+        reply_id = struct.pack("<H", msg_id)
         if self._cmd is None:
             raise RuntimeError("open_command() first")
         deadline = time.monotonic() + timeout_s
@@ -137,7 +139,9 @@ class NatNetClient:
                 if not sel.select(min(deadline, next_send) - now):
                     continue
                 data = self._recv(self._cmd)
-                msg = self.decoder.decode(data) if data is not None else None
+                if data is None or data[:2] != reply_id:
+                    continue  # e.g. early unicast frames: not counted, not decoded
+                msg = self.decoder.decode(data)
                 if isinstance(msg, reply_type):
                     return msg
         return None
@@ -218,7 +222,6 @@ class NatNetClient:
                 if isinstance(msg, FrameOfData):
                     self._on_frame(msg, receive_ns)
                 elif isinstance(msg, ModelDefinitions):
-                    self.modeldefs += 1
                     self._on_modeldef(msg)
                 elif msg is not None:
                     self.ignored += 1

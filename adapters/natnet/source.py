@@ -76,6 +76,7 @@ class NatNetPoseSource(PoseSourceBase):
         self.frames_received = 0
         self.frames_delivered = 0
         self.unknown_bodies = 0
+        self.model_definitions_received = 0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -85,6 +86,8 @@ class NatNetPoseSource(PoseSourceBase):
         self._listeners.append(callback)
 
     def _start(self) -> None:
+        if self._client is not None:
+            raise PoseSourceError("NatNet pose source already started")
         s = self.settings
         client = NatNetClient(self._decoder, self._now_ns, self._on_frame, self._on_models)
         self._client = client
@@ -164,6 +167,7 @@ class NatNetPoseSource(PoseSourceBase):
 
     def _on_models(self, defs: ModelDefinitions) -> None:
         self.model_definitions = defs
+        self.model_definitions_received += 1
         self._names = defs.names_by_id()
         self._resolve()
 
@@ -279,7 +283,7 @@ class NatNetPoseSource(PoseSourceBase):
             "socket_errors": client.socket_errors if client is not None else 0,
             "callback_errors": client.callback_errors if client is not None else 0,
             "datagrams": client.datagrams if client is not None else 0,
-            "model_definitions": client.modeldefs if client is not None else 0,
+            "model_definitions": self.model_definitions_received,
         }
 
 
