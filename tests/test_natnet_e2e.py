@@ -334,3 +334,31 @@ def test_socket_errors_at_start_become_pose_source_errors(rig, monkeypatch):
     with pytest.raises(PoseSourceError) as err:
         source.start()
     assert isinstance(err.value.__cause__, OSError)
+
+
+def test_through_the_core_registry_and_config_loader(rig):
+    """As the runtime opens it: entry point, Settings validated by the config
+    loader, the real Fleet in the context; frames keyed by each robot's body."""
+    from pathlib import Path
+
+    import yaml
+
+    from fleetctl import AdapterContext, MonotonicClock
+    from fleetctl._adapters import POSE_SOURCE_GROUP, load_adapter
+    from fleetctl.config import parse_fleet, validate_settings
+
+    make_streamer, _ = rig
+    streamer = make_streamer({f"amigo{k}": k for k in range(1, 5)}, version="4.2")
+    data = yaml.safe_load((Path(__file__).resolve().parents[1] / "config" / "lab4.yaml").read_text())
+    data["pose_source"] = {"kind": "natnet", "settings": {
+        "server": "127.0.0.1", "command_port": streamer.command_port,
+        "local_address": "127.0.0.1", "multicast": False}}
+    fleet, _ = parse_fleet(yaml.safe_dump(data, sort_keys=False), "lab.yaml")
+    cls = load_adapter(POSE_SOURCE_GROUP, "natnet")
+    assert cls is NatNetPoseSource
+    settings = validate_settings(cls, fleet.pose_source.settings)
+    assert isinstance(settings, NatNetPoseSource.Settings)
+    with cls(settings, AdapterContext(fleet=fleet, clock=MonotonicClock())) as source:
+        keys = {r.body_key for r in fleet.robots}
+        wait_for(lambda: set(source.latest().bodies) == keys, what="every robot's body")
+        assert all(p.valid for p in source.latest().bodies.values())
