@@ -35,9 +35,10 @@ class RigidBody(NamedTuple):
 
     @property
     def tracking_valid(self) -> bool:
-        """Params bit 0. Before 2.6 there is no flag: a zero mean error means lost."""
+        """Params bit 0. Before 2.6 there is no flag: a zero mean error means lost
+        (2.0 to 2.5), and before 2.0 nothing says so (always True)."""
         if self.params is None:
-            return bool(self.mean_error)
+            return self.mean_error is None or self.mean_error != 0.0
         return bool(self.params & 0x01)
 
 

@@ -18,13 +18,10 @@ from typing import NamedTuple
 from fleetctl_adapters.natnet import sections as _sections
 from fleetctl_adapters.natnet.bodies import RigidBody, read_rigid_body_2x
 from fleetctl_adapters.natnet.layout import (
-    F32,
     I32,
     I32X2,
     I32X3,
     RIGID_BODY,
-    RIGID_BODY_HEAD,
-    XYZ,
     Layout,
     check_bytes,
     check_count,
@@ -300,9 +297,13 @@ def _finish(
     left = len(d) - off - lay.suffix.size
     if left:
         raise DecodeError("wrong_version", f"{left} bytes left after the suffix")
-    if lay.ticks and not lay.precision:  # 3.0 to 4.0, the common case
-        tc, sub, ts, mid, rcv, tx, params, tag = values
-        latency = ps = pf = None
+    if lay.ticks:  # 3.0+, unpacked in place (the common cases)
+        if lay.precision:
+            tc, sub, ts, mid, rcv, tx, ps, pf, params, tag = values
+        else:
+            tc, sub, ts, mid, rcv, tx, params, tag = values
+            ps = pf = None
+        latency = None
         params &= 0xFFFF
     else:
         latency, tc, sub, ts, mid, rcv, tx, ps, pf, params, tag = lay.split_suffix(values)

@@ -21,7 +21,7 @@ from fleetctl_adapters.natnet.layout import (
     layout_for,
     read_cstring,
 )
-from fleetctl_adapters.natnet.protocol import DecodeError, MessageId, Version, split_header
+from fleetctl_adapters.natnet.protocol import DecodeError, MessageId, split_header
 
 _QUAT = struct.Struct("<4f")
 _I32X3 = struct.Struct("<iii")
@@ -274,6 +274,5 @@ _SINCE = {3: (3, 0), 4: (3, 0), 5: (3, 0), 6: (4, 1)}
 
 __all__ = [
     "AnalogDescription", "AssetDescription", "CameraDescription", "MarkerSetDescription",
-    "ModelDefinitions", "RigidBodyDescription", "SkeletonDescription", "Version",
-    "decode_model_definitions",
+    "ModelDefinitions", "RigidBodyDescription", "SkeletonDescription", "decode_model_definitions",
 ]

@@ -126,6 +126,9 @@ class NatNetPoseSource(PoseSourceBase):
         if not supported(info.natnet_version):
             raise PoseSourceError(f"NatNet: server speaks NatNet {info.natnet_version}, "
                                   "supported are 2.0 to 4.x")
+        if s.version_override and s.version_override[:2] != info.natnet_version[:2]:
+            log.warning("natnet server version differs from natnet_version; using the server's",
+                        server=str(info.natnet_version), configured=s.natnet_version)
         self.server_info = info
         self._decoder.version = Version(*info.natnet_version)
         if info.clock_frequency:
