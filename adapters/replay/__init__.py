@@ -1,0 +1,135 @@
+"""Replay pose source: the pose frames of a recording, delivered on the run's clock.
+
+    fleetctl run --dry-run --poses-from logs/2026-12-12T10-31-02.mcap
+
+reads the recording's ``/fleet/poses`` channel (the frames the recorded loop used, as its
+pose source delivered them) and hands out, at each ``latest()``, the newest frame whose
+recorded receive time, relative to the recording's first tick, has been reached by the
+run's clock relative to this source's first ``latest()`` (the run's first tick). Capture
+and receive times are shifted by the same offset, so pose ages are as recorded. The loop
+is open: the robots' motion does not change the poses. After the last frame the source
+keeps returning it, so its poses go stale and the safety gate stops the robots.
+
+A recording cut short (a killed run) is read up to its last complete chunk.
+"""
+
+from __future__ import annotations
+
+import bisect
+import json
+import struct
+from pathlib import Path
+
+from mcap.exceptions import McapError
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+from pydantic import BaseModel, ConfigDict, Field
+
+from fleetctl import EMPTY_FRAME, AdapterContext, BodyPose, PoseFrame, PoseSourceBase, PoseSourceError
+
+__all__ = ["ReplayPoseSource"]
+
+POSES_TOPIC = "/fleet/poses"  # the recording's channel of raw pose frames
+_TORN = (McapError, struct.error, ValueError, EOFError, RuntimeError, OSError)
+
+
+class ReplaySettings(BaseModel):
+    """``pose_source.settings`` of ``kind: replay``."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    path: str = Field(description="The MCAP recording to take the poses from.")
+    start_s: float = Field(0.0, ge=0.0, description="Skip this much of the recording, s.")
+
+
+class ReplayPoseSource(PoseSourceBase):
+    """Pose frames from a recording, on the run's clock (see the module docstring)."""
+
+    Settings = ReplaySettings
+
+    def __init__(self, settings: ReplaySettings | dict, context: AdapterContext):
+        super().__init__()
+        self.settings = settings if isinstance(settings, ReplaySettings) else ReplaySettings.model_validate(settings)
+        self._clock = context.clock
+        self._bodies = [r.body_key for r in context.fleet.robots]
+        self._frames: list[PoseFrame] = []
+        self._due_ns: list[int] = []  # each frame's receive time since the recording's start
+        self._origin_ns: int | None = None  # the run's clock at the first latest()
+        self._delivered = 0
+        self._torn: str | None = None
+
+    def _start(self) -> None:
+        path = Path(self.settings.path)
+        try:
+            messages = _read_frames(path)
+        except OSError as exc:
+            raise PoseSourceError(f"replay: cannot read {path}: {exc}") from exc
+        messages, self._torn = messages
+        if not messages:
+            raise PoseSourceError(f"replay: {path} holds no {POSES_TOPIC} frames")
+        self._load(path, messages)
+
+    def _load(self, path: Path, messages: list[tuple[int, dict]]) -> None:
+        start_ns = messages[0][0] + round(self.settings.start_s * 1e9)  # the first tick's time
+        missing = set(self._bodies) - {b["name"] for _, m in messages for b in m["bodies"]}
+        if missing:
+            raise PoseSourceError(f"replay: {path} has no poses for bodies {', '.join(sorted(missing))}")
+        for _, msg in messages:
+            due = msg["receive_ns"] - start_ns
+            if self._due_ns and due < self._due_ns[-1]:
+                continue  # a frame older than one already queued (the source repeated it)
+            self._due_ns.append(due)
+            self._frames.append(_frame(msg, -start_ns))
+        first = max(0, bisect.bisect_right(self._due_ns, 0) - 1)  # start_s: the newest frame by then
+        del self._due_ns[:first], self._frames[:first]
+
+    def _latest(self) -> PoseFrame:
+        now = self._clock.now_ns()
+        if self._origin_ns is None:
+            self._origin_ns = now
+        k = bisect.bisect_right(self._due_ns, now - self._origin_ns) - 1
+        if k < 0:
+            return EMPTY_FRAME
+        self._delivered = max(self._delivered, k + 1)
+        return _shifted(self._frames[k], self._origin_ns)
+
+    def status(self) -> dict:
+        return {
+            "frames": self._delivered,
+            "total": len(self._frames),
+            "exhausted": bool(self._frames) and self._delivered == len(self._frames),
+            "torn": self._torn or "",
+        }
+
+
+def _read_frames(path: Path) -> tuple[list[tuple[int, dict]], str | None]:
+    """(log time, message) of every pose frame, in order, and why reading stopped early."""
+    topics: dict[int, str] = {}
+    out: list[tuple[int, dict]] = []
+    with path.open("rb") as f:
+        try:
+            for record in StreamReader(f, validate_crcs=True).records:
+                if isinstance(record, Channel):
+                    topics[record.id] = record.topic
+                elif isinstance(record, Message) and topics.get(record.channel_id) == POSES_TOPIC:
+                    out.append((record.log_time, json.loads(record.data)))
+        except _TORN as exc:
+            return sorted(out, key=lambda m: m[1]["tick"]), f"{type(exc).__name__}: {exc}"
+    return sorted(out, key=lambda m: m[1]["tick"]), None
+
+
+def _frame(msg: dict, shift_ns: int) -> PoseFrame:
+    """A recorded frame with its times moved by ``shift_ns`` (to the recording's start)."""
+
+    def num(x):
+        return float("nan") if x is None else x
+
+    bodies = {b["name"]: BodyPose(num(b["x"]), num(b["y"]), num(b["theta"]), b["valid"]) for b in msg["bodies"]}
+    return PoseFrame(
+        bodies, msg["capture_ns"] + shift_ns, msg["receive_ns"] + shift_ns, msg["frame_number"], dict(msg["latency"])
+    )
+
+
+def _shifted(frame: PoseFrame, offset_ns: int) -> PoseFrame:
+    return PoseFrame(frame.bodies, frame.capture_ns + offset_ns, frame.receive_ns + offset_ns,
+                     frame.frame_number, frame.latency)

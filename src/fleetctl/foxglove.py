@@ -182,18 +182,35 @@ def line(points: np.ndarray, rgb: Sequence[float], loop: bool = False, thickness
         "pose": pose(0.0, 0.0),
         "thickness": thickness,
         "scale_invariant": False,
-        "points": [point(float(x), float(y)) for x, y in points],
+        "points": [point(x, y) for x, y in _planar(points)],
         "color": color(rgb),
         "colors": [],
         "indices": [],
     }
 
 
-def sphere(x: float, y: float, diameter: float, rgb: Sequence[float], a: float = 1.0) -> dict:
-    return {"pose": pose(x, y), "size": point(diameter, diameter, diameter), "color": color(rgb, a)}
-
-
 # ------------------------------------------------------------------ messages
+#
+# Visual channels carry positions rounded to 0.1 mm and quaternions to 1e-6: invisible in
+# a 3-D view, and it halves the cost of writing floats as JSON. The exact values are in
+# the fleetctl channels.
+
+_POS_DECIMALS, _QUAT_DECIMALS = 4, 6
+
+
+def _planar(xy: np.ndarray) -> list[list[float]]:
+    """Rows of (x, y) rounded for display, as Python floats."""
+    return np.round(np.asarray(xy, dtype=float), _POS_DECIMALS).tolist()
+
+
+def _yaws(theta: np.ndarray) -> list[list[float]]:
+    """Rows of (z, w): the quaternions of rotations by θ about +z."""
+    half = 0.5 * np.asarray(theta, dtype=float)
+    return np.round(np.stack([np.sin(half), np.cos(half)], axis=-1), _QUAT_DECIMALS).tolist()
+
+
+def _pose(xy: Sequence[float], zw: Sequence[float] = (0.0, 1.0), z: float = 0.0) -> dict:
+    return {"position": {"x": xy[0], "y": xy[1], "z": z}, "orientation": {"x": 0.0, "y": 0.0, "z": zw[0], "w": zw[1]}}
 
 
 def frame_transforms(t_ns: int, ids: Sequence[str], poses: np.ndarray) -> dict:
@@ -205,10 +222,10 @@ def frame_transforms(t_ns: int, ids: Sequence[str], poses: np.ndarray) -> dict:
                 "timestamp": stamp,
                 "parent_frame_id": WORLD_FRAME,
                 "child_frame_id": rid,
-                "translation": point(float(p[0]), float(p[1])),
-                "rotation": yaw(float(p[2])),
+                "translation": {"x": xy[0], "y": xy[1], "z": 0.0},
+                "rotation": {"x": 0.0, "y": 0.0, "z": zw[0], "w": zw[1]},
             }
-            for rid, p in zip(ids, poses)
+            for rid, xy, zw in zip(ids, _planar(poses[:, :2]), _yaws(poses[:, 2]))
         ]
     }
 
@@ -218,7 +235,7 @@ def poses_in_frame(t_ns: int, front: np.ndarray, theta: np.ndarray) -> dict:
     return {
         "timestamp": timestamp(t_ns),
         "frame_id": WORLD_FRAME,
-        "poses": [pose(float(z[0]), float(z[1]), float(th)) for z, th in zip(front, theta)],
+        "poses": [_pose(xy, zw) for xy, zw in zip(_planar(front), _yaws(theta))],
     }
 
 
@@ -234,30 +251,39 @@ def log(t_ns: int, level: str, message: str, name: str = "fleetctl") -> dict:
     }
 
 
-def robots_entity(
-    t_ns: int, ids: Sequence[str], roles: Sequence[str], poses: np.ndarray, l: np.ndarray, stopped: np.ndarray
+def robot_entity(t_ns: int, robot_id: str, role: str, l: float, stopped: bool) -> dict:
+    """A robot drawn in its own frame (which ``frame_transforms`` moves): a cylinder (its
+    footprint), an arrow from the wheel axis to the front point (length l, m) and its
+    name. Grey when stopped."""
+    rgb = _STOPPED if stopped else ROLE_COLORS.get(role, _STOPPED)
+    body = {
+        "pose": pose(0.0, 0.0, 0.0, 0.5 * ROBOT_HEIGHT_M),
+        "size": point(ROBOT_DIAMETER_M, ROBOT_DIAMETER_M, ROBOT_HEIGHT_M),
+        "bottom_scale": 1.0, "top_scale": 1.0, "color": color(rgb, 0.6),
+    }
+    heading = {
+        "pose": pose(0.0, 0.0, 0.0, ROBOT_HEIGHT_M + 0.01), "shaft_length": 0.7 * l, "shaft_diameter": 0.03,
+        "head_length": 0.3 * l, "head_diameter": 0.07, "color": color(rgb),
+    }
+    label = {
+        "pose": pose(0.0, 0.0, 0.0, ROBOT_HEIGHT_M + 0.15), "billboard": True, "font_size": 14.0,
+        "scale_invariant": True, "color": color((1.0, 1.0, 1.0)), "text": robot_id,
+    }
+    out = entity(t_ns, f"robot/{robot_id}", {"role": role, "stopped": str(stopped).lower()},
+                 cylinders=[body], arrows=[heading], texts=[label])
+    out["frame_id"], out["frame_locked"] = robot_id, True
+    return out
+
+
+def robots_update(
+    t_ns: int, ids: Sequence[str], roles: Sequence[str], l: Sequence[float], stopped: Sequence[bool]
 ) -> dict:
-    """Every robot as a cylinder (its footprint), an arrow from its wheel axis to its front
-    point (length l, m) and its name; a stopped robot is grey."""
-    cylinders, arrows, texts = [], [], []
-    for rid, role, p, lk, stop in zip(ids, roles, poses, l, stopped):
-        x, y, th = float(p[0]), float(p[1]), float(p[2])
-        rgb = _STOPPED if stop else ROLE_COLORS.get(role, _STOPPED)
-        cylinders.append({
-            "pose": pose(x, y, th, 0.5 * ROBOT_HEIGHT_M),
-            "size": point(ROBOT_DIAMETER_M, ROBOT_DIAMETER_M, ROBOT_HEIGHT_M),
-            "bottom_scale": 1.0, "top_scale": 1.0, "color": color(rgb, 0.6),
-        })
-        arrows.append({
-            "pose": pose(x, y, th, ROBOT_HEIGHT_M + 0.01),
-            "shaft_length": 0.7 * float(lk), "shaft_diameter": 0.03,
-            "head_length": 0.3 * float(lk), "head_diameter": 0.07, "color": color(rgb),
-        })
-        texts.append({
-            "pose": pose(x, y, 0.0, ROBOT_HEIGHT_M + 0.15), "billboard": True, "font_size": 14.0,
-            "scale_invariant": True, "color": color((1.0, 1.0, 1.0)), "text": rid,
-        })
-    return entity(t_ns, "robots", cylinders=cylinders, arrows=arrows, texts=texts)
+    """``foxglove.SceneUpdate`` of every robot (frame-locked: sent again only when a robot
+    stops or resumes, and now and then so that a seek finds it)."""
+    return {
+        "deletions": [],
+        "entities": [robot_entity(t_ns, i, r, float(lk), bool(s)) for i, r, lk, s in zip(ids, roles, l, stopped)],
+    }
 
 
 def hull_points(points: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -271,29 +297,23 @@ def hull_points(points: np.ndarray) -> tuple[np.ndarray, bool]:
     return points, False
 
 
-def scene_update(
-    t_ns: int,
-    ids: Sequence[str],
-    roles: Sequence[str],
-    poses: np.ndarray,
-    front: np.ndarray,
-    target: np.ndarray,
-    ref_p: np.ndarray,
-    l: np.ndarray,
-    stopped: np.ndarray,
-) -> dict:
-    """``foxglove.SceneUpdate`` of one tick: the robots, the leaders' hull (a closed line
-    through their front points), every robot's target and the reference point m(t)."""
+def scene_update(t_ns: int, roles: Sequence[str], front: np.ndarray, target: np.ndarray, ref_p: np.ndarray) -> dict:
+    """``foxglove.SceneUpdate`` of one tick: the leaders' hull (a closed line through their
+    front points), every robot's target (a small sphere) and the reference point m(t)."""
     leaders = [k for k, r in enumerate(roles) if r != "follower"]
     hull, polygon = hull_points(front[leaders])
-    targets = [sphere(float(p[0]), float(p[1]), 0.05, ROLE_COLORS.get(r, _STOPPED), 0.8) for p, r in zip(target, roles)]
+    size = point(0.05, 0.05, 0.05)
+    colors = {r: color(c, 0.8) for r, c in ROLE_COLORS.items()}
+    targets = [{"pose": _pose(xy), "size": size, "color": colors.get(r, colors["follower"])}
+               for xy, r in zip(_planar(target), roles)]
+    ref = _planar(ref_p[None, :])[0]
     return {
         "deletions": [],
         "entities": [
-            robots_entity(t_ns, ids, roles, poses, l, stopped),
             entity(t_ns, "leaders_hull", lines=[line(hull, (0.95, 0.55, 0.10), loop=polygon)]),
             entity(t_ns, "targets", spheres=targets),
-            entity(t_ns, "reference", spheres=[sphere(float(ref_p[0]), float(ref_p[1]), 0.08, (0.1, 0.8, 0.2))]),
+            entity(t_ns, "reference", spheres=[{"pose": _pose(ref), "size": point(0.08, 0.08, 0.08),
+                                                 "color": color((0.1, 0.8, 0.2))}]),
         ],
     }
 

@@ -14,7 +14,9 @@ topic                      schema                      rate
 ``/fleet/events``          ``fleetctl.Event``          every safety and lifecycle event
 ``/fleet/log``             ``foxglove.Log``            the same events, for Foxglove's Log panel
 ``/fleet/tf``              ``foxglove.FrameTransforms``  ``visual_hz`` (20 Hz): world → each robot
-``/fleet/scene``           ``foxglove.SceneUpdate``    ``visual_hz``: robots, leaders' hull, targets
+``/fleet/scene``           ``foxglove.SceneUpdate``    ``visual_hz``: leaders' hull, targets, m(t)
+``/fleet/scene/robots``    ``foxglove.SceneUpdate``    1 Hz and when a robot stops or resumes: the
+                                                       robots, drawn in their own (moving) frames
 ``/fleet/scene/reference`` ``foxglove.SceneUpdate``    1 Hz: the planned reference trajectory
 ``/fleet/front_points``    ``foxglove.PosesInFrame``   ``visual_hz``: every robot's front point
 =========================  ==========================  =============================================
@@ -65,6 +67,7 @@ EVENTS_TOPIC = "/fleet/events"
 LOG_TOPIC = "/fleet/log"
 TF_TOPIC = "/fleet/tf"
 SCENE_TOPIC = "/fleet/scene"
+ROBOTS_TOPIC = "/fleet/scene/robots"
 REFERENCE_TOPIC = "/fleet/scene/reference"
 FRONT_TOPIC = "/fleet/front_points"
 
@@ -166,6 +169,7 @@ CHANNELS: dict[str, tuple[str, dict]] = {
     LOG_TOPIC: ("foxglove.Log", foxglove.SCHEMAS["foxglove.Log"]),
     TF_TOPIC: ("foxglove.FrameTransforms", foxglove.SCHEMAS["foxglove.FrameTransforms"]),
     SCENE_TOPIC: ("foxglove.SceneUpdate", foxglove.SCHEMAS["foxglove.SceneUpdate"]),
+    ROBOTS_TOPIC: ("foxglove.SceneUpdate", foxglove.SCHEMAS["foxglove.SceneUpdate"]),
     REFERENCE_TOPIC: ("foxglove.SceneUpdate", foxglove.SCHEMAS["foxglove.SceneUpdate"]),
     FRONT_TOPIC: ("foxglove.PosesInFrame", foxglove.SCHEMAS["foxglove.PosesInFrame"]),
 }
@@ -202,6 +206,10 @@ class Recorder:
     :param visual_hz: rate of the Foxglove scene, transform and front-point channels, Hz.
     :param status_hz: rate of link and pose-source status, Hz.
     :param compression: ``zstd``, ``lz4`` or ``none`` (Foxglove reads all three).
+    :param when_full: what a tick does when the queue is full: ``drop`` the record (and
+        count it), ``wait`` for room, or ``auto``: drop while the loop's clock keeps pace
+        with the wall clock (a real-time run never blocks), wait when it runs well ahead
+        of it (a simulated dry run, where waiting delays no robot).
     """
 
     def __init__(
@@ -213,7 +221,11 @@ class Recorder:
         visual_hz: float = 20.0,
         status_hz: float = 10.0,
         compression: str = "zstd",
+        when_full: str = "auto",
     ):
+        if when_full not in ("auto", "drop", "wait"):
+            raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
+        self.when_full = when_full
         self.path = Path(path)
         self.stats = RecorderStats()
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
@@ -224,6 +236,7 @@ class Recorder:
         )
         self._thread: threading.Thread | None = None
         self._ticks = 0  # ticks handed over so far, to stamp events with their tick
+        self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
 
     @property
     def dropped(self) -> int:
@@ -243,9 +256,30 @@ class Recorder:
         self._put_event(Event(0.0, "start", _start_reason(info), data={"by": "recorder"}))
 
     def on_tick(self, record: TickRecord) -> None:
-        """Hand the record over (O(1), never blocks: a full queue drops it)."""
-        self._put(("tick", record, self._ticks))
+        """Hand the record over: O(1); a full queue drops it (see ``when_full``)."""
+        item = ("tick", record, self._ticks)
         self._ticks += 1
+        if self._origin is None:
+            self._origin = (record.now_ns, time.monotonic_ns())
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            if not (self._may_wait(record.now_ns) and self._wait_put(item)):
+                self.stats.dropped += 1
+
+    def _may_wait(self, now_ns: int) -> bool:
+        if self.when_full != "auto":
+            return self.when_full == "wait"
+        clock_s = (now_ns - self._origin[0]) * 1e-9
+        wall_s = (time.monotonic_ns() - self._origin[1]) * 1e-9
+        return clock_s > 2.0 * wall_s + 1.0  # simulated time, running ahead of the wall clock
+
+    def _wait_put(self, item: tuple, timeout_s: float = 10.0) -> bool:
+        try:
+            self._queue.put(item, timeout=timeout_s)
+            return True
+        except queue.Full:  # the writer is stuck: drop rather than hang the run
+            return False
 
     def on_event(self, event: Event) -> None:
         if self._thread is not None:
@@ -263,12 +297,6 @@ class Recorder:
         if self._thread.is_alive():
             log.error("recorder did not finish in 10 s", path=str(self.path))
         self._thread = None
-
-    def _put(self, item: tuple) -> None:
-        try:
-            self._queue.put_nowait(item)
-        except queue.Full:
-            self.stats.dropped += 1
 
     def _put_event(self, event: Event) -> None:
         try:
@@ -313,6 +341,8 @@ class _Session:
         self.t0_ns: int | None = None
         self.pending: list[tuple[Event, int]] = []  # events before the first tick's time is known
         self.link_flags: tuple | None = None
+        self.stopped: tuple | None = None  # the robots as last drawn
+        self.cached: dict[str, bytes] = {}  # constant messages, encoded once
         self.seen_dropped = 0
         self.encode = json.JSONEncoder(separators=(",", ":"), default=_json_default).encode
 
@@ -395,8 +425,9 @@ class _Session:
 
     # -------------------------------------------------------------- messages
 
-    def _add(self, topic: str, t_ns: int, message: dict) -> None:
-        self.writer.add_message(self.channels[topic], t_ns, self.encode(message).encode(), t_ns)
+    def _add(self, topic: str, t_ns: int, message: dict | bytes) -> None:
+        data = message if isinstance(message, bytes) else self.encode(message).encode()
+        self.writer.add_message(self.channels[topic], t_ns, data, t_ns)
         self.stats.written += 1
 
     def tick(self, rec: TickRecord) -> None:
@@ -416,8 +447,7 @@ class _Session:
         self._status(rec)
         if self.visual_every and rec.tick % self.visual_every == 0:
             self._visual(rec)
-        if self.reference_every and rec.tick % self.reference_every == 0 and len(self.reference_path):
-            self._add(REFERENCE_TOPIC, t, foxglove.reference_update(t, self.reference_path))
+        self._scene_constants(rec)
         self._note_drops(t)
 
     def _status(self, rec: TickRecord) -> None:
@@ -433,9 +463,27 @@ class _Session:
         info, t = self.info, rec.t_ns
         self._add(TF_TOPIC, t, foxglove.frame_transforms(t, info.ids, rec.pose))
         self._add(FRONT_TOPIC, t, foxglove.poses_in_frame(t, rec.front, rec.pose[:, 2]))
-        self._add(SCENE_TOPIC, t, foxglove.scene_update(
-            t, info.ids, info.roles, rec.pose, rec.front, rec.target, rec.ref_p, self.l, rec.stopped
-        ))
+        self._add(SCENE_TOPIC, t, foxglove.scene_update(t, info.roles, rec.front, rec.target, rec.ref_p))
+
+    def _scene_constants(self, rec: TickRecord) -> None:
+        """The robots (frame-locked: redrawn when one stops or resumes) and the planned
+        reference path, sent again every second so that a seek in Foxglove finds them."""
+        t, info = rec.t_ns, self.info
+        stopped = tuple(bool(s) for s in rec.stopped)
+        again = self.reference_every and rec.tick % self.reference_every == 0
+        if stopped != self.stopped:
+            self.stopped = stopped
+            update = foxglove.robots_update(t, info.ids, info.roles, self.l, stopped)
+            self.cached[ROBOTS_TOPIC] = self.encode(update).encode()
+            again = True
+        if not again:
+            return
+        self._add(ROBOTS_TOPIC, t, self.cached[ROBOTS_TOPIC])
+        if len(self.reference_path):
+            if REFERENCE_TOPIC not in self.cached:
+                update = foxglove.reference_update(t, self.reference_path)
+                self.cached[REFERENCE_TOPIC] = self.encode(update).encode()
+            self._add(REFERENCE_TOPIC, t, self.cached[REFERENCE_TOPIC])
 
     def _note_drops(self, t_ns: int) -> None:
         dropped = self.stats.dropped
