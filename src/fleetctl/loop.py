@@ -10,6 +10,7 @@ every link is told to stop and is closed.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Mapping, Sequence
 
@@ -26,6 +27,9 @@ from fleetctl.records import Event, RunInfo, Sink, TickRecord
 from fleetctl.safety import GateInput, SafetyGate
 
 log = structlog.get_logger(__name__)
+
+#: How long stop_all waits for each link to close, s.
+CLOSE_TIMEOUT_S = 3.0
 
 
 class ControlLoop:
@@ -99,17 +103,21 @@ class ControlLoop:
         return reason
 
     def stop_all(self, reason: str) -> None:
-        """Command every robot to stop, then close every link; never raises."""
+        """Command every robot to stop, then close every link; never raises.
+
+        Stops go out first, one after the other (each is a non-blocking send); the closes,
+        which may wait for a slow link to drain, run side by side, each bounded in time.
+        """
         for rid, link in self.links.items():
-            try:
-                link.stop()
-            except Exception as exc:  # a failing link must not keep the others moving
-                log.warning("stop failed", robot=rid, error=str(exc))
-        for rid, link in self.links.items():
-            try:
-                link.close()
-            except Exception as exc:
-                log.warning("close failed", robot=rid, error=str(exc))
+            _quietly(link.stop, rid, "stop")
+        closers = [
+            threading.Thread(target=_quietly, args=(link.close, rid, "close"), name=f"close-{rid}", daemon=True)
+            for rid, link in self.links.items()
+        ]
+        for thread in closers:
+            thread.start()
+        for thread in closers:
+            thread.join(timeout=CLOSE_TIMEOUT_S)
         self._emit_event(Event(self._t(), "stop", reason))
         for sink in self.sinks:
             _call(sink, "on_stop", reason)
@@ -207,6 +215,13 @@ class ControlLoop:
         log.info(event.kind, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
         for sink in self.sinks:
             _call(sink, "on_event", event)
+
+
+def _quietly(action, robot_id: str, what: str) -> None:
+    try:
+        action()
+    except Exception as exc:  # a failing link must not keep the others moving
+        log.warning(f"{what} failed", robot=robot_id, error=str(exc))
 
 
 def _call(sink, method: str, *args) -> None:

@@ -1,0 +1,129 @@
+"""A whole fake lab on loopback: one emulated AmigoBot per robot of a fleet file (ARIA over
+TCP) and a Motive-like NatNet streamer whose rigid bodies are those robots' true poses.
+
+fleetctl then runs the fleet over the real protocols, exactly as it would in the lab:
+
+    python -m tools.fakelab --fleet config/lab4.yaml --write-fleet /tmp/lab4-fake.yaml
+    fleetctl run --fleet /tmp/lab4-fake.yaml          # in another terminal
+
+Robots start at the fleet's ``sim.initial`` poses. Ports are free ones unless given; the
+written fleet file is the original with its adapters pointed at this lab.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from fleetctl.config import Fleet, parse_fleet
+from fleetctl.kinematics import axis_point
+from tools.amigobot_emulator import AmigoBotEmulator
+from tools.natnet_streamer import NatNetStreamer
+
+
+def start_pose(fleet: Fleet, robot_id: str) -> tuple[float, float, float]:
+    """The wheel-axis pose (x, y, θ) a robot starts at, from the fleet's sim.initial."""
+    robot = fleet.robot(robot_id)
+    start = fleet.sim.initial[robot_id]
+    if start.axis is not None:
+        return (*start.axis, start.theta)
+    xy = axis_point(np.array(start.front), np.array(start.theta), np.array(fleet.limit(robot, "l")))
+    return float(xy[0]), float(xy[1]), start.theta
+
+
+class FakeLab:
+    """Emulated robots and a streamer for one fleet (``fleet_data``: the fleet file as a dict)."""
+
+    def __init__(self, fleet_data: dict[str, Any], *, natnet_version: str = "3.0", mocap_hz: float = 120.0,
+                 command_port: int = 0, base_port: int = 0, model: str = "amigo", **emulator_options):
+        self.data = fleet_data
+        self.fleet = parse_fleet(yaml.safe_dump(fleet_data), "<fake lab>")[0]
+        self.robots: dict[str, AmigoBotEmulator] = {}
+        for k, r in enumerate(self.fleet.robots):
+            port = base_port + k if base_port else 0
+            self.robots[r.id] = AmigoBotEmulator(
+                model, f"Amigo{k + 1}", port=port, initial_pose=start_pose(self.fleet, r.id), seed=k,
+                **emulator_options,
+            )
+        bodies = {r.body_key: k + 1 for k, r in enumerate(self.fleet.robots)}
+        self._body_robot = {r.body_key: r.id for r in self.fleet.robots}
+        self.streamer = NatNetStreamer(bodies, self._feed, version=natnet_version, rate_hz=mocap_hz,
+                                       command_port=command_port)
+
+    def _feed(self) -> dict[str, tuple[float, float, float]]:
+        return {body: self.robots[rid].true_pose() for body, rid in self._body_robot.items()}
+
+    def start(self) -> FakeLab:
+        try:
+            for robot in self.robots.values():
+                robot.start()
+            self.streamer.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        self.streamer.close()
+        for robot in self.robots.values():
+            robot.close()
+
+    def __enter__(self) -> FakeLab:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def fleet_data(self, **safety: Any) -> dict[str, Any]:
+        """The fleet file pointed at this lab: NatNet on the streamer, ARIA on the emulators."""
+        data = yaml.safe_load(yaml.safe_dump(self.data))
+        data["pose_source"] = {"kind": "natnet", "settings": {
+            "server": "127.0.0.1", "command_port": self.streamer.command_port, "multicast": False}}
+        data["robot_link"] = {"kind": "aria", "settings": data.get("robot_link", {}).get("settings", {})
+                              if data.get("robot_link", {}).get("kind") == "aria" else {}}
+        for robot in data["robots"]:
+            robot["link"] = self.robots[robot["id"]].url
+        if safety:
+            data["safety"] = {**data.get("safety", {}), **safety}
+        return data
+
+    def write_fleet(self, path: str | Path, **safety: Any) -> Path:
+        path = Path(path)
+        path.write_text(yaml.safe_dump(self.fleet_data(**safety), sort_keys=False))
+        return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tools.fakelab", description=__doc__.splitlines()[0])
+    parser.add_argument("--fleet", required=True, help="fleet file whose robots to emulate")
+    parser.add_argument("--write-fleet", required=True, help="where to write the fleet file for this lab")
+    parser.add_argument("--natnet-version", default="3.0")
+    parser.add_argument("--command-port", type=int, default=1510, help="NatNet command port (1510)")
+    parser.add_argument("--base-port", type=int, default=8101, help="first robot's TCP port (8101)")
+    parser.add_argument("--model", choices=("amigo", "amigo-sh"), default="amigo")
+    args = parser.parse_args(argv)
+    data = yaml.safe_load(Path(args.fleet).read_text())
+    lab = FakeLab(data, natnet_version=args.natnet_version, command_port=args.command_port,
+                  base_port=args.base_port, model=args.model)
+    done = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: done.set())
+    with lab:
+        out = lab.write_fleet(args.write_fleet)
+        print(f"fake lab up: NatNet on 127.0.0.1:{lab.streamer.command_port}, robots on "
+              + ", ".join(r.url for r in lab.robots.values()) + f"; fleet written to {out}", flush=True)
+        try:
+            done.wait()
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
