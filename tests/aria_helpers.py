@@ -116,11 +116,11 @@ class RawClient:
         for f in frames:
             self.sock.sendall(f)
 
-    def recv_for(self, seconds: float) -> bytes:
-        """Everything that arrives within ``seconds``."""
+    def recv_for(self, seconds: float, expect: int | None = None) -> bytes:
+        """Everything that arrives within ``seconds`` (or as soon as ``expect`` bytes have)."""
         data = b""
         deadline = time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
+        while (left := deadline - time.monotonic()) > 0 and (expect is None or len(data) < expect):
             self.sock.settimeout(left)
             try:
                 chunk = self.sock.recv(4096)

@@ -27,11 +27,11 @@ def test_handshake_echoes_and_sends_no_sip_before_open(emulator):
     raw = RawClient(emu.port)
     try:
         raw.send(raw.SYNC0)
-        assert raw.recv_for(0.3) == H("FA FB 03 00 00 00")
+        assert raw.recv_for(1.0, expect=6) == H("FA FB 03 00 00 00")
         raw.send(raw.SYNC1)
-        assert raw.recv_for(0.3) == H("FA FB 03 01 00 01")
+        assert raw.recv_for(1.0, expect=6) == H("FA FB 03 01 00 01")
         raw.send(raw.SYNC2)
-        reply = raw.recv_for(0.3)
+        reply = raw.recv_for(1.0, expect=25)
         assert reply[3:-2] == b"\x02Hand\0Pioneer\0amigo\0"
         assert raw.recv_for(0.25) == b""  # synced but not OPEN: silence
         raw.send(raw.OPEN)
@@ -46,11 +46,11 @@ def test_out_of_sequence_sync_restarts_the_handshake(emulator):
     raw = RawClient(emu.port)
     try:
         raw.send(raw.SYNC0, raw.SYNC2)  # SYNC1 skipped
-        assert raw.recv_for(0.3) == H("FA FB 03 00 00 00")  # no SYNC2 reply
+        assert raw.recv_for(0.3) == H("FA FB 03 00 00 00")  # and no SYNC2 reply
         raw.send(raw.SYNC1)
         assert raw.recv_for(0.3) == b""  # back at SYNC0
         raw.send(raw.SYNC0, raw.SYNC1)
-        assert raw.recv_for(0.3) == H("FA FB 03 00 00 00 FA FB 03 01 00 01")
+        assert raw.recv_for(1.0, expect=12) == H("FA FB 03 00 00 00 FA FB 03 01 00 01")
     finally:
         raw.close()
 
@@ -109,14 +109,14 @@ def test_the_watchdog_stops_a_robot_whose_driver_goes_silent(emulator):
 
 
 def test_keepalives_hold_the_robot_past_its_watchdog(emulator, link):
-    emu = emulator("amigo-sh", "Alive", watchdog_s=1.0)
-    lk = link(emu)
+    emu = emulator("amigo-sh", "Alive", watchdog_s=0.5)  # scaled down 4x, with the keep-alive
+    lk = link(emu, settings={"keepalive_s": 0.125})
     lk.connect()
-    lk.send(0.1, 0.0)  # once; the driver re-sends it every keepalive_s (0.5 s)
+    lk.send(0.1, 0.0)  # once; the driver re-sends it as keep-alive
     t0 = time.monotonic()
-    time.sleep(2.2)
+    time.sleep(1.3)
     assert not emu.watchdog_tripped and emu.velocity()[0] == pytest.approx(0.1)
-    assert sum(c.name == "VEL" for c in emu.commands(since=t0)) >= 3
+    assert sum(c.name == "VEL" for c in emu.commands(since=t0)) >= 6
 
 
 # --- the driver under faults ------------------------------------------------------------

@@ -33,35 +33,52 @@ _LAG_S = 0.15
 
 
 def _profile(remaining: float, speed: float, decel: float, lo: float, hi: float) -> float:
-    """Speed toward a target ``remaining`` away: a braking curve (half the robot's
+    """Speed toward a target ``remaining`` away: a braking curve (most of the robot's
     deceleration) applied to where the robot will be after the link's lag."""
     ahead = remaining - speed * _LAG_S
     return _clip(math.sqrt(max(0.0, 2 * decel * ahead)), lo, hi)
 
 
-def _leg(lk, side: float, model):
+def _tolerances(model) -> tuple[float, float]:
+    """Half a position unit (m) and half an angle unit (rad): the SIP's rounding."""
+    return model.dist_conv_mm / 2000.0 + 1e-9, math.pi / 4096 + 1e-9
+
+
+def _check_tracking(emu, lk, model) -> None:
+    """The driver's odometry must be one of the poses the emulator put in a SIP, to the unit."""
+    x, y, th = lk.status().odometry
+    xy_tol, th_tol = _tolerances(model)
+    recent = [p for _, p in list(emu.sip_poses)[-30:]]
+    assert any(
+        abs(x - px) <= xy_tol and abs(y - py) <= xy_tol and abs(angle_diff(th, pth)) <= th_tol for px, py, pth in recent
+    ), (model.subclass, (x, y, th), recent[-3:])
+
+
+def _leg(emu, lk, side: float, model):
     """Straight on odometry, cruising at 0.2 m/s; returns True if a SIP showed both wheels at 0.2 m/s."""
     x0, y0, _ = lk.status().odometry
     tol = model.vel_conv_mm_s / 2000.0 + 1e-9
     at_speed = False
     while True:
+        _check_tracking(emu, lk, model)
         st = lk.status()
         left = side - math.hypot(st.odometry[0] - x0, st.odometry[1] - y0)
         if left < 0.003:
             return at_speed
         at_speed |= all(abs(wv - 0.2) <= tol for wv in st.wheel_velocities)
-        lk.send(_profile(left, sum(st.wheel_velocities) / 2, QUICK.decel / 2, 0.04, 0.2), 0.0)
+        lk.send(_profile(left, sum(st.wheel_velocities) / 2, 0.8 * QUICK.decel, 0.04, 0.2), 0.0)
         yield
 
 
-def _turn(lk, heading: float):
+def _turn(emu, lk, heading: float, model):
     while True:
+        _check_tracking(emu, lk, model)
         st = lk.status()
         err = angle_diff(heading, st.odometry[2])
         if abs(err) < 0.02:
             return
         w_now = (st.wheel_velocities[1] - st.wheel_velocities[0]) / TRACK_M
-        lk.send(0.0, math.copysign(_profile(abs(err), abs(w_now), QUICK.rot_decel / 2, 0.25, 2.5), err))
+        lk.send(0.0, math.copysign(_profile(abs(err), abs(w_now), 0.8 * QUICK.rot_decel, 0.25, 2.5), err))
         yield
 
 
@@ -76,16 +93,17 @@ def _settle_and_compare(emu, lk, model):
         yield
     x, y, th = lk.status().odometry
     tx, ty, tth = emu.true_pose()
-    xy_tol = model.dist_conv_mm / 2000.0 + 1e-9
+    xy_tol, th_tol = _tolerances(model)
     assert abs(x - tx) <= xy_tol and abs(y - ty) <= xy_tol, (model.subclass, (x, y), (tx, ty))
-    assert abs(angle_diff(th, tth)) <= math.pi / 4096 + 1e-9, (model.subclass, th, tth)
+    assert abs(angle_diff(th, tth)) <= th_tol, (model.subclass, th, tth)
 
 
 def _square(emu, lk, model, side: float):
+    """Four legs and four turns; odometry checked against every SIP on the way and
+    against the true pose at rest after each corner."""
     for corner in range(1, 5):
-        assert (yield from _leg(lk, side, model)), f"{model.subclass}: never reached 0.2 m/s"
-        yield from _settle_and_compare(emu, lk, model)
-        yield from _turn(lk, corner * math.pi / 2)
+        assert (yield from _leg(emu, lk, side, model)), f"{model.subclass}: never reached 0.2 m/s"
+        yield from _turn(emu, lk, corner * math.pi / 2, model)
         yield from _settle_and_compare(emu, lk, model)
 
 
@@ -251,12 +269,13 @@ def test_status_reports_stall_battery_and_enabled_motors(emulator, link):
 
 def test_corrupted_sips_are_dropped_and_counted_and_the_link_stays_up(emulator, link):
     emu = emulator("amigo", "Noisy")
-    lk = link(emu)
+    lk = link(emu, settings={"sip_timeout_s": 1.0})
     lk.connect()
     emu.corrupt(count=4)
     emu.inject(b"\xfa\x00garbage\xfa\xfb")
     assert wait_until(lambda: lk.link_counters()["rx_bad_checksum"] >= 4, 2.0)
     assert lk.status().connected and lk.link_counters()["rx_junk_bytes"] > 0
+    assert lk.counters.lost == 0
 
 
 def test_settings_accept_a_model_or_a_dict_and_forbid_unknown_keys(emulator):

@@ -53,12 +53,12 @@ def test_100_hz_on_a_9600_baud_link_is_cut_to_what_the_link_carries(emulator, li
         lk.connect()
         assert lk.capacity_hz == pytest.approx(AMIGO_CAPACITY_HZ)
         t0 = time.monotonic()
-        calls = _saturate(lk, 1.5)
+        calls = _saturate(lk, 1.0)
         t1 = time.monotonic()
     window = t1 - t0
     vel = sum(c.name == "VEL" for c in emu.commands(since=t0) if c.t <= t1)
     rx = sum(n for t, n in emu.rx_times if t0 < t <= t1)
-    assert calls > 100
+    assert calls > 60
     assert rx <= AMIGO_BUDGET * window + 2 * SETPOINT_BYTES  # never more than the budget (plus its burst)
     assert vel <= AMIGO_CAPACITY_HZ * window + 2
     assert vel >= 0.5 * AMIGO_CAPACITY_HZ * window  # and the link is used, not starved
@@ -75,7 +75,7 @@ def test_a_loop_faster_than_the_link_is_warned_once_at_the_default_rate(emulator
         lk.connect()
         assert _events(logs, "aria.link_saturated") == []
         t0 = time.monotonic()
-        _saturate(lk, 1.5)
+        _saturate(lk, 1.0)
         t1 = time.monotonic()
     vel = sum(c.name == "VEL" for c in emu.commands(since=t0) if c.t <= t1)
     assert vel <= 10 * (t1 - t0) + 2  # the configured command rate holds

@@ -508,6 +508,8 @@ class AmigoBotEmulator:
         self.connections = 0
         self.bytes_received = 0
         self.sips_sent = 0
+        #: (monotonic s, odometry pose) of every SIP sent: the exact values it encoded.
+        self.sip_poses: deque[tuple[float, tuple[float, float, float]]] = deque(maxlen=1000)
         self.rx_times: deque[tuple[float, int]] = deque(maxlen=100_000)
 
     # -- lifecycle -------------------------------------------------------------------
@@ -687,7 +689,7 @@ class AmigoBotEmulator:
             if now >= next_sip:
                 next_sip = max(next_sip + self.sip_period_s, now)
                 self._emit_sip()
-            self._flush_output(now)
+            self._flush_output(time.monotonic())  # replies and the SIP just queued go now
 
     def _on_ready(self, what: str) -> None:
         if what == "accept":
@@ -753,6 +755,7 @@ class AmigoBotEmulator:
             if not self.core.is_open:
                 return
             frame = self.core.sip_frame()
+            self.sip_poses.append((time.monotonic(), self.core.odometry()))
         self.sips_sent += 1
         self._send(frame)
 

@@ -85,6 +85,7 @@ class AriaRobotLink(RobotLinkBase):
         self._next_write = -math.inf
         self._setpoint_rate = RateMeter(1.0)
         self._warned: set[str] = set()
+        self._rx_totals: dict[str, int] = {}
         self._reset_status()
         self._budget = self._make_budget(AMIGO_SH, 0.1)  # until the robot says what it is
 
@@ -151,7 +152,8 @@ class AriaRobotLink(RobotLinkBase):
             self._detail = "closed"
         if session is not None:
             close_session(session)
-        self._log.info("aria.closed", **asdict(self.counters))
+            self._retire(session)
+        self._log.info("aria.closed", **self.link_counters())
 
     # -- public extras ------------------------------------------------------------
 
@@ -161,13 +163,30 @@ class AriaRobotLink(RobotLinkBase):
         return self._budget.rate / SETPOINT_BYTES
 
     def link_counters(self) -> dict[str, int]:
-        """Counters of the link and of its packet receiver (bad checksums, junk, ...)."""
+        """Counters of the link and of its packet receiver (bad checksums, junk, ...),
+        summed over every session since construction."""
         out = asdict(self.counters)
-        session = self._session
+        with self._state_lock:
+            totals = dict(self._rx_totals)
+            session = self._session
         if session is not None:
-            out.update({f"rx_{k}": v for k, v in asdict(session.stream.receiver.stats).items()})
-            out["bytes_written"] = session.port.bytes_written
+            for k, v in self._session_totals(session).items():
+                totals[k] = totals.get(k, 0) + v
+        out.update(totals)
         return out
+
+    @staticmethod
+    def _session_totals(session: Session) -> dict[str, int]:
+        out = {f"rx_{k}": v for k, v in asdict(session.stream.receiver.stats).items()}
+        out["bytes_written"] = session.port.bytes_written
+        out["bytes_read"] = session.port.bytes_read
+        return out
+
+    def _retire(self, session: Session) -> None:
+        """Fold a finished session's receiver counters into the link's totals."""
+        with self._state_lock:
+            for k, v in self._session_totals(session).items():
+                self._rx_totals[k] = self._rx_totals.get(k, 0) + v
 
     # -- the I/O thread -----------------------------------------------------------
 
@@ -317,6 +336,7 @@ class AriaRobotLink(RobotLinkBase):
         except LinkError:
             pass  # the link is what failed; the robot's watchdog stops it within 2 s
         session.port.close()
+        self._retire(session)
 
     def _reconnect(self) -> bool:
         try:
