@@ -470,16 +470,15 @@ class _Session:
         reference path, sent again every second so that a seek in Foxglove finds them."""
         t, info = rec.t_ns, self.info
         stopped = tuple(bool(s) for s in rec.stopped)
-        again = self.reference_every and rec.tick % self.reference_every == 0
+        scheduled = self.reference_every and rec.tick % self.reference_every == 0
         if stopped != self.stopped:
             self.stopped = stopped
             update = foxglove.robots_update(t, info.ids, info.roles, self.l, stopped)
             self.cached[ROBOTS_TOPIC] = self.encode(update).encode()
-            again = True
-        if not again:
-            return
-        self._add(ROBOTS_TOPIC, t, self.cached[ROBOTS_TOPIC])
-        if len(self.reference_path):
+            self._add(ROBOTS_TOPIC, t, self.cached[ROBOTS_TOPIC])
+        elif scheduled:
+            self._add(ROBOTS_TOPIC, t, self.cached[ROBOTS_TOPIC])
+        if scheduled and len(self.reference_path):
             if REFERENCE_TOPIC not in self.cached:
                 update = foxglove.reference_update(t, self.reference_path)
                 self.cached[REFERENCE_TOPIC] = self.encode(update).encode()
