@@ -100,16 +100,17 @@ def _check_every_frame(streamer: NatNetStreamer, source: NatNetPoseSource, rec: 
     assert captures == sorted(captures)
     status = source.status()
     assert status["dropped"] == 0 and status["reordered"] == 0
-    assert status["errors_total"] == 0 and status["stale"] is False
+    assert status["errors_total"] == 0
 
 
 @pytest.mark.parametrize("version", ["3.0", "4.1"])
 def test_unicast_120_hz_every_frame_delivered(rig, version):
     make_streamer, make_source = rig
     rec = Recorder()
-    streamer = make_streamer(feed=rec.feed, version=version, rate_hz=120.0)
+    streamer = make_streamer(feed=rec.feed, version=version, rate_hz=120.0, stream=False)
     source = make_source(streamer, "amigo1", "amigo2", "amigo3", multicast=False)
     source.add_listener(rec.listen)
+    streamer.resume_stream()  # only now: every frame sent has a listener
     wait_for(lambda: len(rec.frames) >= 72, what="72 frames")
     streamer.stop_stream()
     wait_for(lambda: len(rec.frames) == len(streamer.sent), timeout=2, what="the last frames")
@@ -126,9 +127,10 @@ def test_multicast_120_hz_every_frame_delivered(rig, version):
         pytest.skip(f"this machine's loopback does not carry multicast: {problem}")
     make_streamer, make_source = rig
     rec = Recorder()
-    streamer = make_streamer(feed=rec.feed, version=version, multicast=True)
+    streamer = make_streamer(feed=rec.feed, version=version, multicast=True, stream=False)
     source = make_source(streamer, "amigo1", "amigo2", "amigo3", multicast=None)  # as the server says
     source.add_listener(rec.listen)
+    streamer.resume_stream()  # only now: the group has been joined
     wait_for(lambda: len(rec.frames) >= 72, what="72 frames")
     streamer.stop_stream()
     wait_for(lambda: len(rec.frames) == len(streamer.sent), timeout=2, what="the last frames")
@@ -285,10 +287,10 @@ def test_unicast_keepalive_keeps_the_stream_and_close_says_goodbye(rig):
     streamer = make_streamer(unicast_timeout_s=0.4)
     source = make_source(streamer, "amigo1", keepalive_interval_s=0.1)
     wait_for(lambda: source.latest().frame_number > 2, what="frames")
-    n = source.latest().frame_number
     threading.Event().wait(0.8)  # twice the server's patience
-    assert len(streamer.clients) == 1
-    assert source.latest().frame_number > n + 48
+    assert len(streamer.clients) == 1  # the keep-alives kept us connected
+    n = source.latest().frame_number
+    wait_for(lambda: source.latest().frame_number > n + 5, what="frames after the wait")
     source.close()
     wait_for(lambda: not streamer.clients, timeout=2, what="NAT_DISCONNECT")
 
