@@ -89,7 +89,8 @@ def link() -> Iterator[Callable[..., AriaRobotLink]]:
     made: list[AriaRobotLink] = []
 
     def make(emu: AmigoBotEmulator, settings: dict | None = None, **robot) -> AriaRobotLink:
-        lk = AriaRobotLink(Robot(id=robot.pop("id", "a1"), link=emu.url, **robot), {**FAST, **(settings or {})}, context())
+        robot_cfg = Robot(id=robot.pop("id", "a1"), link=emu.url, **robot)
+        lk = AriaRobotLink(robot_cfg, {**FAST, **(settings or {})}, context())
         made.append(lk)
         return lk
 

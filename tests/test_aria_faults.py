@@ -109,8 +109,8 @@ def test_the_watchdog_stops_a_robot_whose_driver_goes_silent(emulator):
 
 
 def test_keepalives_hold_the_robot_past_its_watchdog(emulator, link):
-    emu = emulator("amigo-sh", "Alive", watchdog_s=0.5)  # scaled down 4x, with the keep-alive
-    lk = link(emu, settings={"keepalive_s": 0.125})
+    emu = emulator("amigo-sh", "Alive", watchdog_s=0.5)  # CONFIGpac WATCHDOG 500 ms
+    lk = link(emu)  # keepalive_s 0.5 by default: the driver tightens it for this robot
     lk.connect()
     lk.send(0.1, 0.0)  # once; the driver re-sends it as keep-alive
     t0 = time.monotonic()
@@ -158,6 +158,23 @@ def test_a_silent_radio_is_lost_by_sip_timeout_and_resynced_through_close(emulat
     emu.set_silent(False)
     assert wait_until(lambda: lk.status().connected, 4.0)
     assert emu.core.opens == 2 and emu.core.closes >= 1  # the still-OPEN robot was CLOSEd first
+
+
+def test_a_serial_link_that_goes_quiet_is_lost_and_resynced_over_the_pty(emulator, link):
+    emu = emulator("amigo", "Serial", pty=True)  # a serial line: the robot never sees a disconnect
+    lk = link(emu)
+    lk.connect()
+    lk.send(0.1, 0.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 1.0)
+    emu.drop_link()  # on a pty: nothing passes either way
+    assert wait_until(lambda: lk.status().lost, 1.5)
+    st = lk.status()
+    assert st.wheel_velocities is None and not st.motors_enabled and st.odometry is not None
+    assert emu.is_open  # the robot never heard the CLOSE; its watchdog will stop it
+    emu.restore_link()
+    assert wait_until(lambda: lk.status().connected, 4.0)
+    assert emu.core.opens == 2 and emu.core.closes >= 1  # the still-OPEN robot was CLOSEd, then synced
+    assert emu.commanded() == (0.0, 0.0)
 
 
 def test_no_reconnect_when_disabled(emulator, link):

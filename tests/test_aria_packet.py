@@ -4,7 +4,17 @@ from __future__ import annotations
 
 import pytest
 
-from fleetctl_adapters.aria import Command, checksum, command, decode_command, decode_vel2, frame, verify, vel2, vel2_word
+from fleetctl_adapters.aria import (
+    Command,
+    checksum,
+    command,
+    decode_command,
+    decode_vel2,
+    frame,
+    verify,
+    vel2,
+    vel2_word,
+)
 from tools.amigobot_emulator import decode_argument, wire_checksum, wire_frame
 
 H = bytes.fromhex

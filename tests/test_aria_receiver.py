@@ -79,7 +79,12 @@ stray_headers = st.one_of(
     st.sampled_from([b"\xfa", b"\xfa\xfb", b"\xfa\xfb\xfa", b"\xfa\xfb\xff", b"\xfa\xfb\x01"]),
     st.integers(3, 200).map(lambda n: b"\xfa\xfb" + bytes([n])),  # a false header with a plausible count
 )
-garbage = st.one_of(st.binary(max_size=40), no_header, stray_headers, st.tuples(st.binary(max_size=8), stray_headers).map(b"".join))
+garbage = st.one_of(
+    st.binary(max_size=40),
+    no_header,
+    stray_headers,
+    st.tuples(st.binary(max_size=8), stray_headers).map(b"".join),
+)
 
 
 def feed_in_chunks(rx: PacketReceiver, data: bytes, cuts: list[int], now: float | None = None) -> list[bytes]:

@@ -7,10 +7,18 @@ import struct
 
 import pytest
 
-from fleetctl_adapters.aria import AMIGO, AMIGO_SH, OdometryTracker, model_for_subclass, parse_config, parse_sip, parse_sync2
+from fleetctl_adapters.aria import (
+    AMIGO,
+    AMIGO_SH,
+    OdometryTracker,
+    model_for_subclass,
+    parse_config,
+    parse_sip,
+    parse_sync2,
+)
 from fleetctl_adapters.aria.odometry import wheel_velocities
 from fleetctl_adapters.aria.units import limit_together
-from tools.amigobot_emulator import PROFILES, RobotCore, Dynamics
+from tools.amigobot_emulator import PROFILES, Dynamics, RobotCore
 
 H = bytes.fromhex
 DOC_SIP = H(

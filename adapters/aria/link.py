@@ -84,6 +84,7 @@ class AriaRobotLink(RobotLinkBase):
         self._last_write = -math.inf
         self._next_write = -math.inf
         self._setpoint_rate = RateMeter(1.0)
+        self._keepalive_s = self.settings.keepalive_s
         self._warned: set[str] = set()
         self._rx_totals: dict[str, int] = {}
         self._reset_status()
@@ -240,7 +241,7 @@ class AriaRobotLink(RobotLinkBase):
         with self._cmd_lock:
             with self._state_lock:
                 want = (vel_mm_s(self._setpoint[0]), rvel_deg_s(self._setpoint[1]))
-            keepalive = now - self._last_write >= self.settings.keepalive_s
+            keepalive = now - self._last_write >= self._keepalive_s
             changed = want != self._sent and now >= self._next_write
             if not (keepalive or changed):
                 return
@@ -294,6 +295,7 @@ class AriaRobotLink(RobotLinkBase):
     def _start_session(self, session: Session, now: float) -> None:
         self._budget = self._make_budget(session.model, session.sip_period_s)
         self._check_command_rate()
+        self._keepalive_s = self._keepalive_for(session)
         tracker = OdometryTracker(session.model)
         first = tracker.update(session.first_sip)
         with self._state_lock:
@@ -329,6 +331,7 @@ class AriaRobotLink(RobotLinkBase):
             self._session = None
             self._lost = True
             self._setpoint = (0.0, 0.0)
+            self._wheels, self._motors_enabled = None, False  # unknown now; odometry stays the last known
             self._detail = f"lost: {exc}; reconnecting" if self.settings.reconnect else f"lost: {exc}"
         try:
             # The robot may still hear us: stop it and CLOSE so the next session syncs cleanly.
@@ -379,10 +382,17 @@ class AriaRobotLink(RobotLinkBase):
         w = math.radians(AMIGO_SH.abs_max_rot_deg_s)
         return min(v, v_cap or math.inf), min(w, w_cap or math.inf)
 
+    def _keepalive_for(self, session: Session) -> float:
+        """keepalive_s, tightened to a third of the watchdog the robot reports in its CONFIGpac."""
+        watchdog_ms = session.config.watchdog_ms if session.config else None
+        if watchdog_ms and watchdog_ms > 0 and self.settings.keepalive_s > watchdog_ms / 3000.0:
+            self._log.info("aria.keepalive_tightened", watchdog_ms=watchdog_ms, keepalive_s=watchdog_ms / 3000.0)
+            return watchdog_ms / 3000.0
+        return self.settings.keepalive_s
+
     def _make_budget(self, model: RobotModel, sip_period_s: float) -> ByteBudget:
-        rate = command_budget_bytes_per_s(
-            self.settings.baud, self.settings.link_utilization, sip_bytes_per_s(model, self.settings.sonar, sip_period_s)
-        )
+        sips = sip_bytes_per_s(model, self.settings.sonar, sip_period_s)
+        rate = command_budget_bytes_per_s(self.settings.baud, self.settings.link_utilization, sips)
         return ByteBudget(rate, burst=2 * SETPOINT_BYTES, now=time.monotonic())
 
     def _check_command_rate(self) -> None:

@@ -25,7 +25,8 @@ class AriaSettings(BaseModel):
         0.5,
         gt=0,
         description="Setpoints are re-sent after this many s without a write, well inside the "
-        "robot's 2 s watchdog (ARIA re-sends every 0.5 s).",
+        "robot's 2 s watchdog (ARIA re-sends every 0.5 s); tightened to a third of the watchdog "
+        "a robot reports in its CONFIGpac.",
     )
     link_utilization: float = Field(
         0.75,
