@@ -181,46 +181,37 @@ def _decode_plain(d: bytes, lay: Layout) -> FrameOfData:
 
 
 def _decode_counted(d: bytes, lay: Layout) -> FrameOfData:
-    """4.1+: each section count is followed by its body's byte count."""
+    """4.1+: each section count is followed by its body's byte count.
+
+    Fixed-size sections must fill their byte count exactly; the others are
+    skipped by it (the on-demand decoders check them when asked).
+    """
     end = len(d)
-    frame_number, n, nb = I32X3.unpack_from(d, 4)
-    ms = _counted(n, nb, 16, end, 5, "marker set", False)
-    off = 16 + nb
-    n, nb = I32X2.unpack_from(d, off)
-    om = _counted(n, nb, off + 8, end, 12, "other marker", True)
-    off += 8 + nb
-    n, nb = I32X2.unpack_from(d, off)
-    _counted(n, nb, off + 8, end, RIGID_BODY.size, "rigid body", True)
-    bodies, off = _read_bodies(d, off + 8, end, n, lay)
-    spans: list[Span] = [ms, om]
-    for what, size, fixed in _tail_sections(lay):
+    (frame_number,) = I32.unpack_from(d, 4)
+    off = 8
+    spans: list[Span] = []
+    bodies: tuple[RigidBody, ...] = ()
+    for what, size, fixed in lay.counted_sections:
         n, nb = I32X2.unpack_from(d, off)
-        spans.append(_counted(n, nb, off + 8, end, size, what, fixed))
-        off += 8 + nb
+        off += 8
+        if n < 0 or nb < 0 or nb > end - off or (nb != n * size if fixed else n * size > nb):
+            _reject(n, nb, off, end, size, what, fixed)
+        if what == "rigid body":
+            bodies = _read_bodies(d, off, end, n, lay)[0]
+        else:
+            spans.append((off, n, nb))
+        off += nb
     return _finish(d, off, lay, frame_number, bodies, tuple(spans))
 
 
-def _tail_sections(lay: Layout) -> tuple[tuple[str, int, bool], ...]:
-    """(name, item size, fixed?) of the sections after the rigid bodies, in 4.1+."""
-    return (("skeleton", 8, False), ("asset", 12, False),
-            ("labeled marker", lay.lm_struct.size, True),
-            ("force plate", 8, False), ("device", 8, False))
-
-
-def _counted(n: int, nb: int, off: int, end: int, size: int, what: str, fixed: bool) -> Span:
-    """Check a 4.1+ (count, byte count) pair.
-
-    Fixed-size items (``fixed``) must fill the byte count exactly; variable ones
-    need at least ``size`` bytes each.
-    """
+def _reject(n: int, nb: int, off: int, end: int, size: int, what: str, fixed: bool) -> None:
+    """Raise the precise error for a bad 4.1+ (count, byte count) pair."""
     if n < 0:
         raise DecodeError("garbage", f"negative {what} count {n}")
     check_bytes(nb, off, end, what)
-    if fixed and nb != n * size:
+    if fixed:
         raise DecodeError("wrong_version", f"{n} {what}s in {nb} B, expected {n * size}")
-    if n * size > nb:
-        raise DecodeError("garbage", f"{n} {what}s cannot fit in {nb} B")
-    return (off, n, nb)
+    raise DecodeError("garbage", f"{n} {what}s cannot fit in {nb} B")
 
 
 def _read_bodies(

@@ -61,6 +61,14 @@ class Layout:
             "<i3ff" + ("h" if self.lm_params else "") + ("f" if self.lm_residual else "")
         )
         self.suffix = struct.Struct(self._suffix_format())
+        #: 4.1+: (name, item size, fixed size?) of each section in wire order; a
+        #: variable section needs at least ``item size`` bytes per item.
+        self.counted_sections = (
+            ("marker set", 5, False), ("other marker", 12, True),
+            ("rigid body", RIGID_BODY.size, True), ("skeleton", 8, False),
+            ("asset", 12, False), ("labeled marker", self.lm_struct.size, True),
+            ("force plate", 8, False), ("device", 8, False),
+        )
 
     def _suffix_format(self) -> str:
         fmt = "<" + ("f" if self.latency else "") + "II" + self.timestamp
