@@ -76,6 +76,14 @@ def test_hard_distance_estops_the_pair_and_latches(lab4_path):
     z_far = [[-0.9, -1.0], [0.0, 0.0], [0.5, 0.0], [0.9, -1.0]]
     later = gate.check(_input(0.01, z=z_far))
     assert later.stopped.tolist() == [False, True, True, False] and later.estop == []  # latched, sent once
+    # below d and closing fast: stopped before the hard limit is crossed
+    gate2, _ = _gate(lab4_path)
+    approach = [[-0.9, -1.0], [0.0, 0.0], [0.19, 0.0], [0.9, -1.0]]
+    theta = [np.pi / 2, 0.0, np.pi, np.pi / 2]  # R2 and R3 face each other
+    d = gate2.check(_input(0.0, z=approach, v=0.1, w=0.0, theta=theta))
+    assert d.estop == [1, 2]
+    slow = _gate(lab4_path)[0].check(_input(0.0, z=approach, v=0.005, w=0.0, theta=theta))
+    assert slow.estop == []  # at 5 mm/s the limit is not reached within the lookahead
     gate_all, _ = _gate(lab4_path, on_hard_distance="all")
     d = gate_all.check(_input(0.0, z=z))
     assert d.stopped.all() and d.end_reason

@@ -211,6 +211,9 @@ class Safety(_Model):
         None, description="Measured front-point distance that e-stops a pair, m (default 0.75 d)."
     )
     on_hard_distance: Literal["pair", "all"] = "pair"
+    distance_lookahead_s: NonNegFloat = Field(
+        0.3, description="E-stop a pair whose distance would fall below the hard limit within this time, s."
+    )
     geofence: Geofence | None = None
     on_link_lost: Policy = "hold_all"
     link_resume: Literal["operator", "auto"] = Field("operator", description="How a reconnected robot resumes.")

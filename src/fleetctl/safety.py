@@ -70,7 +70,8 @@ class SafetyGate:
         self.ids = tuple(ids)
         self.v_max, self.w_max, self.l = v_max, w_max, l
         n = len(ids)
-        self.hard = self.cfg.hard_distance_m or 0.75 * fleet.avoidance.d
+        self.d = fleet.avoidance.d
+        self.hard = self.cfg.hard_distance_m or 0.75 * self.d
         self.reasons: list[set[str]] = [set() for _ in range(n)]  # why each robot is stopped
         self.holds: set[str] = set()  # why every robot is held
         self._fresh_since = np.full(n, math.nan)
@@ -151,13 +152,23 @@ class SafetyGate:
                 self._set(k, "battery", True)  # latched: a flat battery does not recover
             self._set(k, "stall", self.cfg.stop_on_stall and status.stalled)
 
+    def _front_velocity(self, inp: GateInput) -> np.ndarray:
+        """ż = A(θ)[v, w]ᵀ of the commands the law asks for (n×2, m/s)."""
+        c, s = np.cos(inp.theta), np.sin(inp.theta)
+        return np.stack([inp.v * c - self.l * inp.w * s, inp.v * s + self.l * inp.w * c], axis=-1)
+
     def _distance(self, inp: GateInput) -> list[int]:
-        """Measured front-point distance below the hard limit → e-stop (latched)."""
+        """E-stop (latched) a pair whose front-point distance is below the hard limit, or
+        is below the law's d and would cross the hard limit within ``distance_lookahead_s``
+        at the commanded velocities, so that the robots brake before the limit. (Above d
+        the law itself keeps the pair apart; a straight-line prediction there would only
+        cry wolf during the avoidance manoeuvres.)"""
         seen = np.flatnonzero(~np.isnan(inp.z[:, 0]))
         if len(seen) < 2:
             return []
-        dist = pairwise_distances(inp.z[seen])
-        close = np.flatnonzero(dist < self.hard)
+        ahead = inp.z + self._front_velocity(inp) * self.cfg.distance_lookahead_s
+        now, later = pairwise_distances(inp.z[seen]), pairwise_distances(ahead[seen])
+        close = np.flatnonzero((now < self.hard) | ((now < self.d) & (later < self.hard)))
         if len(close) == 0:
             return []
         r, s = np.triu_indices(len(seen), 1)
@@ -173,9 +184,7 @@ class SafetyGate:
         fence = self.cfg.geofence
         if fence is None:
             return
-        c, s = np.cos(inp.theta), np.sin(inp.theta)
-        zdot = np.stack([inp.v * c - self.l * inp.w * s, inp.v * s + self.l * inp.w * c], axis=-1)
-        ahead = inp.z + zdot * fence.lookahead_s
+        ahead = inp.z + self._front_velocity(inp) * fence.lookahead_s
         ok = inside_fence(ahead, fence)
         for k in range(len(self.ids)):
             self._set(k, "geofence", not ok[k])
