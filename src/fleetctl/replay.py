@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from mcap.exceptions import InvalidMagic, McapError
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
@@ -122,10 +122,16 @@ def read_recording(path: str | Path) -> Recording:
         except InvalidMagic as exc:
             raise RecordingError(f"{path}: not an MCAP file ({exc})") from None
         except _TORN as exc:
-            rec.truncation = f"torn after byte {f.tell()} of {rec.size_bytes}: {type(exc).__name__} {exc}".rstrip()
+            rec.truncation = _torn(f.tell(), rec.size_bytes, exc)
     if not rec.ticks:
         raise RecordingError(f"{path}: no complete tick recorded" + (f" ({rec.truncation})" if rec.truncation else ""))
     return rec
+
+
+def _torn(at: int, size: int, exc: Exception) -> str:
+    if isinstance(exc, EndOfFile) and at >= size:
+        return f"the file stops at byte {size} with no summary or footer (the recorder did not close it)"
+    return f"a torn record ends the file (byte {at} of {size}: {type(exc).__name__} {exc})".replace(" )", ")")
 
 
 def _read_records(records, rec: Recording) -> None:

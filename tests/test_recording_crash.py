@@ -1,0 +1,91 @@
+"""A recording survives its process: SIGKILL loses at most the last second, Ctrl-C and
+SIGTERM close the file with its summary. Real-time dry runs in a subprocess; the test and
+the run share the host's monotonic clock, so the loss is measured against the kill time."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from mcap.reader import make_reader
+
+from fleetctl.cli import main
+from fleetctl.errors import FleetError
+from fleetctl.replay import read_recording
+
+ROOT = Path(__file__).resolve().parents[1]
+FLEETCTL = str(Path(sys.executable).with_name("fleetctl"))
+
+
+def _start(path: Path) -> subprocess.Popen:
+    cmd = [FLEETCTL, "run", "--dry-run", "--realtime", "--duration", "30", "--record", str(path)]
+    return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+
+def _recorded_until(path: Path, seconds: float, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+    """Wait until the file holds ``seconds`` of ticks in complete chunks (bounded)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate(timeout=5)
+        try:
+            rec = read_recording(path)
+            if rec.states[rec.ticks[-1]]["t"] >= seconds:
+                return
+        except (FileNotFoundError, FleetError):
+            pass  # not started, or no whole chunk yet
+        time.sleep(0.1)
+    proc.kill()
+    proc.communicate(timeout=10)
+    pytest.fail(f"no {seconds} s of recording within {timeout_s} s")
+
+
+def test_sigkill_leaves_a_file_replay_reads_up_to_the_last_second(tmp_path):
+    path = tmp_path / "killed.mcap"
+    proc = _start(path)
+    try:
+        _recorded_until(path, 3.0, proc)
+        killed_ns = time.monotonic_ns()
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.kill()
+        proc.communicate(timeout=10)
+    rec = read_recording(path)
+    assert not rec.complete and rec.truncation
+    assert rec.ticks == list(range(len(rec.ticks)))  # every tick up to the break, none skipped
+    last = rec.timing[rec.ticks[-1]]
+    lost_s = (killed_ns - last["now_ns"]) * 1e-9
+    assert 0.0 <= lost_s <= 1.0, f"lost {lost_s:.3f} s of ticks"
+    assert "fleet.resolved.json" in rec.attachments and rec.events[0]["kind"] == "start"
+    out = CliRunner().invoke(main, ["replay", str(path)])
+    assert out.exit_code in (0, 3), out.output
+    assert "TRUNCATED" in out.output and f"ticks: {len(rec.ticks)} (0–{rec.ticks[-1]})" in out.output
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_an_operator_stop_closes_the_file_with_its_summary(tmp_path, sig):
+    path = tmp_path / "stopped.mcap"
+    proc = _start(path)
+    try:
+        _recorded_until(path, 1.5, proc)
+        proc.send_signal(sig)
+        proc.wait(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate(timeout=10)
+    assert proc.returncode == 130
+    rec = read_recording(path)
+    assert rec.complete and rec.truncation is None
+    assert rec.events[-1]["kind"] == "stop" and rec.events[-1]["reason"] == sig.name
+    assert rec.metadata["recording"]["stop_reason"] == sig.name
+    with path.open("rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.chunk_indexes
+    assert summary.statistics.message_count == sum(rec.counts.values())
+    assert os.path.getsize(path) == rec.size_bytes
