@@ -291,3 +291,13 @@ def test_settings_accept_a_model_or_a_dict_and_forbid_unknown_keys(emulator):
     assert lk.settings.baud == 19200 and isinstance(lk, RobotLink)
     lk.close()
 
+
+def test_registered_as_the_aria_robot_link_and_validated_by_the_core():
+    from fleetctl._adapters import ROBOT_LINK_GROUP, load_adapter
+    from fleetctl.config import validate_settings
+
+    cls = load_adapter(ROBOT_LINK_GROUP, "aria")
+    assert cls is AriaRobotLink
+    settings = validate_settings(cls, {"baud": 9600, "command_rate_hz": 20})
+    assert isinstance(settings, AriaSettings) and settings.command_rate_hz == 20
+
