@@ -8,6 +8,10 @@ AmigoBot's speed and acceleration limits, drops bad-checksum packets, stops the
 drive after 2 s without a command (and resumes the last setpoints on the next
 one), handles CLOSE and new clients, and injects faults on demand.
 
+Motion commands understood: VEL, RVEL (and ROTATE as RVEL), VEL2, STOP, E_STOP,
+with SETV/SETRV/SETA/SETRA, ENABLE, SETO, SONAR, CONFIG. Position commands (MOVE,
+HEAD, DHEAD) are logged but not executed; no sonar readings are simulated.
+
 The protocol code here is written from docs/aria-protocol.md on its own, not taken
 from the driver, so tests that run the driver against it check one against the other.
 
@@ -218,6 +222,7 @@ class RobotCore:
         self.battery_v = battery_v
         self.log: list[ReceivedCommand] = []
         self.opens = self.closes = 0
+        self.sip_cycle_ms = 100  # reported in the CONFIGpac; the transport sets the real cycle
         self._reset_limits()
         self._t: float | None = None
 
@@ -434,7 +439,7 @@ class RobotCore:
         deg = math.degrees
         data = b"\x20" + s("Pioneer") + s(self.subclass) + s("EMU0001") + b"\0"
         data += i(deg(d.max_w), d.max_v * 1000, deg(d.rot_accel), d.accel * 1000, 0) + s(self.name)
-        data += bytes([100, 0, 0]) + i(0, 1) + b"\0"  # SIP ms, HOSTBAUD, AUX1BAUD; gripper, front sonar; rear
+        data += bytes([self.sip_cycle_ms, 0, 0]) + i(0, 1) + b"\0"  # SIP ms, HOSTBAUD, AUX1BAUD; gripper, front sonar; rear
         data += i(115, 0, self.watchdog_s * 1000) + b"\0"  # LOWBATTERY dV, REVCOUNT, WATCHDOG ms; NORMALMPACS
         data += i(0, 0, 0, 0)  # STALLVAL, STALLCOUNT, JOYVEL, JOYRVEL
         data += i(deg(self.w_lim), self.v_lim * 1000, deg(self.rot_accel), deg(self.rot_decel), 0, 0, 0)
@@ -486,6 +491,7 @@ class AmigoBotEmulator:
             profile, name, initial_pose, dynamics or profile.dynamics, watchdog_s, subclass, battery_v
         )
         self.sip_period_s = sip_period_s
+        self.core.sip_cycle_ms = max(1, min(255, round(sip_period_s * 1000)))
         self.close_on_disconnect = close_on_disconnect
         self._host, self._port, self._use_pty = host, port, pty
         self._rng = random.Random(seed)
