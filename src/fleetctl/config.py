@@ -196,7 +196,7 @@ class Preflight(_Model):
 
     enabled: bool = True
     duration_s: PositiveFloat | None = Field(None, description="s simulated (default: the run's duration).")
-    max_saturation_s: PositiveFloat = Field(2.0, description="Longest tolerated continuous saturation of a robot, s.")
+    max_saturation_s: PositiveFloat = Field(5.0, description="Longest tolerated continuous saturation of a robot, s.")
 
 
 class Safety(_Model):

@@ -68,7 +68,7 @@ class ControlLoop:
         self._send_failed = np.zeros(n, dtype=bool)
         self.safety = SafetyGate(fleet, self.ids, self.v_max, self.w_max, self.l)
         self._stop_request: str | None = None
-        self.t0_ns = 0
+        self.t0_ns = clock.now_ns()
         self.ticks = 0
 
     # ------------------------------------------------------------------ control

@@ -1,0 +1,5 @@
+"""python -m fleetctl: the command line."""
+
+from fleetctl.cli import main
+
+main()
