@@ -9,8 +9,9 @@ topic                      schema                      rate
 ``/fleet/poses``           ``fleetctl.PoseFrame``      every tick: the frame the tick used, as the
                                                        pose source delivered it
 ``/fleet/timing``          ``fleetctl.LoopTiming``     every tick: deadline, start, lateness, compute
-``/fleet/status``          ``fleetctl.Status``         ``status_hz`` (10 Hz), and whenever a link's
-                                                       state flags change: links and pose source
+``/fleet/status``          ``fleetctl.Status``         ``status_hz`` (10 Hz), and at once when a field
+                                                       the safety gate reads changes: every link's
+                                                       RobotStatus, the pose source's counters
 ``/fleet/events``          ``fleetctl.Event``          every safety and lifecycle event
 ``/fleet/log``             ``foxglove.Log``            the same events, for Foxglove's Log panel
 ``/fleet/tf``              ``foxglove.FrameTransforms``  ``visual_hz`` (20 Hz): world → each robot
@@ -25,9 +26,11 @@ Attachments: ``fleet.yaml`` (the file as loaded) and ``fleet.resolved.json`` (th
 validated config, limits overrides applied). Metadata ``fleetctl`` (version, host,
 adapters, rates) at the start and ``recording`` (written, dropped, stop reason) at the end.
 
-Off the hot path: the loop only puts the tick's record on a bounded queue (it never
-blocks; a full queue drops the record and counts it); a writer thread serialises and
-writes. Crash survival: the writer closes its chunk and flushes the file every
+Off the hot path: the loop only puts the tick's record on a bounded queue; a writer
+thread serialises and writes. A full queue drops the record and counts it (the count is
+in every ``/fleet/timing`` message, a ``foxglove.Log`` warning and the closing metadata),
+so a real-time loop never blocks; events are never dropped. A loop on a simulated clock
+running ahead of the wall clock waits instead (``when_full``). Crash survival: the writer closes its chunk and flushes the file every
 ``flush_s`` (0.25 s) of wall time, so a SIGKILL loses at most that and what is queued;
 every complete chunk stays readable (``fleetctl replay`` reads up to the break).
 """
@@ -251,7 +254,9 @@ class Recorder:
     def on_start(self, info: RunInfo) -> None:
         """Open the file and write its header, config and metadata; start the writer."""
         session = _Session(self.path, info, self.stats, **self._options)
-        self._thread = threading.Thread(target=session.drain, args=(self._queue, self._overflow), name="fleetctl-recorder", daemon=True)
+        self._thread = threading.Thread(
+            target=session.drain, args=(self._queue, self._overflow), name="fleetctl-recorder", daemon=True
+        )
         self._thread.start()
         self._put_event(Event(0.0, "start", _start_reason(info), data={"by": "recorder"}))
 
@@ -329,7 +334,6 @@ class _Session:
         self.visual_every, self.status_every = _every(rate, visual_hz), _every(rate, status_hz)
         self.reference_every = _every(rate, 1.0)
         self.l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids])
-        self.leaders = [k for k, r in enumerate(info.roles) if r != "follower"]
         path.parent.mkdir(parents=True, exist_ok=True)
         self.file = path.open("wb")
         self.writer = Writer(self.file, chunk_size=chunk_size, compression=compression)
