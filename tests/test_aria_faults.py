@@ -177,6 +177,31 @@ def test_a_serial_link_that_goes_quiet_is_lost_and_resynced_over_the_pty(emulato
     assert emu.commanded() == (0.0, 0.0)
 
 
+def test_close_is_bounded_while_a_reconnect_is_in_progress(emulator, link):
+    emu = emulator("amigo", "Mute")
+    lk = link(emu, settings={"connect_timeout_s": 10.0, "sync_timeout_s": 1.0, "close_timeout_s": 1.0})
+    lk.connect()
+    emu.set_silent(True)  # lost, then reconnect attempts that get no answer
+    assert wait_until(lambda: lk.status().lost, 1.5)
+    time.sleep(0.3)  # inside a SYNC wait
+    t0 = time.monotonic()
+    lk.close()
+    assert time.monotonic() - t0 < 1.0 + 0.5 + 0.5  # close_timeout_s, write_timeout_s, socket close
+    assert not lk.status().connected
+
+
+def test_delay_fault_holds_every_byte_back(emulator, link):
+    emu = emulator("amigo-sh", "Slow")
+    lk = link(emu, settings={"sip_timeout_s": 1.0})
+    lk.connect()
+    emu.set_delay(0.3)
+    t0 = time.monotonic()
+    lk.stop()
+    assert emu.wait_for(lambda e: any(c.name == "RVEL" for c in e.commands(since=t0)), 2.0)
+    assert emu.commands(since=t0)[0].t - t0 >= 0.3
+    assert lk.status().connected  # SIPs still arrive every 100 ms, only late
+
+
 def test_no_reconnect_when_disabled(emulator, link):
     emu = emulator("amigo", "Once")
     lk = link(emu, settings={"reconnect": False})
