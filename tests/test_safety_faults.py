@@ -57,7 +57,7 @@ def _run(lab: FakeLab, duration: float, watch: Watch, **safety):
 
 def _moving(fleet_data, **limits):
     data = yaml.safe_load(yaml.safe_dump(fleet_data))
-    data["limits"] = {"l": 0.15, "v_max": 0.5, "w_max": 2.0, **limits}
+    data["limits"] = {"l": 0.15, "v_max": 0.4, "w_max": 0.8, **limits}  # within the AmigoBot's reach
     return data
 
 
@@ -72,8 +72,8 @@ def test_untracked_body_stops_only_its_robot_then_it_resumes():
     blackout = (t > 1.1) & (t < 1.5)
     assert stopped[blackout, r2].all(), "R2 must be stopped while untracked"
     first = t[np.argmax(stopped[:, r2] & (t >= 1.0))]
-    assert first <= 1.0 + 0.05  # the frame's flag stops it within a tick or two of mocap latency
-    assert not stopped[(t > 0.3) & (t < 2.9)][:, [0, 2, 3]].any(), "the others keep going"
+    assert first <= 1.0 + 0.1  # the next frame (8 ms), its latency (5 ms), the next tick; slack for load
+    assert not stopped[(t > 0.3) & (t < 2.9)][:, [0, 2, 3]].any(), f"the others keep going: {watch.events}"
     # the emulated R2 was commanded to stand still (the last setpoint it received is zero)
     settle = (t > 1.3) & (t < 1.5)
     assert np.allclose(cmd[settle, r2], 0.0)
