@@ -277,10 +277,10 @@ def blocked_writer(monkeypatch):
     entered, release = threading.Event(), threading.Event()
     original = recording._Session.tick
 
-    def tick(self, rec):
+    def tick(self, rec, **options):
         entered.set()
         release.wait(10.0)
-        original(self, rec)
+        original(self, rec, **options)
 
     monkeypatch.setattr(recording._Session, "tick", tick)
     yield entered, release
@@ -340,3 +340,23 @@ def test_a_simulated_clock_running_ahead_waits_instead_of_dropping(tmp_path, sho
     recorder.on_stop("duration")
     assert recorder.dropped == 0
     assert read_recording(tmp_path / "wait.mcap").ticks == [0, 1, 2, 3, 4, 5]
+
+
+def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tmp_path, short_run, blocked_writer):
+    info, records = short_run  # 0.6 s of clock: not ahead of the wall clock
+    entered, release = blocked_writer
+    path = tmp_path / "behind.mcap"
+    recorder = Recorder(path, queue_size=100)
+    recorder.on_start(info)
+    recorder.on_tick(records[0])
+    assert entered.wait(5.0)
+    for rec in records[1:61]:
+        recorder.on_tick(rec)  # 60 queued behind the writer
+    release.set()
+    recorder.on_stop("duration")
+    assert recorder.dropped == 0
+    rec = read_recording(path)
+    assert rec.ticks == list(range(61))
+    # tick k is written with 60 − k records behind it: the view is skipped while that is large
+    shown = [k for k in range(0, 61, 5) if k == 0 or 60 - k < recording._SHED_BACKLOG]
+    assert rec.counts[recording.TF_TOPIC] == len(shown) < 13

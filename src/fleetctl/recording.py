@@ -275,9 +275,7 @@ class Recorder:
     def _may_wait(self, now_ns: int) -> bool:
         if self.when_full != "auto":
             return self.when_full == "wait"
-        clock_s = (now_ns - self._origin[0]) * 1e-9
-        wall_s = (time.monotonic_ns() - self._origin[1]) * 1e-9
-        return clock_s > 2.0 * wall_s + 1.0  # simulated time, running ahead of the wall clock
+        return _runs_ahead(self._origin, now_ns)
 
     def _wait_put(self, item: tuple, timeout_s: float = 10.0) -> bool:
         try:
@@ -318,6 +316,19 @@ def _start_reason(info: RunInfo) -> str:
     )
 
 
+#: Records queued behind the writer beyond which a real-time run's writer skips the
+#: Foxglove view to catch up (the fleetctl channels are always complete).
+_SHED_BACKLOG = 50
+
+
+def _runs_ahead(origin: tuple[int, int], now_ns: int) -> bool:
+    """Whether the loop's clock has run well ahead of the wall clock since ``origin``
+    (clock ns, wall ns): a simulated clock, where waiting delays no robot."""
+    clock_s = (now_ns - origin[0]) * 1e-9
+    wall_s = (time.monotonic_ns() - origin[1]) * 1e-9
+    return clock_s > 2.0 * wall_s + 1.0
+
+
 def _every(rate_hz: float, target_hz: float) -> int:
     """Decimation: write one tick in this many to get about ``target_hz``."""
     return max(1, round(rate_hz / target_hz)) if target_hz > 0 else 0
@@ -348,6 +359,7 @@ class _Session:
         self.stopped: tuple | None = None  # the robots as last drawn
         self.cached: dict[str, bytes] = {}  # constant messages, encoded once
         self.seen_dropped = 0
+        self.origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
         self.encode = json.JSONEncoder(separators=(",", ":"), default=_json_default).encode
 
     # -------------------------------------------------------------- setup
@@ -400,7 +412,7 @@ class _Session:
                     reason = payload
                     break
                 if kind == "tick":
-                    self.tick(payload)
+                    self.tick(payload, visual=self._keeps_up(payload, items))
                 elif kind == "event":
                     self.event(payload, tick)
                 if time.monotonic() - last_flush >= self.flush_s:
@@ -410,6 +422,12 @@ class _Session:
             log.exception("recording failed", path=str(self.file.name))
         finally:
             self.finish(reason, time.thread_time() - cpu0)
+
+    def _keeps_up(self, rec: TickRecord, items: queue.Queue) -> bool:
+        """False when a real-time run's writer is behind: it then skips the Foxglove view."""
+        if self.origin is None:
+            self.origin = (rec.now_ns, time.monotonic_ns())
+        return items.qsize() < _SHED_BACKLOG or _runs_ahead(self.origin, rec.now_ns)
 
     def finish(self, reason: str, cpu_s: float) -> None:
         for event, tick in self.pending:
@@ -434,7 +452,8 @@ class _Session:
         self.writer.add_message(self.channels[topic], t_ns, data, t_ns)
         self.stats.written += 1
 
-    def tick(self, rec: TickRecord) -> None:
+    def tick(self, rec: TickRecord, visual: bool = True) -> None:
+        """Write a tick's messages; ``visual`` False skips the Foxglove view (when behind)."""
         if self.t0_ns is None:
             self.t0_ns = rec.t_ns  # the loop's start: tick 0's deadline
             for event, tick in self.pending:
@@ -449,9 +468,10 @@ class _Session:
             "compute_s": rec.compute_s, "dropped": self.stats.dropped,
         })
         self._status(rec)
-        if self.visual_every and rec.tick % self.visual_every == 0:
+        if visual and self.visual_every and rec.tick % self.visual_every == 0:
             self._visual(rec)
-        self._scene_constants(rec)
+        if visual:
+            self._scene_constants(rec)
         self._note_drops(t)
 
     def _status(self, rec: TickRecord) -> None:

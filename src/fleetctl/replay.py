@@ -308,7 +308,7 @@ def report(rec: Recording, s: Series | None = None, v: Verdict | None = None) ->
         "ticks": {"recorded": len(s.tick), "first": first, "last": last, "missing": missing,
                   "recorder_dropped": _recorder_dropped(rec)},
         "duration_s": float(s.t[-1] - s.t[0]),
-        "rate_hz": {"nominal": rec.fleet.rate_hz, "achieved": (len(s.tick) - 1) / span_s if span_s > 0 else None},
+        "rate_hz": {"nominal": rec.fleet.rate_hz, "achieved": (last - first) / span_s if span_s > 0 else None},
         "overruns": int(np.sum(s.lateness_s > period_s)),
         "lateness_ms": _percentiles(late_ms),
         "compute_ms": _percentiles(comp_ms),
