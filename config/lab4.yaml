@@ -1,7 +1,10 @@
 # The article's experiment (control-law.md §6.2): 4 AmigoBots on a lemniscate of Gerono.
 # R1 follows into the triangle R2, R3, R4; R4 is the main leader.
-# Until the lab adapters are configured, this runs on the simulated adapters; the lab's
-# real settings are in the comments of pose_source and robot_link below.
+#   fleetctl run --fleet config/lab4.yaml --dry-run   # simulated poses and robots
+#   fleetctl run --fleet config/lab4.yaml             # the lab: OptiTrack + AmigoBots
+# Set the host names below to your lab's (the Motive PC, each robot's serial port or
+# wireless bridge). To rehearse over the real protocols on one machine:
+#   python -m tools.fakelab --fleet config/lab4.yaml --write-fleet /tmp/lab4-fake.yaml
 version: 1
 name: lab4
 rate_hz: 100
@@ -9,14 +12,15 @@ duration_s: 72
 
 limits:
   l: 0.15               # m
-  v_max: null           # m/s (AmigoBot: set to 0.5 for the lab)
-  w_max: null           # rad/s (2.0 for the lab)
+  v_max: null           # m/s; the article's figures are unlimited (set 0.4 for the lab)
+  w_max: null           # rad/s (set 0.8 for the lab: an AmigoBot turns at ~0.87 rad/s)
 
 robots:
-  - {id: R1, role: follower,    body: amigo1, link: "socket://127.0.0.1:8101"}
-  - {id: R2, role: leader,      body: amigo2, link: "socket://127.0.0.1:8102"}
-  - {id: R3, role: leader,      body: amigo3, link: "socket://127.0.0.1:8103"}
-  - {id: R4, role: main_leader, body: amigo4, link: "socket://127.0.0.1:8104"}
+  # body: the Motive rigid body (name or streaming id); link: /dev/ttyUSB0 or socket://bridge:port
+  - {id: R1, role: follower,    body: amigo1, link: "socket://amigo1:8101"}
+  - {id: R2, role: leader,      body: amigo2, link: "socket://amigo2:8101"}
+  - {id: R3, role: leader,      body: amigo3, link: "socket://amigo3:8101"}
+  - {id: R4, role: main_leader, body: amigo4, link: "socket://amigo4:8101"}
 
 graph:
   R2: {R4: [-0.8, 0.5]}
@@ -38,12 +42,20 @@ gains: {k_m: 1.0, k_f: 2.0, k_c: 3.0}
 
 avoidance: {d: 0.2, epsilon: 0.5, w: 0.1, rho_max: 50}
 
-# In the lab:
-#   pose_source: {kind: natnet, settings: {server: 192.168.0.106, multicast: true}}
-#   robot_link:  {kind: aria, settings: {baud: 9600}}
-#   and each robot's link: /dev/ttyUSB0 or socket://<bridge>:8101
-pose_source: {kind: sim}
-robot_link: {kind: sim}
+pose_source:
+  kind: natnet
+  settings:
+    server: 192.168.0.106 # the Motive PC (its command port 1510): set to yours
+    multicast: null       # as Motive reports it (239.255.42.99:1511 by default)
+    up_axis: y            # Motive's default
+robot_link:
+  kind: aria
+  settings:
+    baud: 9600            # AmigoBot's serial rate (also behind a wireless bridge)
+    command_rate_hz: 20   # setpoints/s; 9600 baud carries about 23
+
+safety:
+  geofence: {min: [-2.5, -2.0], max: [2.5, 2.0], margin: 0.15}   # m, the arena
 
 sim:
   initial:               # a row at y = -1.0 m, all facing +y

@@ -86,8 +86,10 @@ class FakeLab:
         data = yaml.safe_load(yaml.safe_dump(self.data))
         data["pose_source"] = {"kind": "natnet", "settings": {
             "server": "127.0.0.1", "command_port": self.streamer.command_port, "multicast": False}}
-        data["robot_link"] = {"kind": "aria", "settings": data.get("robot_link", {}).get("settings", {})
-                              if data.get("robot_link", {}).get("kind") == "aria" else {}}
+        link = data.get("robot_link", {})
+        settings = link.get("settings", {}) if link.get("kind") == "aria" else {}
+        # 20 setpoints/s is within what 9600 baud carries (about 23/s) and keeps the lag small
+        data["robot_link"] = {"kind": "aria", "settings": {"command_rate_hz": 20.0, **settings}}
         for robot in data["robots"]:
             robot["link"] = self.robots[robot["id"]].url
         if safety:

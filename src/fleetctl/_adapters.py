@@ -17,9 +17,13 @@ from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 from typing import Any, Protocol, runtime_checkable
 
+import structlog
+
 from fleetctl._types import PoseFrame, RobotStatus
 from fleetctl.clock import Clock
 from fleetctl.errors import AdapterError, AdapterNotFound, ClosedError
+
+log = structlog.get_logger(__name__)
 
 #: ``AdapterContext.shared`` key: {robot id: (x, y, theta)} start poses for a simulated run
 #: (a preflight starts its simulation from the poses measured in the lab).
@@ -152,6 +156,8 @@ class RobotLinkBase(_Closable):
             self._closed = True
         try:
             self._stop()
+        except Exception as exc:  # closing must go on: release the port whatever happened
+            log.warning("stop on close failed", robot=self.robot_id, error=str(exc))
         finally:
             self._close()
 
