@@ -118,6 +118,7 @@ def _run(fleet: Fleet, duration_s: float, record: Path | None, realtime: bool) -
     span_s = (probe.now_ns[-1] - probe.now_ns[0]) * 1e-9
     late = np.array(probe.late_ms)
     out |= {"rate_hz": (ticks - 1) / span_s, "late_p50_ms": float(np.percentile(late, 50)),
+            "late_p90_ms": float(np.percentile(late, 90)),
             "late_p99_ms": float(np.percentile(late, 99)), "late_max_ms": float(late.max()),
             "late_over_2ms": int(np.sum(late > 2.0))}
     if timed:
@@ -154,7 +155,7 @@ def realtime(n: int, duration_s: float, repeats: int, folder: Path) -> dict:
     for k in range(repeats):
         runs["off"].append(_run(fleet, duration_s, None, realtime=True))
         runs["on"].append(_run(fleet, duration_s, folder / f"rt{n}-{k}.mcap", realtime=True))
-    keys = ("rate_hz", "late_p50_ms", "late_p99_ms", "late_max_ms", "late_over_2ms")
+    keys = ("rate_hz", "late_p50_ms", "late_p90_ms", "late_p99_ms", "late_max_ms", "late_over_2ms")
     out = {"n": n, "ticks": runs["on"][0]["ticks"]}
     for mode, rs in runs.items():
         out[mode] = {key: _median(rs, key) for key in keys}
@@ -175,7 +176,8 @@ def sleep_probe(seconds: float = 5.0, period_s: float = 0.01) -> dict:
 
 
 def _print(costs: list[dict], rts: list[dict], probe: dict) -> None:
-    print("recorder cost per tick (simulated clock, medians)")
+    print("recorder cost per tick (simulated clock, medians; with the recorder the wall time per tick is")
+    print("the writer's when it is the slower: a simulated clock waits for it rather than drop)")
     print(f"  {'N':>4} {'ticks':>6} {'loop on_tick':>13} {'writer CPU':>11} {'process CPU base→rec':>22} "
           f"{'wall base→rec':>17} {'bytes':>7} {'dropped':>8}")
     for c in costs:
@@ -185,12 +187,13 @@ def _print(costs: list[dict], rts: list[dict], probe: dict) -> None:
     print(f"\nhost wake-up lateness of a plain 10 ms wait: p50 {probe['p50_ms']:.3f}, p99 {probe['p99_ms']:.3f}, "
           f"max {probe['max_ms']:.1f} ms")
     print("real time at 100 Hz (medians)")
-    print(f"  {'N':>4} {'record':>6} {'rate':>9} {'lateness p50':>13} {'p99':>9} {'max':>9} {'>2 ms':>6}")
+    print(f"  {'N':>4} {'record':>6} {'rate':>9} {'lateness p50':>13} {'p90':>9} {'p99':>9} {'max':>9} {'>2 ms':>6}")
     for r in rts:
         for mode in ("off", "on"):
             m = r[mode]
             print(f"  {r['n']:>4} {mode:>6} {m['rate_hz']:>6.2f} Hz {m['late_p50_ms']:>10.3f} ms "
-                  f"{m['late_p99_ms']:>6.2f} ms {m['late_max_ms']:>6.1f} ms {m['late_over_2ms']:>6.0f}")
+                  f"{m['late_p90_ms']:>6.2f} ms {m['late_p99_ms']:>6.2f} ms {m['late_max_ms']:>6.1f} ms "
+                  f"{m['late_over_2ms']:>6.0f}")
         print(f"  {'':>4} {'':>6} recorder dropped {r['on']['dropped']} of {r['ticks']} ticks")
 
 

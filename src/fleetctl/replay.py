@@ -123,6 +123,7 @@ def read_recording(path: str | Path) -> Recording:
             raise RecordingError(f"{path}: not an MCAP file ({exc})") from None
         except _TORN as exc:
             rec.truncation = _torn(f.tell(), rec.size_bytes, exc)
+    rec.events.sort(key=lambda e: (e["t"], e.get("tick", 0)))  # an overflowed event may be written late
     if not rec.ticks:
         raise RecordingError(f"{path}: no complete tick recorded" + (f" ({rec.truncation})" if rec.truncation else ""))
     return rec
