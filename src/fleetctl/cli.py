@@ -202,7 +202,7 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
         click.echo(format_verdict(fleet, v, result.reason))
         if result.record_path:
             click.echo(f"recorded to {result.record_path}")
-    if result.reason in ("SIGINT", "SIGTERM", "interrupted"):
+    if result.reason in ("SIGINT", "SIGTERM", "interrupted") or result.reason.startswith("operator stop"):
         sys.exit(EXIT_INTERRUPTED)
     sys.exit(EXIT_OK if v.ok else EXIT_CLAIM)
 

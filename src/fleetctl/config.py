@@ -226,6 +226,17 @@ class Safety(_Model):
     preflight: Preflight = Preflight()
 
 
+class Telemetry(_Model):
+    """Zenoh telemetry: state and events out, operator commands in, under one prefix."""
+
+    enabled: bool = False
+    prefix: str | None = Field(None, description="Key-expression prefix (default fleetctl/<fleet name>).")
+    listen: list[str] = Field(default_factory=list, description='Zenoh endpoints to listen on, e.g. "tcp/127.0.0.1:7447".')
+    connect: list[str] = Field(default_factory=list, description="Zenoh endpoints to connect to.")
+    scouting: bool = Field(False, description="Multicast scouting (off: only the endpoints above).")
+    state_rate_hz: PositiveFloat = Field(10.0, description="Rate of <prefix>/state messages, Hz.")
+
+
 class Adapter(_Model):
     """Which adapter to use and its own settings (validated by the adapter's model)."""
 
@@ -277,6 +288,7 @@ class Fleet(_Model):
     gains: Gains
     avoidance: Avoidance = Avoidance()
     safety: Safety = Safety()
+    telemetry: Telemetry = Telemetry()
     feedforward: Literal["nominal", "measured"] = "nominal"
     followers: Literal["decentralized", "exact"] = "decentralized"
     pose_source: Adapter = Adapter()

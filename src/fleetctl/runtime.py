@@ -113,6 +113,10 @@ def run_fleet(
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
     loop = ControlLoop(fleet, source, links, clock, [metrics, *sinks])
+    if fleet.telemetry.enabled:
+        from fleetctl.telemetry import Telemetry
+
+        loop.sinks.append(Telemetry(fleet.telemetry, fleet.name, loop))
     info = RunInfo(
         fleet=fleet,
         fleet_text=fleet_text,

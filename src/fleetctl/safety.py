@@ -85,6 +85,11 @@ class SafetyGate:
         """The operator's confirmation that a reconnected robot may move again."""
         self._confirmed[self.ids.index(robot_id)] = True
 
+    @property
+    def confirmed(self) -> tuple[str, ...]:
+        """Robots the operator has confirmed since their link was last lost."""
+        return tuple(rid for rid, ok in zip(self.ids, self._confirmed) if ok)
+
     # ------------------------------------------------------------------ the gate
 
     def check(self, inp: GateInput) -> Decision:

@@ -1,0 +1,64 @@
+"""Telemetry over a real Zenoh session on loopback: state and events out, the operator's
+stop and resume commands in."""
+
+import json
+import socket
+import threading
+import time
+
+import jsonschema
+import yaml
+import zenoh
+
+from fleetctl.config import parse_fleet
+from fleetctl.records import FLEET_STATE_SCHEMA
+from fleetctl.runtime import run_fleet
+from fleetctl.telemetry import session_config
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_state_and_events_are_published_and_a_zenoh_stop_ends_the_run(sim8_path):
+    port = _free_port()
+    data = yaml.safe_load(sim8_path.read_text())
+    data["telemetry"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"], "state_rate_hz": 20}
+    fleet = parse_fleet(yaml.safe_dump(data))[0]
+    operator = zenoh.open(session_config(fleet.telemetry.model_copy(update={"listen": [], "connect": [f"tcp/127.0.0.1:{port}"]})))
+    states, events, sent = [], [], {}
+    enough = threading.Event()
+
+    def on_state(sample):
+        states.append(json.loads(sample.payload.to_bytes()))
+        if len(states) == 10 and not sent:
+            operator.put("fleetctl/sim8/cmd/resume/R3", "")
+            sent["t"] = time.monotonic()
+            operator.put("fleetctl/sim8/cmd/stop", "test operator")
+            enough.set()
+
+    subs = [operator.declare_subscriber("fleetctl/sim8/state", on_state),
+            operator.declare_subscriber("fleetctl/sim8/events", lambda s: events.append(json.loads(s.payload.to_bytes())))]
+    confirmed = {}
+    try:
+        result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=30.0,
+                           on_loop=lambda loop: confirmed.setdefault("gate", loop.safety))
+        ended = time.monotonic()
+        time.sleep(0.2)
+    finally:
+        for sub in subs:
+            sub.undeclare()
+        operator.close()
+    assert enough.is_set()
+    assert result.reason == "operator stop via zenoh: test operator"
+    assert ended - sent["t"] < 0.5  # the loop acts at its next tick, then stops and closes
+    assert result.verdict.duration_s < 5.0
+    validator = jsonschema.Draft202012Validator(FLEET_STATE_SCHEMA)
+    for state in states:
+        validator.validate(state)
+    ticks = [s["tick"] for s in states]
+    assert ticks == sorted(ticks) and 4 <= ticks[1] - ticks[0] <= 6  # 20 Hz of a 100 Hz loop
+    assert any(e["kind"] == "stop" and "zenoh" in e["reason"] for e in events)
+    assert confirmed["gate"].confirmed == ("R3",)
