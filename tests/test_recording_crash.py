@@ -78,8 +78,8 @@ def test_an_operator_stop_closes_the_file_with_its_summary(tmp_path, sig):
     finally:
         if proc.poll() is None:
             proc.kill()
-        proc.communicate(timeout=10)
-    assert proc.returncode == 130
+        _, stderr = proc.communicate(timeout=10)
+    assert proc.returncode == 130, stderr.decode()[-2000:]
     rec = read_recording(path)
     assert rec.complete and rec.truncation is None
     assert rec.events[-1]["kind"] == "stop" and rec.events[-1]["reason"] == sig.name

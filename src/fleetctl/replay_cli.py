@@ -73,7 +73,7 @@ def format_report(rec, out: dict, v, again) -> str:
 
 def _header(out: dict) -> list[str]:
     ses, ticks = out["session"], out["ticks"]
-    state = "complete" if out["complete"] else f"TRUNCATED ({out['truncation']}); read what was whole"
+    state = "complete" if out["complete"] else f"TRUNCATED: {out['truncation']}; every whole chunk was read"
     mode = "dry run" if ses["dry_run"] else "lab run"
     rate = out["rate_hz"]
     achieved = f"{rate['achieved']:.2f} Hz" if rate["achieved"] is not None else "n/a"
