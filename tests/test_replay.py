@@ -155,34 +155,50 @@ def test_an_altered_command_is_reported_at_its_robot_and_tick(recorded, tmp_path
     assert {r for r, s in again.per_robot.items() if s["differing_ticks"]} == {"R3"}
 
 
-def test_a_lost_link_replays_exactly(tmp_path, sim8_path):
-    """A send that fails mid-run: the gate's events and the commands, all reproduced."""
+def test_a_lost_link_and_an_operator_resume_replay_exactly(tmp_path, sim8_path):
+    """Sends that fail for a while, then the operator's resume: the gate's events and the
+    commands, all reproduced (neither the failures nor the confirmation are in a tick)."""
     from fleetctl.config import parse_fleet
 
     class Failing:
-        """The sim link of R3, whose sends fail from the 300th on (its status stays healthy)."""
+        """R3's sim link: sends 301 to 350 fail (its status stays healthy)."""
 
         def __init__(self, inner):
             self.inner, self.robot_id, self.sends = inner, inner.robot_id, 0
 
         def send(self, v, w):
             self.sends += 1
-            if self.sends > 300:
+            if 300 < self.sends <= 350:
                 raise LinkError("write failed", self.robot_id)
             self.inner.send(v, w)
 
         def __getattr__(self, name):
             return getattr(self.inner, name)
 
-    def break_r3(loop):
+    class Operator:
+        """Confirms R3's resume during tick 400, as a telemetry command would."""
+
+        def __init__(self):
+            self.loop = None
+
+        def on_tick(self, rec):
+            if rec.tick == 400:
+                self.loop.safety.confirm_resume("R3")
+
+    operator = Operator()
+
+    def attach(loop):
         loop.links["R3"] = Failing(loop.links["R3"])
+        operator.loop = loop
 
     path = tmp_path / "lost.mcap"
     fleet = parse_fleet(sim8_path.read_text())[0]
-    run_fleet(fleet, duration_s=5.0, sinks=[Recorder(path)], on_loop=break_r3)
+    run_fleet(fleet, duration_s=5.0, sinks=[Recorder(path), operator], on_loop=attach)
     rec = read_recording(path)
     lost = [e for e in rec.events if e["kind"] == "link_lost"]
-    assert lost and lost[0]["robots"] == ["R3"] and lost[0]["tick"] == 301  # send 301 (tick 300) failed; the gate sees it next tick
+    assert lost and lost[0]["robots"] == ["R3"] and lost[0]["tick"] == 301  # send 301 (tick 300) failed
+    resumed = [e for e in rec.events if e["kind"] == "resume" and e["robots"] == ["R3"]]
+    assert resumed and resumed[0]["tick"] == 401
     out = _replay(path, "--recompute")
     assert "link_lost: robot link lost [R3]" in out.output
     assert "identical to the recorded ones, bit for bit" in out.output, out.output

@@ -454,6 +454,7 @@ def recompute(rec: Recording, listed: int = 20) -> Recompute:
     if tuple(loop.ids) != ids:
         raise RecordingError(f"the recorded config orders robots {loop.ids}, the recording {ids}")
     statuses = _status_by_tick(rec, ids)
+    confirmed = _operator_resumes(rec)
     loop.t0_ns = rec.timing[ticks[0]]["t_ns"] if ticks else 0
     try:
         for k in ticks:
@@ -461,6 +462,8 @@ def recompute(rec: Recording, listed: int = 20) -> Recompute:
             source.frame = _frame(rec.frames[k])
             for rid, link in links.items():
                 link.tick, link.state = k, statuses(k, rid)
+            for rid in confirmed.get(k, ()):
+                loop.safety.confirm_resume(rid)
             clock.set_ns(timing["now_ns"])
             loop._tick(timing["t_ns"])  # noqa: SLF001 - the loop has no public single step
     finally:
@@ -524,6 +527,19 @@ def _failed_sends(rec: Recording, ids: tuple[str, ...]) -> dict[str, set[int]]:
             s = statuses(e["tick"], rid)
             if s.connected and not s.lost:
                 out.setdefault(rid, set()).add(e["tick"] - 1)
+    return out
+
+
+def _operator_resumes(rec: Recording) -> dict[int, list[str]]:
+    """tick → robots the operator confirmed before it, inferred: with ``link_resume:
+    operator`` a lost link clears only on a confirmation (which the loop does not record),
+    so a ``resume`` of ``link_lost`` at tick k means one came before tick k."""
+    if rec.fleet.safety.link_resume != "operator":
+        return {}
+    out: dict[int, list[str]] = {}
+    for e in rec.events:
+        if e["kind"] == "resume" and e["reason"].startswith("link_lost"):
+            out.setdefault(e["tick"], []).extend(e.get("robots", ()))
     return out
 
 
