@@ -441,8 +441,13 @@ class _Capture:
 def recompute(rec: Recording, listed: int = 20) -> Recompute:
     """Feed the recorded frames, clock times and link statuses through a fresh
     :class:`~fleetctl.loop.ControlLoop` with the recorded config, from tick 0, and compare
-    its commands with the recorded ones (exact float equality). ``listed``: differences
-    kept in full."""
+    its commands (and the safety gate's events) with the recorded ones, exact float
+    equality. ``listed``: differences kept in full.
+
+    What the loop does not record is inferred from its effects: a failed send from the
+    ``link_lost`` it raises next tick (exact for the first failure; with ``link_resume:
+    auto`` a longer outage would resume earlier here), an operator's confirmation from the
+    ``resume`` of ``link_lost`` it caused."""
     from fleetctl.loop import ControlLoop
 
     fleet, ids = rec.fleet, rec.ids
