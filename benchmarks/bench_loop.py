@@ -69,7 +69,7 @@ def sleep_period_baseline(n: int, seconds: float) -> dict:
     period, ticks, starts = 0.01, round(seconds * 100), []
     for _ in range(ticks):
         starts.append(time.monotonic())
-        loop._tick(loop.clock.now_ns())
+        loop.step(loop.clock.now_ns())
         loop.clock.advance(loop.period_ns)
         time.sleep(period)
     loop.stop_all("done")

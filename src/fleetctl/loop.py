@@ -124,6 +124,11 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ one tick
 
+    def step(self, deadline_ns: int) -> None:
+        """Run one tick due at ``deadline_ns`` (clock ns), outside :meth:`run`'s pacing:
+        for re-computing a recorded session tick by tick."""
+        self._tick(deadline_ns)
+
     def _t(self) -> float:
         return (self.clock.now_ns() - self.t0_ns) * 1e-9
 

@@ -470,7 +470,7 @@ def recompute(rec: Recording, listed: int = 20) -> Recompute:
             for rid in confirmed.get(k, ()):
                 loop.safety.confirm_resume(rid)
             clock.set_ns(timing["now_ns"])
-            loop._tick(timing["t_ns"])  # noqa: SLF001 - the loop has no public single step
+            loop.step(timing["t_ns"])
     finally:
         for link in links.values():
             link.close()
