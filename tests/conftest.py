@@ -26,13 +26,12 @@ def lab4_path() -> Path:
 
 @pytest.fixture(autouse=True)
 def no_thread_left_running():
+    """Fails a test that leaves any thread of its own alive (a link, a socket reader, a writer)."""
     before = set(threading.enumerate())
     yield
     deadline = time.monotonic() + 2.0
-    while True:
-        extra = [t for t in threading.enumerate() if t not in before and t.is_alive() and not t.daemon or
-                 t not in before and t.is_alive() and t.name.startswith("fleetctl")]
-        if not extra or time.monotonic() > deadline:
+    while extra := [t for t in threading.enumerate() if t not in before and t.is_alive()]:
+        if time.monotonic() > deadline:
             break
         time.sleep(0.01)
     assert not extra, f"test left threads running: {[t.name for t in extra]}"
