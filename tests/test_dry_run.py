@@ -74,6 +74,21 @@ def test_figures_are_close_to_the_reference(scenario):
     assert close(v.max_w, ref["w"], abs_=0.05)
 
 
+@pytest.mark.parametrize(
+    "option, value, cont_final, dmin",
+    [("followers", "exact", 1.80e-7, 0.2446), ("feedforward", "measured", 1.66e-5, 0.2288)],
+)
+def test_variants_of_the_reference(sim8_path, option, value, cont_final, dmin):
+    """control-law.md §7: exact followers solve the coupled equations (final containment
+    error ~1.8e-7 m); measured feed-forward copies the main leader's avoidance (0.2288 m)."""
+    data = yaml.safe_load(sim8_path.read_text())
+    data[option] = value
+    v = run_fleet(parse_fleet(yaml.safe_dump(data))[0], duration_s=72.0).verdict
+    assert math.isclose(v.containment_final, cont_final, rel_tol=0.2)
+    assert math.isclose(v.min_distance, dmin, abs_tol=2e-3)
+    assert v.ok
+
+
 def test_imperfect_mocap_keeps_distance_and_bounds_errors(sim8_path):
     """1 mm noise, 10 ms latency and 5 % frame loss on sim8."""
     data = yaml.safe_load(sim8_path.read_text())
