@@ -118,7 +118,7 @@ class ControlLoop:
             thread.start()
         for thread in closers:
             thread.join(timeout=CLOSE_TIMEOUT_S)
-        self._emit_event(Event(self._t(), "stop", reason))
+        self.emit_event(Event(self._t(), "stop", reason))
         for sink in self.sinks:
             _call(sink, "on_stop", reason)
 
@@ -151,7 +151,7 @@ class ControlLoop:
         self.law.note_main_turn_rate(w[self.law.graph.main])
         self._send(v, w, decision.estop)
         for event in decision.events:
-            self._emit_event(event)
+            self.emit_event(event)
         if decision.end_reason:
             self.request_stop(decision.end_reason)
         compute_s = (time.perf_counter_ns() - work_start) * 1e-9
@@ -216,7 +216,8 @@ class ControlLoop:
                     log.warning("send failed", robot=rid, error=str(exc))
                 self._send_failed[k] = True
 
-    def _emit_event(self, event: Event) -> None:
+    def emit_event(self, event: Event) -> None:
+        """Log an event and hand it to every sink."""
         log.info(event.kind, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
         for sink in self.sinks:
             _call(sink, "on_event", event)

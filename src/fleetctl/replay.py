@@ -130,8 +130,9 @@ def read_recording(path: str | Path) -> Recording:
 
 
 def _torn(at: int, size: int, exc: Exception) -> str:
-    if isinstance(exc, EndOfFile) and at >= size:
-        return f"the file stops at byte {size} with no summary or footer (the recorder did not close it)"
+    if at >= size:  # the reader ran out of bytes: cut at a record boundary, or inside the last record
+        cut = "" if isinstance(exc, EndOfFile) else "; its last record is cut short"
+        return f"the file stops at byte {size} with no summary or footer (the recorder did not close it){cut}"
     return f"a torn record ends the file (byte {at} of {size}: {type(exc).__name__} {exc})".replace(" )", ")")
 
 

@@ -117,7 +117,7 @@ def run_fleet(
         from fleetctl.telemetry import Telemetry
 
         loop.sinks.append(Telemetry(fleet.telemetry, fleet.name, loop))
-    info = RunInfo(
+    loop.info = info = RunInfo(
         fleet=fleet,
         fleet_text=fleet_text,
         ids=loop.ids,
@@ -128,7 +128,6 @@ def run_fleet(
         start_ns=clock.now_ns(),
         period_s=1.0 / fleet.rate_hz,
     )
-    loop.info = info
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
     try:
@@ -142,7 +141,7 @@ def run_fleet(
             getattr(sink, "on_start", lambda _i: None)(info)
         if check is not None:
             kind, level = ("preflight", "info") if check.safe else ("preflight_forced", "warning")
-            loop._emit_event(Event(0.0, kind, str(check), level=level))
+            loop.emit_event(Event(0.0, kind, str(check), level=level))
         if on_loop:
             on_loop(loop)
         with _operator_stop(loop):
