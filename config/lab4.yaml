@@ -2,9 +2,10 @@
 # R1 follows into the triangle R2, R3, R4; R4 is the main leader.
 #   fleetctl run --fleet config/lab4.yaml --dry-run   # simulated poses and robots
 #   fleetctl run --fleet config/lab4.yaml             # the lab: OptiTrack + AmigoBots
-# Set the host names below to your lab's (the Motive PC, each robot's serial port or
-# wireless bridge). To rehearse over the real protocols on one machine:
-#   python -m tools.fakelab --fleet config/lab4.yaml --write-fleet /tmp/lab4-fake.yaml
+# The addresses below are loopback, where the fake lab answers on the same ports as the
+# real hardware (rehearse with: python -m tools.fakelab --fleet config/lab4.yaml
+# --write-fleet /tmp/lab4-fake.yaml). In the lab, set pose_source.settings.server to the
+# Motive PC and each robot's link to its serial port or wireless bridge.
 version: 1
 name: lab4
 rate_hz: 100
@@ -17,10 +18,10 @@ limits:
 
 robots:
   # body: the Motive rigid body (name or streaming id); link: /dev/ttyUSB0 or socket://bridge:port
-  - {id: R1, role: follower,    body: amigo1, link: "socket://amigo1:8101"}
-  - {id: R2, role: leader,      body: amigo2, link: "socket://amigo2:8101"}
-  - {id: R3, role: leader,      body: amigo3, link: "socket://amigo3:8101"}
-  - {id: R4, role: main_leader, body: amigo4, link: "socket://amigo4:8101"}
+  - {id: R1, role: follower,    body: amigo1, link: "socket://127.0.0.1:8101"}
+  - {id: R2, role: leader,      body: amigo2, link: "socket://127.0.0.1:8102"}
+  - {id: R3, role: leader,      body: amigo3, link: "socket://127.0.0.1:8103"}
+  - {id: R4, role: main_leader, body: amigo4, link: "socket://127.0.0.1:8104"}
 
 graph:
   R2: {R4: [-0.8, 0.5]}
@@ -45,7 +46,7 @@ avoidance: {d: 0.2, epsilon: 0.5, w: 0.1, rho_max: 50}
 pose_source:
   kind: natnet
   settings:
-    server: 192.168.0.106 # the Motive PC (its command port 1510): set to yours
+    server: 127.0.0.1     # the Motive PC (its command port 1510): set to yours
     multicast: null       # as Motive reports it (239.255.42.99:1511 by default)
     up_axis: y            # Motive's default
 robot_link:

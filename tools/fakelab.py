@@ -3,11 +3,12 @@ TCP) and a Motive-like NatNet streamer whose rigid bodies are those robots' true
 
 fleetctl then runs the fleet over the real protocols, exactly as it would in the lab:
 
-    python -m tools.fakelab --fleet config/lab4.yaml --write-fleet /tmp/lab4-fake.yaml
-    fleetctl run --fleet /tmp/lab4-fake.yaml          # in another terminal
+    python -m tools.fakelab --fleet config/lab4.yaml
+    fleetctl run --fleet config/lab4.yaml --limits 0.4 0.8     # in another terminal
 
-Robots start at the fleet's ``sim.initial`` poses. Ports are free ones unless given; the
-written fleet file is the original with its adapters pointed at this lab.
+Robots start at the fleet's ``sim.initial`` poses. The lab answers on the real hardware's
+ports (NatNet 1510, robots 8101, 8102, ...) on 127.0.0.1, where config/lab4.yaml points;
+``--write-fleet`` writes the fleet file pointed at this lab (for other ports, ``0`` = free).
 """
 
 from __future__ import annotations
@@ -105,7 +106,7 @@ class FakeLab:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tools.fakelab", description=__doc__.splitlines()[0])
     parser.add_argument("--fleet", required=True, help="fleet file whose robots to emulate")
-    parser.add_argument("--write-fleet", required=True, help="where to write the fleet file for this lab")
+    parser.add_argument("--write-fleet", help="write the fleet file pointed at this lab here")
     parser.add_argument("--natnet-version", default="3.0")
     parser.add_argument("--command-port", type=int, default=1510, help="NatNet command port (1510)")
     parser.add_argument("--base-port", type=int, default=8101, help="first robot's TCP port (8101)")
@@ -117,9 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
     with lab:
-        out = lab.write_fleet(args.write_fleet)
+        written = f"; fleet written to {lab.write_fleet(args.write_fleet)}" if args.write_fleet else ""
         print(f"fake lab up: NatNet on 127.0.0.1:{lab.streamer.command_port}, robots on "
-              + ", ".join(r.url for r in lab.robots.values()) + f"; fleet written to {out}", flush=True)
+              + ", ".join(r.url for r in lab.robots.values()) + written, flush=True)
         try:
             done.wait()
         except KeyboardInterrupt:
