@@ -117,6 +117,12 @@ def main(argv: list[str] | None = None) -> int:
                   base_port=args.base_port, model=args.model)
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *_: done.set())
+    try:
+        lab.start()
+    except OSError as exc:
+        print(f"error: cannot open the fake lab's ports: {exc} (another lab running? try --base-port 0)",
+              file=sys.stderr)
+        return 1
     with lab:
         written = f"; fleet written to {lab.write_fleet(args.write_fleet)}" if args.write_fleet else ""
         print(f"fake lab up: NatNet on 127.0.0.1:{lab.streamer.command_port}, robots on "
