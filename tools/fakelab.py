@@ -123,14 +123,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: cannot open the fake lab's ports: {exc} (another lab running? try --base-port 0)",
               file=sys.stderr)
         return 1
-    with lab:
+    try:
         written = f"; fleet written to {lab.write_fleet(args.write_fleet)}" if args.write_fleet else ""
         print(f"fake lab up: NatNet on 127.0.0.1:{lab.streamer.command_port}, robots on "
               + ", ".join(r.url for r in lab.robots.values()) + written, flush=True)
-        try:
-            done.wait()
-        except KeyboardInterrupt:
-            pass
+        done.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        lab.close()
     return 0
 
 
