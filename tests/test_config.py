@@ -30,6 +30,7 @@ CASES = {
     "negative gain": ("k_c: 3.0", "k_c: -3.0", "gains:", "gains.k_c", "greater than 0"),
     "leader edge without vector": ("R5: {R8: [-0.6, -0.6]}", "R5: [R8]", "R5: [R8]", "graph.R5", "needs a formation vector"),
     "two main leaders": ("{id: R7, role: leader}", "{id: R7, role: main_leader}", "{id: R8, role: main_leader}", "robots[7].role", "found: R7, R8"),
+    "shared body": ("{id: R2, role: follower}", "{id: R2, role: follower, body: R1}", "{id: R2, role: follower, body: R1}", "robots[1].body", "share the body"),
     "unknown trajectory kind": ("kind: lemniscate ", "kind: spiral ", "kind: spiral", "trajectory", "lemniscate"),
 }
 

@@ -106,7 +106,7 @@ def test_polygon_fence_in_either_orientation():
 
     square = [(0, 0), (2, 0), (2, 2), (0, 2)]
     pts = np.array([[1, 1], [0.05, 1], [3, 1], [1, 1.95]])
-    for poly in (square, square[::-1]):
+    for poly in (square, square[::-1], square + square[:1]):  # either way round, open or closed
         fence = Geofence(polygon=poly, margin=0.1)
         assert inside_fence(pts, fence).tolist() == [True, False, False, False]
 
@@ -136,7 +136,7 @@ def test_operator_confirms_a_reconnected_robot(lab4_path):
 
 
 def test_repeated_overruns_hold_all(lab4_path):
-    gate, _ = _gate(lab4_path, overrun_s=0.02, overrun_ticks=3)
+    gate, _ = _gate(lab4_path, overrun_s=0.02, overrun_ticks=3, overrun_release_s=0.02)
     late = [gate.check(_input(0.01 * k, late=0.05)).stopped.all() for k in range(3)]
     assert late == [False, False, True]
     on_time = [gate.check(_input(0.1 + 0.01 * k)).stopped.all() for k in range(3)]
@@ -153,7 +153,26 @@ def test_battery_warns_then_stops_and_stall_stops(lab4_path):
     d = gate.check(_input(0.01, statuses=[flat, OK, OK, stalled]))
     assert d.stopped.tolist() == [True, False, False, True]
     d = gate.check(_input(0.02))
-    assert d.stopped.tolist() == [True, False, False, False]  # a flat battery stays stopped
+    assert d.stopped.tolist() == [True, False, False, True]  # flat battery and stall stay stopped
+
+
+def test_motors_switched_off_are_commanded_zero_until_back_on(lab4_path):
+    gate, _ = _gate(lab4_path, pose_resume_s=0.1)
+    off = RobotStatus(connected=True, battery_v=12.5, motors_enabled=False)
+    assert not gate.check(_input(0.0)).stopped.any()
+    d = gate.check(_input(0.01, statuses=[OK, off, OK, OK]))
+    assert d.stopped.tolist() == [False, True, False, False] and d.v[1] == 0.0
+    assert any(e.kind == "motors_off" for e in d.events)
+    ts = np.arange(0.02, 0.2, 0.01)
+    back = next(t for t in ts if not gate.check(_input(t)).stopped[1])
+    assert back == pytest.approx(0.12, abs=0.011)
+
+
+def test_operator_confirmation_is_an_event(lab4_path):
+    gate, _ = _gate(lab4_path)
+    gate.confirm_resume("R2")
+    d = gate.check(_input(0.0))
+    assert [(e.kind, e.robots) for e in d.events] == [("operator_resume", ("R2",))]
 
 
 def test_commands_never_exceed_limits(lab4_path):

@@ -20,23 +20,11 @@ import threading
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
-from fleetctl.config import Fleet, parse_fleet
-from fleetctl.kinematics import axis_point
+from fleetctl.config import parse_fleet
 from tools.amigobot_emulator import AmigoBotEmulator
 from tools.natnet_streamer import NatNetStreamer
-
-
-def start_pose(fleet: Fleet, robot_id: str) -> tuple[float, float, float]:
-    """The wheel-axis pose (x, y, θ) a robot starts at, from the fleet's sim.initial."""
-    robot = fleet.robot(robot_id)
-    start = fleet.sim.initial[robot_id]
-    if start.axis is not None:
-        return (*start.axis, start.theta)
-    xy = axis_point(np.array(start.front), np.array(start.theta), np.array(fleet.limit(robot, "l")))
-    return float(xy[0]), float(xy[1]), start.theta
 
 
 class FakeLab:
@@ -50,7 +38,7 @@ class FakeLab:
         for k, r in enumerate(self.fleet.robots):
             port = base_port + k if base_port else 0
             self.robots[r.id] = AmigoBotEmulator(
-                model, f"Amigo{k + 1}", port=port, initial_pose=start_pose(self.fleet, r.id), seed=k,
+                model, f"Amigo{k + 1}", port=port, initial_pose=self.fleet.start_pose(r.id), seed=k,
                 **emulator_options,
             )
         bodies = {r.body_key: k + 1 for k, r in enumerate(self.fleet.robots)}

@@ -22,8 +22,8 @@ from fleetctl import (
     RobotLinkBase,
     RobotStatus,
 )
-from fleetctl.errors import ConfigError, ConfigProblem
-from fleetctl.kinematics import axis_point, integrate_arc
+from fleetctl import PoseSourceError
+from fleetctl.kinematics import integrate_arc
 
 __all__ = ["SimPoseSource", "SimRobotLink", "SimWorld"]
 
@@ -52,29 +52,13 @@ class SimWorld:
 
     @staticmethod
     def _initial(context: AdapterContext) -> np.ndarray:
+        """Start poses: measured ones handed over in ``shared``, else the fleet's sim.initial."""
         fleet = context.fleet
-        given = context.shared.get(INITIAL_POSES_KEY)
-        rows = []
-        missing = []
-        for r in fleet.robots:
-            if given is not None and r.id in given:
-                rows.append(given[r.id])
-                continue
-            start = fleet.sim.initial.get(r.id)
-            if start is None:
-                missing.append(r.id)
-                continue
-            if start.axis is not None:
-                rows.append((*start.axis, start.theta))
-            else:
-                l = fleet.limit(r, "l")
-                xy = axis_point(np.array(start.front), np.array(start.theta), np.array(l))
-                rows.append((xy[0], xy[1], start.theta))
+        given = context.shared.get(INITIAL_POSES_KEY) or {}
+        missing = [r.id for r in fleet.robots if r.id not in given and r.id not in fleet.sim.initial]
         if missing:
-            raise ConfigError(
-                [ConfigProblem("<fleet>", None, "sim.initial", f"no start pose for {', '.join(missing)}")]
-            )
-        return np.array(rows, dtype=float)
+            raise PoseSourceError(f"sim.initial has no start pose for {', '.join(missing)} (needed by a dry run)")
+        return np.array([given.get(r.id) or fleet.start_pose(r.id) for r in fleet.robots], dtype=float)
 
     @classmethod
     def of(cls, context: AdapterContext) -> SimWorld:

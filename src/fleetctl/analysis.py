@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetctl.config import Fleet
+from fleetctl.kinematics import front_point
 from fleetctl.law import ContainmentLaw, pairwise_distances
 from fleetctl.reference import trajectory_point
 
@@ -91,8 +92,18 @@ def _velocity_bounds(fleet: Fleet, law: ContainmentLaw, m_dot: float, c_dot: np.
     r2 = math.sqrt(2.0)
     U = np.zeros(g.n)
     U[g.main] = m_dot + r2 * k.k_m
-    for e, i in enumerate(g.leader_dst):  # leader-centred: one edge per secondary leader
-        U[i] = max(U[i], U[g.main] + c_dot[e] + r2 * k.k_f)
+    # ν_i averages its neighbours' terms U_j + ‖ċ_ji‖ + √2 k_f: a bound once every U_j is
+    # known, so sweep outward from the main leader (a graph with a leader cycle stays ∞).
+    known = {g.main}
+    for _ in range(len(g.leaders)):
+        for e, (i, j) in enumerate(zip(g.leader_dst, g.leader_src)):
+            if i not in known and all(s in known for s in g.leader_src[g.leader_dst == i]):
+                terms = [U[s] + c_dot[f] for f, s in enumerate(g.leader_src) if g.leader_dst[f] == i]
+                U[i] = max(terms) + r2 * k.k_f
+                known.add(int(i))
+    for i in g.secondary:
+        if int(i) not in known:
+            U[i] = math.inf
     if len(g.followers):
         leader_set = set(g.leaders.tolist())
         n_leaders = np.zeros(g.n)
@@ -173,14 +184,8 @@ def _conditions(fleet: Fleet, p: Plan) -> list[Condition]:
 
 def _initial_min_distance(fleet: Fleet) -> float | None:
     """Smallest distance between the simulated start front points (None if incomplete)."""
-    points = []
-    for r in fleet.robots:
-        start = fleet.sim.initial.get(r.id)
-        if start is None:
-            return None
-        if start.front is not None:
-            points.append(start.front)
-        else:
-            l = fleet.limit(r, "l")
-            points.append((start.axis[0] + l * math.cos(start.theta), start.axis[1] + l * math.sin(start.theta)))
-    return float(pairwise_distances(np.array(points)).min()) if len(points) > 1 else None
+    if any(r.id not in fleet.sim.initial for r in fleet.robots) or len(fleet.robots) < 2:
+        return None
+    poses = np.array([fleet.start_pose(r.id) for r in fleet.robots])
+    l = np.array([fleet.limit(r, "l") for r in fleet.robots])
+    return float(pairwise_distances(front_point(poses[:, 0], poses[:, 1], poses[:, 2], l)).min())

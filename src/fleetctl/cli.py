@@ -2,13 +2,15 @@
 
 Exit status: 0 success (every claim holds), 1 a runtime error, 2 a bad fleet file or
 usage, 3 the run finished but a claim of the verdict failed, 4 the preflight refused the
-run (or ``check --simulate`` found it unsafe), 130 stopped by the operator.
+run (or ``check --simulate`` found it unsafe), 5 the safety layer ended the run (a
+``stop_all`` policy or an ``all`` e-stop), 130 stopped by the operator.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import signal
 import sys
 import time
 from pathlib import Path
@@ -23,9 +25,10 @@ from fleetctl.config import Adapter, Fleet, load_fleet_with_source
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.metrics import Verdict
 from fleetctl.preflight import PreflightRefused
+from fleetctl.runtime import RunAborted
 from fleetctl.preflight import simulate as simulate_fleet
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_REFUSED, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 130
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_REFUSED, EXIT_SAFETY, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 5, 130
 
 
 def _default_fleet() -> str:
@@ -57,11 +60,20 @@ class _Cli(click.Group):
             click.echo(str(exc.verdict), err=True)
             click.echo("refused: fix the fleet or the robots' start, or run with --force", err=True)
             ctx.exit(EXIT_REFUSED)
-        except FleetError as exc:
+        except RunAborted as exc:
+            click.echo(f"error: {exc}", err=True)
+            ctx.exit(EXIT_INTERRUPTED if _by_operator(exc.reason) else EXIT_ERROR)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except Exception as exc:  # FleetError and the unexpected alike: one line, unless --debug
             if ctx.obj and ctx.obj.get("debug"):
                 raise
             click.echo(f"error: {type(exc).__name__}: {exc}", err=True)
             ctx.exit(EXIT_ERROR)
+
+
+def _by_operator(reason: str) -> bool:
+    return reason in ("SIGINT", "SIGTERM", "interrupted") or reason.startswith("operator stop")
 
 
 @click.group(cls=_Cli)
@@ -81,8 +93,12 @@ fleet_option = click.option(
     type=click.Path(dir_okay=False), help="Fleet file (YAML).",
 )
 limits_option = click.option(
-    "--limits", nargs=2, type=float, default=None, metavar="V_MAX W_MAX",
-    help="Override every robot's limits: m/s and rad/s.",
+    "--limits", nargs=2, type=click.FloatRange(min=0, min_open=True), default=None, metavar="V_MAX W_MAX",
+    help="Override every robot's limits: m/s and rad/s (> 0).",
+)
+duration_option = click.option(
+    "--duration", type=click.FloatRange(min=0, min_open=True), default=None,
+    help="Seconds (default: the fleet's duration_s).",
 )
 
 
@@ -100,7 +116,7 @@ def _load(path: str, limits) -> tuple[Fleet, str]:
 @fleet_option
 @limits_option
 @click.option("--simulate", is_flag=True, help="Also run the preflight simulation from sim.initial.")
-@click.option("--duration", type=float, default=None, help="Seconds to simulate (default: the fleet's).")
+@duration_option
 def check(fleet_path: str, limits, simulate: bool, duration) -> None:
     """Validate a fleet file and print its plan: robots, graph, W, δ_min and C1–C5."""
     fleet, _ = _load(fleet_path, limits)
@@ -120,10 +136,10 @@ def format_plan(fleet: Fleet, p: Plan) -> str:
             edges = ", ".join(f"{j} c={list(c)}" if isinstance(c, tuple) else f"{j} a={c:g}" for j, c in neighbours.items())
         else:
             edges = ", ".join(neighbours)
-        vmax, wmax = fleet.limit(r, "v_max"), fleet.limit(r, "w_max")
+        vmax, wmax = fleet.limit(r, "v_max"), fleet.limit(r, "w_max")  # None: unlimited
         lines.append(
             f"  {r.id:<6} {r.role.value:<12} body={r.body_key:<8} l={fleet.limit(r, 'l'):g} m"
-            f"  v≤{vmax if vmax else '∞'} w≤{wmax if wmax else '∞'}  listens to: {edges or '— (trajectory)'}"
+            f"  v≤{'∞' if vmax is None else vmax} w≤{'∞' if wmax is None else wmax}  listens to: {edges or '— (trajectory)'}"
         )
     followers = [r.id for r in fleet.robots if r.role.value == "follower"]
     leaders = [r.id for r in fleet.robots if r.role.value != "follower"]
@@ -171,7 +187,7 @@ class _Progress:
 @main.command()
 @fleet_option
 @click.option("--dry-run", is_flag=True, help="Simulated poses and robots (no hardware).")
-@click.option("--duration", type=float, default=None, help="Seconds (default: the fleet's duration_s).")
+@duration_option
 @click.option("--realtime", is_flag=True, help="Pace a dry run against the wall clock.")
 @click.option("--record", "record_path", type=click.Path(dir_okay=False), default=None,
               help="MCAP file (default: logs/<UTC time>.mcap).")
@@ -186,6 +202,8 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     from fleetctl.recording import Recorder, default_path
     from fleetctl.runtime import run_fleet
 
+    if poses_from and not dry_run:
+        raise click.UsageError("--poses-from drives the law open loop from a recording: it needs --dry-run")
     fleet, text = _load(fleet_path, limits)
     sinks = [] if no_record else [Recorder(record_path or default_path())]
     duration = duration if duration is not None else fleet.duration_s
@@ -194,6 +212,7 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     result = run_fleet(
         fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses, force=force
     )
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # every robot is stopped: let the verdict print
     v = result.verdict
     if as_json:
         out = v.to_dict() | {"reason": result.reason, "record": str(result.record_path) if result.record_path else None}
@@ -202,8 +221,10 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
         click.echo(format_verdict(fleet, v, result.reason))
         if result.record_path:
             click.echo(f"recorded to {result.record_path}")
-    if result.reason in ("SIGINT", "SIGTERM", "interrupted") or result.reason.startswith("operator stop"):
+    if _by_operator(result.reason):
         sys.exit(EXIT_INTERRUPTED)
+    if result.reason.startswith("safety:"):
+        sys.exit(EXIT_SAFETY)
     sys.exit(EXIT_OK if v.ok else EXIT_CLAIM)
 
 

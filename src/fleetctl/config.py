@@ -49,7 +49,6 @@ class Robot(_Model):
     l: PositiveFloat | None = Field(None, description="Front-point distance, m (default: fleet's).")
     v_max: PositiveFloat | None = Field(None, description="Speed limit, m/s (default: fleet's).")
     w_max: PositiveFloat | None = Field(None, description="Turn-rate limit, rad/s (default: fleet's).")
-    enabled: bool = True
 
     @field_validator("body", mode="before")
     @classmethod
@@ -181,6 +180,13 @@ class Geofence(_Model):
     margin: NonNegFloat = Field(0.1, description="m kept from the bounds.")
     lookahead_s: NonNegFloat = Field(0.2, description="A robot whose front point would leave within this time is stopped, s.")
 
+    @field_validator("polygon")
+    @classmethod
+    def _open_ring(cls, polygon: list[Vec2] | None) -> list[Vec2] | None:
+        if polygon and len(polygon) > 1 and polygon[0] == polygon[-1]:
+            return polygon[:-1]  # a closed ring: the last point repeats the first
+        return polygon
+
     @model_validator(mode="after")
     def _one_shape(self) -> Geofence:
         box = self.min is not None and self.max is not None
@@ -218,11 +224,12 @@ class Safety(_Model):
     on_link_lost: Policy = "hold_all"
     link_resume: Literal["operator", "auto"] = Field("operator", description="How a reconnected robot resumes.")
     link_resume_s: NonNegFloat = Field(2.0, description="With auto: healthy time before resuming, s.")
-    overrun_s: PositiveFloat = Field(0.02, description="Lateness that counts as an overrun, s.")
-    overrun_ticks: int = Field(5, ge=1, description="Consecutive overruns that hold all.")
+    overrun_s: PositiveFloat = Field(0.05, description="Lateness that counts as an overrun, s.")
+    overrun_ticks: int = Field(10, ge=1, description="Consecutive overruns that hold all.")
+    overrun_release_s: NonNegFloat = Field(1.0, description="On-time running before an overrun hold ends, s.")
     battery_warn_v: PositiveFloat | None = Field(11.5, description="Battery warning, V.")
     battery_stop_v: PositiveFloat | None = Field(11.0, description="Battery that stops the robot, V.")
-    stop_on_stall: bool = True
+    stop_on_stall: bool = Field(True, description="A stalled wheel stops its robot for the rest of the run.")
     preflight: Preflight = Preflight()
 
 
@@ -297,6 +304,14 @@ class Fleet(_Model):
 
     def robot(self, robot_id: str) -> Robot:
         return next(r for r in self.robots if r.id == robot_id)
+
+    def start_pose(self, robot_id: str) -> tuple[float, float, float]:
+        """The wheel-axis pose (x m, y m, θ rad) a robot starts at in ``sim.initial``."""
+        start = self.sim.initial[robot_id]
+        if start.axis is not None:
+            return (*start.axis, start.theta)
+        l = self.limit(self.robot(robot_id), "l")
+        return start.front[0] - l * math.cos(start.theta), start.front[1] - l * math.sin(start.theta), start.theta
 
     def limit(self, robot: Robot, name: str) -> float | None:
         """A robot's own limit ``l``, ``v_max`` or ``w_max``, else the fleet's."""
@@ -390,6 +405,7 @@ def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
     from fleetctl.graph import graph_problems
 
     problems = graph_problems(fleet)
+    problems += _shared_problems(fleet)
     hard = fleet.safety.hard_distance_m
     if hard is not None and hard >= fleet.avoidance.d:
         problems.append((("safety", "hard_distance_m"), f"must be below the law's d = {fleet.avoidance.d:g} m"))
@@ -403,6 +419,19 @@ def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
             for err in exc.errors(include_url=False):
                 problems.append(((section, "settings", *err["loc"]), err["msg"]))
     return problems
+
+
+def _shared_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
+    """Two robots cannot share a tracked body or a (real) link."""
+    out, bodies, links = [], {}, {}
+    for k, r in enumerate(fleet.robots):
+        if r.body_key in bodies:
+            out.append((("robots", k, "body"), f"{r.id} and {bodies[r.body_key]} share the body {r.body_key!r}"))
+        bodies.setdefault(r.body_key, r.id)
+        if r.link != "loop://" and r.link in links:
+            out.append((("robots", k, "link"), f"{r.id} and {links[r.link]} share the link {r.link!r}"))
+        links.setdefault(r.link, r.id)
+    return out
 
 
 def validate_settings(adapter_cls: type, settings: Any) -> Any:
@@ -422,8 +451,10 @@ def load_fleet_with_source(path: str | Path) -> tuple[Fleet, str, dict[tuple, in
     """Like load_fleet, also returning the file's text and its line index."""
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError([ConfigProblem(str(path), None, "", exc.strerror or str(exc))]) from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError([ConfigProblem(str(path), None, "", f"not UTF-8 text ({exc.reason} at byte {exc.start})")]) from None
     fleet, lines = parse_fleet(text, str(path))
     return fleet, text, lines

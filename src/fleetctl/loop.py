@@ -56,8 +56,8 @@ class ControlLoop:
         robots = [fleet.robot(rid) for rid in self.ids]
         self.bodies = [r.body_key for r in robots]
         self.l = np.array([fleet.limit(r, "l") for r in robots])
-        self.v_max = np.array([fleet.limit(r, "v_max") or math.inf for r in robots])
-        self.w_max = np.array([fleet.limit(r, "w_max") or math.inf for r in robots])
+        self.v_max = np.array([_or_inf(fleet.limit(r, "v_max")) for r in robots])
+        self.w_max = np.array([_or_inf(fleet.limit(r, "w_max")) for r in robots])
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.pose_timeout_s = fleet.safety.pose_timeout_s
         self._pose = np.zeros((n, 3))
@@ -79,6 +79,11 @@ class ControlLoop:
         interrupt = getattr(self.clock, "interrupt", None)
         if interrupt:
             interrupt()
+
+    @property
+    def stop_requested(self) -> str | None:
+        """Why a stop was requested (an operator signal, a policy), or None."""
+        return self._stop_request
 
     def run(self, duration_s: float | None) -> str:
         """Run until ``duration_s`` (None: until stopped); returns why it stopped."""
@@ -105,19 +110,17 @@ class ControlLoop:
     def stop_all(self, reason: str) -> None:
         """Command every robot to stop, then close every link; never raises.
 
-        Stops go out first, one after the other (each is a non-blocking send); the closes,
-        which may wait for a slow link to drain, run side by side, each bounded in time.
+        Each link gets its own thread (stop, then close), so a stuck link delays no other
+        robot's stop; each is waited for at most CLOSE_TIMEOUT_S.
         """
-        for rid, link in self.links.items():
-            _quietly(link.stop, rid, "stop")
-        closers = [
-            threading.Thread(target=_quietly, args=(link.close, rid, "close"), name=f"close-{rid}", daemon=True)
+        workers = [
+            threading.Thread(target=_stop_and_close, args=(rid, link), name=f"stop-{rid}", daemon=True)
             for rid, link in self.links.items()
         ]
-        for thread in closers:
-            thread.start()
-        for thread in closers:
-            thread.join(timeout=CLOSE_TIMEOUT_S)
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join(timeout=CLOSE_TIMEOUT_S)
         self.emit_event(Event(self._t(), "stop", reason))
         for sink in self.sinks:
             _call(sink, "on_stop", reason)
@@ -153,7 +156,7 @@ class ControlLoop:
         for event in decision.events:
             self.emit_event(event)
         if decision.end_reason:
-            self.request_stop(decision.end_reason)
+            self.request_stop(f"safety: {decision.end_reason}")
         compute_s = (time.perf_counter_ns() - work_start) * 1e-9
         record = TickRecord(
             tick=self.ticks,
@@ -223,11 +226,16 @@ class ControlLoop:
             _call(sink, "on_event", event)
 
 
-def _quietly(action, robot_id: str, what: str) -> None:
-    try:
-        action()
-    except Exception as exc:  # a failing link must not keep the others moving
-        log.warning(f"{what} failed", robot=robot_id, error=str(exc))
+def _or_inf(limit: float | None) -> float:
+    return math.inf if limit is None else limit
+
+
+def _stop_and_close(robot_id: str, link: RobotLink) -> None:
+    for what, action in (("stop", link.stop), ("close", link.close)):
+        try:
+            action()
+        except Exception as exc:  # a failing link must not keep the others moving
+            log.warning(f"{what} failed", robot=robot_id, error=str(exc))
 
 
 def _call(sink, method: str, *args) -> None:

@@ -47,19 +47,32 @@ class PreflightRefused(FleetError):
 
 
 def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None = None,
-             duration_s: float | None = None) -> PreflightVerdict:
-    """Simulate ``fleet`` (from ``initial`` poses if given) and judge it."""
+             duration_s: float | None = None, for_lab: bool = False) -> PreflightVerdict:
+    """Simulate ``fleet`` (from ``initial`` poses if given) and judge it; ``for_lab`` also
+    requires every robot to have speed and turn-rate limits (the robots have them anyway:
+    a law that asks for more than they can do is simulated wrongly)."""
     from fleetctl.runtime import run_fleet
 
     cfg = fleet.safety.preflight
-    duration = duration_s or cfg.duration_s or fleet.duration_s or 60.0
+    duration = cfg.duration_s or duration_s or fleet.duration_s or 60.0
     shared = {INITIAL_POSES_KEY: initial} if initial else {}
-    # The simulation is ideal (no mocap noise) so it judges the plan, not the noise model.
-    ideal = fleet.model_copy(update={"sim": fleet.sim.model_copy(update={"noise_m": 0, "noise_rad": 0, "loss": 0})})
-    result = run_fleet(ideal, dry_run=True, duration_s=duration, shared=shared)
+    # The simulation is ideal (no mocap noise) so it judges the plan, not the noise model;
+    # it publishes nothing and does not take the operator's signals.
+    ideal = fleet.model_copy(update={
+        "sim": fleet.sim.model_copy(update={"noise_m": 0, "noise_rad": 0, "loss": 0}),
+        "telemetry": fleet.telemetry.model_copy(update={"enabled": False}),
+    })
+    result = run_fleet(ideal, dry_run=True, duration_s=duration, shared=shared, handle_signals=False)
+    if result.reason != "duration":
+        raise FleetError(f"preflight simulation ended early: {result.reason}")
     v = result.verdict
     d = fleet.avoidance.d
     findings = []
+    if for_lab:
+        unlimited = [r.id for r in fleet.robots if fleet.limit(r, "v_max") is None or fleet.limit(r, "w_max") is None]
+        if unlimited:
+            findings.append(f"no speed or turn-rate limit for {', '.join(unlimited)}: set limits.v_max and "
+                            "limits.w_max to what the robots can do (or --limits V W)")
     if v.min_distance < d:
         findings.append(
             f"collision predicted: {v.min_distance_pair[0]}–{v.min_distance_pair[1]} at "

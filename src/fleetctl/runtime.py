@@ -26,13 +26,21 @@ from fleetctl._adapters import (
 )
 from fleetctl.analysis import Plan, plan
 from fleetctl.clock import Clock, MonotonicClock, SimClock
-from fleetctl.config import Adapter, Fleet, load_fleet_with_source, validate_settings
+from fleetctl.config import Adapter, Fleet, Limits, load_fleet_with_source, validate_settings
 from fleetctl.loop import ControlLoop
 from fleetctl.metrics import Metrics, Verdict
-from fleetctl.errors import PoseSourceError
+from fleetctl.errors import FleetError, PoseSourceError
 from fleetctl.records import Event, RunInfo, Sink
 
 log = structlog.get_logger(__name__)
+
+
+class RunAborted(FleetError):
+    """The run stopped before its first tick; ``reason`` says why."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        super().__init__(f"stopped before the first tick: {reason}")
 
 
 @dataclass
@@ -49,7 +57,7 @@ class RunResult:
 
 def with_limits(fleet: Fleet, v_max: float | None, w_max: float | None) -> Fleet:
     """The fleet with its default limits replaced (robots' own limits are cleared too)."""
-    limits = fleet.limits.model_copy(update={"v_max": v_max, "w_max": w_max})
+    limits = Limits.model_validate({"l": fleet.limits.l, "v_max": v_max, "w_max": w_max})
     robots = [r.model_copy(update={"v_max": None, "w_max": None}) for r in fleet.robots]
     return fleet.model_copy(update={"limits": limits, "robots": robots})
 
@@ -101,6 +109,7 @@ def run_fleet(
     on_loop: Callable[[ControlLoop], None] | None = None,
     poses: Adapter | None = None,
     force: bool = False,
+    handle_signals: bool = True,
 ) -> RunResult:
     """Run a validated fleet and return its verdict.
 
@@ -130,27 +139,30 @@ def run_fleet(
     )
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
-    try:
-        source.start()
-        check = None
-        if not dry_run and fleet.safety.preflight.enabled:
-            check = _preflight(fleet, source, clock, duration, force)
-        for link in links.values():
-            link.connect()
-        for sink in loop.sinks:
-            getattr(sink, "on_start", lambda _i: None)(info)
-        if check is not None:
-            kind, level = ("preflight", "info") if check.safe else ("preflight_forced", "warning")
-            loop.emit_event(Event(0.0, kind, str(check), level=level))
-        if on_loop:
-            on_loop(loop)
-        with _operator_stop(loop):
+    with _operator_stop(loop) if handle_signals else contextlib.nullcontext():
+        try:
+            source.start()
+            check = None
+            if not dry_run and fleet.safety.preflight.enabled:
+                check = _preflight(fleet, source, clock, duration, force)
+            for sink in loop.sinks:  # a recorder that cannot open fails before a robot connects
+                getattr(sink, "on_start", lambda _i: None)(info)
+            if check is not None:
+                kind, level = ("preflight", "info") if check.safe else ("preflight_forced", "warning")
+                loop.emit_event(Event(0.0, kind, str(check), level=level))
+            if not loop.stop_requested:
+                for link in links.values():
+                    link.connect()
+            if on_loop:
+                on_loop(loop)
             running = True
             reason = loop.run(duration)  # stops and closes every link, whatever happens
-    finally:
-        if not running:
-            loop.stop_all("aborted before the first tick")
-        source.close()
+        finally:
+            if not running:
+                loop.stop_all("aborted before the first tick")
+            source.close()
+    if loop.ticks == 0:
+        raise RunAborted(reason)
     record = next((getattr(s, "path", None) for s in sinks if getattr(s, "path", None)), None)
     return RunResult(reason, metrics.verdict(), the_plan, record, loop.ticks)
 
@@ -172,7 +184,7 @@ def measured_poses(fleet: Fleet, source: PoseSource, clock: Clock, timeout_s: fl
 def _preflight(fleet: Fleet, source: PoseSource, clock: Clock, duration: float | None, force: bool):
     from fleetctl.preflight import PreflightRefused, simulate
 
-    verdict = simulate(fleet, measured_poses(fleet, source, clock), duration)
+    verdict = simulate(fleet, measured_poses(fleet, source, clock), duration, for_lab=True)
     log.info("preflight", safe=verdict.safe, findings=verdict.findings)
     if not verdict.safe and not force:
         raise PreflightRefused(verdict)

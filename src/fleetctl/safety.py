@@ -78,12 +78,18 @@ class SafetyGate:
         self._healthy_since = np.full(n, math.nan)
         self._confirmed = np.zeros(n, dtype=bool)
         self._battery_warned = np.zeros(n, dtype=bool)
+        self._motors_seen = np.zeros(n, dtype=bool)
+        self._motors_since = np.full(n, math.nan)
+        self._pending_confirmations: list[int] = []
         self._overruns = 0
-        self._on_time = 0
+        self._on_time_since = math.nan
 
     def confirm_resume(self, robot_id: str) -> None:
-        """The operator's confirmation that a reconnected robot may move again."""
-        self._confirmed[self.ids.index(robot_id)] = True
+        """The operator's confirmation that a reconnected robot may move again (from any
+        thread; it is recorded as an event at the next tick)."""
+        k = self.ids.index(robot_id)
+        self._confirmed[k] = True
+        self._pending_confirmations.append(k)
 
     @property
     def confirmed(self) -> tuple[str, ...]:
@@ -94,6 +100,9 @@ class SafetyGate:
 
     def check(self, inp: GateInput) -> Decision:
         events: list[Event] = []
+        while self._pending_confirmations:
+            k = self._pending_confirmations.pop(0)
+            events.append(Event(inp.t, "operator_resume", "the operator confirmed the robot may resume", (self.ids[k],)))
         before = [set(r) for r in self.reasons]
         holds_before = set(self.holds)
         self._poses(inp)
@@ -155,7 +164,24 @@ class SafetyGate:
                 events.append(Event(inp.t, "battery_low", f"battery {b:.2f} V < {warn:g} V", (self.ids[k],), "warning"))
             if b is not None and stop is not None and b < stop:
                 self._set(k, "battery", True)  # latched: a flat battery does not recover
-            self._set(k, "stall", self.cfg.stop_on_stall and status.stalled)
+            if self.cfg.stop_on_stall and status.stalled:
+                self._set(k, "stall", True)  # latched: the flag clears as soon as it stops pushing
+            self._motors(k, status, inp.t)
+
+    def _motors(self, k: int, status: RobotStatus, t: float) -> None:
+        """Motors switched off on the robot → commanded zero, so it does not leap to an old
+        setpoint when they come back; resumes after pose_resume_s with motors on."""
+        if not status.connected or status.lost:
+            return  # the link rule handles it
+        if status.motors_enabled:
+            self._motors_seen[k] = True
+            if math.isnan(self._motors_since[k]):
+                self._motors_since[k] = t
+            if t - self._motors_since[k] >= self.cfg.pose_resume_s:
+                self._set(k, "motors_off", False)
+        elif self._motors_seen[k]:
+            self._motors_since[k] = math.nan
+            self._set(k, "motors_off", True)
 
     def _front_velocity(self, inp: GateInput) -> np.ndarray:
         """ż = A(θ)[v, w]ᵀ of the commands the law asks for (n×2, m/s)."""
@@ -195,13 +221,16 @@ class SafetyGate:
             self._set(k, "geofence", not ok[k])
 
     def _overrun(self, inp: GateInput) -> None:
+        """Repeated overruns hold every robot until the loop has kept time for overrun_release_s."""
         if inp.lateness_s > self.cfg.overrun_s:
-            self._overruns, self._on_time = self._overruns + 1, 0
+            self._overruns, self._on_time_since = self._overruns + 1, math.nan
         else:
-            self._on_time, self._overruns = self._on_time + 1, 0
+            self._overruns = 0
+            if math.isnan(self._on_time_since):
+                self._on_time_since = inp.t
         if self._overruns >= self.cfg.overrun_ticks:
             self.holds.add("overrun")
-        elif self._on_time >= self.cfg.overrun_ticks:
+        elif not math.isnan(self._on_time_since) and inp.t - self._on_time_since >= self.cfg.overrun_release_s:
             self.holds.discard("overrun")
 
     def _policies(self, inp: GateInput) -> str | None:
@@ -239,4 +268,5 @@ _WHY = {
     "geofence": "would leave the geofence",
     "battery": "battery below the stop threshold",
     "stall": "wheel stalled",
+    "motors_off": "motors switched off on the robot",
 }
