@@ -9,6 +9,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -18,6 +19,7 @@ import yaml
 from mcap.reader import make_reader
 
 from fleetctl.config import parse_fleet
+from fleetctl.recording import Recorder
 from fleetctl.runtime import run_fleet
 from tools.fakelab import FakeLab
 
@@ -50,9 +52,17 @@ class Watch:
 TOLERANT = {"overrun_s": 0.5}
 
 
-def _run(lab: FakeLab, duration: float, watch: Watch, **safety):
+def _run(lab: FakeLab, duration: float, watch: Watch, record: Path | None = None, **safety):
     fleet = parse_fleet(yaml.safe_dump(lab.fleet_data(**TOLERANT, **safety)), "<fake lab>")[0]
-    return run_fleet(fleet, dry_run=False, duration_s=duration, sinks=[watch])
+    sinks = [watch] + ([Recorder(record)] if record else [])
+    return run_fleet(fleet, dry_run=False, duration_s=duration, sinks=sinks)
+
+
+def recorded_events(path: Path) -> list[tuple[str, tuple[str, ...]]]:
+    """(kind, robots) of every event in a recording, in order."""
+    with path.open("rb") as f:
+        return [(e["kind"], tuple(e["robots"])) for e in
+                (json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/fleet/events")]
 
 
 def _moving(fleet_data, **limits):
@@ -61,12 +71,12 @@ def _moving(fleet_data, **limits):
     return data
 
 
-def test_untracked_body_stops_only_its_robot_then_it_resumes():
+def test_untracked_body_stops_only_its_robot_then_it_resumes(tmp_path):
     with FakeLab(_moving(LAB4)) as lab:
         cues = [(1.0, lambda: lab.streamer.set_tracked("amigo2", False)),
                 (1.5, lambda: lab.streamer.set_tracked("amigo2", True))]
         watch = Watch(lab, cues)
-        result = _run(lab, 3.0, watch, pose_resume_s=0.3)
+        result = _run(lab, 3.0, watch, tmp_path / "untracked.mcap", pose_resume_s=0.3)
     t, stopped, cmd = watch.arrays()
     r2 = 1
     blackout = (t > 1.1) & (t < 1.5)
@@ -80,28 +90,31 @@ def test_untracked_body_stops_only_its_robot_then_it_resumes():
     assert not np.allclose(cmd[settle][:, 3], 0.0)  # the main leader is still driving
     resumed = t[(t > 1.5) & ~stopped[:, r2]]
     assert len(resumed) and 1.75 <= resumed[0] <= 2.0  # after 0.3 s of fresh poses
-    kinds = [(e.kind, e.robots) for e in watch.events]
+    kinds = recorded_events(tmp_path / "untracked.mcap")
     assert ("stale_pose", ("R2",)) in kinds and ("resume", ("R2",)) in kinds
+    assert kinds.index(("stale_pose", ("R2",))) < kinds.index(("resume", ("R2",)))
     assert result.reason == "duration"
 
 
-def test_stream_stops_and_every_robot_stops():
+def test_stream_stops_and_every_robot_stops(tmp_path):
     with FakeLab(_moving(LAB4)) as lab:
         watch = Watch(lab, [(1.0, lab.streamer.stop_stream)])
-        _run(lab, 2.0, watch)
+        _run(lab, 2.0, watch, tmp_path / "silent.mcap")
     t, stopped, cmd = watch.arrays()
     after = t > 1.0 + 0.2 + 0.03  # pose_timeout_s plus a tick and the last frame's latency
     assert stopped[after].all()
     assert np.allclose(cmd[t > 1.4], 0.0)
     assert not stopped[(t > 0.2) & (t < 1.0)].any()
     assert any(e.kind == "hold_all" and "no_poses" in e.reason for e in watch.events)
+    kinds = recorded_events(tmp_path / "silent.mcap")
+    assert {("stale_pose", (rid,)) for rid in ("R1", "R2", "R3", "R4")} <= set(kinds)
 
 
-def test_dropped_link_marks_robot_lost_others_follow_policy():
+def test_dropped_link_marks_robot_lost_others_follow_policy(tmp_path):
     with FakeLab(_moving(LAB4)) as lab:
         r3 = lab.robots["R3"]
         watch = Watch(lab, [(1.0, r3.drop_link)])
-        _run(lab, 3.0, watch)  # default policy: hold_all
+        _run(lab, 3.0, watch, tmp_path / "lost.mcap")  # default policy: hold_all
         lost = [e for e in watch.events if e.kind == "link_lost"]
         assert lost and lost[0].robots == ("R3",)
         t_lost = lost[0].t
@@ -111,32 +124,35 @@ def test_dropped_link_marks_robot_lost_others_follow_policy():
         # the others were commanded to zero; the dropped one stopped by its own watchdog
         assert np.allclose(cmd[t > t_lost + 0.3][:, [0, 1, 3]], 0.0)
         assert r3.wait_for(lambda r: np.allclose(r.velocity(), 0.0, atol=1e-3), timeout=3.0)
+    kinds = recorded_events(tmp_path / "lost.mcap")
+    assert ("link_lost", ("R3",)) in kinds and ("hold_all", ("R1", "R2", "R3", "R4")) in kinds
 
 
-def test_distance_estop_fires_before_the_hard_limit():
+def test_distance_estop_fires_before_the_hard_limit(tmp_path):
     data = {
         "name": "headon", "rate_hz": 50, "duration_s": 6,
         "limits": {"v_max": 0.3, "w_max": 2.0},
         "robots": [{"id": "R1", "role": "follower", "body": "a1"}, {"id": "R2", "role": "main_leader", "body": "a2"}],
-        "graph": {"R1": ["R2"]},  # R1 drives onto R2
-        "trajectory": {"kind": "line", "start": [0.0, 0.0], "direction": [0.0, 1.0], "speed": 0.001},
+        "graph": {"R1": ["R2"]},  # R1 drives onto R2, while R2 drives its line towards R1
+        "trajectory": {"kind": "line", "start": [0.0, 0.0], "direction": [1.0, 0.0], "speed": 0.1},
         "gains": {"k_m": 1.0, "k_f": 2.0, "k_c": 3.0},
         "avoidance": {"enabled": False},
         "safety": {"preflight": {"enabled": False}},
-        "sim": {"initial": {"R1": {"front": [1.0, 0.0], "theta": 3.14159}, "R2": {"front": [0.0, 0.0], "theta": 1.5708}}},
+        "sim": {"initial": {"R1": {"front": [1.0, 0.0], "theta": 3.14159}, "R2": {"front": [0.0, 0.0], "theta": 0.0}}},
     }
     with FakeLab(data) as lab:
         distances = []
         watch = Watch(lab)
         watch.on_tick = (lambda orig: lambda rec: (orig(rec), distances.append(float(np.hypot(*(rec.front[0] - rec.front[1]))))))(watch.on_tick)
-        _run(lab, 6.0, watch, preflight={"enabled": False})
+        _run(lab, 6.0, watch, tmp_path / "headon.mcap", preflight={"enabled": False})
         hard = 0.75 * 0.2
         estops = [e for e in watch.events if e.kind == "estop"]
         assert estops, "the pair must be e-stopped"
         assert min(distances) >= hard, f"closest {min(distances):.3f} m crossed the hard limit {hard} m"
         assert min(distances) < 0.2  # the law's d was crossed: avoidance really was off
-        received = [c.name for c in lab.robots["R1"].commands()]
-        assert "E_STOP" in received
+        for robot in lab.robots.values():
+            assert "E_STOP" in [c.name for c in robot.commands()]
+    assert ("estop", ("R1",)) in recorded_events(tmp_path / "headon.mcap")
 
 
 def _fleetctl(args, **kw):
@@ -149,20 +165,49 @@ def _wait_driving(lab: FakeLab, timeout: float = 20.0) -> None:
     assert main.wait_for(lambda r: abs(r.commanded()[0]) > 0.01, timeout), "fleetctl never drove the robots"
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_operator_signal_stops_and_closes_every_robot_within_100_ms(tmp_path, sig):
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("how", ["SIGINT", "SIGTERM", "SIGINT twice", "zenoh"])
+def test_operator_stop_stops_and_closes_every_robot_within_100_ms(tmp_path, how):
+    import zenoh
+
+    from fleetctl.config import Telemetry
+    from fleetctl.telemetry import session_config
+
+    port = _free_port()
     with FakeLab(_moving(LAB4)) as lab:
-        fleet = lab.write_fleet(tmp_path / "fake.yaml")
+        data = lab.fleet_data(**TOLERANT)
+        data["telemetry"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]}
+        fleet = tmp_path / "fake.yaml"
+        fleet.write_text(yaml.safe_dump(data))
         record = tmp_path / "run.mcap"
         proc = _fleetctl(["run", "--fleet", str(fleet), "--duration", "60", "--record", str(record)])
+        operator, heard = None, threading.Event()
         try:
             _wait_driving(lab)
-            time.sleep(0.5)
+            operator = zenoh.open(session_config(Telemetry(connect=[f"tcp/127.0.0.1:{port}"])))
+            sub = operator.declare_subscriber("fleetctl/lab4/state", lambda _s: heard.set())
+            assert heard.wait(10.0), "no telemetry heard from the run"
             sent = time.monotonic()
-            proc.send_signal(sig)
+            if how == "zenoh":
+                operator.put("fleetctl/lab4/cmd/stop", "test operator")
+            else:
+                proc.send_signal(signal.SIGTERM if how == "SIGTERM" else signal.SIGINT)
+                if how == "SIGINT twice":
+                    time.sleep(0.02)
+                    proc.send_signal(signal.SIGINT)  # must not skip the stops
             out, _ = proc.communicate(timeout=20)
         finally:
             proc.kill()
+            if operator is not None:
+                sub.undeclare()
+                operator.close()
         assert proc.returncode == 130, out
         for rid, robot in lab.robots.items():
             after = robot.commands(since=sent)
@@ -176,10 +221,13 @@ def test_operator_signal_stops_and_closes_every_robot_within_100_ms(tmp_path, si
     with record.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count > 0
+    stop_events = [e for e in recorded_events(record) if e[0] == "stop"]
+    assert len(stop_events) == 1
 
 
 def test_sigkill_leaves_robots_to_their_watchdogs(tmp_path):
-    with FakeLab(_moving(LAB4)) as lab:
+    # like a serial link or a wireless bridge: the robot does not see the client die
+    with FakeLab(_moving(LAB4), close_on_disconnect=False) as lab:
         fleet = lab.write_fleet(tmp_path / "fake.yaml")
         proc = _fleetctl(["run", "--fleet", str(fleet), "--duration", "60", "--no-record"])
         try:
@@ -191,11 +239,13 @@ def test_sigkill_leaves_robots_to_their_watchdogs(tmp_path):
         finally:
             proc.kill()
         for rid, robot in lab.robots.items():
-            assert robot.wait_for(lambda r: r.watchdog_tripped or np.allclose(r.commanded(), 0.0), timeout=3.0)
-            stopped = robot.wait_for(lambda r: np.allclose(r.velocity(), 0.0, atol=1e-3), timeout=4.0)
+            assert robot.wait_for(lambda r: r.watchdog_tripped, timeout=killed + 2.2 - time.monotonic()), \
+                f"{rid}: watchdog did not trip within 2 s of the kill"
+        for rid, robot in lab.robots.items():
+            # then it brakes at its deceleration (0.75 m/s² from at most 0.4 m/s)
+            stopped = robot.wait_for(lambda r: np.allclose(r.velocity(), 0.0, atol=1e-3),
+                                     timeout=killed + 2.9 - time.monotonic())
             assert stopped, f"{rid} still moving"
-            assert time.monotonic() - killed < 2.0 + 1.5  # watchdog 2 s, then braking
-            assert robot.watchdog_tripped or np.allclose(robot.commanded(), 0.0)
 
 
 def test_colliding_fleet_is_refused_then_forced(tmp_path):
