@@ -105,7 +105,7 @@ duration_option = click.option(
 def _load(path: str, limits) -> tuple[Fleet, str]:
     from fleetctl.runtime import with_limits
 
-    fleet, text, _ = load_fleet_with_source(path)
+    fleet, text = load_fleet_with_source(path)
     return (with_limits(fleet, *limits) if limits else fleet), text
 
 

@@ -447,8 +447,8 @@ def load_fleet(path: str | Path) -> Fleet:
     return load_fleet_with_source(path)[0]
 
 
-def load_fleet_with_source(path: str | Path) -> tuple[Fleet, str, dict[tuple, int]]:
-    """Like load_fleet, also returning the file's text and its line index."""
+def load_fleet_with_source(path: str | Path) -> tuple[Fleet, str]:
+    """Like load_fleet, also returning the file's text (a recording attaches it)."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -456,5 +456,4 @@ def load_fleet_with_source(path: str | Path) -> tuple[Fleet, str, dict[tuple, in
         raise ConfigError([ConfigProblem(str(path), None, "", exc.strerror or str(exc))]) from None
     except UnicodeDecodeError as exc:
         raise ConfigError([ConfigProblem(str(path), None, "", f"not UTF-8 text ({exc.reason} at byte {exc.start})")]) from None
-    fleet, lines = parse_fleet(text, str(path))
-    return fleet, text, lines
+    return parse_fleet(text, str(path))[0], text

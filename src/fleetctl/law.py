@@ -100,10 +100,6 @@ class ContainmentLaw:
         self.measured = fleet.feedforward == "measured"
         self.exact = fleet.followers == "exact"
 
-    def reset(self) -> None:
-        self._broadcast[:] = 0.0
-        self._w_main = 0.0
-
     def formation_at(self, t: float, ref: TrajectoryPoint, theta_n: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """c_ji(t), ċ_ji(t) for every leader edge (E×2)."""
         f = self.fleet.formation

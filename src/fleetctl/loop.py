@@ -23,7 +23,7 @@ from fleetctl.config import Fleet
 from fleetctl.errors import FleetError
 from fleetctl.kinematics import front_point, unicycle_command
 from fleetctl.law import ContainmentLaw
-from fleetctl.records import Event, RunInfo, Sink, TickRecord
+from fleetctl.records import Event, Sink, TickRecord
 from fleetctl.safety import GateInput, SafetyGate
 
 log = structlog.get_logger(__name__)
@@ -42,14 +42,12 @@ class ControlLoop:
         links: Mapping[str, RobotLink],
         clock: Clock,
         sinks: Sequence[Sink] = (),
-        info: RunInfo | None = None,
     ):
         self.fleet = fleet
         self.source = source
         self.links = links
         self.clock = clock
         self.sinks = list(sinks)
-        self.info = info
         self.law = ContainmentLaw(fleet)
         self.ids = self.law.graph.ids
         n = len(self.ids)

@@ -135,7 +135,7 @@ class Metrics:
             }
         )
 
-    def verdict(self, claims: bool = True) -> Verdict:
+    def verdict(self) -> Verdict:
         rows = self._rows
         if not rows:
             raise ValueError("no tick was run")
@@ -179,8 +179,7 @@ class Metrics:
             compute_p99_ms=float(np.percentile(comp, 99)),
         )
         v.events = list(self._events)
-        if claims:
-            v.claims = self._claims(v, all(r["nu_ok"] for r in rows))
+        v.claims = self._claims(v, all(r["nu_ok"] for r in rows))
         return v
 
     def _claims(self, v: Verdict, nu_ok: bool) -> list[Claim]:

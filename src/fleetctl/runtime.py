@@ -11,7 +11,7 @@ import contextlib
 import signal
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import structlog
@@ -52,7 +52,6 @@ class RunResult:
     plan: Plan
     record_path: Path | None
     ticks: int
-    extra: dict = field(default_factory=dict)
 
 
 def with_limits(fleet: Fleet, v_max: float | None, w_max: float | None) -> Fleet:
@@ -126,7 +125,7 @@ def run_fleet(
         from fleetctl.telemetry import Telemetry
 
         loop.sinks.append(Telemetry(fleet.telemetry, fleet.name, loop))
-    loop.info = info = RunInfo(
+    info = RunInfo(
         fleet=fleet,
         fleet_text=fleet_text,
         ids=loop.ids,
@@ -203,7 +202,7 @@ def run(
     """Load a fleet file and run it (see :func:`run_fleet`); records to ``record`` if given."""
     from fleetctl.recording import Recorder
 
-    fleet, text, _ = load_fleet_with_source(path)
+    fleet, text = load_fleet_with_source(path)
     if limits is not None:
         fleet = with_limits(fleet, *limits)
     sinks = [Recorder(record)] if record else []
