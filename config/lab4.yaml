@@ -1,11 +1,11 @@
 # The article's experiment (control-law.md §6.2): 4 AmigoBots on a lemniscate of Gerono.
 # R1 follows into the triangle R2, R3, R4; R4 is the main leader.
 #   fleetctl run --fleet config/lab4.yaml --dry-run   # simulated poses and robots
-#   fleetctl run --fleet config/lab4.yaml             # the lab: OptiTrack + AmigoBots
+#   fleetctl run --fleet config/lab4.yaml --limits 0.4 0.8   # the lab: OptiTrack + AmigoBots
 # The addresses below are loopback, where the fake lab answers on the same ports as the
-# real hardware (rehearse with: python -m tools.fakelab --fleet config/lab4.yaml
-# --write-fleet /tmp/lab4-fake.yaml). In the lab, set pose_source.settings.server to the
-# Motive PC and each robot's link to its serial port or wireless bridge.
+# real hardware (rehearse with: python -m tools.fakelab --fleet config/lab4.yaml). In the
+# lab, set pose_source.settings.server to the Motive PC and each robot's link to its
+# serial port or wireless bridge. A lab run needs limits (here or --limits 0.4 0.8).
 version: 1
 name: lab4
 rate_hz: 100
