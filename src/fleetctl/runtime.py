@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -33,6 +34,9 @@ from fleetctl.errors import FleetError, PoseSourceError
 from fleetctl.records import Event, RunInfo, Sink
 
 log = structlog.get_logger(__name__)
+
+#: GIL switch interval for a run on the wall clock, s (CPython's default is 0.005).
+REALTIME_SWITCH_INTERVAL_S = 0.0005
 
 
 class RunAborted(FleetError):
@@ -117,6 +121,11 @@ def run_fleet(
     after a preflight simulation from the measured poses (refused unless ``force``).
     """
     clock: Clock = SimClock() if dry_run and not realtime else MonotonicClock()
+    if isinstance(clock, MonotonicClock):
+        # The recorder's writer and the adapters' threads share the GIL with the loop; a short
+        # switch interval hands it back to a loop whose deadline has come within 0.5 ms
+        # instead of the default 5 ms.
+        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
     the_plan = plan(fleet)
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
