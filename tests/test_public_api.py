@@ -14,11 +14,23 @@ def test_all_is_sorted_and_exported():
 
 def test_core_imports_no_adapter():
     code = (
-        "import sys, fleetctl, fleetctl.cli, fleetctl.runtime, fleetctl.loop, fleetctl.law, fleetctl.recording;"
+        "import sys, fleetctl, fleetctl.cli, fleetctl.runtime, fleetctl.loop, fleetctl.law, fleetctl.recording,"
+        " fleetctl.replay, fleetctl.preflight, fleetctl.telemetry, fleetctl.analysis, fleetctl.safety;"
         "print([m for m in sys.modules if m.startswith('fleetctl_adapters') or m.startswith('tools')])"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_adapters_import_only_the_public_core():
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1] / "adapters"
+    for path in root.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("fleetctl."):
+                raise AssertionError(f"{path}: imports {node.module}; adapters use only `fleetctl`")
 
 
 def test_adapters_are_found_by_entry_point_and_unknown_names_list_the_known():

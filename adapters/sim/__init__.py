@@ -19,11 +19,11 @@ from fleetctl import (
     BodyPose,
     PoseFrame,
     PoseSourceBase,
+    PoseSourceError,
     RobotLinkBase,
     RobotStatus,
+    integrate_arc,
 )
-from fleetctl import PoseSourceError
-from fleetctl.kinematics import integrate_arc
 
 __all__ = ["SimPoseSource", "SimRobotLink", "SimWorld"]
 

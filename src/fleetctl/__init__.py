@@ -1,7 +1,8 @@
 """fleetctl: run a decentralized containment law on a fleet of differential-drive robots.
 
-The public surface: what adapters may use (the two interfaces, their base classes,
-the data types, the clocks and the errors) and the small scripting API.
+The public surface: what adapters may use (the two interfaces, their base classes, the
+data types, the clocks, the errors and the exact unicycle step a simulator needs). The
+scripting API is ``fleetctl.runtime`` (run, run_fleet) and ``fleetctl.config`` (load_fleet).
 """
 
 from fleetctl._adapters import (
@@ -14,6 +15,7 @@ from fleetctl._adapters import (
 )
 from fleetctl._types import EMPTY_FRAME, BodyPose, PoseFrame, RobotStatus
 from fleetctl.clock import Clock, MonotonicClock, SimClock
+from fleetctl.kinematics import integrate_arc
 from fleetctl.errors import (
     AdapterError,
     AdapterNotFound,
@@ -52,4 +54,5 @@ __all__ = [
     "SafetyStop",
     "SimClock",
     "__version__",
+    "integrate_arc",
 ]
