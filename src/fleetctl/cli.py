@@ -16,19 +16,27 @@ import time
 from pathlib import Path
 
 import click
-import numpy as np
 import structlog
 
 from fleetctl import __version__
 from fleetctl.analysis import Plan, plan
 from fleetctl.config import Adapter, Fleet, load_fleet_with_source
-from fleetctl.errors import ConfigError, FleetError
+from fleetctl.errors import (
+    EXIT_CLAIM,
+    EXIT_CONFIG,
+    EXIT_ERROR,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    EXIT_REFUSED,
+    EXIT_SAFETY,
+    ConfigError,
+)
 from fleetctl.metrics import Verdict
+from fleetctl.records import json_value
 from fleetctl.preflight import PreflightRefused
 from fleetctl.runtime import RunAborted
 from fleetctl.preflight import simulate as simulate_fleet
 
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_REFUSED, EXIT_SAFETY, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 5, 130
 
 
 def _default_fleet() -> str:
@@ -216,7 +224,7 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     v = result.verdict
     if as_json:
         out = v.to_dict() | {"reason": result.reason, "record": str(result.record_path) if result.record_path else None}
-        click.echo(json.dumps(out, indent=2, default=_json_default))
+        click.echo(json.dumps(out, indent=2, default=json_value))
     else:
         click.echo(format_verdict(fleet, v, result.reason))
         if result.record_path:
@@ -226,12 +234,6 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     if result.reason.startswith("safety:"):
         sys.exit(EXIT_SAFETY)
     sys.exit(EXIT_OK if v.ok else EXIT_CLAIM)
-
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    raise TypeError(type(obj))
 
 
 def format_verdict(fleet: Fleet, v: Verdict, reason: str) -> str:

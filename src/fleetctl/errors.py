@@ -15,6 +15,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: The command line's exit statuses (README, "Command line").
+EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_REFUSED, EXIT_SAFETY, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 5, 130
+
 
 class FleetError(Exception):
     """Base of every error fleetctl raises on purpose."""

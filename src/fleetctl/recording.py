@@ -57,7 +57,7 @@ import structlog
 from mcap.writer import CompressionType, Writer
 
 from fleetctl import __version__, foxglove
-from fleetctl.records import FLEET_STATE_SCHEMA, Event, RunInfo, TickRecord, fleet_state
+from fleetctl.records import FLEET_STATE_SCHEMA, Event, RunInfo, TickRecord, fleet_state, json_value
 from fleetctl.reference import trajectory_point
 
 log = structlog.get_logger(__name__)
@@ -360,7 +360,7 @@ class _Session:
         self.cached: dict[str, bytes] = {}  # constant messages, encoded once
         self.seen_dropped = 0
         self.origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
-        self.encode = json.JSONEncoder(separators=(",", ":"), default=_json_default).encode
+        self.encode = json.JSONEncoder(separators=(",", ":"), default=json_value).encode
 
     # -------------------------------------------------------------- setup
 
@@ -580,11 +580,3 @@ def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> 
     return np.array([trajectory_point(fleet.trajectory, float(t)).p for t in ts])
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (set, tuple)):
-        return list(obj)
-    return str(obj)

@@ -115,6 +115,17 @@ def fleet_state(record: TickRecord, info: RunInfo) -> dict:
     }
 
 
+def json_value(obj: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy values, arrays, sets and tuples."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (set, tuple)):
+        return list(obj)
+    return str(obj)
+
+
 def _xy(a: np.ndarray) -> dict:
     return {"x": float(a[0]), "y": float(a[1])}
 

@@ -11,9 +11,10 @@ import json
 import sys
 
 import click
-import numpy as np
 
-EXIT_OK, EXIT_CLAIM = 0, 3
+from fleetctl.errors import EXIT_CLAIM, EXIT_OK
+from fleetctl.records import json_value
+
 
 
 @click.command("replay")
@@ -42,19 +43,12 @@ def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool,
         avoid = rec.fleet.avoidance
         out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.w, plots_dir)]
     if as_json:
-        click.echo(json.dumps(out, indent=2, default=_json_default))
+        click.echo(json.dumps(out, indent=2, default=json_value))
     else:
         click.echo(format_report(rec, out, v, again))
     failed = not v.ok or (again is not None and not again.identical)
     sys.exit(EXIT_CLAIM if failed else EXIT_OK)
 
-
-def _json_default(obj):
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, tuple):
-        return list(obj)
-    raise TypeError(type(obj))
 
 
 def format_report(rec, out: dict, v, again) -> str:
