@@ -537,14 +537,11 @@ def _failed_sends(rec: Recording, ids: tuple[str, ...]) -> dict[str, set[int]]:
 
 
 def _operator_resumes(rec: Recording) -> dict[int, list[str]]:
-    """tick → robots the operator confirmed before it, inferred: with ``link_resume:
-    operator`` a lost link clears only on a confirmation (which the loop does not record),
-    so a ``resume`` of ``link_lost`` at tick k means one came before tick k."""
-    if rec.fleet.safety.link_resume != "operator":
-        return {}
+    """tick → robots the operator confirmed before it: the gate records each confirmation
+    as an ``operator_resume`` event at the first tick after it arrived."""
     out: dict[int, list[str]] = {}
     for e in rec.events:
-        if e["kind"] == "resume" and e["reason"].startswith("link_lost"):
+        if e["kind"] == "operator_resume":
             out.setdefault(e["tick"], []).extend(e.get("robots", ()))
     return out
 
