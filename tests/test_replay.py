@@ -228,3 +228,21 @@ def test_a_file_that_is_not_a_recording_fails_in_one_line(tmp_path):
         read_recording(junk)
     out = _replay(junk)
     assert out.exit_code == 1 and out.output.startswith("error: RecordingError:")
+
+
+def test_the_articles_simulation_recorded_and_audited(tmp_path, sim8_path):
+    """The whole 72 s of sim8: run, record, replay with recompute and plots, as a user would."""
+    from click.testing import CliRunner
+
+    record, plots = tmp_path / "sim8.mcap", tmp_path / "plots"
+    ran = CliRunner().invoke(main, ["run", "--fleet", str(sim8_path), "--dry-run", "--record", str(record)])
+    assert ran.exit_code == 0, ran.output
+    assert f"recorded to {record}" in ran.output
+    out = CliRunner().invoke(main, ["replay", str(record), "--recompute", "--plots", str(plots)])
+    assert out.exit_code == 0, out.output
+    assert "complete" in out.output and "every claim holds" in out.output
+    assert "7201 ticks" in out.output and "0.2446 m" in out.output
+    assert "identical to the recorded ones, bit for bit" in out.output
+    for name in ("trajectories", "errors", "controls", "distances"):
+        png = (plots / f"{name}.png").read_bytes()
+        assert png.startswith(b"\x89PNG") and len(png) > 20_000
