@@ -20,7 +20,7 @@ import json
 import struct
 from pathlib import Path
 
-from mcap.exceptions import McapError
+from mcap.exceptions import InvalidMagic, McapError
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
 from pydantic import BaseModel, ConfigDict, Field
@@ -64,6 +64,8 @@ class ReplayPoseSource(PoseSourceBase):
             messages = _read_frames(path)
         except OSError as exc:
             raise PoseSourceError(f"replay: cannot read {path}: {exc}") from exc
+        except InvalidMagic as exc:
+            raise PoseSourceError(f"replay: {path} is not an MCAP recording") from exc
         messages, self._torn = messages
         if not messages:
             raise PoseSourceError(f"replay: {path} holds no {POSES_TOPIC} frames")
@@ -113,6 +115,8 @@ def _read_frames(path: Path) -> tuple[list[tuple[int, dict]], str | None]:
                     topics[record.id] = record.topic
                 elif isinstance(record, Message) and topics.get(record.channel_id) == POSES_TOPIC:
                     out.append((record.log_time, json.loads(record.data)))
+        except InvalidMagic:
+            raise
         except _TORN as exc:
             return sorted(out, key=lambda m: m[1]["tick"]), f"{type(exc).__name__}: {exc}"
     return sorted(out, key=lambda m: m[1]["tick"]), None
