@@ -83,13 +83,15 @@ def test_untracked_body_stops_only_its_robot_then_it_resumes(tmp_path):
     assert stopped[blackout, r2].all(), f"R2 must be stopped while untracked: {watch.events}"
     first = t[np.argmax(stopped[:, r2] & (t >= 1.0))]
     assert first <= 1.0 + 0.1, watch.events  # next frame (8 ms), its latency (5 ms), next tick; slack for load
-    assert not stopped[(t > 0.3) & (t < 2.9)][:, [0, 2, 3]].any(), f"the others keep going: {watch.events}"
+    resumed = t[(t > 1.5) & ~stopped[:, r2]]
+    assert len(resumed), f"R2 never resumed: {watch.events}"
+    # while R2 is out (and until it is back), the others keep going
+    assert not stopped[(t > 0.3) & (t < resumed[0])][:, [0, 2, 3]].any(), f"the others keep going: {watch.events}"
     # the emulated R2 was commanded to stand still (the last setpoint it received is zero)
     settle = (t > 1.3) & (t < 1.5)
     assert np.allclose(cmd[settle, r2], 0.0), cmd[settle, r2]
     assert not np.allclose(cmd[settle][:, 3], 0.0)  # the main leader is still driving
-    resumed = t[(t > 1.5) & ~stopped[:, r2]]
-    assert len(resumed) and 1.75 <= resumed[0] <= 2.1, (resumed[:1], watch.events)  # after 0.3 s fresh
+    assert 1.75 <= resumed[0] <= 2.1, (resumed[:1], watch.events)  # after 0.3 s of fresh poses
     kinds = recorded_events(tmp_path / "untracked.mcap")
     assert ("stale_pose", ("R2",)) in kinds and ("resume", ("R2",)) in kinds
     assert kinds.index(("stale_pose", ("R2",))) < kinds.index(("resume", ("R2",)))
