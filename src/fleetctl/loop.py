@@ -179,6 +179,7 @@ class ControlLoop:
             now_ns=start_ns,
             frame=frame,
             link_status=dict(zip(self.ids, statuses)),
+            send_failed=tuple(rid for rid, failed in zip(self.ids, self._send_failed) if failed),
             source_status=dict(getattr(self.source, "status", dict)()),
         )
         for sink in self.sinks:

@@ -129,6 +129,7 @@ TIMING_SCHEMA = {
         "lateness_s": {"type": "number", "description": "start − deadline, s"},
         "compute_s": {"type": "number", "description": "the tick's work time, s"},
         "dropped": {"type": "integer", "description": "records the recorder dropped so far"},
+        "send_failed": {"type": "array", "items": {"type": "string"}, "description": "robots whose send raised"},
     },
 }
 
@@ -465,7 +466,7 @@ class _Session:
             self._add(POSES_TOPIC, t, pose_frame_message(rec.tick, rec.frame))
         self._add(TIMING_TOPIC, t, {
             "tick": rec.tick, "t_ns": rec.t_ns, "now_ns": rec.now_ns, "lateness_s": rec.lateness_s,
-            "compute_s": rec.compute_s, "dropped": self.stats.dropped,
+            "compute_s": rec.compute_s, "dropped": self.stats.dropped, "send_failed": list(rec.send_failed),
         })
         self._status(rec)
         if visual and self.visual_every and rec.tick % self.visual_every == 0:

@@ -59,6 +59,7 @@ class TickRecord:
     now_ns: int = 0  # clock ns at which the tick's work started
     frame: Any = None  # the PoseFrame the tick used, as the pose source delivered it
     link_status: dict = field(default_factory=dict)  # robot id -> RobotStatus
+    send_failed: tuple[str, ...] = ()  # robots whose send raised this tick
     source_status: dict = field(default_factory=dict)  # the pose source's counters
 
 

@@ -443,12 +443,8 @@ def recompute(rec: Recording, listed: int = 20) -> Recompute:
     """Feed the recorded frames, clock times and link statuses through a fresh
     :class:`~fleetctl.loop.ControlLoop` with the recorded config, from tick 0, and compare
     its commands (and the safety gate's events) with the recorded ones, exact float
-    equality. ``listed``: differences kept in full.
-
-    What the loop does not record is inferred from its effects: a failed send from the
-    ``link_lost`` it raises next tick (exact for the first failure; with ``link_resume:
-    auto`` a longer outage would resume earlier here), an operator's confirmation from the
-    ``resume`` of ``link_lost`` it caused."""
+    equality. ``listed``: differences kept in full. Failed sends come from ``/fleet/timing``
+    and the operator's confirmations from their ``operator_resume`` events."""
     from fleetctl.loop import ControlLoop
 
     fleet, ids = rec.fleet, rec.ids
@@ -522,17 +518,11 @@ def _robot_status(s: dict) -> RobotStatus:
 
 
 def _failed_sends(rec: Recording, ids: tuple[str, ...]) -> dict[str, set[int]]:
-    """Ticks whose send failed, inferred: a ``link_lost`` at tick k while the robot's
-    status was healthy means its send at tick k − 1 raised (the loop records no more)."""
-    statuses = _status_by_tick(rec, ids)
+    """Ticks whose send failed, per robot, as ``/fleet/timing`` recorded them."""
     out: dict[str, set[int]] = {}
-    for e in rec.events:
-        if e["kind"] != "link_lost" or e.get("tick", 0) < 1:
-            continue
-        for rid in e.get("robots", ()):
-            s = statuses(e["tick"], rid)
-            if s.connected and not s.lost:
-                out.setdefault(rid, set()).add(e["tick"] - 1)
+    for k, timing in rec.timing.items():
+        for rid in timing.get("send_failed", ()):
+            out.setdefault(rid, set()).add(k)
     return out
 
 
