@@ -164,6 +164,9 @@ def format_plan(fleet: Fleet, p: Plan) -> str:
         "conditions:",
     ]
     lines += [f"  [{'ok' if c.holds else '--'}] {c.name}: {c.detail}" for c in p.conditions]
+    unplaced = [r.id for r in fleet.robots if r.id not in fleet.sim.initial]
+    if unplaced:
+        lines.append(f"\nnote: sim.initial has no start pose for {', '.join(unplaced)}: a dry run needs one")
     return "\n".join(lines)
 
 

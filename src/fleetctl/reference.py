@@ -79,7 +79,8 @@ def scale(scaling, t: float) -> tuple[float, float]:
     if isinstance(scaling, CosineScale):
         om = 2 * math.pi / scaling.period
         return 1 + scaling.amplitude * (1 - math.cos(om * t)), scaling.amplitude * om * math.sin(om * t)
-    assert isinstance(scaling, PiecewiseLinearScale)
+    if not isinstance(scaling, PiecewiseLinearScale):
+        raise TypeError(f"unknown scaling {scaling!r}")
     times = [p[0] for p in scaling.points]
     values = [p[1] for p in scaling.points]
     if t <= times[0] or t >= times[-1] or len(times) == 1:
