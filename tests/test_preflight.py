@@ -66,3 +66,25 @@ def test_run_refuses_then_force_runs_with_a_recorded_warning(colliding, tmp_path
     forced_events = [e for e in events if e["kind"] == "preflight_forced"]
     assert forced_events and forced_events[0]["level"] == "warning"
     assert "collision predicted" in forced_events[0]["reason"]
+
+
+def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path), "--limits", "0.5", "2",
+         "--duration", "72", "--no-record"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    try:
+        time.sleep(1.5)  # importing, then simulating 72 s: the preflight is still running
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, out
+    assert "stopped before the first tick: SIGINT" in out
+    assert "verdict" not in out  # no tick ran, so no robot was ever commanded
