@@ -230,6 +230,13 @@ def wait_for(predicate, timeout: float = 5.0, what: str = "condition") -> None:
         pause.wait(0.005)
 
 
+def require_loopback_multicast() -> None:
+    """Fail (not skip) when loopback does not carry multicast: on this project's machines,
+    CI's included, it does, so a failure here means the test cannot show what it claims."""
+    problem = loopback_multicast_problem()
+    assert problem is None, f"this machine's loopback does not carry multicast: {problem}"
+
+
 def loopback_multicast_problem(group: str = "239.255.42.99") -> str | None:
     """None if this machine's loopback carries multicast (probed with an ephemeral
     port, TTL 0, interface 127.0.0.1), else why not."""

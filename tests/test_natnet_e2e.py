@@ -12,7 +12,7 @@ import struct
 import threading
 
 import pytest
-from natnet_helpers import V3, V3_DEV, fake_context, loopback_multicast_problem, wait_for
+from natnet_helpers import V3, V3_DEV, fake_context, require_loopback_multicast, wait_for
 
 from fleetctl import EMPTY_FRAME, PoseSourceError
 from fleetctl_adapters.natnet import NatNetPoseSource
@@ -122,9 +122,7 @@ def test_unicast_120_hz_every_frame_delivered(rig, version):
 
 @pytest.mark.parametrize("version", ["3.0", "4.2"])
 def test_multicast_120_hz_every_frame_delivered(rig, version):
-    problem = loopback_multicast_problem()
-    if problem:
-        pytest.skip(f"this machine's loopback does not carry multicast: {problem}")
+    require_loopback_multicast()
     make_streamer, make_source = rig
     rec = Recorder()
     streamer = make_streamer(feed=rec.feed, version=version, multicast=True, stream=False)
@@ -140,9 +138,7 @@ def test_multicast_120_hz_every_frame_delivered(rig, version):
 
 
 def test_multicast_2x_needs_group_and_port_from_config(rig):
-    problem = loopback_multicast_problem()
-    if problem:
-        pytest.skip(f"this machine's loopback does not carry multicast: {problem}")
+    require_loopback_multicast()
     make_streamer, make_source = rig
     streamer = make_streamer(version="2.9", multicast=True)
     source = make_source(streamer, "amigo1", multicast=True, data_port=streamer.data_port,
@@ -310,9 +306,7 @@ def test_no_server_is_a_pose_source_error(rig):
 
 
 def test_configured_version_when_the_server_cannot_be_asked(rig):
-    problem = loopback_multicast_problem()
-    if problem:
-        pytest.skip(f"this machine's loopback does not carry multicast: {problem}")
+    require_loopback_multicast()
     make_streamer, make_source = rig
     streamer = make_streamer(version="4.1", multicast=True)
     source = make_source(streamer, "2", handshake=False, natnet_version="4.1",
