@@ -93,17 +93,15 @@ def _velocity_bounds(fleet: Fleet, law: ContainmentLaw, m_dot: float, c_dot: np.
     U = np.zeros(g.n)
     U[g.main] = m_dot + r2 * k.k_m
     # ν_i averages its neighbours' terms U_j + ‖ċ_ji‖ + √2 k_f: a bound once every U_j is
-    # known, so sweep outward from the main leader (a graph with a leader cycle stays ∞).
+    # known, so sweep outward from the main leader (a leader left on a cycle stays ∞).
     known = {g.main}
     for _ in range(len(g.leaders)):
-        for e, (i, j) in enumerate(zip(g.leader_dst, g.leader_src)):
-            if i not in known and all(s in known for s in g.leader_src[g.leader_dst == i]):
-                terms = [U[s] + c_dot[f] for f, s in enumerate(g.leader_src) if g.leader_dst[f] == i]
-                U[i] = max(terms) + r2 * k.k_f
+        for i in g.secondary:
+            edges = np.flatnonzero(g.leader_dst == i)
+            if i not in known and all(g.leader_src[e] in known for e in edges):
+                U[i] = max(U[g.leader_src[e]] + c_dot[e] for e in edges) + r2 * k.k_f
                 known.add(int(i))
-    for i in g.secondary:
-        if int(i) not in known:
-            U[i] = math.inf
+    U[[i for i in g.secondary if int(i) not in known]] = math.inf
     if len(g.followers):
         leader_set = set(g.leaders.tolist())
         n_leaders = np.zeros(g.n)

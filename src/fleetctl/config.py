@@ -352,7 +352,13 @@ def _clean_loc(loc: tuple) -> tuple:
     return tuple(p for p in loc if isinstance(p, int) or "[" not in str(p) and p not in _TAGS)
 
 
-_TAGS = {"lemniscate", "circle", "line", "constant", "cosine", "piecewise_linear", "float"}
+def _kinds(*models: type[BaseModel]) -> set[str]:
+    return {m.model_fields["kind"].annotation.__args__[0] for m in models}
+
+
+#: Tags pydantic puts in an error's path for the union branch it tried: the discriminated
+#: unions' kinds, and ``float`` for a follower weight tried in place of a leader vector.
+_TAGS = _kinds(Lemniscate, Circle, Line, ConstantScale, CosineScale, PiecewiseLinearScale) | {"float"}
 
 
 def _problems(exc: ValidationError, file: str, lines: dict[tuple, int]) -> list[ConfigProblem]:

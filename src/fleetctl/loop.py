@@ -22,7 +22,7 @@ from fleetctl.clock import Clock
 from fleetctl.config import Fleet
 from fleetctl.errors import FleetError
 from fleetctl.kinematics import front_point, unicycle_command
-from fleetctl.law import ContainmentLaw
+from fleetctl.law import ContainmentLaw, pairwise_distances
 from fleetctl.records import Event, Sink, TickRecord
 from fleetctl.safety import GateInput, SafetyGate
 
@@ -144,9 +144,10 @@ class ControlLoop:
         out = self.law.compute(t, z, th, active=self._seen)
         v, w, u, saturated = unicycle_command(out.u, th, self.l, self.v_max, self.w_max)
         statuses = [link.status() for link in self.links.values()]
+        distances = pairwise_distances(z)  # once a tick, for the gate and the sinks
         decision = self.safety.check(
             GateInput(t, np.where(self._seen[:, None], z, np.nan), th, v, w, valid, statuses,
-                      self._send_failed, (start_ns - deadline_ns) * 1e-9)
+                      self._send_failed, (start_ns - deadline_ns) * 1e-9, distances)
         )
         v, w, stopped = decision.v, decision.w, decision.stopped
         self.law.note_main_turn_rate(w[self.law.graph.main])
@@ -166,6 +167,7 @@ class ControlLoop:
             pose_valid=valid,
             pose_age_s=age,
             front=z,
+            distances=distances,
             target=out.target,
             nominal=out.nominal,
             repulsive=out.repulsive,

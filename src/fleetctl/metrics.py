@@ -12,7 +12,6 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
-from fleetctl.law import pairwise_distances
 from fleetctl.records import RunInfo, TickRecord
 
 #: Errors must stay below this after the transient (control-law.md §7), m.
@@ -112,7 +111,7 @@ class Metrics:
 
     def on_tick(self, rec: TickRecord) -> None:
         z, err = rec.front, np.hypot(*(rec.front - rec.target).T)
-        dist = pairwise_distances(z) if len(z) > 1 else np.array([math.inf])
+        dist = rec.distances if len(z) > 1 else np.array([math.inf])
         inside = (
             inside_hull(z[self.followers], z[self.leaders]) if self.followers else np.zeros(0, dtype=bool)
         )

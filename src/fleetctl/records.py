@@ -46,6 +46,7 @@ class TickRecord:
     pose_valid: np.ndarray
     pose_age_s: np.ndarray
     front: np.ndarray
+    distances: np.ndarray  # ‖z_r − z_s‖ for r < s, in np.triu_indices order, m
     target: np.ndarray
     nominal: np.ndarray
     repulsive: np.ndarray

@@ -27,6 +27,7 @@ from fleetctl._types import EMPTY_FRAME, BodyPose, PoseFrame, RobotStatus
 from fleetctl.clock import SimClock
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError, LinkError
+from fleetctl.law import pairwise_distances
 from fleetctl.metrics import Metrics, Verdict
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.recording import (
@@ -268,7 +269,7 @@ def _tick_record(s: Series, k: int) -> TickRecord:
     return TickRecord(
         tick=int(s.tick[k]), t=float(s.t[k]), t_ns=int(s.t_ns[k]), ref_p=s.ref[k, :2], ref_v=s.ref[k, 2:],
         pose=s.pose[k], pose_valid=s.pose_valid[k], pose_age_s=np.full(n, math.nan), front=s.front[k],
-        target=s.target[k], nominal=s.nominal[k], repulsive=s.repulsive[k], u=s.u[k], v=s.v[k], w=s.w[k],
+        distances=pairwise_distances(s.front[k]), target=s.target[k], nominal=s.nominal[k], repulsive=s.repulsive[k], u=s.u[k], v=s.v[k], w=s.w[k],
         saturated=s.saturated[k], stopped=s.stopped[k], lateness_s=float(s.lateness_s[k]),
         compute_s=float(s.compute_s[k]), now_ns=int(s.now_ns[k]),
     )

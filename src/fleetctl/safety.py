@@ -23,8 +23,9 @@ from fleetctl.records import Event
 
 @dataclass
 class GateInput:
-    """One tick's facts: t (s), front points z (n×2, m), headings θ (rad), the law's (v, w),
-    which poses are fresh, link statuses, links whose send failed, the tick's lateness (s)."""
+    """One tick's facts: t (s), front points z (n×2, m; NaN for a robot never seen), headings
+    θ (rad), the law's (v, w), which poses are fresh, link statuses, links whose send failed,
+    the tick's lateness (s) and, optionally, the pairwise front-point distances."""
 
     t: float
     z: np.ndarray
@@ -35,6 +36,7 @@ class GateInput:
     statuses: Sequence[RobotStatus]
     send_failed: np.ndarray
     lateness_s: float
+    distances: np.ndarray | None = None  # pairwise ‖z_r − z_s‖ (triu order), if the caller has them
 
 
 @dataclass
@@ -70,6 +72,7 @@ class SafetyGate:
         self.ids = tuple(ids)
         self.v_max, self.w_max, self.l = v_max, w_max, l
         n = len(ids)
+        self._pairs = np.triu_indices(n, 1)
         self.d = fleet.avoidance.d
         self.hard = self.cfg.hard_distance_m or 0.75 * self.d
         self.reasons: list[set[str]] = [set() for _ in range(n)]  # why each robot is stopped
@@ -132,7 +135,7 @@ class SafetyGate:
                 continue
             if math.isnan(self._fresh_since[k]):
                 self._fresh_since[k] = inp.t
-            if inp.t - self._fresh_since[k] >= self.cfg.pose_resume_s or inp.t == 0.0:
+            if inp.t - self._fresh_since[k] >= self.cfg.pose_resume_s:
                 self._set(k, "stale_pose", False)
 
     def _links(self, inp: GateInput) -> None:
@@ -194,16 +197,17 @@ class SafetyGate:
         at the commanded velocities, so that the robots brake before the limit. (Above d
         the law itself keeps the pair apart; a straight-line prediction there would only
         cry wolf during the avoidance manoeuvres.)"""
-        seen = np.flatnonzero(~np.isnan(inp.z[:, 0]))
-        if len(seen) < 2:
+        r, s = self._pairs
+        seen = ~np.isnan(inp.z[:, 0])
+        both = seen[r] & seen[s]
+        if not both.any():
             return []
-        ahead = inp.z + self._front_velocity(inp) * self.cfg.distance_lookahead_s
-        now, later = pairwise_distances(inp.z[seen]), pairwise_distances(ahead[seen])
-        close = np.flatnonzero((now < self.hard) | ((now < self.d) & (later < self.hard)))
+        now = pairwise_distances(inp.z) if inp.distances is None else inp.distances
+        later = pairwise_distances(inp.z + self._front_velocity(inp) * self.cfg.distance_lookahead_s)
+        close = np.flatnonzero(both & ((now < self.hard) | ((now < self.d) & (later < self.hard))))
         if len(close) == 0:
             return []
-        r, s = np.triu_indices(len(seen), 1)
-        hit = sorted({int(seen[i]) for c in close for i in (r[c], s[c])})
+        hit = sorted({int(i) for c in close for i in (r[c], s[c])})
         if self.cfg.on_hard_distance == "all":
             hit = list(range(len(self.ids)))
         new = [k for k in hit if "estop" not in self.reasons[k]]
