@@ -9,10 +9,12 @@ velocity their neighbours broadcast at the previous tick, as a decentralized fle
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import pdist
 
 from fleetctl.config import Avoidance, Fleet
 from fleetctl.graph import Graph, compile_graph
@@ -70,9 +72,18 @@ def repulsion(z: np.ndarray, avoid: Avoidance, active: np.ndarray | None = None)
     return psi
 
 
+@functools.lru_cache(maxsize=8)
+def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(r, s) of every pair r < s of n robots, in ``np.triu_indices`` order (built once per n)."""
+    return np.triu_indices(n, 1)
+
+
 def pairwise_distances(z: np.ndarray) -> np.ndarray:
-    """‖z_r − z_s‖ for r < s, in ``np.triu_indices`` order (like scipy's pdist)."""
-    r, s = np.triu_indices(len(z), 1)
+    """‖z_r − z_s‖ for r < s, in ``pair_indices`` order. scipy's pdist above a few dozen
+    robots, where its C loop wins; below that its call overhead dominates (measured)."""
+    if len(z) > 24:
+        return pdist(z)
+    r, s = pair_indices(len(z))
     d = z[r] - z[s]
     return np.hypot(d[:, 0], d[:, 1])
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from fleetctl._types import RobotStatus
 from fleetctl.config import Fleet, Geofence
-from fleetctl.law import pairwise_distances
+from fleetctl.law import pair_indices, pairwise_distances
 from fleetctl.records import Event
 
 
@@ -72,7 +72,7 @@ class SafetyGate:
         self.ids = tuple(ids)
         self.v_max, self.w_max, self.l = v_max, w_max, l
         n = len(ids)
-        self._pairs = np.triu_indices(n, 1)
+        self._pairs = pair_indices(n)
         self.d = fleet.avoidance.d
         self.hard = self.cfg.hard_distance_m or 0.75 * self.d
         self.reasons: list[set[str]] = [set() for _ in range(n)]  # why each robot is stopped
