@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError
 
+from fleetctl.law import pair_indices
 from fleetctl.records import RunInfo, TickRecord
 
 #: Errors must stay below this after the transient (control-law.md §7), m.
@@ -105,7 +106,7 @@ class Metrics:
         self.leaders = [k for k, r in enumerate(info.roles) if r != "follower"]
         self.secondary = [k for k in self.leaders if k != self.main]
         self.followers = [k for k, r in enumerate(info.roles) if r == "follower"]
-        self.pairs = np.array(np.triu_indices(len(info.ids), 1)).T
+        self.pairs = np.array(pair_indices(len(info.ids))).T
         self.d = info.fleet.avoidance.d
         self.U = None if self.bounds is None else np.array([self.bounds[i] for i in info.ids])
 
