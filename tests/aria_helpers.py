@@ -27,7 +27,7 @@ FAST = {
 }
 #: A quicker-turning AmigoBot so the square stays short (the driver learns these
 #: limits from the CONFIGpac like any others).
-QUICK = Dynamics(max_v=0.5, max_w=3.0, accel=1.0, decel=1.0, rot_accel=8.0, rot_decel=8.0)
+QUICK = Dynamics(max_v=0.5, max_w=3.0, accel=1.0, decel=1.0, rot_accel=5.0, rot_decel=5.0)
 
 
 @dataclass

@@ -111,7 +111,9 @@ def test_config_packet_fields_in_the_documented_order():
     cfg = parse_config(payload)
     assert (cfg.robot_type, cfg.subtype, cfg.name) == ("Pioneer", "amigo", "Cfg")
     assert (cfg.trans_vel_top_mm_s, cfg.rot_vel_top_deg_s) == (500, 120)
-    assert (cfg.trans_acc_top_mm_s2, cfg.rot_acc_top_deg_s2) == (300, 100)
+    # TOP accelerations: the emulator's FLASH TOPs where it models them, else its accelerations.
+    acc_top, rot_acc_top = getattr(dyn, "accel_top", dyn.accel), getattr(dyn, "rot_accel_top", dyn.rot_accel)
+    assert (cfg.trans_acc_top_mm_s2, cfg.rot_acc_top_deg_s2) == (round(acc_top * 1000), round(math.degrees(rot_acc_top)))
     assert cfg.sip_cycle_ms == 100 and cfg.watchdog_ms == 1500
     cut = payload.index(b"Cfg\0") + 5  # through the SIP cycle byte: no WATCHDOG
     assert parse_config(payload[:cut]).watchdog_ms is None
