@@ -77,6 +77,25 @@ def wire_frame(payload: bytes) -> bytes:
     return bytes([_FA, _FB, len(payload) + 2]) + payload + bytes([ck // 256, ck % 256])
 
 
+_REGIONS = ("header", "length", "payload")
+
+
+def _corrupt_regions(where: str) -> frozenset[str]:
+    """``"header,length"`` -> {"header", "length"}; ``"any"`` is all three."""
+    names = {w.strip() for w in where.split(",") if w.strip()}
+    if "any" in names:
+        names = set(_REGIONS)
+    unknown = names - set(_REGIONS)
+    if unknown or not names:
+        raise ValueError(f"corrupt where: expected header, length, payload or any, got {where!r}")
+    return frozenset(names)
+
+
+def _region(index: int) -> str:
+    """Which part of a wire frame byte ``index`` is (checksum counts as payload)."""
+    return "header" if index < 2 else "length" if index == 2 else "payload"
+
+
 def decode_argument(payload: bytes) -> tuple[int, int | str | None]:
     """(command number, argument): int with its sign, str, or None."""
     number, rest = payload[0], payload[1:]
@@ -145,6 +164,16 @@ class Dynamics:
     rot_decel: float = 2.5
     estop_decel: float = 2.0  # E_STOP overrides the normal deceleration
     estop_rot_decel: float = 6.0
+    # FLASH TOP (de)acceleration limits reported in the CONFIGpac: ARIA caps every
+    # SETA/SETRA (and its own decelerations) at them, so they must cover the decels.
+    # Never below the working values (raised to them if set lower).
+    accel_top: float = 1.0  # 1000 mm/s²
+    rot_accel_top: float = math.radians(300.0)  # 300 deg/s²
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "accel_top", max(self.accel_top, self.accel, self.decel))
+        object.__setattr__(self, "rot_accel_top",
+                           max(self.rot_accel_top, self.rot_accel, self.rot_decel))
 
 
 @dataclass(frozen=True)
@@ -271,6 +300,18 @@ class RobotCore:
         self.v_set = self.w_set = 0.0
         self.last_command_t = self._t or 0.0
 
+    def place(self, pose: tuple[float, float, float]) -> None:
+        """Put the robot at ``pose`` at rest; odometry keeps its reading (encoders
+        do not count a carried robot), so the odometry origin moves with it."""
+        odo = self.odometry()
+        x, y, th = (float(c) for c in pose)
+        oth = _wrap(th - odo[2])
+        c, s = math.cos(oth), math.sin(oth)
+        self.origin = (x - (c * odo[0] - s * odo[1]), y - (s * odo[0] + c * odo[1]), oth)
+        self.pose = (x, y, _wrap(th))
+        self.v = self.w = self.v_set = self.w_set = 0.0
+        self.estop_latched = False
+
     def close_session(self) -> None:
         """CLOSE (or a simulator client leaving): motors and sonar off, no more SIPs."""
         with self.lock:
@@ -304,15 +345,16 @@ class RobotCore:
     def _setting_or_motion(self, number: int, value: int) -> None:
         d = self.dyn
         if number == 5:  # SETA: + accel, - decel, mm/s²
+            # the firmware clips to the FLASH TOP values
             if value > 0:
-                self.accel = min(value / 1000.0, 5.0)
+                self.accel = min(value / 1000.0, d.accel_top)
             elif value < 0:
-                self.decel = min(-value / 1000.0, 5.0)
+                self.decel = min(-value / 1000.0, d.accel_top)
         elif number == 23:  # SETRA, deg/s²
             if value > 0:
-                self.rot_accel = math.radians(value)
+                self.rot_accel = min(math.radians(value), d.rot_accel_top)
             elif value < 0:
-                self.rot_decel = math.radians(-value)
+                self.rot_decel = min(math.radians(-value), d.rot_accel_top)
         elif number == 6:
             self.v_lim = min(d.max_v, abs(value) / 1000.0)
         elif number == 10:
@@ -438,7 +480,9 @@ class RobotCore:
 
         deg = math.degrees
         data = b"\x20" + s("Pioneer") + s(self.subclass) + s("EMU0001") + b"\0"
-        data += i(deg(d.max_w), d.max_v * 1000, deg(d.rot_accel), d.accel * 1000, 0) + s(self.name)
+        # ROTACCTOP / TRANSACCTOP bound accelerations and decelerations alike
+        data += i(deg(d.max_w), d.max_v * 1000, deg(d.rot_accel_top), d.accel_top * 1000, 500)
+        data += s(self.name)
         data += bytes([self.sip_cycle_ms, 0, 0]) + i(0, 1) + b"\0"  # SIP ms, HOSTBAUD, AUX1BAUD; gripper, front sonar; rear
         data += i(115, 0, self.watchdog_s * 1000) + b"\0"  # LOWBATTERY dV, REVCOUNT, WATCHDOG ms; NORMALMPACS
         data += i(0, 0, 0, 0)  # STALLVAL, STALLCOUNT, JOYVEL, JOYRVEL
@@ -508,6 +552,12 @@ class AmigoBotEmulator:
         self._delay_s = 0.0
         self._corrupt_p = 0.0
         self._corrupt_n = 0
+        self._corrupt_until = 0.0
+        self._corrupt_where = frozenset({"payload"})
+        self._dropped_until = math.inf
+        self._kick = False
+        self.start_pose = tuple(float(c) for c in initial_pose)
+        self.frames_corrupted = 0
         self._out: deque[tuple[float, bytes]] = deque()
         self._in: deque[tuple[float, bytes]] = deque()
         # counters
@@ -643,13 +693,29 @@ class AmigoBotEmulator:
 
     # -- faults ----------------------------------------------------------------------
 
-    def drop_link(self) -> None:
+    def drop_link(self, seconds: float | None = None) -> None:
         """Cut the link: a TCP client is disconnected and new ones refused; a pty goes
-        silent. Lasts until :meth:`restore_link`."""
+        silent. Lasts ``seconds`` (None: until :meth:`restore_link`)."""
+        self._dropped_until = math.inf if seconds is None else time.monotonic() + seconds
         self._dropped = True  # the robot's thread disconnects the client
 
     def restore_link(self) -> None:
         self._dropped = False
+
+    def disconnect(self) -> None:
+        """Close the TCP connection once (a bridge reset); the client may reconnect at once."""
+        self._kick = True
+
+    def place(self, pose: tuple[float, float, float]) -> None:
+        """Carry the robot to ``pose`` (x m, y m, theta rad, world frame): it stands still,
+        its setpoints are zeroed and its odometry reads on as if it had not moved."""
+        with self.core.lock:
+            self.core.step(time.monotonic())
+            self.core.place(pose)
+
+    def reset(self) -> None:
+        """Back to the start pose, at rest (a rehearsal can begin again)."""
+        self.place(self.start_pose)
 
     def set_silent(self, silent: bool = True) -> None:
         """Radio out of range: the connection stays up but no byte passes either way."""
@@ -659,9 +725,18 @@ class AmigoBotEmulator:
         """Delay every byte, both ways, by ``seconds``."""
         self._delay_s = max(0.0, seconds)
 
-    def corrupt(self, probability: float = 0.0, count: int = 0) -> None:
-        """Flip one bit in outgoing frames: each with ``probability``, and the next ``count``."""
+    def corrupt(self, probability: float = 0.0, count: int = 0, where: str = "payload",
+                seconds: float = 0.0) -> None:
+        """Flip one bit in outgoing frames: each with ``probability``, the next ``count``,
+        and every frame for the next ``seconds``.
+
+        :param where: which bytes may be hit, comma-separated: ``header`` (FA FB),
+            ``length`` (the count byte), ``payload`` (type .. checksum), or ``any``.
+            A hit header or length makes the client hunt for the next frame (resync).
+        """
+        self._corrupt_where = _corrupt_regions(where)
         self._corrupt_p, self._corrupt_n = probability, count
+        self._corrupt_until = time.monotonic() + seconds if seconds > 0 else 0.0
 
     def inject(self, data: bytes) -> None:
         """Send raw bytes to the client now (garbage, stray headers, a forged packet)."""
@@ -687,8 +762,11 @@ class AmigoBotEmulator:
             timeout = max(0.0, min(next_sip - now, 0.02))
             for key, _ in self._selector.select(timeout):
                 self._on_ready(key.data)
-            if self._dropped and self._client is not None:
+            if self._dropped and time.monotonic() >= self._dropped_until:
+                self._dropped = False
+            if (self._dropped or self._kick) and self._client is not None:
                 self._client_left()
+            self._kick = False
             now = time.monotonic()
             self._process_input(now)
             self.core.step(now)
@@ -768,14 +846,18 @@ class AmigoBotEmulator:
     def _send(self, frame: bytes, raw: bool = False) -> None:
         if self._silent or self._dropped:
             return
-        if not raw and (self._corrupt_n > 0 or self._rng.random() < self._corrupt_p):
+        now = time.monotonic()
+        if not raw and (self._corrupt_n > 0 or now < self._corrupt_until
+                        or self._rng.random() < self._corrupt_p):
             self._corrupt_n = max(0, self._corrupt_n - 1)
             frame = self._flip_bit(frame)
-        self._out.append((time.monotonic() + self._delay_s, frame))
+            self.frames_corrupted += 1
+        self._out.append((now + self._delay_s, frame))
 
     def _flip_bit(self, frame: bytes) -> bytes:
         data = bytearray(frame)
-        i = self._rng.randrange(3, len(data))  # payload or checksum: the frame stays findable
+        positions = [i for i in range(len(data)) if _region(i) in self._corrupt_where]
+        i = self._rng.choice(positions)
         data[i] ^= 1 << self._rng.randrange(8)
         return bytes(data)
 
@@ -865,16 +947,26 @@ class AmigoBotFleet:
 _HELP = """commands (robot numbers start at 1):
   pose [i]              true pose and commanded velocity
   log i [n]             last n received commands (default 10)
-  drop i | restore i    cut / restore the link
+  drop i [SECONDS]      cut the link (TCP client closed, new ones refused) for SECONDS,
+                        or until restore i
+  restore i             restore the link
+  kick i                close the TCP connection once (the client may reconnect)
   silent i on|off       radio out of range
   delay i SECONDS       latency both ways
-  corrupt i P [N]       flip a bit in each SIP with probability P (and the next N)
+  corrupt i P [N] [WHERE]
+                        flip a bit in each frame sent with probability P (and in the next N);
+                        WHERE: payload (default), header, length, any, or a comma list
+  corrupt-for i SECONDS [WHERE]
+                        flip a bit in every frame sent for SECONDS (WHERE default any)
   stall i left|right|both|none
   battery i VOLTS
+  reset [i]             carry robot i (default all) back to its start pose, at rest
+  help
   quit"""
 
 
-_CONSOLE_VERBS = {"pose", "log", "drop", "restore", "silent", "delay", "corrupt", "stall", "battery"}
+_CONSOLE_VERBS = {"pose", "log", "drop", "restore", "kick", "silent", "delay", "corrupt",
+                  "corrupt-for", "stall", "battery", "reset"}
 
 
 def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
@@ -889,8 +981,12 @@ def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
         return _HELP
     if verb not in _CONSOLE_VERBS:
         return f"unknown command {verb!r}; try help"
-    robots = fleet.robots if verb == "pose" and not args else [fleet[int(args[0]) - 1]]
+    robots = fleet.robots if verb in ("pose", "reset") and not args else [fleet[int(args[0]) - 1]]
     rest = args[1:]
+    if verb == "reset":
+        for r in robots:
+            r.reset()
+        return "ok"
     if verb == "pose":
         return "\n".join(
             f"{r.core.name}: pose {tuple(round(c, 4) for c in r.true_pose())} commanded "
@@ -899,11 +995,15 @@ def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
     r = robots[0]
     actions: dict[str, Callable[[], object]] = {
         "log": lambda: "\n".join(str(c) for c in r.commands()[-int(rest[0] if rest else 10):]),
-        "drop": r.drop_link,
+        "drop": lambda: r.drop_link(float(rest[0]) if rest else None),
         "restore": r.restore_link,
+        "kick": r.disconnect,
         "silent": lambda: r.set_silent(rest[0] == "on"),
         "delay": lambda: r.set_delay(float(rest[0])),
-        "corrupt": lambda: r.corrupt(float(rest[0]), int(rest[1]) if len(rest) > 1 else 0),
+        "corrupt": lambda: r.corrupt(float(rest[0]), int(rest[1]) if len(rest) > 1 else 0,
+                                     rest[2] if len(rest) > 2 else "payload"),
+        "corrupt-for": lambda: r.corrupt(0.0, 0, rest[1] if len(rest) > 1 else "any",
+                                         seconds=float(rest[0])),
         "stall": lambda: r.stall(None if rest[0] == "none" else rest[0]),
         "battery": lambda: r.set_battery(float(rest[0])),
     }
@@ -912,7 +1012,9 @@ def _console_command(fleet: AmigoBotFleet, line: str) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.amigobot_emulator", description=__doc__.split("\n\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m tools.amigobot_emulator", description=__doc__,
+                                 epilog="console " + _HELP,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--robots", type=int, default=1, help="number of robots (default 1)")
     ap.add_argument("--base-port", type=int, default=8101, help="first TCP port; 0 = free ports")
     ap.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
