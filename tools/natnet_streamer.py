@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import random
 import selectors
 import socket
 import struct
@@ -258,6 +259,19 @@ class NatNetStreamer:
     :param clock_frequency: server tick rate, Hz. ``clock_epoch_s``: how far the server
         clock runs ahead of the host's monotonic clock, s.
     :param unicast_timeout_s: forget a unicast client silent this long (None: never).
+    :param loop_frames: play a take of this many frames back in a loop, as Motive's
+        playback does: frame numbers run ``first_frame`` .. ``first_frame + loop_frames
+        - 1`` and start again, the timestamp is the take's time (it restarts too), frame
+        params bit 0x04 (edit mode) is set; the hardware stamps stay live, as they
+        are stamped when the frame is sent. None: live, numbers only rise.
+    :param position_noise_m, heading_noise_rad: standard deviations of the Gaussian
+        noise added to every planar pose (the tracking jitter of a real system).
+    :param network_delay_s: extra delay of every frame on its way to the client, s
+        (after Motive has stamped it, so it shows as transit latency).
+    :param loss: probability that a frame is lost on the wire.
+    :param occlusion_rate_hz, occlusion_s: each body is occluded (streamed as not
+        tracked) about ``occlusion_rate_hz`` times a second, ``occlusion_s`` each time.
+    :param seed: seed of the noise, loss and occlusion random numbers.
     """
 
     def __init__(self, bodies: Mapping[str, int], feed: PoseFeed | None = None, *,
@@ -267,7 +281,27 @@ class NatNetStreamer:
                  clock_frequency: int = 10_000_000, clock_epoch_s: float = 1000.0,
                  camera_latency_s: float = 0.0045, motive_latency_s: float = 0.0008,
                  up_axis: str = "y", first_frame: int = 1,
-                 unicast_timeout_s: float | None = None, app_name: str = "Motive") -> None:
+                 unicast_timeout_s: float | None = None, app_name: str = "Motive",
+                 loop_frames: int | None = None, position_noise_m: float = 0.0,
+                 heading_noise_rad: float = 0.0, network_delay_s: float = 0.0,
+                 loss: float = 0.0, occlusion_rate_hz: float = 0.0, occlusion_s: float = 0.3,
+                 seed: int = 0) -> None:
+        if loop_frames is not None and loop_frames < 1:
+            raise ValueError(f"loop_frames must be at least 1, got {loop_frames}")
+        if not 0.0 <= loss <= 1.0:
+            raise ValueError(f"loss is a probability, got {loss}")
+        self.loop_frames = loop_frames
+        self.first_frame = first_frame
+        self.position_noise_m = position_noise_m
+        self.heading_noise_rad = heading_noise_rad
+        self.network_delay_s = network_delay_s
+        self.loss = loss
+        self.occlusion_rate_hz = occlusion_rate_hz
+        self.occlusion_s = occlusion_s
+        self._rng = random.Random(seed)
+        self._occluded_until: dict[str, float] = {}
+        self._in_flight: deque[tuple[int, bytes]] = deque()  # (due monotonic ns, datagram)
+        self.frames_lost = 0
         self.bodies = dict(bodies)
         self.feed = feed or self._row_feed
         self.version = version_tuple(version)
@@ -358,6 +392,14 @@ class NatNetStreamer:
 
     def resume_stream(self) -> None:
         self._streaming.set()
+
+    @property
+    def streaming(self) -> bool:
+        return self._streaming.is_set()
+
+    def is_hidden(self, name: str) -> str | None:
+        """"untracked", "absent" or None: how a body is hidden by set_tracked/set_present."""
+        return "absent" if name in self._absent else "untracked" if name in self._untracked else None
 
     def skip_frames(self, n: int) -> None:
         """Lose the next ``n`` frame numbers on the wire (they are never sent)."""
@@ -474,12 +516,17 @@ class NatNetStreamer:
         deadline = time.monotonic_ns()
         while not self._stop.is_set():
             if not self._streaming.is_set():  # paused: wait, then restart the clock
+                self._in_flight.clear()
                 self._streaming.wait()
                 deadline = time.monotonic_ns()
                 continue
-            wait = (deadline - time.monotonic_ns()) * 1e-9
+            self._deliver_due()
+            due = self._in_flight[0][0] if self._in_flight else deadline
+            wait = (min(deadline, due) - time.monotonic_ns()) * 1e-9
             if wait > 0 and self._stop.wait(wait):
                 return
+            if time.monotonic_ns() < deadline:
+                continue  # woke for a delayed frame, not for the next one
             self._emit(deadline, latency_s)
             deadline += period_ns
             if time.monotonic_ns() - deadline > 10 * period_ns:  # fell far behind: no burst
@@ -496,21 +543,42 @@ class NatNetStreamer:
         if self._stop.wait(latency_s):
             return
         with self._lock:
-            number = self._next_frame
+            count = self._next_frame
             self._next_frame += 1
+        number, take_time = self._playback(count)
         mid = self.server_ticks(mid_ns)
         received = mid + int(self.camera_latency_s * self.clock_frequency)
         send_ns = time.monotonic_ns()
         content = FrameContent(
-            frame_number=number, bodies=bodies, timestamp=self._frames_made / self.rate_hz,
+            frame_number=number, bodies=bodies,
+            timestamp=self._frames_made / self.rate_hz if take_time is None else take_time,
             mid_exposure=mid, data_received=received,
             transmit=max(self.server_ticks(send_ns), received), software_latency=latency_s,
+            params=0x04 if self.loop_frames else 0,  # edit mode: playing a take back
         )
         self._frames_made += 1
         datagram = encode_frame(self.version, content)
+        if self.loss and self._rng.random() < self.loss:
+            self.frames_lost += 1
+            return
         self.sent.append(SentFrame(number, mid_ns, send_ns, bodies))
-        self._send_data(datagram)
+        if self.network_delay_s > 0:
+            self._in_flight.append((send_ns + int(self.network_delay_s * 1e9), datagram))
+        else:
+            self._send_data(datagram)
         self.frames_sent += 1
+
+    def _playback(self, count: int) -> tuple[int, float | None]:
+        """(frame number, take time s or None when live) of the ``count``-th frame."""
+        if not self.loop_frames:
+            return count, None
+        k = (count - self.first_frame) % self.loop_frames
+        return self.first_frame + k, k / self.rate_hz
+
+    def _deliver_due(self) -> None:
+        now = time.monotonic_ns()
+        while self._in_flight and self._in_flight[0][0] <= now:
+            self._send_data(self._in_flight.popleft()[1])
 
     def _states(self, poses: Mapping[str, MocapPose | tuple[float, float, float]]) -> list[BodyState]:
         out = []
@@ -519,8 +587,8 @@ class NatNetStreamer:
                 continue
             pose = poses[name]
             if not isinstance(pose, MocapPose):
-                pose = planar_to_mocap(*pose, up_axis=self.up_axis)
-            tracked = name not in self._untracked
+                pose = planar_to_mocap(*self._noisy(pose), up_axis=self.up_axis)
+            tracked = name not in self._untracked and not self._occluded(name)
             if tracked:
                 self._last_pose[name] = pose
             else:  # Motive keeps sending the last solved pose of a lost body
@@ -528,6 +596,25 @@ class NatNetStreamer:
             out.append(BodyState(body_id, pose.position, pose.orientation,
                                  pose.mean_error if tracked else 0.0, tracked))
         return out
+
+    def _noisy(self, pose: tuple[float, float, float]) -> tuple[float, float, float]:
+        x, y, theta = pose
+        if self.position_noise_m > 0:
+            x += self._rng.gauss(0.0, self.position_noise_m)
+            y += self._rng.gauss(0.0, self.position_noise_m)
+        if self.heading_noise_rad > 0:
+            theta += self._rng.gauss(0.0, self.heading_noise_rad)
+        return x, y, theta
+
+    def _occluded(self, name: str) -> bool:
+        """Random occlusions: a Poisson start rate per body, a fixed length each."""
+        now = time.monotonic()
+        if now < self._occluded_until.get(name, 0.0):
+            return True
+        if self.occlusion_rate_hz > 0 and self._rng.random() < self.occlusion_rate_hz / self.rate_hz:
+            self._occluded_until[name] = now + self.occlusion_s
+            return True
+        return False
 
     def _row_feed(self) -> dict[str, tuple[float, float, float]]:
         return {name: (0.5 * k, 0.0, 0.0) for k, name in enumerate(self.bodies)}
@@ -568,9 +655,39 @@ def _parse_body(text: str) -> tuple[str, int]:
     return name, int(body_id)
 
 
+def add_mocap_options(parser: argparse.ArgumentParser) -> None:
+    """The mocap imperfections, shared by this tool and the fake lab."""
+    g = parser.add_argument_group("mocap imperfections")
+    g.add_argument("--noise-position", type=float, default=0.0, metavar="M",
+                   help="std of Gaussian noise on each position axis, m (0)")
+    g.add_argument("--noise-heading", type=float, default=0.0, metavar="RAD",
+                   help="std of Gaussian noise on the heading, rad (0)")
+    g.add_argument("--latency", type=float, default=0.0, metavar="S",
+                   help="extra network delay of every frame, s (0; Motive's own ~5 ms "
+                        "system latency is always there)")
+    g.add_argument("--loss", type=float, default=0.0, metavar="P",
+                   help="probability that a frame is lost (0)")
+    g.add_argument("--occlusion-rate", type=float, default=0.0, metavar="PER_S",
+                   help="occlusions per body per second: the body is streamed as not tracked (0)")
+    g.add_argument("--occlusion-time", type=float, default=0.3, metavar="S",
+                   help="length of each occlusion, s (0.3)")
+    g.add_argument("--loop", type=int, default=None, metavar="FRAMES",
+                   help="play back a take of FRAMES frames in a loop, as Motive's playback "
+                        "(frame numbers and timestamps restart every loop)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the random imperfections (0)")
+
+
+def mocap_options(args: argparse.Namespace) -> dict:
+    """NatNetStreamer keyword arguments from :func:`add_mocap_options`' options."""
+    return {"position_noise_m": args.noise_position, "heading_noise_rad": args.noise_heading,
+            "network_delay_s": args.latency, "loss": args.loss,
+            "occlusion_rate_hz": args.occlusion_rate, "occlusion_s": args.occlusion_time,
+            "loop_frames": args.loop, "seed": args.seed}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tools.natnet_streamer",
-                                     description="Stream NatNet frames like OptiTrack Motive.")
+    parser = argparse.ArgumentParser(prog="python -m tools.natnet_streamer", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--version", default="3.0", help="NatNet version, 2.5 to 4.2 (3.0)")
     parser.add_argument("--rate", type=float, default=120.0, help="frames per second (120)")
     parser.add_argument("--address", default="127.0.0.1", help="address to serve on (127.0.0.1)")
@@ -582,18 +699,21 @@ def main(argv: Sequence[str] | None = None) -> int:
                         help="a rigid body (repeatable; default amigo1:1 .. amigo4:4)")
     parser.add_argument("--untracked", action="append", default=[], metavar="NAME",
                         help="stream this body as not tracked")
-    parser.add_argument("--motion", choices=("static", "circle"), default="circle")
+    parser.add_argument("--motion", choices=("static", "circle"), default="circle",
+                        help="bodies still in a row, or driving round a circle (circle)")
     parser.add_argument("--radius", type=float, default=1.0, help="circle radius, m")
     parser.add_argument("--period", type=float, default=30.0, help="circle lap time, s")
-    parser.add_argument("--up-axis", choices=("y", "z"), default="y")
+    parser.add_argument("--up-axis", choices=("y", "z"), default="y",
+                        help="Motive's up axis (y, its default)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many s")
+    add_mocap_options(parser)
     args = parser.parse_args(argv)
     bodies = dict(args.body or [(f"amigo{k}", k) for k in range(1, 5)])
     feed = _circle_feed(list(bodies), args.radius, args.period) if args.motion == "circle" else None
     streamer = NatNetStreamer(
         bodies, feed, version=args.version, rate_hz=args.rate, multicast=args.multicast,
         address=args.address, command_port=args.command_port, group=args.group,
-        data_port=args.data_port, up_axis=args.up_axis,
+        data_port=args.data_port, up_axis=args.up_axis, **mocap_options(args),
     )
     for name in args.untracked:
         streamer.set_tracked(name, False)

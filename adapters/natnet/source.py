@@ -77,6 +77,9 @@ class NatNetPoseSource(PoseSourceBase):
         self.frames_delivered = 0
         self.unknown_bodies = 0
         self.model_definitions_received = 0
+        self._ids_seen: set[int] = set()
+        self._tracking: dict[str, list[int]] = {k: [0, 0] for k in self._keys}  # valid, not
+        self._version_from = "settings" if settings.version_override else None
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -122,6 +125,7 @@ class NatNetPoseSource(PoseSourceBase):
                 log.warning("natnet server did not answer; using configured version",
                             version=s.natnet_version)
             self._decoder.version = s.version_override
+            self._version_from = "settings"
             return
         if not supported(info.natnet_version):
             raise PoseSourceError(f"NatNet: server speaks NatNet {info.natnet_version}, "
@@ -131,6 +135,7 @@ class NatNetPoseSource(PoseSourceBase):
                         server=str(info.natnet_version), configured=s.natnet_version)
         self.server_info = info
         self._decoder.version = Version(*info.natnet_version)
+        self._version_from = "server"
         if info.clock_frequency:
             self._frequency = info.clock_frequency
 
@@ -194,8 +199,8 @@ class NatNetPoseSource(PoseSourceBase):
 
     def _on_frame(self, frame: FrameOfData, receive_ns: int) -> None:
         self.frames_received += 1
-        capture_ns, latency = self._timing(frame, receive_ns)
-        if not self._sequence.accept(frame.frame_number, capture_ns):
+        capture_ns, latency, order_ns = self._timing(frame, receive_ns)
+        if not self._sequence.accept(frame.frame_number, capture_ns, order_ns):
             return
         out = PoseFrame(self._bodies(frame), capture_ns, receive_ns, frame.frame_number, latency)
         self._frame = out  # one reference swap: the loop's latest() never waits
@@ -206,8 +211,12 @@ class NatNetPoseSource(PoseSourceBase):
         for callback in self._listeners:
             callback(out)
 
-    def _timing(self, frame: FrameOfData, receive_ns: int) -> tuple[int, dict[str, float]]:
-        """(capture time on the host clock, latencies in s) of one frame."""
+    def _timing(self, frame: FrameOfData, receive_ns: int) -> tuple[int, dict[str, float], int | None]:
+        """(capture time on the host clock, latencies in s, send order) of one frame.
+
+        The send order tells a late datagram from a looped take (sequence.py): the
+        transmit stamp when there is one, else the host-mapped capture time.
+        """
         f = self._frequency
         tx = frame.transmit_ticks
         if tx and f:  # NatNet 3.0+: the hardware stamps
@@ -219,14 +228,18 @@ class NatNetPoseSource(PoseSourceBase):
             if mid:
                 latency["camera"] = (rcv - mid) / f
             # mid-exposure 0: the cameras give no exposure time; take the next best stamp
-            return ticks_to_ns(mid or rcv or tx, f) + offset, latency
+            return ticks_to_ns(mid or rcv or tx, f) + offset, latency, tx_ns
         if frame.timestamp is not None:  # 2.6+: seconds since Motive started
             ts_ns = round(frame.timestamp * 1e9)
-            return ts_ns + self._sync.update(receive_ns, ts_ns), {}
-        return receive_ns, {}
+            # a looped take's timestamp jumps back, which resets the sync: capture ≈ now
+            capture = ts_ns + self._sync.update(receive_ns, ts_ns)
+            return capture, {}, capture
+        return receive_ns, {}, None
 
     def _bodies(self, frame: FrameOfData) -> dict[str, BodyPose]:
         by_id = {rb.id: rb for rb in frame.rigid_bodies}
+        if len(self._ids_seen) < 256:
+            self._ids_seen.update(by_id)
         if self._names and any(i not in self._names for i in by_id):
             self.unknown_bodies += 1
             if self._client is not None:
@@ -237,7 +250,8 @@ class NatNetPoseSource(PoseSourceBase):
         for key, rb_id in self._wanted:
             rb = by_id.get(rb_id)
             if rb is not None:
-                out[key] = self._body_pose(rb)
+                out[key] = pose = self._body_pose(rb)
+                self._tracking[key][0 if pose.valid else 1] += 1
         return out
 
     def _body_pose(self, rb: RigidBody) -> BodyPose:
@@ -257,7 +271,7 @@ class NatNetPoseSource(PoseSourceBase):
         now = self._now_ns()
         last = self._last_frame_ns
         age = (now - last) * 1e-9 if last is not None else None
-        seq, client, info = self._sequence, self._client, self.server_info
+        seq, client, info, dec = self._sequence, self._client, self.server_info, self._decoder
         errors = dict(self._decoder.errors)
         return {
             "stale": age is None or age > self.settings.stale_timeout_s,
@@ -287,7 +301,97 @@ class NatNetPoseSource(PoseSourceBase):
             "callback_errors": client.callback_errors if client is not None else 0,
             "datagrams": client.datagrams if client is not None else 0,
             "model_definitions": self.model_definitions_received,
+            # start-up diagnostics: what arrived, whatever it was
+            "datagrams_received": dec.datagrams,
+            "datagrams_decoded": sum(dec.decoded.values()),
+            "decoded": dict(dec.decoded),
+            "version_from": self._version_from,
+            "versions_advertised": list(dec.versions_advertised),
+            "versions_seen": dict(dec.versions_seen),
+            "rigid_body_ids_seen": sorted(self._ids_seen),
+            "body_tracking": {k: {"tracked": v[0], "untracked": v[1]}
+                              for k, v in self._tracking.items()},
         }
+
+    def describe_failure(self) -> str:
+        """One paragraph, for a person: why no tracked pose has arrived (or that poses
+        do arrive), from what did arrive. Safe to call at any time, from any thread."""
+        st = self.status()
+        s = self.settings
+        where = f"{s.server}:{s.command_port}"
+        transport = st["transport"] or "not chosen"
+        n, ok = st["datagrams_received"], st["datagrams_decoded"]
+        frames = st["decoded"].get("frame", 0)
+        if self._client is None and n == 0:
+            return f"The NatNet pose source for {where} was not started."
+        server = st["server"]
+        said = (f"Motive ({server['app']} {server['app_version']}, NatNet "
+                f"{server['natnet_version']}) answered at {where}" if server else
+                f"Motive did not answer the handshake at {where}")
+        if n == 0:
+            hint = ("check the Motive PC's address (pose_source.settings.server), that streaming "
+                    "is on in Motive (Broadcast Frame Data) with its Local Interface on the NIC "
+                    "facing this host (not loopback), and that UDP 1510-1511 passes its firewall")
+            return f"No NatNet datagram arrived at all: {said}. {hint[0].upper()}{hint[1:]}."
+        if frames == 0:
+            return self._no_frames(st, said, n, ok, transport)
+        if st["frames_delivered"] == 0:
+            return (f"{frames} frames arrived but none was delivered: {st['reordered']} older than "
+                    f"frame {st['last_frame_number']} ({st['duplicates']} duplicates). The frame "
+                    "numbers went back without a newer send time; is another Motive streaming?")
+        return self._bodies_report(st, frames)
+
+    def _no_frames(self, st: dict[str, Any], said: str, n: int, ok: int, transport: str) -> str:
+        errors = {k: v for k, v in st["errors"].items() if v}
+        head = f"{n} datagrams, {ok} decoded, 0 frames of data"
+        if not errors:
+            where = (f"multicast {self._endpoints.group}:{self._endpoints.data_port} joined on "
+                     f"{self._endpoints.local_address}" if self._endpoints and self._endpoints.multicast
+                     else "unicast to the command socket")
+            return (f"{head}: {said}, but no frame came ({transport}: {where}). Check that Motive "
+                    "is streaming (not paused) and, in multicast, that local_address is this "
+                    "host's NIC facing Motive and the group and data port match Motive's.")
+        kinds = ", ".join(f"{v} {k.replace('_', ' ')}" for k, v in
+                          sorted(errors.items(), key=lambda kv: -kv[1]))
+        used = st["natnet_version"]
+        used_short = ".".join(used.split(".")[:2]) if used else None
+        fits = {k: v for k, v in st["versions_seen"].items() if k != "none"}
+        if fits:
+            best = max(fits, key=fits.get)
+            source = {"server": "from the server info", "settings": "from natnet_version"}.get(
+                st["version_from"], "")
+            advertised = st["versions_advertised"]
+            told = f"; the server advertised {', '.join(advertised)}" if advertised else ""
+            return (f"{head}: {kinds}. The frames read exactly as NatNet {best}, but the client "
+                    f"decodes NatNet {used_short} ({source}{told}). Set "
+                    f"pose_source.settings.natnet_version to a {best} version (e.g. "
+                    f"\"{best.split('-')[0]}\"), or check which server streams to this port.")
+        if used is None:
+            return (f"{head}: {kinds}. No NatNet version is known ({said}); set "
+                    "pose_source.settings.natnet_version or let the handshake reach Motive.")
+        return (f"{head}: {kinds}, and no known NatNet layout reads them: something other "
+                f"than Motive sends to this port, or the datagrams are damaged ({said}; "
+                f"last error: {st['last_error'] or 'none'}).")
+
+    def _bodies_report(self, st: dict[str, Any], frames: int) -> str:
+        problems = []
+        if st["unresolved_bodies"]:
+            known = sorted(set(self._names.values()))
+            problems.append(f"bodies {st['unresolved_bodies']} are not in Motive's model "
+                            f"definitions (known: {known or 'none yet'})")
+        ids = set(st["rigid_body_ids_seen"])
+        for key, rb_id in st["bodies"].items():
+            t = st["body_tracking"].get(key, {"tracked": 0, "untracked": 0})
+            if rb_id not in ids:
+                problems.append(f"{key!r} (streaming id {rb_id}) is in no frame (ids seen: "
+                                f"{sorted(ids) or 'none'})")
+            elif t["tracked"] == 0:
+                problems.append(f"{key!r} (id {rb_id}) is streamed but never tracked "
+                                f"({t['untracked']} frames with tracking valid off)")
+        lead = f"{frames} frames of data, {st['frames_delivered']} delivered"
+        if not problems:
+            return f"{lead}; every robot's body has been tracked. Poses are arriving."
+        return f"{lead}, but " + "; ".join(problems) + "."
 
 
 def _server_dict(info: ServerInfo | None) -> dict[str, Any] | None:
