@@ -83,6 +83,40 @@ class PacketType(IntEnum):
 
 SIP_TYPES = frozenset({PacketType.SIP_STOPPED, PacketType.SIP_MOVING})
 RESET_TYPES = frozenset({PacketType.RESET, PacketType.RESET_FE})
+#: Every robot-to-client type aria-protocol.md names: SYNC echoes and the SYNC2
+#: reply, CONFIGpac, the SIP family (ARIA times any 0x3_ type as a SIP), AMRISim's
+#: SIMSTAT 0x62, the old AmigoBot's playlist 0xD0 and the reset types. ENCODERpac
+#: and IOpac come only on request, which the link never makes.
+SERVER_TYPES = frozenset({0x00, 0x01, 0x02, 0x20, *range(0x30, 0x40), 0x62, 0xD0, 0xFE, 0xFF})
+#: A SIP's fixed part runs from the type byte through the sonar count (§4).
+SIP_FIXED_BYTES = 20
+#: Offset of the SIP's sonar count, whose readings follow at 3 bytes each.
+SIP_SONAR_COUNT_AT = 19
+#: The SYNC2 reply: type byte and three NUL-terminated strings (§2).
+SYNC2_MIN_PAYLOAD = 4
+
+
+def plausible_server_frame(buf: bytes | bytearray, count: int) -> bool:
+    """False if the robot cannot have sent a frame that starts like ``buf``.
+
+    ``buf`` begins at the ``FA`` of a frame whose count byte is ``count`` and may
+    hold only part of it; what it holds is judged against aria-protocol.md: a
+    known server type, and the least length of a SIP (fixed part plus its sonar
+    readings) or of a SYNC2 reply. Decides nothing it cannot see yet.
+    """
+    if len(buf) < 4:
+        return True
+    ptype, size = buf[3], count - 2
+    if ptype not in SERVER_TYPES:
+        return False
+    if ptype in SIP_TYPES:
+        if size < SIP_FIXED_BYTES:
+            return False
+        at = 3 + SIP_SONAR_COUNT_AT
+        return len(buf) <= at or size >= SIP_FIXED_BYTES + 3 * buf[at]
+    if ptype == PacketType.SYNC2:
+        return size >= SYNC2_MIN_PAYLOAD
+    return True
 
 
 def checksum(payload: bytes) -> int:

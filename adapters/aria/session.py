@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import structlog
 
 from fleetctl import LinkError, LinkTimeout
-from fleetctl_adapters.aria.packet import SIP_TYPES, Command, PacketType, command
+from fleetctl_adapters.aria.packet import SIP_TYPES, Command, PacketType, command, plausible_server_frame
 from fleetctl_adapters.aria.receiver import PacketReceiver
 from fleetctl_adapters.aria.settings import AriaSettings
 from fleetctl_adapters.aria.sip import Identity, RobotConfig, Sip, is_sip, parse_config, parse_sip, parse_sync2
@@ -47,7 +47,8 @@ class PacketStream:
 
     def __init__(self, port: Port, cancel: threading.Event) -> None:
         self.port = port
-        self.receiver = PacketReceiver()
+        # Robot-to-client traffic only: a frame of impossible type or length is a false header.
+        self.receiver = PacketReceiver(check=plausible_server_frame)
         self._queue: deque[bytes] = deque()
         self._cancel = cancel
 
@@ -78,7 +79,7 @@ class PacketStream:
 class Session:
     """An open, enabled connection and what the robot told us about itself.
 
-    v_max: m/s, w_max: rad/s: the limits commands are clamped to.
+    v_max: m/s, w_max: rad/s: the limits beyond which the link refuses a command.
     sip_period_s: the robot's SIP cycle, s.
     """
 
