@@ -10,8 +10,8 @@ import pytest
 import serial
 from pydantic import ValidationError
 
-from fleetctl import LinkError, LinkTimeout, RobotLink
-from fleetctl_adapters.aria import AMIGO, AMIGO_SH, AriaRobotLink, AriaSettings
+from fleetctl import FleetError, LinkError, LinkTimeout, RobotLink
+from fleetctl_adapters.aria import AMIGO, AMIGO_SH, AriaRobotLink, AriaSettings, CommandRefused
 from tools.amigobot_emulator import TRACK_M
 from tests.aria_helpers import QUICK, RawClient, Robot, angle_diff, context, emulator, link, no_thread_leak, wait_until
 
@@ -176,17 +176,50 @@ def test_stop_commands_zero_at_once_and_estop_sends_e_stop(emulator, link):
     assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), 1.0)  # keep-alives re-assert zero
 
 
-def test_commands_are_clamped_to_the_robots_limits_keeping_the_arc(emulator, link):
+def test_a_command_within_the_limits_is_carried_unchanged_to_the_wire_resolution(emulator, link):
     emu = emulator("amigo", "Limits")  # CONFIGpac TOPs: 500 mm/s, 50 deg/s
     lk = link(emu, v_max=0.3)
     lk.connect()
-    lk.send(0.6, 0.5)  # v over the fleet file's 0.3 m/s: both halve
-    assert emu.wait_for(lambda e: e.commanded() == pytest.approx((0.3, math.radians(14)), abs=1e-9), 1.0)
-    lk.send(0.0, 5.0)  # over the robot's ROTVELTOP of 50 deg/s
-    assert emu.wait_for(lambda e: e.commanded() == pytest.approx((0.0, math.radians(50)), abs=1e-9), 1.0)
-    assert lk.counters.clamped == 2
+    for (v, w), wire in [
+        ((0.3, math.radians(50)), (0.3, math.radians(50))),  # exactly at both limits
+        ((-0.1234, 0.5), (-0.123, math.radians(29))),  # VEL/RVEL round to 1 mm/s and 1 deg/s
+        ((0.3004, -math.radians(50.4)), (0.3, -math.radians(50))),  # past a limit by less than that rounding
+    ]:
+        lk.send(v, w)
+        assert emu.wait_for(lambda e: e.commanded() == pytest.approx(wire, abs=1e-9), 1.0), (v, w)
+    assert lk.counters.refused == 0
     setv = [c.arg for c in emu.commands() if c.name in ("SETV", "SETRV")]
     assert setv == [300, 50]  # the robot is told the same limits
+
+
+@pytest.mark.parametrize(
+    "v, w, limit",
+    [(0.6, 0.5, "v_max=0.3000"), (0.0, 5.0, "w_max=0.8727"), (0.301, 0.0, "v_max"), (math.nan, 0.0, "v_max")],
+    ids=["over-fleet-v_max", "over-ROTVELTOP", "one-mm/s-over", "nan"],
+)
+def test_a_command_beyond_the_limits_is_refused_loudly_and_the_robot_stopped(emulator, link, v, w, limit):
+    emu = emulator("amigo", "Limits")
+    lk = link(emu, v_max=0.3)
+    lk.connect()
+    lk.send(0.25, 0.2)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 2.0)
+    with pytest.raises(CommandRefused) as info:
+        lk.send(v, w)
+    err = info.value
+    assert isinstance(err, LinkError) and isinstance(err, FleetError)  # the loop's send handler catches it
+    assert err.robot_id == "a1" and str(err).startswith("a1:") and limit in str(err)
+    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), 1.0)  # stopped, not driven on
+    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), 2.0)
+    assert lk.counters.refused == 1 and lk.link_counters()["refused"] == 1
+    assert "refused=1" in lk.status().detail
+    lk.send(0.1, 0.0)  # the next command it can carry goes out as usual
+    assert emu.wait_for(lambda e: e.commanded() == pytest.approx((0.1, 0.0), abs=1e-9), 1.0)
+
+
+def test_capabilities_are_declared_and_each_is_a_method():
+    assert AriaRobotLink.capabilities == frozenset({"estop"})
+    for name in AriaRobotLink.capabilities:
+        assert callable(getattr(AriaRobotLink, name))
 
 
 def test_a_robot_left_open_by_a_crashed_client_is_closed_and_resynced(emulator, link):
@@ -273,9 +306,27 @@ def test_corrupted_sips_are_dropped_and_counted_and_the_link_stays_up(emulator, 
     lk.connect()
     emu.corrupt(count=4)
     emu.inject(b"\xfa\x00garbage\xfa\xfb")
-    assert wait_until(lambda: lk.link_counters()["rx_bad_checksum"] >= 4, 2.0)
-    assert lk.status().connected and lk.link_counters()["rx_junk_bytes"] > 0
+    assert wait_until(lambda: lk.link_counters()["bad_checksum"] >= 4, 2.0)
+    counters = lk.link_counters()
+    assert lk.status().connected and counters["junk_bytes"] > 0 and counters["resyncs"] >= 1
     assert lk.counters.lost == 0
+    # The summary in the status carries the same counts, cumulative.
+    detail = dict(kv.split("=") for kv in lk.status().detail.split("; ")[-1].split())
+    assert int(detail["bad_checksum"]) >= 4 and int(detail["resyncs"]) >= 1
+    assert set(detail) == {"frames", "bad_checksum", "resyncs", "rejected", "timeouts", "refused",
+                           "write_errors", "reconnects"}
+
+
+def test_junk_that_forms_a_frame_of_impossible_type_is_rejected_and_counted(emulator, link):
+    # FA FB 04 FA FB reads as a valid 2-byte frame when the next SIP's header follows
+    # it (the header is its checksum); no robot sends type 0xFA, so it is refused.
+    emu = emulator("amigo", "Junk")
+    lk = link(emu)
+    lk.connect()
+    for _ in range(3):
+        emu.inject(bytes.fromhex("FAFB04FAFB"))
+    assert wait_until(lambda: lk.link_counters()["rejected"] >= 3, 2.0)
+    assert lk.status().connected and lk.counters.bad_sips == 0 and lk.counters.lost == 0
 
 
 def test_settings_accept_a_model_or_a_dict_and_forbid_unknown_keys(emulator):
@@ -293,8 +344,8 @@ def test_settings_accept_a_model_or_a_dict_and_forbid_unknown_keys(emulator):
 
 
 def test_registered_as_the_aria_robot_link_and_validated_by_the_core():
-    from fleetctl._adapters import ROBOT_LINK_GROUP, load_adapter
-    from fleetctl.config import validate_settings
+    from fleetctl.registry import ROBOT_LINK_GROUP, load_adapter
+    from fleetctl.registry import validate_settings
 
     cls = load_adapter(ROBOT_LINK_GROUP, "aria")
     assert cls is AriaRobotLink

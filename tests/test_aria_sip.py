@@ -17,7 +17,6 @@ from fleetctl_adapters.aria import (
     parse_sync2,
 )
 from fleetctl_adapters.aria.odometry import wheel_velocities
-from fleetctl_adapters.aria.units import limit_together
 from tools.amigobot_emulator import PROFILES, Dynamics, RobotCore
 
 H = bytes.fromhex
@@ -120,10 +119,3 @@ def test_config_packet_fields_in_the_documented_order():
     with pytest.raises(ValueError):
         parse_config(payload[:12])
 
-
-def test_limits_scale_v_and_w_together_so_the_arc_is_kept():
-    v, w = limit_together(1.0, 1.0, 0.5, 2.0)
-    assert (v, w) == pytest.approx((0.5, 0.5))
-    v, w = limit_together(0.2, -3.0, 0.5, 1.5)
-    assert (v, w) == pytest.approx((0.1, -1.5))
-    assert limit_together(float("nan"), 0.3, 0.5, 1.5) == (0.0, 0.0)

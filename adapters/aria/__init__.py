@@ -5,7 +5,7 @@ Registered as the ``aria`` robot link. The packet API (framing, checksum, receiv
 SIP decoding) is exported too, for tools and tests.
 """
 
-from fleetctl_adapters.aria.link import AriaRobotLink, LinkCounters
+from fleetctl_adapters.aria.link import AriaRobotLink, CommandRefused, LinkCounters
 from fleetctl_adapters.aria.odometry import OdometryTracker
 from fleetctl_adapters.aria.packet import (
     Command,
@@ -15,6 +15,7 @@ from fleetctl_adapters.aria.packet import (
     decode_command,
     decode_vel2,
     frame,
+    plausible_server_frame,
     verify,
     vel2,
     vel2_word,
@@ -30,6 +31,7 @@ __all__ = [
     "AriaRobotLink",
     "AriaSettings",
     "Command",
+    "CommandRefused",
     "Identity",
     "LinkCounters",
     "OdometryTracker",
@@ -48,6 +50,7 @@ __all__ = [
     "parse_config",
     "parse_sip",
     "parse_sync2",
+    "plausible_server_frame",
     "verify",
     "vel2",
     "vel2_word",

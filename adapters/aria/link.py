@@ -24,7 +24,7 @@ from fleetctl_adapters.aria.ratelimit import ByteBudget, RateMeter, command_budg
 from fleetctl_adapters.aria.session import Cancelled, Session, close_session, open_session
 from fleetctl_adapters.aria.settings import AriaSettings
 from fleetctl_adapters.aria.sip import Sip, is_sip, parse_sip
-from fleetctl_adapters.aria.units import AMIGO_SH, RobotModel, limit_together, rvel_deg_s, vel_mm_s, wrap_angle
+from fleetctl_adapters.aria.units import AMIGO_SH, RobotModel, rvel_deg_s, vel_mm_s, wrap_angle
 
 log = structlog.get_logger(__name__)
 
@@ -33,6 +33,27 @@ SETPOINT_BYTES = 18
 _STOP_FRAMES = command(Command.VEL, 0) + command(Command.RVEL, 0)
 #: Sonar readings assumed per SIP for the byte budget when the sonar is on (3 bytes each).
 _SONAR_READINGS_PER_SIP = 3
+#: How far past a limit a command may be and still be carried unchanged: half of
+#: VEL's 1 mm/s and RVEL's 1 deg/s resolution, so rounding to the wire never turns
+#: a command the core limited into a refusal.
+V_TOLERANCE = 0.0005  # m/s
+W_TOLERANCE = math.radians(0.5)  # rad/s
+
+
+class CommandRefused(LinkError):
+    """A command beyond what the robot can carry; the link stopped the robot instead.
+
+    Limits are applied once, in the core; the link never scales a command down.
+    ``v``, ``w``: the command (m/s, rad/s); ``v_max``, ``w_max``: the limits (m/s, rad/s).
+    """
+
+    def __init__(self, robot_id: str, v: float, w: float, v_max: float, w_max: float) -> None:
+        self.v, self.w, self.v_max, self.w_max = v, w, v_max, w_max
+        super().__init__(
+            f"command refused: v={v:.4f} m/s, w={w:.4f} rad/s is beyond the robot's limits "
+            f"v_max={v_max:.4f} m/s, w_max={w_max:.4f} rad/s; the robot was stopped",
+            robot_id,
+        )
 
 
 @dataclass
@@ -44,7 +65,8 @@ class LinkCounters:
     setpoints_written: int = 0
     keepalives: int = 0
     deferred_writes: int = 0  # writes postponed because the byte budget was spent
-    clamped: int = 0  # setpoints scaled down to the robot's limits
+    refused: int = 0  # commands beyond the robot's limits, refused (the robot was stopped)
+    write_errors: int = 0  # writes that failed (each also loses the link or raises)
     reconnects: int = 0
     lost: int = 0
 
@@ -65,6 +87,8 @@ class AriaRobotLink(RobotLinkBase):
     """
 
     Settings = AriaSettings
+    #: What the link offers beyond the RobotLink protocol: ``estop()``.
+    capabilities: frozenset[str] = frozenset({"estop"})
 
     def __init__(self, robot: Any, settings: AriaSettings | dict | None, context: AdapterContext | Any) -> None:
         super().__init__(str(robot.id))
@@ -101,15 +125,21 @@ class AriaRobotLink(RobotLinkBase):
         self._thread.start()
 
     def _send(self, v: float, w: float) -> None:
+        """Carry (v, w) as is, rounded to VEL's 1 mm/s and RVEL's 1 deg/s; refuse,
+        and stop the robot, a command beyond its limits (:class:`CommandRefused`)."""
         v_max, w_max = self._limits()
-        lv, lw = limit_together(v, w, v_max, w_max)
+        if not (abs(v) <= v_max + V_TOLERANCE and abs(w) <= w_max + W_TOLERANCE):  # NaN fails too
+            self.counters.refused += 1
+            self._log.warning("aria.command_refused", v=v, w=w, v_max=v_max, w_max=w_max)
+            try:
+                self._stop()
+            except LinkError as exc:  # still refuse: the caller learns the link failed too
+                raise CommandRefused(self.robot_id, v, w, v_max, w_max) from exc
+            raise CommandRefused(self.robot_id, v, w, v_max, w_max)
         now = time.monotonic()
         with self._state_lock:
-            changed = (vel_mm_s(lv), rvel_deg_s(lw)) != (vel_mm_s(self._setpoint[0]), rvel_deg_s(self._setpoint[1]))
-            self._setpoint = (lv, lw)
-        if (lv, lw) != (v, w):
-            self.counters.clamped += 1
-            self._warn_once("clamp", "aria.setpoint_clamped", v=v, w=w, v_max=v_max, w_max=w_max)
+            changed = (vel_mm_s(v), rvel_deg_s(w)) != (vel_mm_s(self._setpoint[0]), rvel_deg_s(self._setpoint[1]))
+            self._setpoint = (v, w)
         if changed:
             rate = self._setpoint_rate.mark(now)
             if rate > self.capacity_hz * 1.1 + 1:
@@ -125,6 +155,7 @@ class AriaRobotLink(RobotLinkBase):
         self._write_now(command(Command.E_STOP), None)
 
     def _status(self) -> RobotStatus:
+        summary = _summary(self.link_counters())  # before the state lock, which it takes
         now = time.monotonic()
         with self._state_lock:
             age = now - self._last_sip_t if self._last_sip_t is not None else math.inf
@@ -138,7 +169,7 @@ class AriaRobotLink(RobotLinkBase):
                 battery_v=self._battery_v,
                 stalled=self._stalled,
                 motors_enabled=self._motors_enabled,
-                detail=self._detail,
+                detail=f"{self._detail}; {summary}",
             )
 
     def _close(self) -> None:
@@ -164,8 +195,13 @@ class AriaRobotLink(RobotLinkBase):
         return self._budget.rate / SETPOINT_BYTES
 
     def link_counters(self) -> dict[str, int]:
-        """Counters of the link and of its packet receiver (bad checksums, junk, ...),
-        summed over every session since construction."""
+        """Cumulative counts since construction, summed over every session.
+
+        The link's own (:class:`LinkCounters`: ``sips``, ``refused``, ``write_errors``,
+        ``reconnects``, ``lost``, ...), its receiver's (:class:`ReceiverStats`, with
+        ``packets`` as ``frames``: ``bad_checksum``, ``resyncs``, ``junk_bytes``,
+        ``false_headers``, ``rejected``, ``timeouts``, ...), and ``bytes_written``,
+        ``bytes_read``. Cheap enough to call every tick; safe from any thread."""
         out = asdict(self.counters)
         with self._state_lock:
             totals = dict(self._rx_totals)
@@ -178,7 +214,9 @@ class AriaRobotLink(RobotLinkBase):
 
     @staticmethod
     def _session_totals(session: Session) -> dict[str, int]:
-        out = {f"rx_{k}": v for k, v in asdict(session.stream.receiver.stats).items()}
+        stats = session.stream.receiver.stats
+        out = {"frames" if k == "packets" else k: v for k, v in asdict(stats).items()}
+        out["false_headers"] = stats.false_headers
         out["bytes_written"] = session.port.bytes_written
         out["bytes_read"] = session.port.bytes_read
         return out
@@ -249,7 +287,11 @@ class AriaRobotLink(RobotLinkBase):
             if not self._budget.try_take(len(frames), now):
                 self.counters.deferred_writes += 1
                 return
-            session.port.write(frames)
+            try:
+                session.port.write(frames)
+            except LinkError:
+                self.counters.write_errors += 1
+                raise
             self._sent, self._last_write = want, now
             self._next_write = now + 1.0 / self.settings.command_rate_hz
             if keepalive and not changed:
@@ -283,6 +325,7 @@ class AriaRobotLink(RobotLinkBase):
             try:
                 session.port.write(frames)
             except LinkError as exc:
+                self.counters.write_errors += 1
                 if self.closed:
                     self._log.warning("aria.stop_unsent", error=str(exc))
                     return
@@ -416,6 +459,13 @@ class AriaRobotLink(RobotLinkBase):
 
 
 CLOSE_ON_LOSS = command(Command.CLOSE, 1)
+#: The counters RobotStatus.detail carries, as in link_counters().
+_SUMMARY = ("frames", "bad_checksum", "resyncs", "rejected", "timeouts", "refused", "write_errors", "reconnects")
+
+
+def _summary(counters: dict[str, int]) -> str:
+    """``frames=1234 bad_checksum=0 resyncs=1 ...``: the link's health in one line."""
+    return " ".join(f"{key}={counters.get(key, 0)}" for key in _SUMMARY)
 
 
 def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:

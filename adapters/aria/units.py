@@ -65,22 +65,6 @@ def rvel_deg_s(w: float) -> int:
     return round(math.degrees(w))
 
 
-def limit_together(v: float, w: float, v_max: float, w_max: float) -> tuple[float, float]:
-    """Scale (v m/s, w rad/s) by one factor so |v| <= v_max and |w| <= w_max.
-
-    One factor keeps the ratio w/v, so the robot still drives the commanded arc.
-    NaN inputs become 0 (a stop), never a command.
-    """
-    if math.isnan(v) or math.isnan(w):
-        return 0.0, 0.0
-    scale = 1.0
-    if abs(v) > v_max:
-        scale = min(scale, v_max / abs(v))
-    if abs(w) > w_max:
-        scale = min(scale, w_max / abs(w))
-    return v * scale, w * scale
-
-
 def wrap_angle(theta: float) -> float:
     """theta (rad) wrapped to [-pi, pi)."""
     return (theta + math.pi) % (2 * math.pi) - math.pi
