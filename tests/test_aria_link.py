@@ -186,7 +186,7 @@ def test_a_command_within_the_limits_is_carried_unchanged_to_the_wire_resolution
         ((0.3004, -math.radians(50.4)), (0.3, -math.radians(50))),  # past a limit by less than that rounding
     ]:
         lk.send(v, w)
-        assert emu.wait_for(lambda e: e.commanded() == pytest.approx(wire, abs=1e-9), 1.0), (v, w)
+        assert emu.wait_for(lambda e, wire=wire: e.commanded() == pytest.approx(wire, abs=1e-9), 1.0), (v, w)
     assert lk.counters.refused == 0
     setv = [c.arg for c in emu.commands() if c.name in ("SETV", "SETRV")]
     assert setv == [300, 50]  # the robot is told the same limits
