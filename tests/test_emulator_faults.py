@@ -15,8 +15,8 @@ import struct
 import time
 
 import pytest
-
 from fleetctl_adapters.aria.receiver import PacketReceiver
+
 from tools.amigobot_emulator import AmigoBotEmulator
 
 # Ready-made frames of aria-protocol.md §1 / §2.
@@ -231,7 +231,7 @@ def test_corruption_hits_header_and_length_bytes_and_the_client_resyncs(robot, c
     for ch in bad:
         diff = [i for i in range(len(sip)) if ch[i] != sip[i]]
         assert len(diff) == 1 and diff[0] in hit  # one bit, in the bytes asked for
-        assert bin(ch[diff[0]] ^ sip[diff[0]]).count("1") == 1
+        assert (ch[diff[0]] ^ sip[diff[0]]).bit_count() == 1
     assert chunks[-1] == sip
 
     # A receiver that resyncs (adapters/aria) loses exactly the hit frames, nothing more.

@@ -16,10 +16,10 @@ from pathlib import Path
 
 import pytest
 import yaml
+from fleetctl_adapters.natnet import NatNetPoseSource
 from natnet_helpers import fake_context, wait_for
 from test_emulator_faults import RawClient, command
 
-from fleetctl_adapters.natnet import NatNetPoseSource
 from tools.fakelab import END_OF_REPLY, HELP, FakeLab
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -261,7 +261,7 @@ def test_the_command_line_console(tmp_path):
 ])
 def test_full_help_text(module, expected):
     out = subprocess.run([sys.executable, "-m", module, "--help"], cwd=ROOT, env=_env(),
-                         capture_output=True, text=True, timeout=30)
+                         capture_output=True, text=True, timeout=30, check=False)
     assert out.returncode == 0, out.stderr
     for text in expected:
         assert text in out.stdout

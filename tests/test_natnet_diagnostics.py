@@ -7,9 +7,9 @@ from __future__ import annotations
 import random
 
 import pytest
+from fleetctl_adapters.natnet import NatNetPoseSource
 from natnet_helpers import fake_context, require_loopback_multicast, wait_for
 
-from fleetctl_adapters.natnet import NatNetPoseSource
 from tools.natnet_streamer import NatNetStreamer
 
 FREQ = 10_000_000

@@ -14,10 +14,10 @@ import struct
 import threading
 
 import pytest
-from natnet_helpers import fake_context, wait_for
-
 from fleetctl_adapters.natnet import FrameSequence, NatNetPoseSource
 from fleetctl_adapters.natnet.decode import decode_frame
+from natnet_helpers import fake_context, wait_for
+
 from tools.natnet_streamer import BodyState, FrameContent, NatNetStreamer, encode_frame
 
 FREQ = 10_000_000

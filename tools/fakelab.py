@@ -28,7 +28,7 @@ import socket
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 
@@ -272,7 +272,7 @@ class FakeLab:
         self.quit_requested.set()
         return "bye"
 
-    _COMMANDS = {
+    _COMMANDS: ClassVar[dict[str, Any]] = {
         "help": _help, "status": _status, "pose": _pose, "hide": _hide, "show": _show,
         "stream": _stream, "drop": _drop, "restore": _restore, "corrupt": _corrupt,
         "reset": _reset, "clear": _clear, "sleep": _sleep, "quit": _quit, "exit": _quit,
@@ -358,9 +358,7 @@ class FakeLab:
                 return False
             if not self._reply(conn, self.command(text)):
                 return False
-        if len(buffers[conn]) > 4096:  # no line end in sight: not a console client
-            return False
-        return True
+        return len(buffers[conn]) <= 4096  # no line end in sight: not a console client
 
     def _reply(self, conn: socket.socket, text: str) -> bool:
         try:
