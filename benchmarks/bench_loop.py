@@ -20,10 +20,10 @@ import logging
 import numpy as np
 import structlog
 
-from fleetctl.clock import MonotonicClock, SimClock
-from fleetctl.loop import ControlLoop
-from fleetctl.runtime import open_adapters
-from fleetctl.scenarios import ring_fleet
+from fleetctl.session.clock import MonotonicClock, SimClock
+from fleetctl.session.loop import ControlLoop
+from fleetctl.session.run import open_adapters
+from fleetctl.config.scenarios import ring_fleet
 
 
 class _Timing:

@@ -34,8 +34,8 @@ import numpy as np
 import structlog
 
 from fleetctl.config import Fleet, parse_fleet
-from fleetctl.recording import Recorder
-from fleetctl.runtime import run_fleet
+from fleetctl.sinks.recorder import Recorder
+from fleetctl.session.run import run_fleet
 
 
 def ring_fleet(n: int, rate_hz: float = 100.0) -> Fleet:

@@ -5,7 +5,8 @@ import re
 import pytest
 from click.testing import CliRunner
 
-from fleetctl.cli import EXIT_CONFIG, main
+from fleetctl.cli import main
+from fleetctl.reasons import EXIT_CONFIG
 from fleetctl.config import load_fleet
 from fleetctl.errors import ConfigError
 

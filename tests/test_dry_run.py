@@ -3,16 +3,19 @@
 import json
 import math
 
+import numpy as np
+
 import jsonschema
 import pytest
 import yaml
 from mcap.reader import make_reader
 
 from fleetctl.config import parse_fleet
-from fleetctl.metrics import ERROR_TOLERANCE
-from fleetctl.records import FLEET_STATE_SCHEMA
-from fleetctl.recording import STATE_TOPIC, Recorder
-from fleetctl.runtime import run, run_fleet
+from fleetctl.reasons import End
+from fleetctl.sinks.verdict import ERROR_TOLERANCE
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from fleetctl.sinks.recorder import STATE_TOPIC, Recorder
+from fleetctl.session.run import run, run_fleet
 
 # The reference figures of control-law.md §7: final errors, max after 10 s, the latest
 # "inside since", the minimum distance and when, and max ‖u‖ / |v| / |w|.
@@ -40,7 +43,7 @@ def scenario(request):
 def test_claims_hold(scenario):
     (name, limits), result = scenario
     v = result.verdict
-    assert result.reason == "duration" and result.ticks == 7201
+    assert result.ending.end is End.DURATION and result.ticks == 7201
     assert v.tracking_max_after < ERROR_TOLERANCE and v.tracking_final < ERROR_TOLERANCE
     assert max(v.formation_max_after.values()) < ERROR_TOLERANCE
     assert max(v.formation_final.values()) < ERROR_TOLERANCE
@@ -129,3 +132,26 @@ def test_recording_holds_one_valid_state_message_per_tick(sim8_path, tmp_path):
     assert [r["id"] for r in state["robots"]] == [f"R{k}" for k in range(1, 9)]
     roles = {r["id"]: r["role"] for r in state["robots"]}
     assert roles["R8"] == "main_leader" and roles["R5"] == "leader" and roles["R1"] == "follower"
+
+
+def test_limits_are_applied_once_and_each_robot_gets_the_recorded_command(lab4_path):
+    """The mapping limits (v, w) keeping u's direction; the gate and the link change nothing,
+    so what is recorded is what the robot got, and it is within the limits."""
+    from fleetctl.session.run import with_limits
+    from fleetctl.sinks.base import Sink
+    from fleetctl_adapters.sim import _WORLD_KEY
+
+    fleet = with_limits(parse_fleet(lab4_path.read_text())[0], 0.4, 0.8)
+    shared: dict = {}
+    seen = {"ticks": 0, "saturated": 0}
+
+    class Compare(Sink):
+        def on_tick(self, rec):
+            got = shared[_WORLD_KEY].cmd  # what each simulated robot was last commanded
+            assert np.array_equal(got[:, 0], rec.v) and np.array_equal(got[:, 1], rec.w), rec.tick
+            assert np.all(np.abs(rec.v) <= 0.4) and np.all(np.abs(rec.w) <= 0.8), rec.tick
+            seen["ticks"] += 1
+            seen["saturated"] += int(rec.saturated.any())
+
+    run_fleet(fleet, duration_s=5.0, shared=shared, sinks=[Compare()])
+    assert seen["ticks"] == 501 and seen["saturated"] > 10  # the limits were exercised

@@ -6,7 +6,7 @@ import yaml
 
 from fleetctl.config import parse_fleet
 from fleetctl.errors import ConfigError
-from fleetctl.graph import compile_graph
+from fleetctl.control.graph import compile_graph
 
 SIM8_W = np.array(
     [
@@ -26,13 +26,13 @@ def _fleet(sim8_path, **changes):
 
 def test_sim8_w_is_the_documented_matrix(sim8_path):
     fleet = _fleet(sim8_path)
-    W = compile_graph(fleet).containment_matrix()
+    W = fleet.compiled_graph().containment_matrix()
     assert np.allclose(W, SIM8_W, atol=1e-12)
 
 
 def test_lab4_follower_goes_to_the_centroid(lab4_path):
     fleet = parse_fleet(lab4_path.read_text())[0]
-    assert np.allclose(compile_graph(fleet).containment_matrix(), [[1 / 3, 1 / 3, 1 / 3]], atol=1e-12)
+    assert np.allclose(fleet.compiled_graph().containment_matrix(), [[1 / 3, 1 / 3, 1 / 3]], atol=1e-12)
 
 
 @pytest.mark.parametrize("seed", range(25))
@@ -45,7 +45,7 @@ def test_random_valid_graphs_give_row_stochastic_w(sim8_path, seed):
         must = [str(rng.choice(leaders))] if k == 0 else [followers[k - 1]]
         extra = [x for x in followers + leaders if x != f and rng.random() < 0.3]
         graph[f] = {j: float(rng.uniform(0.2, 3.0)) for j in dict.fromkeys(must + extra)}
-    W = compile_graph(_fleet(sim8_path, graph=graph)).containment_matrix()
+    W = _fleet(sim8_path, graph=graph).compiled_graph().containment_matrix()
     assert np.all(W >= -1e-12)
     assert np.allclose(W.sum(axis=1), 1.0, atol=1e-12)
 
@@ -59,8 +59,11 @@ def test_removing_the_only_path_from_the_leaders_is_rejected(sim8_path):
     assert "follower R3 is reached by no leader (assumption A1)" in text
     assert "follower R4 is reached by no leader" in text
     assert "R1" not in text and "R2 is" not in text
-    # and the Laplacian of that graph is indeed singular
+    # and the follower Laplacian the code builds for that graph is indeed singular
     fleet = _fleet(sim8_path)
-    g = compile_graph(fleet)
-    lf = np.array([[1.0, -1.0], [-1.0, 1.0]])  # R3 and R4 hearing only each other
-    assert abs(np.linalg.det(lf)) < 1e-12 and g.n == 8
+    g = compile_graph(fleet.ids, [r.role for r in fleet.robots], graph)
+    lf, _ = g.containment_laplacian()
+    assert lf.shape == (4, 4)
+    assert np.linalg.matrix_rank(lf) < 4  # R3 and R4 hear only each other: no unique W
+    with pytest.raises(np.linalg.LinAlgError):
+        g.containment_matrix()

@@ -3,10 +3,9 @@
 import numpy as np
 import pytest
 
-from fleetctl.kinematics import (
-    decoupling,
-    decoupling_inverse,
+from fleetctl.control.kinematics import (
     front_point,
+    front_velocity,
     integrate_arc,
     unicycle_command,
 )
@@ -15,10 +14,17 @@ rng = np.random.default_rng(7)
 
 
 @pytest.mark.parametrize("theta", rng.uniform(-np.pi, np.pi, 20))
-def test_decoupling_times_inverse_is_identity(theta):
-    l = 0.15
-    assert np.allclose(decoupling(theta, l) @ decoupling_inverse(theta, l), np.eye(2), atol=1e-12)
-    assert np.isclose(np.linalg.det(decoupling(theta, l)), l)
+def test_mapping_and_decoupling_matrix_are_inverse(theta):
+    """A(θ) [v, w]ᵀ after (v, w) = A(θ)⁻¹ u gives u back, and det A(θ) = l (the front point
+    is controllable for l > 0); A is built from its columns as the code applies it."""
+    l = np.full(1, 0.15)
+    th = np.full(1, theta)
+    u = rng.normal(size=(1, 2))
+    v, w, _, _ = unicycle_command(u, th, l, np.full(1, np.inf), np.full(1, np.inf))
+    assert np.allclose(front_velocity(v, w, th, l), u, atol=1e-12)
+    a = np.stack([front_velocity(np.ones(1), np.zeros(1), th, l)[0],
+                  front_velocity(np.zeros(1), np.ones(1), th, l)[0]], axis=-1)
+    assert np.isclose(np.linalg.det(a), 0.15)
 
 
 def test_command_realises_front_point_velocity():
@@ -29,7 +35,7 @@ def test_command_realises_front_point_velocity():
     v, w, u_applied, sat = unicycle_command(u, th, np.full(n, l), inf, inf)
     assert not sat.any() and np.array_equal(u_applied, u)
     # ż = A(θ)[v, w]ᵀ equals u exactly at the current heading
-    zdot = np.stack([v * np.cos(th) - l * w * np.sin(th), v * np.sin(th) + l * w * np.cos(th)], axis=-1)
+    zdot = front_velocity(v, w, th, np.full(n, l))
     assert np.allclose(zdot, u, atol=1e-12)
     # one exact-arc step moves the front point by u·Δt up to the hold error: ż turns with θ,
     # |A(θ + wt) − A(θ)| [v, w] ≤ |w| t |u|, so the error is at most |u| |w| Δt² / 2

@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 import yaml
 
-from fleetctl.config import Avoidance, parse_fleet
-from fleetctl.law import P_FOCUS, ContainmentLaw, repulsion, rho
-from fleetctl.reference import trajectory_point
+from fleetctl.config import parse_fleet
+from fleetctl.control.law import P_FOCUS, Broadcast, ContainmentLaw, Repulsion, repulsion, rho
+from fleetctl.control.reference import trajectory_point
 
-AV = Avoidance(d=0.2, epsilon=0.5, w=0.1, rho_max=50.0)
+AV = Repulsion(d=0.2, epsilon=0.5, width=0.1, rho_max=50.0)
 
 
 def _pair(beta, angle=0.0):
@@ -46,7 +46,7 @@ def test_field_pushes_apart_and_turns_counter_clockwise(angle):
     psi = repulsion(_pair(beta, angle), AV)
     away = -np.array([math.cos(angle), math.sin(angle)])  # from agent 1 towards agent 0
     ccw = np.array([-away[1], away[0]])  # counter-clockwise around agent 1
-    gain = AV.epsilon * rho(np.array([beta]), AV.d, AV.w, AV.rho_max)[0]
+    gain = AV.epsilon * rho(np.array([beta]), AV.d, AV.width, AV.rho_max)[0]
     # ẑᵀ P ẑ = 1: radial part ερ (separating), tangential part ερ counter-clockwise
     assert math.isclose(psi[0] @ away, gain, rel_tol=1e-12)
     assert math.isclose(psi[0] @ ccw, gain, rel_tol=1e-12)
@@ -65,11 +65,22 @@ def test_field_uses_only_agents_within_the_sensing_radius():
     assert np.allclose(inactive[:2], alone) and np.all(inactive[2] == 0)
 
 
-def _sim8_law(sim8_path, **changes):
+def _sim8_fleet(sim8_path, avoid=False, **changes):
     data = yaml.safe_load(sim8_path.read_text())
-    data["avoidance"] = {"enabled": False}
+    if not avoid:
+        data["avoidance"] = {"enabled": False}
     data.update(changes)
-    return ContainmentLaw(parse_fleet(yaml.safe_dump(data))[0])
+    return parse_fleet(yaml.safe_dump(data))[0]
+
+
+def _sim8_law(sim8_path, **changes):
+    return ContainmentLaw(_sim8_fleet(sim8_path, **changes).law_spec())
+
+
+def _step(law, t, z, before=None):
+    """The whole fleet's law at t from front points z; ``before``: last tick's broadcasts."""
+    heard = (before or Broadcast.silent(law.graph.n)).heard(z, np.zeros(law.graph.n))
+    return law.step(t, heard)
 
 
 def test_main_leader_error_decays_like_tanh(sim8_path):
@@ -78,11 +89,11 @@ def test_main_leader_error_decays_like_tanh(sim8_path):
     rng = np.random.default_rng(3)
     z = rng.uniform(-2, 2, (g.n, 2))
     t = 3.0
-    out = law.compute(t, z, np.zeros(g.n))
-    ref = trajectory_point(law.fleet.trajectory, t)
+    out, _ = _step(law, t, z)
+    ref = trajectory_point(law.spec.trajectory, t)
     e = z[g.main] - ref.p
     # ė_n = ν_n − ṁ = −k_m tanh(e_n), componentwise
-    assert np.allclose(out.u[g.main] - ref.v, -law.fleet.gains.k_m * np.tanh(e), atol=1e-12)
+    assert np.allclose(out.u[g.main] - ref.v, -law.spec.k_m * np.tanh(e), atol=1e-12)
 
 
 def test_secondary_leader_error_dynamics(sim8_path):
@@ -90,26 +101,26 @@ def test_secondary_leader_error_dynamics(sim8_path):
     g = law.graph
     z = np.random.default_rng(4).uniform(-2, 2, (g.n, 2))
     t = 7.0
-    out = law.compute(t, z, np.zeros(g.n))
-    ref = trajectory_point(law.fleet.trajectory, t)
+    out, _ = _step(law, t, z)
+    ref = trajectory_point(law.spec.trajectory, t)
     c, c_dot = law.formation_at(t, ref)
     for e_idx, (i, j) in enumerate(zip(g.leader_dst, g.leader_src)):
         e = z[i] - z[j] - c[e_idx]
         # ė_i = ν_i − ν_n − ċ = −k_f tanh(e_i)
-        assert np.allclose(out.u[i] - out.u[j] - c_dot[e_idx], -law.fleet.gains.k_f * np.tanh(e), atol=1e-12)
+        assert np.allclose(out.u[i] - out.u[j] - c_dot[e_idx], -law.spec.k_f * np.tanh(e), atol=1e-12)
 
 
 def test_exact_followers_satisfy_the_containment_equations(sim8_path):
     law = _sim8_law(sim8_path, followers="exact")
     g = law.graph
     z = np.random.default_rng(5).uniform(-2, 2, (g.n, 2))
-    out = law.compute(2.0, z, np.zeros(g.n))
+    out, _ = _step(law, 2.0, z)
     u = out.u
     for i in g.followers:
         nbrs = g.follower_src[g.follower_dst == i]
         e = sum(z[i] - z[j] for j in nbrs)
         # d_i ż_i − Σ_j ż_j = −k_c tanh(e_i)
-        assert np.allclose(len(nbrs) * u[i] - u[nbrs].sum(axis=0), -law.fleet.gains.k_c * np.tanh(e), atol=1e-12)
+        assert np.allclose(len(nbrs) * u[i] - u[nbrs].sum(axis=0), -law.spec.k_c * np.tanh(e), atol=1e-12)
     # and the targets are the convex combinations W z_L
     assert np.allclose(out.target[g.followers], law.W @ z[g.leaders])
 
@@ -118,10 +129,58 @@ def test_decentralized_followers_use_last_ticks_broadcast(sim8_path):
     law = _sim8_law(sim8_path)
     g = law.graph
     z = np.random.default_rng(6).uniform(-2, 2, (g.n, 2))
-    first = law.compute(1.0, z, np.zeros(g.n))
-    second = law.compute(1.01, z, np.zeros(g.n))
+    first, sent = _step(law, 1.0, z)
+    second, _ = _step(law, 1.01, z, sent)
     i = g.followers[0]
     nbrs = g.follower_src[g.follower_dst == i]
     fed = sum(second.nominal[j] if j not in g.followers else first.nominal[j] for j in nbrs)
     e = sum(z[i] - z[j] for j in nbrs)
-    assert np.allclose(second.nominal[i], (fed - law.fleet.gains.k_c * np.tanh(e)) / len(nbrs), atol=1e-12)
+    assert np.allclose(second.nominal[i], (fed - law.spec.k_c * np.tanh(e)) / len(nbrs), atol=1e-12)
+
+
+def test_the_law_keeps_no_state_between_ticks(sim8_path):
+    law = _sim8_law(sim8_path)
+    z = np.random.default_rng(8).uniform(-2, 2, (law.graph.n, 2))
+    _, sent = _step(law, 1.0, z)
+    again = [_step(law, 1.01, z, sent)[0].u for _ in range(2)]
+    assert np.array_equal(again[0], again[1])  # same inputs, same command
+
+
+@pytest.mark.parametrize("feedforward", ["nominal", "measured"])
+def test_one_robot_computed_alone_from_what_it_hears_gets_the_fleet_command(sim8_path, feedforward):
+    """Decentralized for real: robot i's row, computed with only its own front point, its
+    neighbours' broadcasts and the positions within d + w, equals the central computation."""
+    fleet = _sim8_fleet(sim8_path, avoid=True, feedforward=feedforward)
+    law = ContainmentLaw(fleet.law_spec())
+    g, radius = law.graph, fleet.avoidance.d + fleet.avoidance.width
+    rng = np.random.default_rng(9)
+    z = rng.uniform(-0.8, 0.8, (g.n, 2))
+    theta = rng.uniform(-np.pi, np.pi, g.n)
+    previous = Broadcast(z, rng.normal(size=(g.n, 2)), theta, rng.normal(size=g.n))  # last tick's
+    out, sent = law.step(4.0, previous.heard(z, theta))
+    stage = np.full(g.n, 2)  # main leader 0, secondary leaders 1, followers 2
+    stage[g.secondary], stage[g.main] = 1, 0
+    assert np.linalg.norm(z[:, None] - z[None], axis=-1)[np.triu_indices(g.n, 1)].min() < radius  # avoidance acts
+    for i in range(g.n):
+        listens = set(g.leader_src[g.leader_dst == i]) | set(g.follower_src[g.follower_dst == i])
+        if i in g.secondary:
+            listens.add(g.main)  # main_leader_heading: the main leader's heading and turn rate
+        known = np.zeros(g.n, dtype=bool)
+        known[[i, *listens]] = True
+        # what i heard: an earlier stage's broadcast of this tick, else last tick's
+        nu = np.where((stage < stage[i])[:, None], sent.nu, previous.nu)
+        heard = Broadcast(np.where(known[:, None], z, np.nan), np.where(known[:, None], nu, np.nan),
+                          np.where(known, theta, np.nan), np.where(known, previous.w, np.nan))
+        near = np.linalg.norm(z - z[i], axis=1) < radius
+        alone, mine = law.step(4.0, heard, np.where(near[:, None], z, np.nan), rows=[i])
+        assert np.array_equal(alone.nominal[i], out.nominal[i]), i
+        assert np.allclose(alone.repulsive[i], out.repulsive[i], rtol=0, atol=1e-15), i
+        assert np.array_equal(mine.nu[i], sent.nu[i]) or feedforward == "measured", i
+
+
+def test_exact_followers_refuse_to_run_for_one_robot(sim8_path):
+    law = _sim8_law(sim8_path, followers="exact")
+    z = np.zeros((law.graph.n, 2))
+    heard = Broadcast.silent(law.graph.n).heard(z, np.zeros(law.graph.n))
+    with pytest.raises(ValueError, match="exact"):
+        law.step(0.0, heard, rows=[int(law.graph.followers[0])])

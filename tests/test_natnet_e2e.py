@@ -340,8 +340,9 @@ def test_through_the_core_registry_and_config_loader(rig):
     import yaml
 
     from fleetctl import AdapterContext, MonotonicClock
-    from fleetctl._adapters import POSE_SOURCE_GROUP, load_adapter
-    from fleetctl.config import parse_fleet, validate_settings
+    from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter
+    from fleetctl.config import parse_fleet
+    from fleetctl.registry import validate_settings
 
     make_streamer, _ = rig
     streamer = make_streamer({f"amigo{k}": k for k in range(1, 5)}, version="4.2")

@@ -8,9 +8,10 @@ import yaml
 from click.testing import CliRunner
 from mcap.reader import make_reader
 
-from fleetctl.cli import EXIT_REFUSED, main
+from fleetctl.cli import main
+from fleetctl.reasons import EXIT_REFUSED
 from fleetctl.config import parse_fleet
-from fleetctl.preflight import simulate
+from fleetctl.session.preflight import simulate
 
 COLLIDING = {
     "name": "collide2",
@@ -68,23 +69,50 @@ def test_run_refuses_then_force_runs_with_a_recorded_warning(colliding, tmp_path
     assert "collision predicted" in forced_events[0]["reason"]
 
 
-def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path):
-    import signal
+def _fleetctl(*args):
     import subprocess
     import sys
-    import time
 
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path), "--limits", "0.5", "2",
-         "--duration", "72", "--no-record"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
+    return subprocess.Popen([sys.executable, "-m", "fleetctl", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+
+
+def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path):
+    import signal
+
+    proc = _fleetctl("run", "--fleet", str(sim8_path), "--limits", "0.5", "2", "--duration", "72", "--no-record")
     try:
-        time.sleep(1.5)  # importing, then simulating 72 s: the preflight is still running
+        lines = []
+        for line in proc.stdout:  # wait for the preflight to start, not for a fixed time
+            lines.append(line)
+            if line.startswith("preflight: simulating"):
+                break
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
     finally:
         proc.kill()
+    out = "".join(lines) + out
     assert proc.returncode == 130, out
-    assert "stopped before the first tick: SIGINT" in out
-    assert "verdict" not in out  # no tick ran, so no robot was ever commanded
+    assert "stopped before the first tick: operator: SIGINT" in out
+    assert "verdict" not in out and "SAFE" not in out  # the preflight was cut: no tick ran
+
+
+@pytest.mark.parametrize("after_s", [0.05, 0.3, 0.6])
+def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, after_s):
+    """From the first line of the command on, Ctrl-C ends it with 130 and one line, whatever
+    is loading (no 'Aborted!', no traceback)."""
+    import signal
+    import time
+
+    proc = _fleetctl("run", "--fleet", str(sim8_path), "--dry-run", "--no-record")
+    try:
+        time.sleep(after_s)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    if proc.returncode != 130 and "KeyboardInterrupt" in out and "fleetctl/cli" not in out:
+        pytest.skip("the signal landed while the interpreter itself was starting, before fleetctl's first line")
+    assert proc.returncode == 130, out
+    assert "Traceback" not in out and "Aborted" not in out
+    assert "stopped by the operator" in out or "operator: SIGINT" in out

@@ -14,8 +14,8 @@ def test_all_is_sorted_and_exported():
 
 def test_core_imports_no_adapter():
     code = (
-        "import sys, fleetctl, fleetctl.cli, fleetctl.runtime, fleetctl.loop, fleetctl.law, fleetctl.recording,"
-        " fleetctl.replay, fleetctl.preflight, fleetctl.telemetry, fleetctl.analysis, fleetctl.safety;"
+        "import sys, fleetctl, fleetctl.cli, fleetctl.session.run, fleetctl.session.loop, fleetctl.control.law, fleetctl.sinks.recorder,"
+        " fleetctl.audit.recording, fleetctl.session.preflight, fleetctl.sinks.telemetry, fleetctl.control.analysis, fleetctl.session.gate;"
         "print([m for m in sys.modules if m.startswith('fleetctl_adapters') or m.startswith('tools')])"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
@@ -36,7 +36,7 @@ def test_adapters_import_only_the_public_core():
 def test_adapters_are_found_by_entry_point_and_unknown_names_list_the_known():
     import pytest
 
-    from fleetctl._adapters import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, available, load_adapter
+    from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, available, load_adapter
     from fleetctl.errors import AdapterNotFound
 
     assert {"sim", "natnet"} <= set(available(POSE_SOURCE_GROUP))

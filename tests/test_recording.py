@@ -13,12 +13,15 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from fleetctl import foxglove, recording
+from fleetctl.sinks import foxglove
+from fleetctl.sinks import recorder as recording
 from fleetctl.config import Fleet, parse_fleet
-from fleetctl.records import Event
-from fleetctl.recording import CHANNELS, Recorder
-from fleetctl.replay import read_recording, recompute
-from fleetctl.runtime import run, run_fleet
+from fleetctl.reasons import End, Ending, Hold
+from fleetctl.sinks.base import Event, Sink
+from fleetctl.sinks.recorder import CHANNELS, Recorder
+from fleetctl.audit.recompute import recompute
+from fleetctl.audit.recording import read_recording
+from fleetctl.session.run import run, run_fleet
 
 TICKS = 1201  # 12 s at 100 Hz, ticks 0..1200
 
@@ -78,7 +81,7 @@ def test_fleetctl_channels_validate_against_their_schemas(recorded):
 # ---------------------------------------------------------------- Foxglove
 
 #: Field names of Foxglove's message schemas, from its documentation (docs.foxglove.dev,
-#: "Message schemas"), written here independently of fleetctl.foxglove.
+#: "Message schemas"), written here independently of fleetctl.sinks.foxglove.
 FOXGLOVE_FIELDS = {
     "foxglove.FrameTransform": {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"},
     "foxglove.SceneUpdate": {"deletions", "entities"},
@@ -225,7 +228,7 @@ def test_raw_frames_and_statuses_are_recorded_as_delivered(tmp_path, sim8_path):
     fleet = parse_fleet(yaml.safe_dump(data))[0]
     seen = []
 
-    class Keep:
+    class Keep(Sink):
         def on_tick(self, rec):
             seen.append((rec.frame, rec.link_status, rec.source_status))
 
@@ -257,7 +260,7 @@ def test_raw_frames_and_statuses_are_recorded_as_delivered(tmp_path, sim8_path):
 def short_run():
     kept = {}
 
-    class Keep:
+    class Keep(Sink):
         def on_start(self, info):
             kept["info"] = info
 
@@ -297,12 +300,12 @@ def test_a_full_queue_drops_and_counts_ticks_but_keeps_events(tmp_path, short_ru
     assert entered.wait(5.0)  # the writer holds tick 0; the queue is empty
     for rec in records[1:50]:
         recorder.on_tick(rec)  # returns at once: 4 fit, the rest are dropped
-    recorder.on_event(Event(0.5, "estop", "operator", ("R3",), "error"))  # never dropped
+    recorder.on_event(Event(0.5, Hold.ESTOP, "operator", ("R3",), "error"))  # never dropped
     assert recorder.dropped == 45
     release.set()
     for rec in records[50:60]:
         _put_when_room(recorder, rec)
-    recorder.on_stop("duration")
+    recorder.on_stop(Ending(End.DURATION))
     rec = read_recording(path)
     assert rec.ticks == [0, 1, 2, 3, 4, *range(50, 60)]
     assert rec.metadata["recording"]["dropped"] == "45"
@@ -337,7 +340,7 @@ def test_a_simulated_clock_running_ahead_waits_instead_of_dropping(tmp_path, sho
     ahead = dataclasses.replace(records[5], now_ns=records[0].now_ns + 100 * 10**9)  # 100 s of clock at once
     recorder.on_tick(ahead)  # waits for the writer rather than drop
     timer.join(5.0)
-    recorder.on_stop("duration")
+    recorder.on_stop(Ending(End.DURATION))
     assert recorder.dropped == 0
     assert read_recording(tmp_path / "wait.mcap").ticks == [0, 1, 2, 3, 4, 5]
 
@@ -353,7 +356,7 @@ def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tm
     for rec in records[1:61]:
         recorder.on_tick(rec)  # 60 queued behind the writer
     release.set()
-    recorder.on_stop("duration")
+    recorder.on_stop(Ending(End.DURATION))
     assert recorder.dropped == 0
     rec = read_recording(path)
     assert rec.ticks == list(range(61))

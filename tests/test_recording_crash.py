@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from fleetctl.cli import main
 from fleetctl.errors import FleetError
-from fleetctl.replay import read_recording
+from fleetctl.audit.recording import read_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEETCTL = str(Path(sys.executable).with_name("fleetctl"))
@@ -82,8 +82,9 @@ def test_an_operator_stop_closes_the_file_with_its_summary(tmp_path, sig):
     assert proc.returncode == 130, stderr.decode()[-2000:]
     rec = read_recording(path)
     assert rec.complete and rec.truncation is None
-    assert rec.events[-1]["kind"] == "stop" and rec.events[-1]["reason"] == sig.name
-    assert rec.metadata["recording"]["stop_reason"] == sig.name
+    assert rec.events[-1]["kind"] == "stop" and rec.events[-1]["reason"] == f"operator: {sig.name}"
+    assert rec.events[-1]["cause"] == "operator"
+    assert rec.metadata["recording"]["stop_reason"] == f"operator: {sig.name}"
     with path.open("rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.chunk_indexes

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from fleetctl.config import Circle, CosineScale, Formation, Lemniscate, Line, PiecewiseLinearScale
-from fleetctl.reference import formation_angle, formation_vectors, scale, trajectory_point
+from fleetctl.config.models import Circle, CosineScale, Lemniscate, Line, PiecewiseLinearScale
+from fleetctl.control.reference import Rotation, formation_angle, formation_vectors, scale, trajectory_point
 
 TRAJECTORIES = [
     Lemniscate(kind="lemniscate", center=(0.3, -0.2), a=2.0, b=1.5, period=72, start_time=1.0),
@@ -59,18 +59,18 @@ def test_scaling_derivative(scaling):
 
 @pytest.mark.parametrize("traj", TRAJECTORIES[:2], ids=lambda t: t.kind)
 def test_formation_vector_derivative_matches_finite_difference(traj):
-    formation = Formation(scaling=CosineScale(kind="cosine", amplitude=0.25, period=72))
+    scaling = CosineScale(kind="cosine", amplitude=0.25, period=72)
     c = np.array([[-0.6, -0.6], [-1.2, 0.0], [-0.6, 0.6]])
 
     def c_at(t):
         ref = trajectory_point(traj, t)
-        s, s_dot = scale(formation.scaling, t)
-        phi, phi_dot = formation_angle(formation, ref, 0.0, 0.0)
+        s, s_dot = scale(scaling, t)
+        phi, phi_dot = formation_angle(Rotation.trajectory_heading, ref, 0.0, 0.0)
         return formation_vectors(c, s, s_dot, phi, phi_dot)
 
     for t in TIMES:
         value, derivative = c_at(t)
         assert np.allclose(derivative, _fd(lambda u: c_at(u)[0], t), atol=1e-7)
         # the formation turns with the heading: c(t) = s R(φ) c preserves shape
-        s = scale(formation.scaling, t)[0]
+        s = scale(scaling, t)[0]
         assert np.allclose(np.linalg.norm(value, axis=1), s * np.linalg.norm(c, axis=1))

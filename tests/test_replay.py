@@ -13,10 +13,13 @@ from mcap.writer import Writer
 
 from fleetctl.cli import main
 from fleetctl.errors import FleetError, LinkError
-from fleetctl.plots import PLOTS
-from fleetctl.recording import STATE_TOPIC, Recorder
-from fleetctl.replay import read_recording, recompute, report, verdict
-from fleetctl.runtime import run, run_fleet
+from fleetctl.audit.plots import PLOTS
+from fleetctl.sinks.recorder import STATE_TOPIC, Recorder
+from fleetctl.audit.recompute import recompute
+from fleetctl.audit.recording import read_recording
+from fleetctl.audit.report import report, verdict
+from fleetctl.session.run import run, run_fleet
+from fleetctl.sinks.base import Sink
 
 TICKS = 1201
 
@@ -175,7 +178,7 @@ def test_a_lost_link_and_an_operator_resume_replay_exactly(tmp_path, sim8_path):
         def __getattr__(self, name):
             return getattr(self.inner, name)
 
-    class Operator:
+    class Operator(Sink):
         """Confirms R3's resume during tick 400, as a telemetry command would."""
 
         def __init__(self):

@@ -8,11 +8,11 @@ import yaml
 from click.testing import CliRunner
 
 from fleetctl import AdapterContext, PoseSourceError, SimClock
-from fleetctl._adapters import POSE_SOURCE_GROUP, load_adapter
+from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter
 from fleetctl.cli import main
 from fleetctl.config import parse_fleet
-from fleetctl.replay import read_recording
-from fleetctl.runtime import run
+from fleetctl.audit.recording import read_recording
+from fleetctl.session.run import run
 
 PERIOD_NS = 10_000_000  # 100 Hz
 

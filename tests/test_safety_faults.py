@@ -18,16 +18,18 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
+from fleetctl.sinks.base import Sink
 from fleetctl.config import parse_fleet
-from fleetctl.recording import Recorder
-from fleetctl.runtime import run_fleet
+from fleetctl.reasons import End
+from fleetctl.sinks.recorder import Recorder
+from fleetctl.session.run import run_fleet
 from tools.fakelab import FakeLab
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
 
 
-class Watch:
+class Watch(Sink):
     """Loop sink: every tick's stops and the emulators' commanded setpoints; faults on cue."""
 
     def __init__(self, lab: FakeLab, cues=()):
@@ -95,7 +97,7 @@ def test_untracked_body_stops_only_its_robot_then_it_resumes(tmp_path):
     kinds = recorded_events(tmp_path / "untracked.mcap")
     assert ("stale_pose", ("R2",)) in kinds and ("resume", ("R2",)) in kinds
     assert kinds.index(("stale_pose", ("R2",))) < kinds.index(("resume", ("R2",)))
-    assert result.reason == "duration"
+    assert result.ending.end is End.DURATION
 
 
 def test_stream_stops_and_every_robot_stops(tmp_path):
@@ -180,7 +182,7 @@ def test_operator_stop_stops_and_closes_every_robot_within_100_ms(tmp_path, how)
     import zenoh
 
     from fleetctl.config import Telemetry
-    from fleetctl.telemetry import session_config
+    from fleetctl.sinks.telemetry import session_config
 
     port = _free_port()
     with FakeLab(_moving(LAB4)) as lab:

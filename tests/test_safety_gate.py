@@ -6,7 +6,9 @@ import yaml
 
 from fleetctl import RobotStatus
 from fleetctl.config import parse_fleet
-from fleetctl.safety import GateInput, SafetyGate, inside_fence
+from fleetctl.control.geometry import inside_fence
+from fleetctl.reasons import End, Hold
+from fleetctl.session.gate import GateInput, SafetyGate
 
 OK = RobotStatus(connected=True, link_age_s=0.05, battery_v=12.5, motors_enabled=True)
 N = 4
@@ -16,8 +18,7 @@ def _gate(lab4_path, **safety):
     data = yaml.safe_load(lab4_path.read_text())
     data["safety"] = safety
     fleet = parse_fleet(yaml.safe_dump(data))[0]
-    inf = np.full(N, np.inf)
-    return SafetyGate(fleet, [r.id for r in fleet.robots], np.full(N, 0.5), np.full(N, 2.0), np.full(N, 0.15)), fleet
+    return SafetyGate(fleet, [r.id for r in fleet.robots], np.full(N, 0.15)), fleet
 
 
 def _input(t, fresh=(True,) * N, z=None, v=0.3, w=0.5, statuses=None, failed=None, late=0.0, theta=None):
@@ -36,11 +37,11 @@ def _run(gate, inputs):
 def test_stale_pose_stops_only_that_robot_then_resumes_after_fresh_time(lab4_path):
     gate, _ = _gate(lab4_path, pose_resume_s=0.3)
     d0 = gate.check(_input(0.0))
-    assert not d0.stopped.any() and np.allclose(d0.v, 0.3)
+    assert not d0.stopped.any()
     d1 = gate.check(_input(0.01, fresh=(True, False, True, True)))
     assert d1.stopped.tolist() == [False, True, False, False]
-    assert d1.v[1] == 0.0 and d1.w[1] == 0.0 and d1.v[0] == 0.3
-    assert [(e.kind, e.robots) for e in d1.events] == [("stale_pose", ("R2",))]
+    assert [(e.kind, e.robots, e.cause) for e in d1.events] == [(Hold.STALE_POSE, ("R2",), Hold.STALE_POSE)]
+    assert gate.reasons("R2") == {Hold.STALE_POSE} and gate.reasons("R1") == set()
     # fresh again: held until 0.3 s of fresh poses
     ts = np.arange(0.02, 0.40, 0.01)
     decisions = _run(gate, [_input(t) for t in ts])
@@ -55,17 +56,17 @@ def test_stale_pose_policies(lab4_path, policy):
     gate.check(_input(0.0))
     d = gate.check(_input(0.01, fresh=(True, False, True, True)))
     if policy == "hold_all":
-        assert d.stopped.all() and d.end_reason is None
+        assert d.stopped.all() and d.ending is None
         assert any(e.kind == "hold_all" for e in d.events)
     else:
-        assert d.end_reason and "R2" in d.end_reason
+        assert d.ending.end is End.SAFETY and "R2" in d.ending.detail
 
 
 def test_no_pose_at_all_stops_every_robot(lab4_path):
     gate, _ = _gate(lab4_path)
     gate.check(_input(0.0))
     d = gate.check(_input(0.01, fresh=(False,) * N))
-    assert d.stopped.all() and np.all(d.v == 0) and np.all(d.w == 0)
+    assert d.stopped.all() and Hold.NO_POSES in gate.holds
 
 
 def test_hard_distance_estops_the_pair_and_latches(lab4_path):
@@ -86,7 +87,7 @@ def test_hard_distance_estops_the_pair_and_latches(lab4_path):
     assert slow.estop == []  # at 5 mm/s the limit is not reached within the lookahead
     gate_all, _ = _gate(lab4_path, on_hard_distance="all")
     d = gate_all.check(_input(0.0, z=z))
-    assert d.stopped.all() and d.end_reason
+    assert d.stopped.all() and d.ending.end is End.SAFETY
 
 
 def test_geofence_stops_a_robot_that_would_leave(lab4_path):
@@ -161,7 +162,7 @@ def test_motors_switched_off_are_commanded_zero_until_back_on(lab4_path):
     off = RobotStatus(connected=True, battery_v=12.5, motors_enabled=False)
     assert not gate.check(_input(0.0)).stopped.any()
     d = gate.check(_input(0.01, statuses=[OK, off, OK, OK]))
-    assert d.stopped.tolist() == [False, True, False, False] and d.v[1] == 0.0
+    assert d.stopped.tolist() == [False, True, False, False]
     assert any(e.kind == "motors_off" for e in d.events)
     ts = np.arange(0.02, 0.2, 0.01)
     back = next(t for t in ts if not gate.check(_input(t)).stopped[1])
@@ -173,9 +174,3 @@ def test_operator_confirmation_is_an_event(lab4_path):
     gate.confirm_resume("R2")
     d = gate.check(_input(0.0))
     assert [(e.kind, e.robots) for e in d.events] == [("operator_resume", ("R2",))]
-
-
-def test_commands_never_exceed_limits(lab4_path):
-    gate, _ = _gate(lab4_path)
-    d = gate.check(_input(0.0, v=3.0, w=-9.0))
-    assert np.all(np.abs(d.v) <= 0.5) and np.all(np.abs(d.w) <= 2.0)

@@ -11,9 +11,10 @@ import yaml
 import zenoh
 
 from fleetctl.config import parse_fleet
-from fleetctl.records import FLEET_STATE_SCHEMA
-from fleetctl.runtime import run_fleet
-from fleetctl.telemetry import session_config
+from fleetctl.reasons import End, Ending
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from fleetctl.session.run import run_fleet
+from fleetctl.sinks.telemetry import session_config
 
 
 def _free_port() -> int:
@@ -52,7 +53,7 @@ def test_state_and_events_are_published_and_a_zenoh_stop_ends_the_run(sim8_path)
             sub.undeclare()
         operator.close()
     assert enough.is_set()
-    assert result.reason == "operator stop via zenoh: test operator"
+    assert result.ending == Ending(End.OPERATOR, "zenoh cmd/stop: test operator")
     assert ended - sent["t"] < 0.5  # the loop acts at its next tick, then stops and closes
     assert result.verdict.duration_s < 5.0
     validator = jsonschema.Draft202012Validator(FLEET_STATE_SCHEMA)

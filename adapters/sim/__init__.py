@@ -135,14 +135,12 @@ class SimRobotLink(RobotLinkBase):
         super().__init__(robot.id)
         self._context = context
         self._world: SimWorld | None = None
-        self._last_cmd_ns: int | None = None
 
     def _connect(self) -> None:
         self._world = SimWorld.of(self._context)
 
     def _send(self, v: float, w: float) -> None:
         self._world.command(self.robot_id, v, w)
-        self._last_cmd_ns = self._world.clock.now_ns()
 
     def _stop(self) -> None:
         if self._world is not None:

@@ -2,57 +2,41 @@
 
 The public surface: what adapters may use (the two interfaces, their base classes, the
 data types, the clocks, the errors and the exact unicycle step a simulator needs). The
-scripting API is ``fleetctl.runtime`` (run, run_fleet) and ``fleetctl.config`` (load_fleet).
+scripting API is :mod:`fleetctl.session` (run, run_fleet) and :mod:`fleetctl.config`
+(load_fleet).
+
+Names load on first use, so ``import fleetctl`` (and the command line's first line) costs
+nothing.
 """
 
-from fleetctl._adapters import (
-    INITIAL_POSES_KEY,
-    AdapterContext,
-    PoseSource,
-    PoseSourceBase,
-    RobotLink,
-    RobotLinkBase,
-)
-from fleetctl._types import EMPTY_FRAME, BodyPose, PoseFrame, RobotStatus
-from fleetctl.clock import Clock, MonotonicClock, SimClock
-from fleetctl.kinematics import integrate_arc
-from fleetctl.errors import (
-    AdapterError,
-    AdapterNotFound,
-    ClosedError,
-    ConfigError,
-    FleetError,
-    LinkError,
-    LinkTimeout,
-    PoseSourceError,
-    SafetyStop,
-)
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
 
-__all__ = [
-    "AdapterContext",
-    "AdapterError",
-    "AdapterNotFound",
-    "BodyPose",
-    "Clock",
-    "ClosedError",
-    "ConfigError",
-    "EMPTY_FRAME",
-    "FleetError",
-    "INITIAL_POSES_KEY",
-    "LinkError",
-    "LinkTimeout",
-    "MonotonicClock",
-    "PoseFrame",
-    "PoseSource",
-    "PoseSourceBase",
-    "PoseSourceError",
-    "RobotLink",
-    "RobotLinkBase",
-    "RobotStatus",
-    "SafetyStop",
-    "SimClock",
-    "__version__",
-    "integrate_arc",
-]
+_EXPORTS = {
+    "fleetctl.session.adapters": ("ESTOP", "INITIAL_POSES_KEY", "AdapterContext", "PoseSource", "PoseSourceBase",
+                                  "RobotLink", "RobotLinkBase"),
+    "fleetctl.types": ("EMPTY_FRAME", "BodyPose", "PoseFrame", "RobotStatus"),
+    "fleetctl.session.clock": ("Clock", "MonotonicClock", "SimClock"),
+    "fleetctl.control.kinematics": ("integrate_arc",),
+    "fleetctl.errors": ("AdapterError", "AdapterNotFound", "ClosedError", "ConfigError", "FleetError", "LinkError",
+                        "LinkTimeout", "PoseSourceError"),
+}
+_WHERE = {name: module for module, names in _EXPORTS.items() for name in names}
+
+__all__ = sorted([*_WHERE, "__version__"])
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        value = getattr(importlib.import_module(_WHERE[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'fleetctl' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return __all__

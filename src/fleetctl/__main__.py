@@ -1,5 +1,5 @@
 """python -m fleetctl: the command line."""
 
-from fleetctl.cli import main
+from fleetctl.cli import entry
 
-main()
+entry()

@@ -8,16 +8,16 @@
     │   │   └── LinkTimeout    ... by not answering in time (also a TimeoutError)
     │   ├── PoseSourceError    a pose source failed
     │   └── ClosedError        an adapter was used after close()
-    └── SafetyStop             the safety layer stopped the fleet (carries reason)
+    ├── RunAborted             a run stopped before its first tick (carries its Ending)
+    └── PreflightRefused       the preflight predicts an unsafe run (carries its verdict)
+
+The last two are defined where they are raised (fleetctl.session). Why a run ended is
+a :class:`fleetctl.reasons.Ending`, not an exception.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-
-#: The command line's exit statuses (README, "Command line").
-EXIT_OK, EXIT_ERROR, EXIT_CONFIG, EXIT_CLAIM, EXIT_REFUSED, EXIT_SAFETY, EXIT_INTERRUPTED = 0, 1, 2, 3, 4, 5, 130
-
 
 class FleetError(Exception):
     """Base of every error fleetctl raises on purpose."""
@@ -71,12 +71,3 @@ class LinkError(AdapterError):
 
 class LinkTimeout(LinkError, TimeoutError):
     """A robot did not answer in time."""
-
-
-class SafetyStop(FleetError):
-    """The safety layer stopped robots; ``reason`` says why."""
-
-    def __init__(self, reason: str, robot_ids: tuple[str, ...] = ()):
-        self.reason = reason
-        self.robot_ids = robot_ids
-        super().__init__(reason)

@@ -1,7 +1,7 @@
 """Open a fleet's adapters, run its loop, close everything: the scripting API.
 
-    >>> import fleetctl.runtime as rt
-    >>> result = rt.run("config/sim8.yaml", dry_run=True, duration_s=20, record=None)
+    >>> from fleetctl.session import run
+    >>> result = run("config/sim8.yaml", dry_run=True, duration_s=20, record=None)
     >>> result.verdict.ok, result.verdict.min_distance
 """
 
@@ -17,21 +17,16 @@ from pathlib import Path
 
 import structlog
 
-from fleetctl._adapters import (
-    POSE_SOURCE_GROUP,
-    ROBOT_LINK_GROUP,
-    AdapterContext,
-    PoseSource,
-    RobotLink,
-    load_adapter,
-)
-from fleetctl.analysis import Plan, plan
-from fleetctl.clock import Clock, MonotonicClock, SimClock
-from fleetctl.config import Adapter, Fleet, Limits, load_fleet_with_source, validate_settings
-from fleetctl.loop import ControlLoop
-from fleetctl.metrics import Metrics, Verdict
-from fleetctl.errors import FleetError, PoseSourceError
-from fleetctl.records import Event, RunInfo, Sink
+from fleetctl.config import Adapter, Fleet, Limits, load_fleet_with_source
+from fleetctl.control.analysis import Plan
+from fleetctl.errors import FleetError
+from fleetctl.reasons import End, Ending, EventKind
+from fleetctl.session.adapters import open_adapters
+from fleetctl.session.clock import Clock, MonotonicClock, SimClock
+from fleetctl.session.loop import ControlLoop
+from fleetctl.session.preflight import preflight
+from fleetctl.sinks.base import Event, RunInfo, Sink
+from fleetctl.sinks.verdict import Metrics, Verdict
 
 log = structlog.get_logger(__name__)
 
@@ -40,18 +35,18 @@ REALTIME_SWITCH_INTERVAL_S = 0.0005
 
 
 class RunAborted(FleetError):
-    """The run stopped before its first tick; ``reason`` says why."""
+    """The run stopped before its first tick; ``ending`` says why."""
 
-    def __init__(self, reason: str):
-        self.reason = reason
-        super().__init__(f"stopped before the first tick: {reason}")
+    def __init__(self, ending: Ending):
+        self.ending = ending
+        super().__init__(f"stopped before the first tick: {ending}")
 
 
 @dataclass
 class RunResult:
     """What a run leaves: why it stopped, its verdict, its plan and where it was recorded."""
 
-    reason: str
+    ending: Ending
     verdict: Verdict
     plan: Plan
     record_path: Path | None
@@ -65,25 +60,6 @@ def with_limits(fleet: Fleet, v_max: float | None, w_max: float | None) -> Fleet
     return fleet.model_copy(update={"limits": limits, "robots": robots})
 
 
-def open_adapters(
-    fleet: Fleet, clock: Clock, dry_run: bool, shared: dict | None = None, poses: Adapter | None = None
-) -> tuple[PoseSource, dict[str, RobotLink], AdapterContext, tuple[str, str]]:
-    """Construct the pose source and one link per robot (sim ones for a dry run).
-
-    ``poses`` replaces the pose source (e.g. ``Adapter(kind="replay", settings={"path": ...})``).
-    """
-    context = AdapterContext(fleet=fleet, clock=clock, shared=shared or {})
-    src_cfg = fleet.pose_source if not dry_run else fleet.pose_source.model_copy(update={"kind": "sim", "settings": {}})
-    src_cfg = poses or src_cfg
-    link_cfg = fleet.robot_link if not dry_run else fleet.robot_link.model_copy(update={"kind": "sim", "settings": {}})
-    src_cls = load_adapter(POSE_SOURCE_GROUP, src_cfg.kind)
-    link_cls = load_adapter(ROBOT_LINK_GROUP, link_cfg.kind)
-    source = src_cls(validate_settings(src_cls, src_cfg.settings), context)
-    link_settings = validate_settings(link_cls, link_cfg.settings)
-    links = {r.id: link_cls(r, link_settings, context) for r in fleet.robots}
-    return source, links, context, (src_cfg.kind, link_cfg.kind)
-
-
 @contextlib.contextmanager
 def _operator_stop(loop: ControlLoop):
     """SIGINT and SIGTERM ask the loop to stop (it then stops every robot); a second
@@ -91,7 +67,9 @@ def _operator_stop(loop: ControlLoop):
     if threading.current_thread() is not threading.main_thread():
         yield
         return
-    handler = lambda signum, _frame: loop.request_stop(signal.Signals(signum).name)  # noqa: E731
+    def handler(signum: int, _frame) -> None:
+        loop.request_stop(Ending(End.OPERATOR, signal.Signals(signum).name))
+
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
@@ -113,12 +91,14 @@ def run_fleet(
     poses: Adapter | None = None,
     force: bool = False,
     handle_signals: bool = True,
+    say: Callable[[str], None] = lambda _line: None,
 ) -> RunResult:
     """Run a validated fleet and return its verdict.
 
     A dry run uses the simulated adapters and, unless ``realtime``, a simulated clock that
     runs as fast as the machine allows; otherwise the fleet's adapters on the wall clock,
     after a preflight simulation from the measured poses (refused unless ``force``).
+    ``say`` receives the lines the operator reads while it starts (the preflight's verdict).
     """
     clock: Clock = SimClock() if dry_run and not realtime else MonotonicClock()
     if isinstance(clock, MonotonicClock):
@@ -126,25 +106,15 @@ def run_fleet(
         # switch interval hands it back to a loop whose deadline has come within 0.5 ms
         # instead of the default 5 ms.
         sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
-    the_plan = plan(fleet)
+    the_plan = fleet.plan()
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
     loop = ControlLoop(fleet, source, links, clock, [metrics, *sinks])
     if fleet.telemetry.enabled:
-        from fleetctl.telemetry import Telemetry
+        from fleetctl.sinks.telemetry import ZenohTelemetry
 
-        loop.sinks.append(Telemetry(fleet.telemetry, fleet.name, loop))
-    info = RunInfo(
-        fleet=fleet,
-        fleet_text=fleet_text,
-        ids=loop.ids,
-        roles=tuple(r.value for r in loop.law.graph.roles),
-        pose_source=kinds[0],
-        robot_link=kinds[1],
-        dry_run=dry_run,
-        start_ns=clock.now_ns(),
-        period_s=1.0 / fleet.rate_hz,
-    )
+        loop.sinks.append(ZenohTelemetry(fleet.telemetry, fleet.name, loop))
+    info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns())
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
     with _operator_stop(loop) if handle_signals else contextlib.nullcontext():
@@ -152,11 +122,14 @@ def run_fleet(
             source.start()
             check = None
             if not dry_run and fleet.safety.preflight.enabled:
-                check = _preflight(fleet, source, clock, duration, force)
+                say("preflight: simulating the fleet from the poses measured now (Ctrl-C: no robot moves)")
+                check = preflight(fleet, source, clock, duration, force, lambda: loop.stop_requested is not None)
+                if check is not None:
+                    say(str(check))
             for sink in loop.sinks:  # a recorder that cannot open fails before a robot connects
-                getattr(sink, "on_start", lambda _i: None)(info)
+                sink.on_start(info)
             if check is not None:
-                kind, level = ("preflight", "info") if check.safe else ("preflight_forced", "warning")
+                kind, level = (EventKind.PREFLIGHT, "info") if check.safe else (EventKind.PREFLIGHT_FORCED, "warning")
                 loop.emit_event(Event(0.0, kind, str(check), level=level))
             if not loop.stop_requested:
                 for link in links.values():
@@ -164,39 +137,15 @@ def run_fleet(
             if on_loop:
                 on_loop(loop)
             running = True
-            reason = loop.run(duration)  # stops and closes every link, whatever happens
+            ending = loop.run(duration)  # stops and closes every link, whatever happens
         finally:
             if not running:
-                loop.stop_all("aborted before the first tick")
+                loop.stop_all(loop.stop_requested or Ending(End.ERROR, "aborted before the first tick"))
             source.close()
     if loop.ticks == 0:
-        raise RunAborted(reason)
-    record = next((getattr(s, "path", None) for s in sinks if getattr(s, "path", None)), None)
-    return RunResult(reason, metrics.verdict(), the_plan, record, loop.ticks)
-
-
-def measured_poses(fleet: Fleet, source: PoseSource, clock: Clock, timeout_s: float = 5.0) -> dict:
-    """{robot id: (x, y, theta)} from the first frame in which every robot is tracked."""
-    deadline = clock.now_ns() + int(timeout_s * 1e9)
-    missing = [r.id for r in fleet.robots]
-    while clock.now_ns() < deadline:
-        frame = source.latest()
-        poses = {r.id: frame.bodies.get(r.body_key) for r in fleet.robots}
-        missing = [rid for rid, p in poses.items() if p is None or not p.valid]
-        if not missing:
-            return {rid: (p.x, p.y, p.theta) for rid, p in poses.items()}
-        clock.sleep_until(clock.now_ns() + 10_000_000)
-    raise PoseSourceError(f"no tracked pose within {timeout_s:g} s for {', '.join(missing)}")
-
-
-def _preflight(fleet: Fleet, source: PoseSource, clock: Clock, duration: float | None, force: bool):
-    from fleetctl.preflight import PreflightRefused, simulate
-
-    verdict = simulate(fleet, measured_poses(fleet, source, clock), duration, for_lab=True)
-    log.info("preflight", safe=verdict.safe, findings=verdict.findings)
-    if not verdict.safe and not force:
-        raise PreflightRefused(verdict)
-    return verdict
+        raise RunAborted(ending)
+    record = next((s.path for s in sinks if s.path), None)
+    return RunResult(ending, metrics.verdict(), the_plan, record, loop.ticks)
 
 
 def run(
@@ -209,7 +158,7 @@ def run(
     limits: tuple[float, float] | None = None,
 ) -> RunResult:
     """Load a fleet file and run it (see :func:`run_fleet`); records to ``record`` if given."""
-    from fleetctl.recording import Recorder
+    from fleetctl.sinks.recorder import Recorder  # the recorder's dependencies load only when asked
 
     fleet, text = load_fleet_with_source(path)
     if limits is not None:

@@ -9,10 +9,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fleetctl.config import Fleet
-from fleetctl.kinematics import front_point
-from fleetctl.law import ContainmentLaw, pairwise_distances
-from fleetctl.reference import trajectory_point
+from fleetctl.control.geometry import pairwise_distances
+from fleetctl.control.law import ContainmentLaw, LawSpec
+from fleetctl.control.reference import Rotation, scale, trajectory_point
 
 #: C4: at most six agents fit in an activation disc when d + w < d / (2 sin(π/7)).
 C4_FACTOR = 1 / (2 * math.sin(math.pi / 7))
@@ -45,7 +44,7 @@ class Plan:
 def desired_configuration(law: ContainmentLaw, t: float) -> np.ndarray:
     """z*(t): main leader on m(t), leaders at their formation offsets, followers at W z_L*."""
     g = law.graph
-    ref = trajectory_point(law.fleet.trajectory, t)
+    ref = trajectory_point(law.spec.trajectory, t)
     z = np.full((g.n, 2), np.nan)
     z[g.main] = ref.p
     c, _ = law.formation_at(t, ref, ref.heading)
@@ -59,19 +58,27 @@ def desired_configuration(law: ContainmentLaw, t: float) -> np.ndarray:
     return z
 
 
-def _horizon(fleet: Fleet) -> float:
-    periods = [getattr(fleet.trajectory, "period", 0.0), getattr(fleet.formation.scaling, "period", 0.0)]
-    return max([fleet.duration_s or 0.0, *periods]) or 60.0
+@dataclass(frozen=True)
+class PlanInputs:
+    """What the plan needs beyond the law: the horizon (s), the control rate (Hz), the
+    start front points (n×2 m, None if some robot has none), and the main leader's
+    turn-rate limit (rad/s, None: none) and front-point distance l (m)."""
+
+    horizon_s: float
+    rate_hz: float
+    start_fronts: np.ndarray | None
+    main_w_max: float | None
+    main_l: float
 
 
-def plan(fleet: Fleet, samples_hz: float = 20.0) -> Plan:
-    """Evaluate the fleet's plan over its horizon (duration or one lap), sampled at ``samples_hz``."""
-    law = ContainmentLaw(fleet)
+def plan(spec: LawSpec, inputs: PlanInputs, samples_hz: float = 20.0) -> Plan:
+    """Evaluate the plan over the horizon, sampled at ``samples_hz``."""
+    law = ContainmentLaw(spec)
     g = law.graph
-    ts = np.arange(0.0, _horizon(fleet) + 1e-9, 1.0 / samples_hz)
+    ts = np.arange(0.0, inputs.horizon_s + 1e-9, 1.0 / samples_hz)
     delta, delta_t, m_dot, c_dot = math.inf, 0.0, 0.0, np.zeros(len(g.leader_dst))
     for t in ts:
-        ref = trajectory_point(fleet.trajectory, t)
+        ref = trajectory_point(spec.trajectory, t)
         m_dot = max(m_dot, float(np.hypot(*ref.v)))
         if len(g.leader_dst):
             _, cd = law.formation_at(t, ref, ref.heading)
@@ -79,16 +86,40 @@ def plan(fleet: Fleet, samples_hz: float = 20.0) -> Plan:
         dmin = float(pairwise_distances(desired_configuration(law, t)).min()) if g.n > 1 else math.inf
         if dmin < delta:
             delta, delta_t = dmin, float(t)
-    bounds = _velocity_bounds(fleet, law, m_dot, c_dot)
+    if spec.rotation is Rotation.main_leader_heading and len(g.leader_dst):
+        c_dot = _c_dot_main_heading(spec, ts, _main_turn_bound(spec, inputs, m_dot))
+    bounds = _velocity_bounds(spec, m_dot, c_dot)
     W = law.W
     result = Plan(W, W.sum(axis=1), delta, delta_t, m_dot, bounds)
-    result.conditions.extend(_conditions(fleet, result))
+    result.conditions.extend(_conditions(spec, inputs, result))
     return result
 
 
-def _velocity_bounds(fleet: Fleet, law: ContainmentLaw, m_dot: float, c_dot: np.ndarray) -> dict[str, float]:
-    """U_r of §4.6: a-priori bounds on ‖ν_r‖ with tanh saturation and nominal feed-forward."""
-    g, k = law.graph, fleet.gains
+def _main_turn_bound(spec: LawSpec, inputs: PlanInputs, m_dot: float) -> float:
+    """A bound on the main leader's turn rate |w_n|, rad/s: its limit, or ‖u_n‖ / l with
+    ‖u_n‖ ≤ U_n + √2 ε ρ_max (n − 1) (every other robot inside its annulus)."""
+    if inputs.main_w_max is not None:
+        return inputs.main_w_max
+    f = spec.repulsion
+    u_n = m_dot + math.sqrt(2.0) * spec.k_m + math.sqrt(2.0) * f.epsilon * f.rho_max * (spec.graph.n - 1)
+    return u_n / inputs.main_l
+
+
+def _c_dot_main_heading(spec: LawSpec, ts: np.ndarray, w_bound: float) -> np.ndarray:
+    """max_t ‖ċ_ji‖ ≤ (|ṡ| + s |φ̇|) ‖c_ji‖ when the formation turns with the main leader's
+    heading (φ̇ = w_n, bounded by ``w_bound``)."""
+    norms = np.hypot(spec.graph.leader_c[:, 0], spec.graph.leader_c[:, 1])
+    worst = max(abs(sd) + s * w_bound for s, sd in (scale(spec.scaling, t) for t in ts))
+    return worst * norms
+
+
+def _velocity_bounds(spec: LawSpec, m_dot: float, c_dot: np.ndarray) -> dict[str, float]:
+    """U_r of §4.6: a-priori bounds on ‖ν_r‖ with tanh saturation and nominal feed-forward.
+
+    A follower's bound is the largest leader bound plus √2 k_c over its fewest leader
+    neighbours (the §4.6 reading that sums U over one follower's leaders; control-law.md's
+    lab4 figure, 12.24, takes twice the largest U instead)."""
+    g, k = spec.graph, spec
     r2 = math.sqrt(2.0)
     U = np.zeros(g.n)
     U[g.main] = m_dot + r2 * k.k_m
@@ -117,9 +148,9 @@ def _beta_star(d: float, w: float, q: float) -> float:
     return math.sqrt(((d + w) ** 2 + q * d * d) / (1 + q))
 
 
-def _conditions(fleet: Fleet, p: Plan) -> list[Condition]:
-    a = fleet.avoidance
-    d, w, eps, rho_max = a.d, a.w, a.epsilon, a.rho_max
+def _conditions(spec: LawSpec, inputs: PlanInputs, p: Plan) -> list[Condition]:
+    a = spec.repulsion
+    d, w, eps, rho_max = a.d, a.width, a.epsilon, a.rho_max
     top = sorted(p.bounds.values(), reverse=True)
     pair = top[0] + top[1] if len(top) > 1 else top[0]
     out = [
@@ -164,9 +195,10 @@ def _conditions(fleet: Fleet, p: Plan) -> list[Condition]:
             + ("at most 6 agents in any activation disc" if w < c4_w else "crowd bound not established"),
         )
     )
-    step = pair / fleet.rate_hz
+    step = pair / inputs.rate_hz
     margin = (_beta_star(d, w, pair / (2 * eps)) if c2 else d) - d
-    start = _initial_min_distance(fleet)
+    fronts = inputs.start_fronts
+    start = None if fronts is None or len(fronts) < 2 else float(pairwise_distances(fronts).min())
     spread = start is not None and start >= d + w
     out.append(
         Condition(
@@ -178,12 +210,3 @@ def _conditions(fleet: Fleet, p: Plan) -> list[Condition]:
         )
     )
     return out
-
-
-def _initial_min_distance(fleet: Fleet) -> float | None:
-    """Smallest distance between the simulated start front points (None if incomplete)."""
-    if any(r.id not in fleet.sim.initial for r in fleet.robots) or len(fleet.robots) < 2:
-        return None
-    poses = np.array([fleet.start_pose(r.id) for r in fleet.robots])
-    l = np.array([fleet.limit(r, "l") for r in fleet.robots])
-    return float(pairwise_distances(front_point(poses[:, 0], poses[:, 1], poses[:, 2], l)).min())

@@ -7,12 +7,21 @@ simulation predicts a collision (distance < d), a geofence exit or sustained sat
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
-from fleetctl._adapters import INITIAL_POSES_KEY
+import structlog
+
 from fleetctl.config import Fleet
-from fleetctl.errors import FleetError
-from fleetctl.metrics import Verdict
+from fleetctl.errors import FleetError, PoseSourceError
+from fleetctl.reasons import End, Ending
+from fleetctl.session.adapters import INITIAL_POSES_KEY, PoseSource, open_adapters
+from fleetctl.session.clock import Clock, SimClock
+from fleetctl.session.loop import ControlLoop
+from fleetctl.sinks.base import RunInfo, Sink, TickRecord
+from fleetctl.sinks.verdict import Metrics, Verdict
+
+log = structlog.get_logger(__name__)
 
 
 @dataclass
@@ -46,13 +55,44 @@ class PreflightRefused(FleetError):
         super().__init__(str(verdict))
 
 
+class _Cancel(Sink):
+    """Stops the simulation as soon as ``cancelled()`` says the operator asked."""
+
+    def __init__(self, cancelled: Callable[[], bool]):
+        self.cancelled = cancelled
+        self.loop: ControlLoop | None = None
+
+    def on_tick(self, record: TickRecord) -> None:
+        if self.cancelled():
+            self.loop.request_stop(Ending(End.OPERATOR, "preflight cancelled"))
+
+
+def _simulated_verdict(fleet: Fleet, duration_s: float, shared: dict,
+                       cancelled: Callable[[], bool]) -> Verdict | None:
+    """Run ``fleet`` on the simulated adapters and a simulated clock; its verdict (None if
+    cancelled). The loop logs nothing: these events are a prediction, not the run's."""
+    clock = SimClock()
+    metrics, cancel = Metrics(bounds=fleet.plan().bounds), _Cancel(cancelled)
+    source, links, _, kinds = open_adapters(fleet, clock, dry_run=True, shared=shared)
+    loop = cancel.loop = ControlLoop(fleet, source, links, clock, [metrics, cancel], log_events=False)
+    metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns()))
+    with source:
+        for link in links.values():
+            link.connect()
+        ending = loop.run(duration_s)
+    if ending.end is End.OPERATOR:
+        return None
+    if ending.end is not End.DURATION:
+        raise FleetError(f"preflight simulation ended early: {ending}")
+    return metrics.verdict()
+
+
 def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None = None,
-             duration_s: float | None = None, for_lab: bool = False) -> PreflightVerdict:
+             duration_s: float | None = None, for_lab: bool = False,
+             cancelled: Callable[[], bool] = lambda: False) -> PreflightVerdict | None:
     """Simulate ``fleet`` (from ``initial`` poses if given) and judge it; ``for_lab`` also
     requires every robot to have speed and turn-rate limits (the robots have them anyway:
     a law that asks for more than they can do is simulated wrongly)."""
-    from fleetctl.runtime import run_fleet
-
     cfg = fleet.safety.preflight
     duration = cfg.duration_s or duration_s or fleet.duration_s or 60.0
     shared = {INITIAL_POSES_KEY: initial} if initial else {}
@@ -62,10 +102,9 @@ def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None
         "sim": fleet.sim.model_copy(update={"noise_m": 0, "noise_rad": 0, "loss": 0}),
         "telemetry": fleet.telemetry.model_copy(update={"enabled": False}),
     })
-    result = run_fleet(ideal, dry_run=True, duration_s=duration, shared=shared, handle_signals=False)
-    if result.reason != "duration":
-        raise FleetError(f"preflight simulation ended early: {result.reason}")
-    v = result.verdict
+    v = _simulated_verdict(ideal, duration, shared, cancelled)
+    if v is None:
+        return None
     d = fleet.avoidance.d
     findings = []
     if for_lab:
@@ -89,3 +128,30 @@ def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None
         findings.append(f"distance e-stop predicted: {', '.join(e['robots'])} at t = {e['t']:.2f} s")
     start = "poses measured at start" if initial else "fleet file's sim.initial"
     return PreflightVerdict(not findings, findings, v, duration, start)
+
+
+def measured_poses(fleet: Fleet, source: PoseSource, clock: Clock, timeout_s: float = 5.0) -> dict:
+    """{robot id: (x, y, theta)} from the first frame in which every robot is tracked."""
+    deadline = clock.now_ns() + int(timeout_s * 1e9)
+    missing = [r.id for r in fleet.robots]
+    while clock.now_ns() < deadline:
+        frame = source.latest()
+        poses = {r.id: frame.bodies.get(r.body_key) for r in fleet.robots}
+        missing = [rid for rid, p in poses.items() if p is None or not p.valid]
+        if not missing:
+            return {rid: (p.x, p.y, p.theta) for rid, p in poses.items()}
+        clock.sleep_until(clock.now_ns() + 10_000_000)
+    raise PoseSourceError(f"no tracked pose within {timeout_s:g} s for {', '.join(missing)}")
+
+
+def preflight(fleet: Fleet, source: PoseSource, clock: Clock, duration: float | None, force: bool,
+              cancelled: Callable[[], bool] = lambda: False) -> PreflightVerdict | None:
+    """Simulate the fleet from the poses ``source`` measures now; refuse an unsafe run
+    (:class:`PreflightRefused`) unless ``force``. None: the operator cancelled it."""
+    verdict = simulate(fleet, measured_poses(fleet, source, clock), duration, for_lab=True, cancelled=cancelled)
+    if verdict is None:
+        return None
+    log.info("preflight", safe=verdict.safe, findings=verdict.findings)
+    if not verdict.safe and not force:
+        raise PreflightRefused(verdict)
+    return verdict

@@ -7,11 +7,22 @@ An edge (i, j) means robot i receives the position and broadcast velocity of rob
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from enum import Enum
 
 import numpy as np
 
-from fleetctl.config import Fleet, Role
+
+class Role(str, Enum):
+    main_leader = "main_leader"
+    leader = "leader"
+    follower = "follower"
+
+
+#: Per robot, whom it listens to: a leader maps a neighbour to its formation vector c_ji
+#: (x, y); a follower lists its neighbours (weight 1) or maps them to weights.
+Edges = Mapping[str, Sequence[str] | Mapping[str, tuple[float, float] | float]]
 
 
 @dataclass(frozen=True)
@@ -67,29 +78,25 @@ class Graph:
         return -np.linalg.solve(lf, lfl)
 
 
-def graph_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
-    """Every inconsistency of roles and graph, as (key path, message)."""
+def graph_problems(ids: Sequence[str], roles: Sequence[Role], graph: Edges) -> list[tuple[tuple, str]]:
+    """Every inconsistency of roles and graph, as (key path in the fleet file, message)."""
     problems: list[tuple[tuple, str]] = []
-    ids = [r.id for r in fleet.robots]
-    roles = {r.id: r.role for r in fleet.robots}
     for k, rid in enumerate(ids):
-        if ids.index(rid) != k:
+        if list(ids).index(rid) != k:
             problems.append((("robots", k, "id"), f"duplicate robot id {rid!r}"))
-    mains = [k for k, r in enumerate(fleet.robots) if r.role is Role.main_leader]
-    found = ", ".join(fleet.robots[k].id for k in mains) or "none"
+    mains = [k for k, r in enumerate(roles) if r is Role.main_leader]
+    found = ", ".join(ids[k] for k in mains) or "none"
     for k in mains[1:] if mains else [None]:
         where = ("robots",) if k is None else ("robots", k, "role")
         problems.append((where, f"exactly one robot must be main_leader (found: {found})"))
-    for rid in fleet.sim.initial:
-        if rid not in roles:
-            problems.append((("sim", "initial", rid), f"unknown robot {rid!r}"))
-    for rid, edges in fleet.graph.items():
-        problems += _edge_problems(rid, edges, roles)
-    for rid, role in roles.items():
-        if role is not Role.main_leader and not fleet.graph.get(rid):
+    by_id = dict(zip(ids, roles))
+    for rid, edges in graph.items():
+        problems += _edge_problems(rid, edges, by_id)
+    for rid, role in by_id.items():
+        if role is not Role.main_leader and not graph.get(rid):
             problems.append((("graph",), f"{role.value} {rid} has no neighbours"))
     if not problems:
-        problems += _reachability_problems(fleet, roles)
+        problems += _reachability_problems(graph, by_id)
     return problems
 
 
@@ -119,10 +126,10 @@ def _edge_problems(rid: str, edges, roles: dict[str, Role]) -> list[tuple[tuple,
     return out
 
 
-def _reachability_problems(fleet: Fleet, roles: dict[str, Role]) -> list[tuple[tuple, str]]:
+def _reachability_problems(graph: Edges, roles: dict[str, Role]) -> list[tuple[tuple, str]]:
     """A1 for followers, and every secondary leader connected to the main leader."""
     listeners: dict[str, list[str]] = {rid: [] for rid in roles}
-    for rid, edges in fleet.graph.items():
+    for rid, edges in graph.items():
         for j in edges:
             listeners[j].append(rid)
     main = next(r for r, role in roles.items() if role is Role.main_leader)
@@ -147,13 +154,12 @@ def _reached(start: set[str], listeners: dict[str, list[str]]) -> set[str]:
     return seen
 
 
-def compile_graph(fleet: Fleet) -> Graph:
-    """Index arrays for a fleet whose graph has no problems."""
-    ids = tuple(r.id for r in fleet.robots)
+def compile_graph(ids: Sequence[str], roles: Sequence[Role], graph: Edges) -> Graph:
+    """Index arrays for a graph without problems (robot order = ``ids``)."""
+    ids, roles = tuple(ids), tuple(roles)
     index = {rid: k for k, rid in enumerate(ids)}
-    roles = tuple(r.role for r in fleet.robots)
     l_edges, f_edges = [], []
-    for rid, edges in fleet.graph.items():
+    for rid, edges in graph.items():
         i = index[rid]
         items = edges.items() if isinstance(edges, dict) else ((j, 1.0) for j in edges)
         for j, value in items:

@@ -56,9 +56,12 @@ import numpy as np
 import structlog
 from mcap.writer import CompressionType, Writer
 
-from fleetctl import __version__, foxglove
-from fleetctl.records import FLEET_STATE_SCHEMA, Event, RunInfo, TickRecord, fleet_state, json_value
-from fleetctl.reference import trajectory_point
+from fleetctl import __version__
+from fleetctl.sinks import foxglove
+from fleetctl.reasons import Ending, EventKind
+from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state, json_value
+from fleetctl.control.reference import trajectory_point
 
 log = structlog.get_logger(__name__)
 
@@ -89,6 +92,7 @@ EVENT_SCHEMA = {
         "tick": {"type": "integer", "description": "the tick during which it happened (ticks run: after the last)"},
         "kind": _STR,
         "reason": _STR,
+        "cause": {"type": ["string", "null"], "description": "the typed reason (a hold, or why the run ended)"},
         "robots": {"type": "array", "items": _STR},
         "level": _STR,
         "data": {"type": "object"},
@@ -200,7 +204,7 @@ class RecorderStats:
     finished: bool = False
 
 
-class Recorder:
+class Recorder(Sink):
     """Loop sink writing an MCAP file on a background thread.
 
     :param path: the MCAP file to write (its folder is created).
@@ -259,7 +263,7 @@ class Recorder:
             target=session.drain, args=(self._queue, self._overflow), name="fleetctl-recorder", daemon=True
         )
         self._thread.start()
-        self._put_event(Event(0.0, "start", _start_reason(info), data={"by": "recorder"}))
+        self._put_event(Event(0.0, EventKind.START, _start_reason(info), data={"by": "recorder"}))
 
     def on_tick(self, record: TickRecord) -> None:
         """Hand the record over: O(1); a full queue drops it (see ``when_full``)."""
@@ -289,7 +293,8 @@ class Recorder:
         if self._thread is not None:
             self._put_event(event)
 
-    def on_stop(self, reason: str) -> None:
+    def on_stop(self, ending: Ending) -> None:
+        reason = str(ending)
         """Finish the file (summary and index) after the last record; waits up to 10 s."""
         if self._thread is None:
             return
@@ -525,8 +530,7 @@ class _Session:
     def _write_event(self, event: Event, tick: int, t0_ns: int) -> None:
         t_ns = t0_ns + round(event.t * 1e9)
         self._add(EVENTS_TOPIC, t_ns, {
-            "t": event.t, "tick": tick, "kind": event.kind, "reason": event.reason,
-            "robots": list(event.robots), "level": event.level, "data": dict(event.data),
+            **event.to_dict(), "tick": tick, "data": dict(event.data),
         })
         robots = f" [{', '.join(event.robots)}]" if event.robots else ""
         self._add(LOG_TOPIC, t_ns, foxglove.log(t_ns, event.level, f"{event.kind}: {event.reason}{robots}"))

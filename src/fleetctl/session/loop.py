@@ -1,6 +1,8 @@
-"""The fixed-rate control loop.
+"""The fixed-rate control loop: one tick, one pipeline.
 
-Each tick: newest poses → the law → (v, w) with limits → safety gate → links → sinks.
+    poses (PoseSource.latest) → law (ContainmentLaw.step) → (v, w) within limits
+    (unicycle_command) → who may move (SafetyGate.check) → links (RobotLink.send) → sinks
+
 Deadlines advance by one period from the previous deadline on the loop's clock (never
 ``sleep(period)``), so compute time does not accumulate as drift; lateness and compute
 time are measured every tick. Whatever ends the loop (duration, operator stop, an error),
@@ -17,14 +19,17 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import structlog
 
-from fleetctl._adapters import PoseSource, RobotLink
-from fleetctl.clock import Clock
 from fleetctl.config import Fleet
+from fleetctl.control.geometry import pairwise_distances
+from fleetctl.control.kinematics import front_point, unicycle_command
+from fleetctl.control.law import Broadcast, ContainmentLaw
 from fleetctl.errors import FleetError
-from fleetctl.kinematics import front_point, unicycle_command
-from fleetctl.law import ContainmentLaw, pairwise_distances
-from fleetctl.records import Event, Sink, TickRecord
-from fleetctl.safety import GateInput, SafetyGate
+from fleetctl.reasons import End, Ending, EventKind
+from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
+from fleetctl.session.clock import Clock
+from fleetctl.session.gate import GateInput, SafetyGate
+from fleetctl.sinks.base import Event, Sink, TickRecord
+from fleetctl.types import PoseFrame
 
 log = structlog.get_logger(__name__)
 
@@ -32,80 +37,99 @@ log = structlog.get_logger(__name__)
 CLOSE_TIMEOUT_S = 3.0
 
 
+class FleetPoses:
+    """The newest usable pose of every robot, from the frames a pose source delivers."""
+
+    def __init__(self, bodies: Sequence[str], timeout_s: float):
+        n = len(bodies)
+        self.bodies = list(bodies)
+        self.timeout_s = timeout_s
+        self.pose = np.zeros((n, 3))  # x, y (m), θ (rad) of the wheel axis, control frame
+        self.pose_ns = np.full(n, -(2**62), dtype=np.int64)
+        self.seen = np.zeros(n, dtype=bool)  # ever tracked
+        self.tracked = np.zeros(n, dtype=bool)  # tracked in the newest frame
+        self._frame_ns = -(2**62)
+
+    def update(self, frame: PoseFrame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(fresh, age s) per robot. Fresh: tracked and younger than the timeout; a body the
+        newest frame marks untracked is stale at once, not after the timeout."""
+        if frame.capture_ns > self._frame_ns:
+            self._frame_ns = frame.capture_ns
+            for k, body in enumerate(self.bodies):
+                pose = frame.bodies.get(body)
+                if pose is None:
+                    continue
+                self.tracked[k] = pose.valid
+                if pose.valid:
+                    self.pose[k] = (pose.x, pose.y, pose.theta)
+                    self.pose_ns[k] = frame.capture_ns
+                    self.seen[k] = True
+        age = (now_ns - self.pose_ns) * 1e-9
+        return self.seen & self.tracked & (age <= self.timeout_s), age
+
+
 class ControlLoop:
     """Runs one fleet on one pose source and one link per robot, at ``fleet.rate_hz``."""
 
-    def __init__(
-        self,
-        fleet: Fleet,
-        source: PoseSource,
-        links: Mapping[str, RobotLink],
-        clock: Clock,
-        sinks: Sequence[Sink] = (),
-    ):
+    def __init__(self, fleet: Fleet, source: PoseSource, links: Mapping[str, RobotLink], clock: Clock,
+                 sinks: Sequence[Sink] = (), log_events: bool = True):
         self.fleet = fleet
+        self.log_events = log_events
         self.source = source
         self.links = links
         self.clock = clock
         self.sinks = list(sinks)
-        self.law = ContainmentLaw(fleet)
+        self.law = ContainmentLaw(fleet.law_spec())
         self.ids = self.law.graph.ids
-        n = len(self.ids)
         robots = [fleet.robot(rid) for rid in self.ids]
-        self.bodies = [r.body_key for r in robots]
         self.l = np.array([fleet.limit(r, "l") for r in robots])
         self.v_max = np.array([_or_inf(fleet.limit(r, "v_max")) for r in robots])
         self.w_max = np.array([_or_inf(fleet.limit(r, "w_max")) for r in robots])
         self.period_ns = round(1e9 / fleet.rate_hz)
-        self.pose_timeout_s = fleet.safety.pose_timeout_s
-        self._pose = np.zeros((n, 3))
-        self._pose_ns = np.full(n, -(2**62), dtype=np.int64)
-        self._seen = np.zeros(n, dtype=bool)
-        self._tracked = np.zeros(n, dtype=bool)
-        self._frame_ns = -(2**62)
-        self._send_failed = np.zeros(n, dtype=bool)
-        self.safety = SafetyGate(fleet, self.ids, self.v_max, self.w_max, self.l)
-        self._stop_request: str | None = None
+        self.poses = FleetPoses([r.body_key for r in robots], fleet.safety.pose_timeout_s)
+        self.broadcast = Broadcast.silent(len(self.ids))  # what every robot published last tick
+        self.safety = SafetyGate(fleet, self.ids, self.l)
+        self._send_failed = np.zeros(len(self.ids), dtype=bool)
+        self._stop_request: Ending | None = None
         self.t0_ns = clock.now_ns()
         self.ticks = 0
 
     # ------------------------------------------------------------------ control
 
-    def request_stop(self, reason: str) -> None:
-        """Ask the loop to stop at its next tick (safe from a signal handler)."""
-        self._stop_request = reason
-        interrupt = getattr(self.clock, "interrupt", None)
-        if interrupt:
-            interrupt()
+    def request_stop(self, ending: Ending) -> None:
+        """Ask the loop to stop at its next tick (safe from a signal handler or another thread)."""
+        if self._stop_request is None:
+            self._stop_request = ending
+        self.clock.interrupt()
 
     @property
-    def stop_requested(self) -> str | None:
+    def stop_requested(self) -> Ending | None:
         """Why a stop was requested (an operator signal, a policy), or None."""
         return self._stop_request
 
-    def run(self, duration_s: float | None) -> str:
+    def run(self, duration_s: float | None) -> Ending:
         """Run until ``duration_s`` (None: until stopped); returns why it stopped."""
         last_tick = None if duration_s is None else round(duration_s * self.fleet.rate_hz)
         self.t0_ns = deadline = self.clock.now_ns()
-        reason = "duration"
+        ending = Ending(End.DURATION)
         try:
             while last_tick is None or self.ticks <= last_tick:
                 if self._stop_request:
-                    reason = self._stop_request
+                    ending = self._stop_request
                     break
                 self._tick(deadline)
                 deadline += self.period_ns
                 self.clock.sleep_until(deadline)
         except KeyboardInterrupt:
-            reason = "interrupted"
+            ending = Ending(End.OPERATOR, "interrupted")
         except BaseException as exc:
-            reason = f"error: {type(exc).__name__}: {exc}"
+            ending = Ending(End.ERROR, f"{type(exc).__name__}: {exc}")
             raise
         finally:
-            self.stop_all(reason)
-        return reason
+            self.stop_all(ending)
+        return ending
 
-    def stop_all(self, reason: str) -> None:
+    def stop_all(self, ending: Ending) -> None:
         """Command every robot to stop, then close every link; never raises.
 
         Each link gets its own thread (stop, then close), so a stuck link delays no other
@@ -119,9 +143,10 @@ class ControlLoop:
             worker.start()
         for worker in workers:
             worker.join(timeout=CLOSE_TIMEOUT_S)
-        self.emit_event(Event(self._t(), "stop", reason))
+        level = "info" if ending.end in (End.DURATION, End.OPERATOR) else "error"
+        self.emit_event(Event(self._t(), EventKind.STOP, str(ending), level=level, cause=ending.end))
         for sink in self.sinks:
-            _call(sink, "on_stop", reason)
+            sink.on_stop(ending)
 
     # ------------------------------------------------------------------ one tick
 
@@ -137,81 +162,47 @@ class ControlLoop:
         start_ns = self.clock.now_ns()
         work_start = time.perf_counter_ns()  # compute time is real time, even on a sim clock
         t = (deadline_ns - self.t0_ns) * 1e-9
+        lateness_s = (start_ns - deadline_ns) * 1e-9
         frame = self.source.latest()
-        valid, age = self._update_poses(frame, start_ns)
-        x, y, th = self._pose.T
+        fresh, age = self.poses.update(frame, start_ns)
+        seen = self.poses.seen
+        x, y, th = self.poses.pose.T
         z = front_point(x, y, th, self.l)
-        out = self.law.compute(t, z, th, active=self._seen)
+        sensed = np.where(seen[:, None], z, np.nan)
+        out, sent = self.law.step(t, self.broadcast.heard(z, th), sensed)
         v, w, u, saturated = unicycle_command(out.u, th, self.l, self.v_max, self.w_max)
         statuses = [link.status() for link in self.links.values()]
         distances = pairwise_distances(z)  # once a tick, for the gate and the sinks
         decision = self.safety.check(
-            GateInput(t, np.where(self._seen[:, None], z, np.nan), th, v, w, valid, statuses,
-                      self._send_failed, (start_ns - deadline_ns) * 1e-9, distances)
+            GateInput(t, sensed, th, v, w, fresh, statuses, self._send_failed, lateness_s, distances)
         )
-        v, w, stopped = decision.v, decision.w, decision.stopped
-        self.law.note_main_turn_rate(w[self.law.graph.main])
+        v, w = np.where(decision.stopped, 0.0, v), np.where(decision.stopped, 0.0, w)
+        self.broadcast = Broadcast(sent.z, sent.nu, sent.theta, w)
         self._send(v, w, decision.estop)
         for event in decision.events:
             self.emit_event(event)
-        if decision.end_reason:
-            self.request_stop(f"safety: {decision.end_reason}")
-        compute_s = (time.perf_counter_ns() - work_start) * 1e-9
+        if decision.ending:
+            self.request_stop(decision.ending)
         record = TickRecord(
-            tick=self.ticks,
-            t=t,
-            t_ns=deadline_ns,
-            ref_p=out.reference.p,
-            ref_v=out.reference.v,
-            pose=self._pose.copy(),
-            pose_valid=valid,
-            pose_age_s=age,
-            front=z,
-            distances=distances,
-            target=out.target,
-            nominal=out.nominal,
-            repulsive=out.repulsive,
-            u=u,
-            v=v,
-            w=w,
-            saturated=saturated & ~stopped,
-            stopped=stopped,
-            lateness_s=(start_ns - deadline_ns) * 1e-9,
-            compute_s=compute_s,
-            now_ns=start_ns,
-            frame=frame,
+            tick=self.ticks, t=t, t_ns=deadline_ns, ref_p=out.reference.p, ref_v=out.reference.v,
+            pose=self.poses.pose.copy(), pose_valid=fresh, pose_age_s=age, front=z, distances=distances,
+            target=out.target, nominal=out.nominal, repulsive=out.repulsive, u=u, v=v, w=w,
+            saturated=saturated & ~decision.stopped, stopped=decision.stopped, lateness_s=lateness_s,
+            compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns, frame=frame,
             link_status=dict(zip(self.ids, statuses)),
             send_failed=tuple(rid for rid, failed in zip(self.ids, self._send_failed) if failed),
-            source_status=dict(getattr(self.source, "status", dict)()),
+            source_status=dict(self.source.status()),
         )
         for sink in self.sinks:
-            _call(sink, "on_tick", record)
+            sink.on_tick(record)
         self.ticks += 1
-
-    def _update_poses(self, frame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Take every body's newest pose. A robot is valid if its pose is fresh and tracked;
-        a body the newest frame marks untracked is invalid at once, not after the timeout."""
-        newer = frame.capture_ns > self._frame_ns
-        if newer:
-            self._frame_ns = frame.capture_ns
-        for k, body in enumerate(self.bodies):
-            pose = frame.bodies.get(body)
-            if not newer or pose is None:
-                continue
-            self._tracked[k] = pose.valid
-            if pose.valid:
-                self._pose[k] = (pose.x, pose.y, pose.theta)
-                self._pose_ns[k] = frame.capture_ns
-                self._seen[k] = True
-        age = (now_ns - self._pose_ns) * 1e-9
-        return self._seen & self._tracked & (age <= self.pose_timeout_s), age
 
     def _send(self, v: np.ndarray, w: np.ndarray, estop: list[int]) -> None:
         """Send every command; a link that fails is reported to the gate next tick."""
         for k, rid in enumerate(self.ids):
             link = self.links[rid]
             try:
-                if k in estop and hasattr(link, "estop"):
+                if k in estop and ESTOP in link.capabilities:
                     link.estop()
                 link.send(v[k], w[k])
                 self._send_failed[k] = False
@@ -222,9 +213,10 @@ class ControlLoop:
 
     def emit_event(self, event: Event) -> None:
         """Log an event and hand it to every sink."""
-        log.info(event.kind, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
+        if self.log_events:
+            log.info(event.kind.value, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
         for sink in self.sinks:
-            _call(sink, "on_event", event)
+            sink.on_event(event)
 
 
 def _or_inf(limit: float | None) -> float:
@@ -237,9 +229,3 @@ def _stop_and_close(robot_id: str, link: RobotLink) -> None:
             action()
         except Exception as exc:  # a failing link must not keep the others moving
             log.warning(f"{what} failed", robot=robot_id, error=str(exc))
-
-
-def _call(sink, method: str, *args) -> None:
-    fn = getattr(sink, method, None)
-    if fn is not None:
-        fn(*args)

@@ -12,9 +12,8 @@ import sys
 
 import click
 
-from fleetctl.errors import EXIT_CLAIM, EXIT_OK
-from fleetctl.records import json_value
-
+from fleetctl.reasons import EXIT_CLAIM, EXIT_OK
+from fleetctl.sinks.state import json_value
 
 
 @click.command("replay")
@@ -28,20 +27,22 @@ from fleetctl.records import json_value
               help="With --recompute: differences listed in full.")
 def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int) -> None:
     """Audit a recording: metrics and verdict, safety events, plots, re-computation."""
-    from fleetctl import replay as rp
+    from fleetctl.audit.recompute import recompute as recompute_recording
+    from fleetctl.audit.recording import read_recording, series
+    from fleetctl.audit.report import report, verdict
 
-    rec = rp.read_recording(log_path)
-    s = rp.series(rec)
-    v = rp.verdict(rec, s)
-    out = rp.report(rec, s, v)
-    again = rp.recompute(rec, listed=max(listed, 0)) if recompute else None
+    rec = read_recording(log_path)
+    s = series(rec)
+    v = verdict(rec, s)
+    out = report(rec, s, v)
+    again = recompute_recording(rec, listed=max(listed, 0)) if recompute else None
     if again is not None:
         out["recompute"] = again.to_dict()
     if plots_dir:
-        from fleetctl.plots import write_plots
+        from fleetctl.audit.plots import write_plots
 
         avoid = rec.fleet.avoidance
-        out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.w, plots_dir)]
+        out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.width, plots_dir)]
     if as_json:
         click.echo(json.dumps(out, indent=2, default=json_value))
     else:
@@ -50,10 +51,9 @@ def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool,
     sys.exit(EXIT_CLAIM if failed else EXIT_OK)
 
 
-
 def format_report(rec, out: dict, v, again) -> str:
     """The report as text: file, session, timing, the verdict, recompute, events, plots."""
-    from fleetctl.cli import format_verdict
+    from fleetctl.cli.run import format_verdict
 
     lines = _header(out)
     lines.append(format_verdict(rec.fleet, v, out["stop_reason"] or "no stop recorded"))

@@ -18,6 +18,9 @@ class Clock(Protocol):
     def sleep_until(self, deadline_ns: int) -> None:
         """Block until ``deadline_ns`` (returns at once if it is past)."""
 
+    def interrupt(self) -> None:
+        """Wake a pending ``sleep_until`` early (an operator stop)."""
+
 
 class MonotonicClock:
     """The host's monotonic clock; waits block (no spinning)."""

@@ -10,10 +10,9 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
 
-from fleetctl.law import pair_indices
-from fleetctl.records import RunInfo, TickRecord
+from fleetctl.control.geometry import inside_hull, pair_indices
+from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
 
 #: Errors must stay below this after the transient (control-law.md §7), m.
 ERROR_TOLERANCE = 1e-3
@@ -21,22 +20,6 @@ ERROR_TOLERANCE = 1e-3
 TRANSIENT_S = 10.0
 
 
-def inside_hull(points: np.ndarray, hull_points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
-    """For each point, whether it lies in the convex hull of ``hull_points`` (2-D)."""
-    if len(hull_points) >= 3:
-        try:
-            eq = ConvexHull(hull_points).equations
-            return np.all(points @ eq[:, :2].T + eq[:, 2] <= tol, axis=1)
-        except QhullError:
-            pass  # collinear leaders: the hull is a segment
-    a, b = hull_points.min(axis=0), hull_points.max(axis=0)
-    if len(hull_points) == 1:
-        return np.all(np.abs(points - a) <= tol, axis=1)
-    p0, p1 = hull_points[0], hull_points[np.argmax(np.linalg.norm(hull_points - hull_points[0], axis=1))]
-    d = p1 - p0
-    cross = np.abs((points - p0) @ np.array([-d[1], d[0]]))
-    box = np.all((points >= a - tol) & (points <= b + tol), axis=1)
-    return (cross <= tol * max(1.0, np.linalg.norm(d))) & box
 
 
 @dataclass
@@ -86,7 +69,7 @@ class Verdict:
         return out
 
 
-class Metrics:
+class Metrics(Sink):
     """Loop sink that gathers the figures of a verdict."""
 
     def __init__(self, transient_s: float = TRANSIENT_S, bounds: dict[str, float] | None = None):
@@ -95,9 +78,8 @@ class Metrics:
         self._rows: list[dict] = []
         self._events: list[dict] = []
 
-    def on_event(self, event) -> None:
-        self._events.append({"t": event.t, "kind": event.kind, "reason": event.reason,
-                             "robots": list(event.robots), "level": event.level})
+    def on_event(self, event: Event) -> None:
+        self._events.append(event.to_dict())
 
     def on_start(self, info: RunInfo) -> None:
         self.info = info

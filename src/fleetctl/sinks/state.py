@@ -1,86 +1,13 @@
-"""What the loop produces each tick, and the events it raises, for every sink.
-
-A sink (recorder, metrics, telemetry, progress) implements any of ``on_start``,
-``on_tick``, ``on_event`` and ``on_stop``; the loop calls them in that order.
-"""
+"""The ``fleetctl.FleetState`` message: one tick as recorded and published (the contract
+every recording, telemetry subscriber and replay reads)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-
-@dataclass(frozen=True, slots=True)
-class RunInfo:
-    """What a run is: its fleet, the adapters in use and the start time (clock ns)."""
-
-    fleet: Any
-    fleet_text: str
-    ids: tuple[str, ...]
-    roles: tuple[str, ...]
-    pose_source: str
-    robot_link: str
-    dry_run: bool
-    start_ns: int
-    period_s: float
-
-
-@dataclass(frozen=True, slots=True)
-class TickRecord:
-    """One control tick (rows in fleet order). SI units, control frame.
-
-    t: s since start; t_ns: clock ns of the tick; pose: n×3 (x, y, θ of the wheel axis);
-    pose_valid: the pose used is fresh and tracked; front, target, nominal, repulsive, u:
-    n×2; v (m/s), w (rad/s): the commands sent; stopped: the robot was commanded to stop.
-    lateness_s: how late the tick started after its deadline; compute_s: its work time.
-    """
-
-    tick: int
-    t: float
-    t_ns: int
-    ref_p: np.ndarray
-    ref_v: np.ndarray
-    pose: np.ndarray
-    pose_valid: np.ndarray
-    pose_age_s: np.ndarray
-    front: np.ndarray
-    distances: np.ndarray  # ‖z_r − z_s‖ for r < s, in np.triu_indices order, m
-    target: np.ndarray
-    nominal: np.ndarray
-    repulsive: np.ndarray
-    u: np.ndarray
-    v: np.ndarray
-    w: np.ndarray
-    saturated: np.ndarray
-    stopped: np.ndarray
-    lateness_s: float
-    compute_s: float
-    now_ns: int = 0  # clock ns at which the tick's work started
-    frame: Any = None  # the PoseFrame the tick used, as the pose source delivered it
-    link_status: dict = field(default_factory=dict)  # robot id -> RobotStatus
-    send_failed: tuple[str, ...] = ()  # robots whose send raised this tick
-    source_status: dict = field(default_factory=dict)  # the pose source's counters
-
-
-@dataclass(frozen=True, slots=True)
-class Event:
-    """A safety or lifecycle event: ``kind`` (start, stop, estop, stale_pose, link_lost, ...)."""
-
-    t: float
-    kind: str
-    reason: str
-    robots: tuple[str, ...] = ()
-    level: str = "info"
-    data: dict = field(default_factory=dict)
-
-
-class Sink(Protocol):
-    def on_start(self, info: RunInfo) -> None: ...
-    def on_tick(self, record: TickRecord) -> None: ...
-    def on_event(self, event: Event) -> None: ...
-    def on_stop(self, reason: str) -> None: ...
+from fleetctl.sinks.base import RunInfo, TickRecord
 
 
 def fleet_state(record: TickRecord, info: RunInfo) -> dict:

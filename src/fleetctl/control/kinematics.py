@@ -1,4 +1,4 @@
-"""Unicycle kinematics: front point, decoupling matrix, u → (v, w) with limits, exact arcs.
+"""Unicycle kinematics: front point, the decoupling matrix both ways, u → (v, w) with limits, exact arcs.
 
 control-law.md §1. Arrays are vectorised over robots: x, y, theta, l, v, w have shape (n,),
 points and velocities shape (n, 2).
@@ -14,30 +14,20 @@ def front_point(x: np.ndarray, y: np.ndarray, theta: np.ndarray, l: np.ndarray) 
     return np.stack([x + l * np.cos(theta), y + l * np.sin(theta)], axis=-1)
 
 
-def axis_point(z: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
-    """The wheel-axis midpoint of a robot whose front point is z."""
-    return z - np.stack([l * np.cos(theta), l * np.sin(theta)], axis=-1)
-
-
-def decoupling(theta: float, l: float) -> np.ndarray:
-    """A(θ) = [[cos θ, −l sin θ], [sin θ, l cos θ]]: ż = A(θ) [v, w]ᵀ."""
+def front_velocity(v: np.ndarray, w: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
+    """ż = A(θ) [v, w]ᵀ with A(θ) = [[cos θ, −l sin θ], [sin θ, l cos θ]] (n×2, m/s)."""
     c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, -l * s], [s, l * c]])
-
-
-def decoupling_inverse(theta: float, l: float) -> np.ndarray:
-    """A(θ)⁻¹ = [[cos θ, sin θ], [−sin θ / l, cos θ / l]]."""
-    c, s = np.cos(theta), np.sin(theta)
-    return np.array([[c, s], [-s / l, c / l]])
+    return np.stack([v * c - l * w * s, v * s + l * w * c], axis=-1)
 
 
 def unicycle_command(
     u: np.ndarray, theta: np.ndarray, l: np.ndarray, v_max: np.ndarray, w_max: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Map front-point velocities u (n×2, m/s) to (v m/s, w rad/s) through A(θ)⁻¹.
+    """Map front-point velocities u (n×2, m/s) to (v m/s, w rad/s) through
+    A(θ)⁻¹ = [[cos θ, sin θ], [−sin θ / l, cos θ / l]].
 
-    Limits (inf = none) are met by scaling u as a whole, so its direction is kept.
-    Returns (v, w, u_applied, saturated).
+    The one place limits are applied (inf = none): u is scaled as a whole, so its
+    direction is kept. Returns (v, w, u_applied, saturated).
     """
     c, s = np.cos(theta), np.sin(theta)
     v = c * u[:, 0] + s * u[:, 1]
@@ -46,7 +36,8 @@ def unicycle_command(
         k = np.minimum(1.0, np.minimum(v_max / np.abs(v), w_max / np.abs(w)))
     k = np.nan_to_num(k, nan=1.0, posinf=1.0)
     saturated = k < 1.0
-    return v * k, w * k, u * k[:, None], saturated
+    # k's rounding may overshoot a limit by an ulp: clip that, so no one downstream has to.
+    return np.clip(v * k, -v_max, v_max), np.clip(w * k, -w_max, w_max), u * k[:, None], saturated
 
 
 def integrate_arc(

@@ -20,9 +20,10 @@ from scipy.spatial import cKDTree
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from fleetctl.foxglove import ROLE_COLORS, hull_points
-from fleetctl.metrics import ERROR_TOLERANCE
-from fleetctl.replay import Series
+from fleetctl.control.geometry import hull_outline
+from fleetctl.sinks.foxglove import ROLE_COLORS
+from fleetctl.sinks.verdict import ERROR_TOLERANCE
+from fleetctl.audit.recording import Series
 
 PLOTS = ("trajectories.png", "errors.png", "controls.png", "distances.png")
 _DPI = 120
@@ -55,7 +56,7 @@ def _trajectories(s: Series) -> Figure:
     leaders = [i for i, r in enumerate(s.roles) if r != "follower"]
     for n, k in enumerate(np.linspace(0, len(s.t) - 1, 4).astype(int)):
         z = s.front[k]
-        hull, polygon = hull_points(z[leaders])
+        hull, polygon = hull_outline(z[leaders])
         closed = np.vstack([hull, hull[:1]]) if polygon else hull
         ax.plot(closed[:, 0], closed[:, 1], "-", color="0.2", lw=0.8, alpha=0.3 + 0.2 * n)
         ax.scatter(z[:, 0], z[:, 1], c=[_color(r) for r in s.roles], s=25, edgecolors="k", linewidths=0.4, zorder=3)

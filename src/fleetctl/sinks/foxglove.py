@@ -18,7 +18,8 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
+
+from fleetctl.control.geometry import hull_outline
 
 #: The fixed frame every message is expressed in.
 WORLD_FRAME = "world"
@@ -240,7 +241,7 @@ def poses_in_frame(t_ns: int, front: np.ndarray, theta: np.ndarray) -> dict:
 
 
 def log(t_ns: int, level: str, message: str, name: str = "fleetctl") -> dict:
-    """``foxglove.Log`` of a message; ``level`` as in :class:`fleetctl.records.Event`."""
+    """``foxglove.Log`` of a message; ``level`` as in :class:`fleetctl.sinks.base.Event`."""
     return {
         "timestamp": timestamp(t_ns),
         "level": _LOG_LEVELS.get(level.lower(), 0),
@@ -286,22 +287,13 @@ def robots_update(
     }
 
 
-def hull_points(points: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The convex hull's vertices of planar ``points`` in order, and whether it is a polygon
-    (False: fewer than three points or collinear, returned as they are)."""
-    if len(points) >= 3:
-        try:
-            return points[ConvexHull(points).vertices], True
-        except QhullError:
-            pass
-    return points, False
 
 
 def scene_update(t_ns: int, roles: Sequence[str], front: np.ndarray, target: np.ndarray, ref_p: np.ndarray) -> dict:
     """``foxglove.SceneUpdate`` of one tick: the leaders' hull (a closed line through their
     front points), every robot's target (a small sphere) and the reference point m(t)."""
     leaders = [k for k, r in enumerate(roles) if r != "follower"]
-    hull, polygon = hull_points(front[leaders])
+    hull, polygon = hull_outline(front[leaders])
     size = point(0.05, 0.05, 0.05)
     colors = {r: color(c, 0.8) for r, c in ROLE_COLORS.items()}
     targets = [{"pose": _pose(xy), "size": size, "color": colors.get(r, colors["follower"])}

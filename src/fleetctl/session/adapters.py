@@ -6,7 +6,8 @@ behaviour, and the registry that finds adapters by name through entry points.
 
 An adapter class is constructed as ``cls(settings, context)`` for a pose source and
 ``cls(robot, settings, context)`` for a robot link, where ``settings`` is the adapter's
-own mapping from the fleet file and ``context`` an :class:`AdapterContext`.
+own settings model (``cls.Settings``) and ``context`` an :class:`AdapterContext`.
+Adapters are found by name in :mod:`fleetctl.registry`.
 """
 
 from __future__ import annotations
@@ -14,14 +15,15 @@ from __future__ import annotations
 import threading
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from importlib.metadata import entry_points
 from typing import Any, Protocol, runtime_checkable
 
 import structlog
 
-from fleetctl._types import PoseFrame, RobotStatus
-from fleetctl.clock import Clock
-from fleetctl.errors import AdapterError, AdapterNotFound, ClosedError
+from fleetctl.types import PoseFrame, RobotStatus
+from fleetctl.session.clock import Clock
+from fleetctl.config import Adapter, Fleet
+from fleetctl.errors import ClosedError
+from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter, validate_settings
 
 log = structlog.get_logger(__name__)
 
@@ -29,24 +31,33 @@ log = structlog.get_logger(__name__)
 #: (a preflight starts its simulation from the poses measured in the lab).
 INITIAL_POSES_KEY = "sim.initial_poses"
 
-POSE_SOURCE_GROUP = "fleetctl.pose_sources"
-ROBOT_LINK_GROUP = "fleetctl.robot_links"
+
+
+#: Capability of a link whose robot has an emergency stop (``estop()``, ARIA's E_STOP).
+ESTOP = "estop"
 
 
 @runtime_checkable
 class PoseSource(Protocol):
     def start(self) -> None: ...
     def latest(self) -> PoseFrame: ...
+    def status(self) -> Mapping[str, Any]: ...
     def close(self) -> None: ...
 
 
 @runtime_checkable
 class RobotLink(Protocol):
+    """A robot's link. ``send`` carries (v, w) as given, within the robot's limits (the loop
+    applies them); a command the link cannot carry is refused with a LinkError, never
+    changed. ``capabilities`` declares the optional calls it supports (:data:`ESTOP`)."""
+
     robot_id: str
+    capabilities: frozenset[str]
 
     def connect(self) -> None: ...
     def send(self, v: float, w: float) -> None: ...
     def stop(self) -> None: ...
+    def estop(self) -> None: ...
     def status(self) -> RobotStatus: ...
     def close(self) -> None: ...
 
@@ -127,8 +138,11 @@ class PoseSourceBase(_Closable):
 class RobotLinkBase(_Closable):
     """Optional base class for robot links: implement the ``_`` hooks.
 
-    ``close()`` always tries to stop the robot first, whatever happened before.
+    ``close()`` always tries to stop the robot first, whatever happened before. A link
+    with an emergency stop adds :data:`ESTOP` to ``capabilities`` and overrides ``estop``.
     """
+
+    capabilities: frozenset[str] = frozenset()
 
     def __init__(self, robot_id: str) -> None:
         super().__init__()
@@ -145,6 +159,9 @@ class RobotLinkBase(_Closable):
     def stop(self) -> None:
         self._check_open()
         self._stop()
+
+    def estop(self) -> None:
+        raise NotImplementedError(f"{type(self).__name__} has no emergency stop")
 
     def status(self) -> RobotStatus:
         return self._status()
@@ -178,19 +195,20 @@ class RobotLinkBase(_Closable):
         return self
 
 
-def available(group: str) -> list[str]:
-    """Names of the adapters registered in ``group``."""
-    return sorted(ep.name for ep in entry_points(group=group))
+def open_adapters(
+    fleet: Fleet, clock: Clock, dry_run: bool, shared: dict | None = None, poses: Adapter | None = None
+) -> tuple[PoseSource, dict[str, RobotLink], AdapterContext, tuple[str, str]]:
+    """Construct the pose source and one link per robot (sim ones for a dry run).
 
-
-def load_adapter(group: str, name: str) -> type:
-    """The adapter class registered as ``name`` in ``group``; imported only now."""
-    matches = [ep for ep in entry_points(group=group) if ep.name == name]
-    if not matches:
-        known = ", ".join(available(group)) or "none"
-        raise AdapterNotFound(f"no adapter {name!r} in {group} (known: {known})")
-    ep = matches[0]
-    try:
-        return ep.load()
-    except Exception as exc:  # an adapter's import error must name the adapter
-        raise AdapterError(f"adapter {name!r} ({ep.value}) failed to import: {exc}") from exc
+    ``poses`` replaces the pose source (e.g. ``Adapter(kind="replay", settings={"path": ...})``).
+    """
+    context = AdapterContext(fleet=fleet, clock=clock, shared={} if shared is None else shared)
+    src_cfg = fleet.pose_source if not dry_run else fleet.pose_source.model_copy(update={"kind": "sim", "settings": {}})
+    src_cfg = poses or src_cfg
+    link_cfg = fleet.robot_link if not dry_run else fleet.robot_link.model_copy(update={"kind": "sim", "settings": {}})
+    src_cls = load_adapter(POSE_SOURCE_GROUP, src_cfg.kind)
+    link_cls = load_adapter(ROBOT_LINK_GROUP, link_cfg.kind)
+    source = src_cls(validate_settings(src_cls, src_cfg.settings), context)
+    link_settings = validate_settings(link_cls, link_cfg.settings)
+    links = {r.id: link_cls(r, link_settings, context) for r in fleet.robots}
+    return source, links, context, (src_cfg.kind, link_cfg.kind)

@@ -1,29 +1,25 @@
-"""The fleet file: YAML → validated pydantic models.
-
-Every problem is reported with the file, the line and the key path, one per line
-(:class:`fleetctl.errors.ConfigError`). Units are SI; vectors are ``[x, y]`` in metres.
-"""
+"""The fleet file's pydantic models. Units are SI; vectors are ``[x, y]`` in metres."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
-from enum import Enum
-from pathlib import Path
 from typing import Annotated, Any, Literal
 
-import yaml
+import numpy as np
 from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
     PositiveFloat,
-    ValidationError,
     field_validator,
     model_validator,
 )
 
-from fleetctl.errors import ConfigError, ConfigProblem
+from fleetctl.control.analysis import Plan, PlanInputs, plan
+from fleetctl.control.graph import Graph, Role, compile_graph
+from fleetctl.control.kinematics import front_point
+from fleetctl.control.law import LawSpec, Repulsion
+from fleetctl.control.reference import Rotation
 
 Vec2 = tuple[float, float]
 NonNegFloat = Annotated[float, Field(ge=0)]
@@ -31,12 +27,6 @@ NonNegFloat = Annotated[float, Field(ge=0)]
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-class Role(str, Enum):
-    main_leader = "main_leader"
-    leader = "leader"
-    follower = "follower"
 
 
 class Robot(_Model):
@@ -141,12 +131,6 @@ class PiecewiseLinearScale(_Model):
 Scaling = Annotated[ConstantScale | CosineScale | PiecewiseLinearScale, Field(discriminator="kind")]
 
 
-class Rotation(str, Enum):
-    trajectory_heading = "trajectory_heading"
-    main_leader_heading = "main_leader_heading"
-    none = "none"
-
-
 class Formation(_Model):
     rotation: Rotation = Rotation.trajectory_heading
     scaling: Scaling = ConstantScale(kind="constant")
@@ -161,11 +145,17 @@ class Gains(_Model):
 class Avoidance(_Model):
     """Unstable-focus repulsive field, active for d < β < d + w."""
 
+    # The file keeps the article's name ``w``; the code says ``width`` (w is a turn rate).
+    model_config = ConfigDict(extra="forbid", frozen=True, populate_by_name=True)
+
     enabled: bool = True
     d: PositiveFloat = Field(0.2, description="Safety distance between front points, m.")
     epsilon: PositiveFloat = Field(0.5, description="Field gain ε, m/s.")
-    w: PositiveFloat = Field(0.1, description="Width of the activation annulus, m.")
+    width: PositiveFloat = Field(0.1, alias="w", description="Width w of the activation annulus, m.")
     rho_max: PositiveFloat = Field(50.0, description="Cap of the scalar weight ρ.")
+
+    def field(self) -> Repulsion:
+        return Repulsion(d=self.d, epsilon=self.epsilon, width=self.width, rho_max=self.rho_max, enabled=self.enabled)
 
 
 Policy = Literal["continue", "hold_all", "stop_all"]
@@ -302,6 +292,35 @@ class Fleet(_Model):
     robot_link: Adapter = Adapter()
     sim: Sim = Sim()
 
+    @property
+    def ids(self) -> tuple[str, ...]:
+        return tuple(r.id for r in self.robots)
+
+    def compiled_graph(self) -> Graph:
+        return compile_graph(self.ids, [r.role for r in self.robots], self.graph)
+
+    def law_spec(self) -> LawSpec:
+        """The law's fixed inputs for this fleet."""
+        g = self.gains
+        return LawSpec(
+            graph=self.compiled_graph(), trajectory=self.trajectory, scaling=self.formation.scaling,
+            rotation=self.formation.rotation, k_m=g.k_m, k_f=g.k_f, k_c=g.k_c, repulsion=self.avoidance.field(),
+            measured=self.feedforward == "measured", exact=self.followers == "exact",
+        )
+
+    def plan(self) -> Plan:
+        """W, δ_min, the velocity bounds and C1–C5 over the run's horizon (one lap at least)."""
+        periods = [getattr(self.trajectory, "period", 0.0), getattr(self.formation.scaling, "period", 0.0)]
+        horizon = max([self.duration_s or 0.0, *periods]) or 60.0
+        fronts = None
+        if all(r.id in self.sim.initial for r in self.robots):
+            poses = np.array([self.start_pose(r.id) for r in self.robots])
+            l = np.array([self.limit(r, "l") for r in self.robots])
+            fronts = front_point(poses[:, 0], poses[:, 1], poses[:, 2], l)
+        main = next(r for r in self.robots if r.role is Role.main_leader)
+        inputs = PlanInputs(horizon, self.rate_hz, fronts, self.limit(main, "w_max"), self.limit(main, "l"))
+        return plan(self.law_spec(), inputs)
+
     def robot(self, robot_id: str) -> Robot:
         return next(r for r in self.robots if r.id == robot_id)
 
@@ -317,149 +336,3 @@ class Fleet(_Model):
         """A robot's own limit ``l``, ``v_max`` or ``w_max``, else the fleet's."""
         own = getattr(robot, name)
         return own if own is not None else getattr(self.limits, name)
-
-
-# ---------------------------------------------------------------------- loading
-
-
-def _line_index(node: yaml.Node, path: tuple = ()) -> Iterator[tuple[tuple, int]]:
-    """(key path, 1-based line) for every node of a composed YAML document."""
-    yield path, node.start_mark.line + 1
-    if isinstance(node, yaml.MappingNode):
-        for key, value in node.value:
-            yield (*path, key.value), key.start_mark.line + 1
-            yield from _line_index(value, (*path, key.value))
-    elif isinstance(node, yaml.SequenceNode):
-        for i, item in enumerate(node.value):
-            yield from _line_index(item, (*path, i))
-
-
-def _normalise(path: tuple) -> tuple:
-    return tuple(str(p) for p in path)
-
-
-def _line_of(lines: dict[tuple, int], loc: tuple) -> int | None:
-    """The line of the deepest part of ``loc`` present in the file."""
-    loc = _normalise(loc)
-    for n in range(len(loc), -1, -1):
-        if loc[:n] in lines:
-            return lines[loc[:n]]
-    return None
-
-
-def _clean_loc(loc: tuple) -> tuple:
-    """Drop pydantic's union-branch tags (e.g. 'lemniscate', 'list[str]') from a path."""
-    return tuple(p for p in loc if isinstance(p, int) or "[" not in str(p) and p not in _TAGS)
-
-
-def _kinds(*models: type[BaseModel]) -> set[str]:
-    return {m.model_fields["kind"].annotation.__args__[0] for m in models}
-
-
-#: Tags pydantic puts in an error's path for the union branch it tried: the discriminated
-#: unions' kinds, and ``float`` for a follower weight tried in place of a leader vector.
-_TAGS = _kinds(Lemniscate, Circle, Line, ConstantScale, CosineScale, PiecewiseLinearScale) | {"float"}
-
-
-def _problems(exc: ValidationError, file: str, lines: dict[tuple, int]) -> list[ConfigProblem]:
-    problems, seen = [], set()
-    for err in exc.errors(include_url=False):
-        loc = _clean_loc(err["loc"])
-        if err["type"] in ("union_tag_invalid", "union_tag_not_found"):
-            loc = (*loc, "kind")  # the discriminator key is what is wrong
-        key = _key(loc)
-        msg = err["msg"].removeprefix("Value error, ")
-        if (key, msg) in seen:
-            continue
-        seen.add((key, msg))
-        problems.append(ConfigProblem(file, _line_of(lines, loc), key, msg))
-    return problems
-
-
-def parse_fleet(text: str, file: str = "<string>") -> tuple[Fleet, dict[tuple, int]]:
-    """Validate fleet YAML ``text``; returns the fleet and its key-path → line index."""
-    try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = mark.line + 1 if mark else None
-        raise ConfigError([ConfigProblem(file, line, "", f"invalid YAML: {exc.problem or exc}")]) from None
-    if not isinstance(data, dict):
-        raise ConfigError([ConfigProblem(file, 1, "", "a fleet file is a mapping of keys")])
-    lines: dict[tuple, int] = {}
-    for p, ln in _line_index(node):
-        lines.setdefault(_normalise(p), ln)  # a key's own line before its value's
-    try:
-        fleet = Fleet.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(_problems(exc, file, lines)) from None
-    problems = [ConfigProblem(file, _line_of(lines, loc), _key(loc), msg) for loc, msg in _semantic_problems(fleet)]
-    if problems:
-        raise ConfigError(problems)
-    return fleet, lines
-
-
-def _key(loc: tuple) -> str:
-    return ".".join(str(p) if not isinstance(p, int) else f"[{p}]" for p in loc).replace(".[", "[")
-
-
-def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
-    """Problems pydantic cannot see: the graph, and each adapter's own settings."""
-    from fleetctl._adapters import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter
-    from fleetctl.errors import AdapterError
-    from fleetctl.graph import graph_problems
-
-    problems = graph_problems(fleet)
-    problems += _shared_problems(fleet)
-    hard = fleet.safety.hard_distance_m
-    if hard is not None and hard >= fleet.avoidance.d:
-        problems.append((("safety", "hard_distance_m"), f"must be below the law's d = {fleet.avoidance.d:g} m"))
-    for section, group in (("pose_source", POSE_SOURCE_GROUP), ("robot_link", ROBOT_LINK_GROUP)):
-        adapter: Adapter = getattr(fleet, section)
-        try:
-            validate_settings(load_adapter(group, adapter.kind), adapter.settings)
-        except AdapterError as exc:
-            problems.append(((section, "kind"), str(exc)))
-        except ValidationError as exc:
-            for err in exc.errors(include_url=False):
-                problems.append(((section, "settings", *err["loc"]), err["msg"]))
-    return problems
-
-
-def _shared_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
-    """Two robots cannot share a tracked body or a (real) link."""
-    out, bodies, links = [], {}, {}
-    for k, r in enumerate(fleet.robots):
-        if r.body_key in bodies:
-            out.append((("robots", k, "body"), f"{r.id} and {bodies[r.body_key]} share the body {r.body_key!r}"))
-        bodies.setdefault(r.body_key, r.id)
-        if r.link != "loop://" and r.link in links:
-            out.append((("robots", k, "link"), f"{r.id} and {links[r.link]} share the link {r.link!r}"))
-        links.setdefault(r.link, r.id)
-    return out
-
-
-def validate_settings(adapter_cls: type, settings: Any) -> Any:
-    """An adapter's settings as its own ``Settings`` model (or a plain dict if it has none)."""
-    model = getattr(adapter_cls, "Settings", None)
-    if model is None or isinstance(settings, model):
-        return settings
-    return model.model_validate(settings or {})
-
-
-def load_fleet(path: str | Path) -> Fleet:
-    """Load and validate a fleet file; raises ConfigError naming file, line and key."""
-    return load_fleet_with_source(path)[0]
-
-
-def load_fleet_with_source(path: str | Path) -> tuple[Fleet, str]:
-    """Like load_fleet, also returning the file's text (a recording attaches it)."""
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError([ConfigProblem(str(path), None, "", exc.strerror or str(exc))]) from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError([ConfigProblem(str(path), None, "", f"not UTF-8 text ({exc.reason} at byte {exc.start})")]) from None
-    return parse_fleet(text, str(path))[0], text

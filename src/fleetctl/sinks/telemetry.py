@@ -18,13 +18,15 @@ import json
 import structlog
 import zenoh
 
-from fleetctl.config import Telemetry as TelemetryConfig
-from fleetctl.records import Event, RunInfo, TickRecord, fleet_state
+from fleetctl.config import Telemetry
+from fleetctl.reasons import End, Ending
+from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.sinks.state import fleet_state
 
 log = structlog.get_logger(__name__)
 
 
-def session_config(cfg: TelemetryConfig) -> zenoh.Config:
+def session_config(cfg: Telemetry) -> zenoh.Config:
     """A peer session on exactly the configured endpoints."""
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -34,10 +36,10 @@ def session_config(cfg: TelemetryConfig) -> zenoh.Config:
     return conf
 
 
-class Telemetry:
-    """Loop sink publishing on Zenoh; ``loop`` receives the operator's commands."""
+class ZenohTelemetry(Sink):
+    """Publishes the run on Zenoh; ``loop`` (a ControlLoop) receives the operator's commands."""
 
-    def __init__(self, cfg: TelemetryConfig, fleet_name: str, loop):
+    def __init__(self, cfg: Telemetry, fleet_name: str, loop):
         self.cfg = cfg
         self.prefix = cfg.prefix or f"fleetctl/{fleet_name}"
         self.loop = loop
@@ -67,10 +69,9 @@ class Telemetry:
 
     def on_event(self, event: Event) -> None:
         if self._session is not None:
-            self._events.put(json.dumps({"t": event.t, "kind": event.kind, "reason": event.reason,
-                                         "robots": list(event.robots), "level": event.level}))
+            self._events.put(json.dumps(event.to_dict()))
 
-    def on_stop(self, reason: str) -> None:
+    def on_stop(self, ending: Ending) -> None:
         if self._session is None:
             return
         for sub in self._subscribers:
@@ -83,7 +84,7 @@ class Telemetry:
     # Zenoh calls these on its own threads; the loop acts on them at its next tick.
     def _on_stop_command(self, sample) -> None:
         text = sample.payload.to_string() or "no reason given"
-        self.loop.request_stop(f"operator stop via zenoh: {text}")
+        self.loop.request_stop(Ending(End.OPERATOR, f"zenoh cmd/stop: {text}"))
 
     def _on_resume_command(self, sample) -> None:
         robot_id = str(sample.key_expr).rsplit("/", 1)[-1]

@@ -1,0 +1,37 @@
+"""Options shared by the commands, and loading a fleet file with them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from fleetctl.config import Fleet, load_fleet_with_source
+
+
+def _default_fleet() -> str:
+    """config/sim8.yaml in the current folder, else the one beside this package's source."""
+    here = Path("config/sim8.yaml")
+    return str(here if here.exists() else Path(__file__).resolve().parents[3] / "config" / "sim8.yaml")
+
+
+fleet_option = click.option(
+    "--fleet", "fleet_path", default=_default_fleet, show_default="config/sim8.yaml",
+    type=click.Path(dir_okay=False), help="Fleet file (YAML).",
+)
+limits_option = click.option(
+    "--limits", nargs=2, type=click.FloatRange(min=0, min_open=True), default=None, metavar="V_MAX W_MAX",
+    help="Override every robot's limits: m/s and rad/s (> 0).",
+)
+duration_option = click.option(
+    "--duration", type=click.FloatRange(min=0, min_open=True), default=None,
+    help="Seconds (default: the fleet's duration_s).",
+)
+
+
+def load(path: str, limits: tuple[float, float] | None) -> tuple[Fleet, str]:
+    """The fleet file (and its text), with ``--limits`` applied."""
+    from fleetctl.session.run import with_limits
+
+    fleet, text = load_fleet_with_source(path)
+    return (with_limits(fleet, *limits) if limits else fleet), text

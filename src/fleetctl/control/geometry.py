@@ -1,0 +1,74 @@
+"""Plane geometry over the fleet: pairwise distances, convex hulls, the arena's fence.
+
+Points are rows of (n×2) arrays in metres, control frame.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import numpy as np
+from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial.distance import pdist
+
+
+@functools.lru_cache(maxsize=8)
+def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(r, s) of every pair r < s of n robots, in ``np.triu_indices`` order (built once per n)."""
+    return np.triu_indices(n, 1)
+
+
+def pairwise_distances(z: np.ndarray) -> np.ndarray:
+    """‖z_r − z_s‖ for r < s, in ``pair_indices`` order. scipy's pdist above a few dozen
+    robots, where its C loop wins; below that its call overhead dominates (measured)."""
+    if len(z) > 24:
+        return pdist(z)
+    r, s = pair_indices(len(z))
+    d = z[r] - z[s]
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+def inside_hull(points: np.ndarray, hull_points: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """For each point, whether it lies in the convex hull of ``hull_points``."""
+    if len(hull_points) >= 3:
+        try:
+            eq = ConvexHull(hull_points).equations
+            return np.all(points @ eq[:, :2].T + eq[:, 2] <= tol, axis=1)
+        except QhullError:
+            pass  # collinear leaders: the hull is a segment
+    a, b = hull_points.min(axis=0), hull_points.max(axis=0)
+    if len(hull_points) == 1:
+        return np.all(np.abs(points - a) <= tol, axis=1)
+    p0, p1 = hull_points[0], hull_points[np.argmax(np.linalg.norm(hull_points - hull_points[0], axis=1))]
+    d = p1 - p0
+    cross = np.abs((points - p0) @ np.array([-d[1], d[0]]))
+    box = np.all((points >= a - tol) & (points <= b + tol), axis=1)
+    return (cross <= tol * max(1.0, np.linalg.norm(d))) & box
+
+
+def hull_outline(points: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The convex hull's vertices in order, and whether it is a polygon (False: a segment
+    or a point, returned as the points themselves)."""
+    if len(points) >= 3:
+        try:
+            return points[ConvexHull(points).vertices], True
+        except QhullError:
+            pass
+    return points, False
+
+
+def inside_fence(points: np.ndarray, fence: Any) -> np.ndarray:
+    """Whether each point is inside the fence (``min``/``max`` box or convex ``polygon``)
+    shrunk by its ``margin``."""
+    m = fence.margin
+    if fence.polygon is None:
+        lo, hi = np.array(fence.min) + m, np.array(fence.max) - m
+        return np.all((points >= lo) & (points <= hi), axis=1)
+    poly = np.array(fence.polygon)
+    edges = np.roll(poly, -1, axis=0) - poly
+    area2 = np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
+    normals = np.stack([edges[:, 1], -edges[:, 0]], axis=-1) * (1 if area2 > 0 else -1)  # outward
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    depth = np.einsum("ek,pek->pe", normals, poly[None, :, :] - points[:, None, :])  # ≥ 0 inside
+    return np.all(depth >= m, axis=1)

@@ -1,0 +1,242 @@
+"""The containment law with time-varying formation and collision avoidance.
+
+control-law.md §2–§5, as a function of explicit inputs: the time, what every robot
+broadcasts (:class:`Broadcast`: front point, fed-forward velocity, heading, turn rate)
+and the positions each robot senses within d + w. It keeps no state between ticks.
+
+:meth:`ContainmentLaw.step` evaluates the roles in order (main leader, secondary
+leaders, followers) and each stage publishes its broadcast before the next reads it,
+as in a fleet where leaders publish first: a secondary leader hears the main leader's
+velocity of this tick, a robot that listens to its own role hears last tick's. The
+central loop computes every row at once; one robot's agent passes ``rows=[i]`` and the
+broadcasts it heard, and the same code computes its row alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from fleetctl.control.graph import Graph
+from fleetctl.control.reference import Rotation, TrajectoryPoint, formation_angle, formation_vectors, scale, trajectory_point
+
+#: The unstable focus P: eigenvalues 1 ± i, trajectories leave counter-clockwise.
+P_FOCUS = np.array([[1.0, -1.0], [1.0, 1.0]])
+
+
+@dataclass(frozen=True, slots=True)
+class Repulsion:
+    """The unstable-focus field, active for d < β < d + width (m); gain ε (m/s), cap ρ_max."""
+
+    d: float = 0.2
+    epsilon: float = 0.5
+    width: float = 0.1
+    rho_max: float = 50.0
+    enabled: bool = True
+
+    @property
+    def radius(self) -> float:
+        """The sensing radius d + width, m: robots beyond it neither feel nor exert the field."""
+        return self.d + self.width
+
+
+@dataclass(frozen=True)
+class LawSpec:
+    """Everything the law needs, fixed for a run.
+
+    trajectory, scaling: the fleet file's ``trajectory`` and ``formation.scaling`` specs.
+    k_m, k_f, k_c: tracking, formation and containment gains, m/s.
+    measured: neighbours feed forward u_j (repulsion included) instead of ν_j.
+    exact: solve the followers' coupled equations each tick (a central option only).
+    """
+
+    graph: Graph
+    trajectory: Any
+    scaling: Any
+    rotation: Rotation
+    k_m: float
+    k_f: float
+    k_c: float
+    repulsion: Repulsion
+    measured: bool = False
+    exact: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Broadcast:
+    """What every robot publishes each tick (rows in fleet order; NaN where unknown).
+
+    z: front point, m; nu: the velocity it feeds forward to its listeners, m/s; theta: its
+    heading, rad; w: its last commanded turn rate, rad/s (for ``main_leader_heading``).
+    """
+
+    z: np.ndarray
+    nu: np.ndarray
+    theta: np.ndarray
+    w: np.ndarray
+
+    @classmethod
+    def silent(cls, n: int) -> Broadcast:
+        """Before the first tick: positions unknown, nothing fed forward yet."""
+        return cls(np.full((n, 2), np.nan), np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n))
+
+    def heard(self, z: np.ndarray, theta: np.ndarray) -> Broadcast:
+        """This broadcast with the positions and headings of the current tick."""
+        return replace(self, z=z, theta=theta)
+
+
+@dataclass(frozen=True, slots=True)
+class LawOutput:
+    """One tick of the law (rows in fleet order; m, m/s).
+
+    target: a leader's desired front point; a follower's containment point (W z_L)_i.
+    nominal: ν (attractive plus feed-forward); repulsive: ψ; u = ν + ψ.
+    """
+
+    reference: TrajectoryPoint
+    target: np.ndarray
+    nominal: np.ndarray
+    repulsive: np.ndarray
+    u: np.ndarray
+
+
+def rho(beta: np.ndarray, d: float, width: float, rho_max: float) -> np.ndarray:
+    """The field's scalar weight: 0 for β ≥ d + width, barrier-like on (d, d + width), capped at ρ_max."""
+    outer2, d2 = (d + width) ** 2, d * d
+    beta2 = beta * beta
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.where(beta2 > d2, (outer2 - beta2) / (beta2 - d2), rho_max)
+    return np.where(beta >= d + width, 0.0, np.minimum(rho_max, r))
+
+
+def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None) -> np.ndarray:
+    """ψ_r = Σ_{s ≠ r, β_rs < d + width} ε ρ(β_rs) P ẑ_rs for every robot (n×2, m/s).
+
+    ``active`` marks the robots whose position is sensed; the others neither feel nor exert it.
+    The neighbour search is a KD-tree: O(n log n), not O(n²).
+    """
+    psi = np.zeros_like(z)
+    if not field.enabled or len(z) < 2:
+        return psi
+    idx = np.arange(len(z)) if active is None else np.flatnonzero(active)
+    pairs = cKDTree(z[idx]).query_pairs(field.radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return psi
+    r, s = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    diff = z[r] - z[s]
+    beta = np.hypot(diff[:, 0], diff[:, 1])
+    gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = np.nan_to_num(diff / beta[:, None])
+    push = (gain[:, None] * unit) @ P_FOCUS.T  # field on r from s; on s from r it is −push
+    np.add.at(psi, r, push)
+    np.add.at(psi, s, -push)
+    return psi
+
+
+def _sum_by(dst: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """Row sums of ``values`` (E×2) grouped by ``dst`` into an (n×2) array."""
+    return np.stack(
+        [np.bincount(dst, values[:, 0], minlength=n), np.bincount(dst, values[:, 1], minlength=n)], axis=-1
+    )
+
+
+def _mask(n: int, rows: Sequence[int] | None) -> np.ndarray:
+    if rows is None:
+        return np.ones(n, dtype=bool)
+    out = np.zeros(n, dtype=bool)
+    out[list(rows)] = True
+    return out
+
+
+class ContainmentLaw:
+    """The law of one fleet. Stateless: every input is an argument of :meth:`step`."""
+
+    def __init__(self, spec: LawSpec):
+        self.spec = spec
+        self.graph: Graph = spec.graph
+        g = self.graph
+        self.W = g.containment_matrix()
+        self._lf, self._lfl = g.containment_laplacian()
+        self._leader_deg = np.bincount(g.leader_dst, minlength=g.n).astype(float)
+        self._follower_deg = np.bincount(g.follower_dst, weights=g.follower_a, minlength=g.n)
+
+    def formation_at(self, t: float, ref: TrajectoryPoint, theta_n: float = 0.0, w_n: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """c_ji(t), ċ_ji(t) for every leader edge (E×2), given the main leader's heading θ_n
+        and turn rate w_n (used by ``rotation: main_leader_heading``)."""
+        s, s_dot = scale(self.spec.scaling, t)
+        phi, phi_dot = formation_angle(self.spec.rotation, ref, theta_n, w_n)
+        return formation_vectors(self.graph.leader_c, s, s_dot, phi, phi_dot)
+
+    def step(
+        self, t: float, heard: Broadcast, sensed: np.ndarray | None = None, rows: Sequence[int] | None = None
+    ) -> tuple[LawOutput, Broadcast]:
+        """The law at time t (s) for ``rows`` (default: every robot).
+
+        heard: each robot's newest broadcast; a computed robot's own row holds its current
+            front point and heading.
+        sensed: positions each robot senses for avoidance (NaN: not sensed; default ``heard.z``).
+        Returns the law's output (meaningful in ``rows``) and the broadcast table with the
+        computed rows' new broadcasts.
+        """
+        g, spec = self.graph, self.spec
+        z = heard.z
+        ref = trajectory_point(spec.trajectory, t)
+        sensed = z if sensed is None else sensed
+        psi = repulsion(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
+        nu, target = np.zeros_like(z), np.zeros_like(z)
+        sent = heard.nu.copy()
+        mine = _mask(g.n, rows)
+        publish = (lambda k: k[mine[k]]) if rows is not None else (lambda k: k)
+
+        m = np.array([g.main])
+        nu[m] = ref.v - spec.k_m * np.tanh(z[m] - ref.p)
+        target[m] = ref.p
+        self._publish(sent, nu, psi, publish(m))
+
+        if len(g.leader_dst):
+            sec = g.secondary
+            self._secondary(t, ref, heard, sent, nu, target)
+            self._publish(sent, nu, psi, publish(sec))
+
+        if len(g.followers):
+            self._followers(z, nu, sent, mine)
+            target[g.followers] = self.W @ z[g.leaders]
+            self._publish(sent, nu, psi, publish(g.followers))
+
+        return LawOutput(ref, target, nu, psi, nu + psi), replace(heard, nu=sent)
+
+    def _publish(self, sent: np.ndarray, nu: np.ndarray, psi: np.ndarray, k: np.ndarray) -> None:
+        """Rows ``k`` broadcast ν (or u = ν + ψ with measured feed-forward)."""
+        sent[k] = nu[k] + (psi[k] if self.spec.measured else 0.0)
+
+    def _secondary(self, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray,
+                   nu: np.ndarray, target: np.ndarray) -> None:
+        g, k_f, z = self.graph, self.spec.k_f, heard.z
+        m = g.main
+        c, c_dot = self.formation_at(t, ref, float(heard.theta[m]), float(heard.w[m]))
+        dst, src = g.leader_dst, g.leader_src
+        goal = z[src] + c
+        terms = sent[src] + c_dot - k_f * np.tanh(z[dst] - goal)
+        deg = self._leader_deg[:, None]
+        sec = g.secondary
+        nu[sec] = (_sum_by(dst, terms, g.n) / np.where(deg > 0, deg, 1))[sec]
+        target[sec] = (_sum_by(dst, goal, g.n) / np.where(deg > 0, deg, 1))[sec]
+
+    def _followers(self, z: np.ndarray, nu: np.ndarray, sent: np.ndarray, mine: np.ndarray) -> None:
+        g, k_c = self.graph, self.spec.k_c
+        dst, src, a = g.follower_dst, g.follower_src, g.follower_a[:, None]
+        e = _sum_by(dst, a * (z[dst] - z[src]), g.n)[g.followers]
+        if self.spec.exact:
+            if not mine[g.followers].all():
+                raise ValueError("followers: exact couples every follower; it cannot run for one robot")
+            # (L_F ⊗ I) ν_F = −(L_FL ⊗ I) b_L − k_c tanh(e_F), all at this tick.
+            rhs = -self._lfl @ sent[g.leaders] - k_c * np.tanh(e)
+            nu[g.followers] = np.linalg.solve(self._lf, rhs)
+        else:
+            fed = _sum_by(dst, a * sent[src], g.n)[g.followers]
+            nu[g.followers] = (fed - k_c * np.tanh(e)) / self._follower_deg[g.followers, None]

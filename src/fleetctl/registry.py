@@ -1,0 +1,41 @@
+"""Adapters by name: the entry-point groups a pose source or a robot link registers in.
+
+Like python-can's interface table: an adapter is imported only when a fleet names it, an
+unknown name lists the known ones, and a failed import names the adapter and its cause.
+"""
+
+from __future__ import annotations
+
+from importlib.metadata import entry_points
+from typing import Any
+
+from fleetctl.errors import AdapterError, AdapterNotFound
+
+POSE_SOURCE_GROUP = "fleetctl.pose_sources"
+ROBOT_LINK_GROUP = "fleetctl.robot_links"
+
+
+def available(group: str) -> list[str]:
+    """Names of the adapters registered in ``group``."""
+    return sorted(ep.name for ep in entry_points(group=group))
+
+
+def load_adapter(group: str, name: str) -> type:
+    """The adapter class registered as ``name`` in ``group``; imported only now."""
+    matches = [ep for ep in entry_points(group=group) if ep.name == name]
+    if not matches:
+        known = ", ".join(available(group)) or "none"
+        raise AdapterNotFound(f"no adapter {name!r} in {group} (known: {known})")
+    ep = matches[0]
+    try:
+        return ep.load()
+    except Exception as exc:  # an adapter's import error must name the adapter
+        raise AdapterError(f"adapter {name!r} ({ep.value}) failed to import: {exc}") from exc
+
+
+def validate_settings(adapter_cls: type, settings: Any) -> Any:
+    """An adapter's settings as its own ``Settings`` model (or as given if it has none)."""
+    model = getattr(adapter_cls, "Settings", None)
+    if model is None or isinstance(settings, model):
+        return settings
+    return model.model_validate(settings or {})

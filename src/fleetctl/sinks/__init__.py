@@ -1,0 +1,1 @@
+"""What observes a run: the Sink base, the verdict, the recorder, telemetry, progress."""
