@@ -57,6 +57,7 @@ def format_plan(fleet: Fleet, p: Plan) -> str:
         "conditions:",
     ]
     lines += [f"  [{'ok' if c.holds else '--'}] {c.name}: {c.detail}" for c in p.conditions]
+    lines += [f"  note: {n}" for n in p.notes]
     unplaced = [r.id for r in fleet.robots if r.id not in fleet.sim.initial]
     if unplaced:
         lines.append(f"\nnote: sim.initial has no start pose for {', '.join(unplaced)}: a dry run needs one")

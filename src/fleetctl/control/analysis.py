@@ -35,6 +35,7 @@ class Plan:
     m_dot_max: float
     bounds: dict[str, float]  # U_r per robot id, m/s
     conditions: list[Condition] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # how a figure is read, for the operator
 
     @property
     def w_valid(self) -> bool:
@@ -92,6 +93,12 @@ def plan(spec: LawSpec, inputs: PlanInputs, samples_hz: float = 20.0) -> Plan:
     W = law.W
     result = Plan(W, W.sum(axis=1), delta, delta_t, m_dot, bounds)
     result.conditions.extend(_conditions(spec, inputs, result))
+    if len(g.followers):
+        u = sorted(bounds.values(), reverse=True)
+        result.notes.append(
+            "follower bounds: largest leader U + √2 k_c / (fewest leader neighbours), per follower "
+            f"(U_r + U_s = {u[0] + u[1]:.2f} m/s); control-law.md's lab4 figure takes 2 · max U "
+            f"= {2 * u[0]:.2f} m/s instead")
     return result
 
 
@@ -149,64 +156,55 @@ def _beta_star(d: float, w: float, q: float) -> float:
 
 
 def _conditions(spec: LawSpec, inputs: PlanInputs, p: Plan) -> list[Condition]:
+    """C1–C5 of control-law.md §5.3, with U_r + U_s the two largest a-priori bounds."""
     a = spec.repulsion
-    d, w, eps, rho_max = a.d, a.width, a.epsilon, a.rho_max
     top = sorted(p.bounds.values(), reverse=True)
     pair = top[0] + top[1] if len(top) > 1 else top[0]
-    out = [
-        Condition(
-            "C1 convergence",
-            d + w < p.delta_min,
-            f"d + w = {d + w:.4f} m {'<' if d + w < p.delta_min else '≥'} δ_min = {p.delta_min:.4f} m"
-            f" (at t = {p.delta_min_t:.2f} s)",
-        )
-    ]
-    c2 = 2 * eps * rho_max > pair
-    out.append(
-        Condition(
-            "C2 two agents",
-            c2,
-            f"2 ε ρ_max = {2 * eps * rho_max:.2f} {'>' if c2 else '≤'} U_r + U_s = {pair:.2f} m/s"
-            + (f"; β* = {_beta_star(d, w, pair / (2 * eps)):.4f} m" if c2 else ""),
-        )
-    )
+    return [_c1(a, p), _c2(a, pair), _c3(a, pair), _c4(a), _c5(a, pair, inputs)]
+
+
+def _c1(a, p: Plan) -> Condition:
+    outer = a.d + a.width
+    return Condition("C1 convergence", outer < p.delta_min,
+                     f"d + w = {outer:.4f} m {'<' if outer < p.delta_min else '≥'} δ_min = {p.delta_min:.4f} m"
+                     f" (at t = {p.delta_min_t:.2f} s)")
+
+
+def _c2(a, pair: float) -> Condition:
+    ok = 2 * a.epsilon * a.rho_max > pair
+    beta = f"; β* = {_beta_star(a.d, a.width, pair / (2 * a.epsilon)):.4f} m" if ok else ""
+    return Condition("C2 two agents", ok,
+                     f"2 ε ρ_max = {2 * a.epsilon * a.rho_max:.2f} {'>' if ok else '≤'} U_r + U_s = {pair:.2f} m/s{beta}")
+
+
+def _c3(a, pair: float) -> Condition:
+    d, w, eps = a.d, a.width, a.epsilon
     one_sided = (2 - math.sqrt(2)) * eps
-    c3 = w < d and eps * rho_max > pair and one_sided * rho_max > pair
-    out.append(
-        Condition(
-            "C3 three agents",
-            c3,
-            f"w = {w:.3f} {'<' if w < d else '≥'} d = {d:.3f}; ε ρ_max = {eps * rho_max:.2f}, "
-            f"(2−√2) ε ρ_max = {one_sided * rho_max:.2f} vs U_r + U_s = {pair:.2f}"
-            + (
-                f"; collinear β* = {_beta_star(d, w, pair / eps):.4f} m, "
-                f"one-sided β* = {_beta_star(d, w, pair / one_sided):.4f} m"
-                if c3
-                else ""
-            ),
-        )
-    )
-    c4_w = d * (C4_FACTOR - 1)
-    out.append(
-        Condition(
-            "C4 six neighbours",
-            w < c4_w,
-            f"w = {w:.4f} m {'<' if w < c4_w else '≥'} {c4_w:.4f} m (= 0.152 d): "
-            + ("at most 6 agents in any activation disc" if w < c4_w else "crowd bound not established"),
-        )
-    )
+    ok = w < d and eps * a.rho_max > pair and one_sided * a.rho_max > pair
+    betas = (f"; collinear β* = {_beta_star(d, w, pair / eps):.4f} m, "
+             f"one-sided β* = {_beta_star(d, w, pair / one_sided):.4f} m") if ok else ""
+    return Condition("C3 three agents", ok,
+                     f"w = {w:.3f} {'<' if w < d else '≥'} d = {d:.3f}; ε ρ_max = {eps * a.rho_max:.2f}, "
+                     f"(2−√2) ε ρ_max = {one_sided * a.rho_max:.2f} vs U_r + U_s = {pair:.2f}{betas}")
+
+
+def _c4(a) -> Condition:
+    c4_w = a.d * (C4_FACTOR - 1)
+    ok = a.width < c4_w
+    return Condition("C4 six neighbours", ok,
+                     f"w = {a.width:.4f} m {'<' if ok else '≥'} {c4_w:.4f} m (= 0.152 d): "
+                     + ("at most 6 agents in any activation disc" if ok else "crowd bound not established"))
+
+
+def _c5(a, pair: float, inputs: PlanInputs) -> Condition:
+    d, w = a.d, a.width
     step = pair / inputs.rate_hz
-    margin = (_beta_star(d, w, pair / (2 * eps)) if c2 else d) - d
+    c2 = 2 * a.epsilon * a.rho_max > pair
+    margin = (_beta_star(d, w, pair / (2 * a.epsilon)) if c2 else d) - d
     fronts = inputs.start_fronts
     start = None if fronts is None or len(fronts) < 2 else float(pairwise_distances(fronts).min())
     spread = start is not None and start >= d + w
-    out.append(
-        Condition(
-            "C5 sampling",
-            step < margin or spread,
-            f"a-priori step (U_r + U_s) Δt = {step:.4f} m vs margin β* − d = {margin:.4f} m; "
-            + ("no complete start poses" if start is None else f"closest start pair {start:.4f} m")
-            + f" {'≥' if spread else '<'} d + w",
-        )
-    )
-    return out
+    return Condition("C5 sampling", step < margin or spread,
+                     f"a-priori step (U_r + U_s) Δt = {step:.4f} m vs margin β* − d = {margin:.4f} m; "
+                     + ("no complete start poses" if start is None else f"closest start pair {start:.4f} m")
+                     + f" {'≥' if spread else '<'} d + w")
