@@ -46,10 +46,6 @@ class PoseFrame:
     frame_number: int = 0
     latency: Mapping[str, float] = field(default_factory=dict)
 
-    def age_s(self, now_ns: int) -> float:
-        """Age of the poses at ``now_ns``, in seconds."""
-        return (now_ns - self.capture_ns) * 1e-9
-
 
 #: A frame holding nothing, for a source that has not received anything yet.
 EMPTY_FRAME = PoseFrame(bodies={}, capture_ns=-(2**62), receive_ns=-(2**62), frame_number=-1)
