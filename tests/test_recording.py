@@ -1,5 +1,7 @@
-"""The MCAP recorder: every channel, Foxglove's schemas, raw inputs, metadata, and a full
-queue that drops (and counts) instead of blocking the loop."""
+"""The MCAP recorder: every channel decoded with the schema it declares (Foxglove's own
+channels with the SDK's protobuf schemas, read by a decoder built from the file alone),
+raw inputs, metadata, a recording of the former JSON-only format still replayed bit for
+bit, and a full queue that drops (and counts) instead of blocking the loop."""
 
 from __future__ import annotations
 
@@ -9,38 +11,56 @@ import math
 import threading
 
 import jsonschema
+import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
+from protobuf_schema import Schema, SchemaError
 
-from fleetctl.sinks import foxglove
-from fleetctl.sinks import recorder as recording
-from fleetctl.config import Fleet, parse_fleet
-from fleetctl.reasons import End, Ending, Hold
-from fleetctl.sinks.base import Event, Sink
-from fleetctl.sinks.recorder import CHANNELS, Recorder
 from fleetctl.audit.recompute import recompute
 from fleetctl.audit.recording import read_recording
+from fleetctl.config import Fleet, parse_fleet
+from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.run import run, run_fleet
+from fleetctl.sinks import recorder as recording
+from fleetctl.sinks.base import Event, Sink
+from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, StateEncoder
+from fleetctl.sinks.recorder import CHANNELS, Recorder
+from fleetctl.sinks.state import fleet_state, json_value
 
-TICKS = 1201  # 12 s at 100 Hz, ticks 0..1200
+from conftest import ROOT
+
+DURATION_S = 72.0
+TICKS = 7201  # 72 s at 100 Hz, ticks 0..7200
+LEGACY = ROOT / "tests" / "data" / "legacy-sim8-1.5s.mcap"
 
 
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):
+    """The article's simulation, 72 s, every message of every channel as the file holds it."""
     from conftest import CONFIG
 
     path = tmp_path_factory.mktemp("rec") / "sim8.mcap"
-    result = run(CONFIG / "sim8.yaml", dry_run=True, duration_s=12.0, record=path)
-    with path.open("rb") as f:
+    result = run(CONFIG / "sim8.yaml", dry_run=True, duration_s=DURATION_S, record=path)
+    with path.open("rb") as f:  # the mcap library's own reader, no decoder plugin
         reader = make_reader(f)
         summary = reader.get_summary()
-        messages: dict[str, list] = {}
+        raw: dict[str, list] = {}
         for schema, channel, message in reader.iter_messages():
-            messages.setdefault(channel.topic, []).append((message.log_time, json.loads(message.data)))
+            raw.setdefault(channel.topic, []).append((message.log_time, message.data))
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
         attachments = {a.name: a.data for a in reader.iter_attachments()}
-    return dict(path=path, result=result, summary=summary, messages=messages, meta=meta, attachments=attachments)
+    schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+    messages: dict[str, list] = {}
+    for topic, items in raw.items():
+        s = schemas[topic]
+        if s.encoding == "jsonschema":
+            messages[topic] = [(t, json.loads(d)) for t, d in items]
+        else:
+            decoder = Schema(s.data)
+            messages[topic] = [(t, decoder.decode(s.name, d)) for t, d in items]
+    return dict(path=path, result=result, summary=summary, messages=messages, meta=meta, attachments=attachments,
+                schemas=schemas)
 
 
 # ---------------------------------------------------------------- channels
@@ -48,109 +68,73 @@ def recorded(tmp_path_factory):
 
 def test_the_reader_lists_every_channel_with_its_schema(recorded):
     summary = recorded["summary"]
-    schemas = summary.schemas
     listed = {c.topic: c for c in summary.channels.values()}
     assert set(listed) == set(CHANNELS)
-    for topic, (name, schema) in CHANNELS.items():
-        channel = listed[topic]
-        assert channel.message_encoding == "json"
-        assert schemas[channel.schema_id].encoding == "jsonschema"
-        assert schemas[channel.schema_id].name == name
-        assert json.loads(schemas[channel.schema_id].data) == schema
+    for topic, name in CHANNELS.items():
+        channel, schema = listed[topic], summary.schemas[listed[topic].schema_id]
+        assert schema.name == name
+        if topic in JSON_CHANNELS:
+            assert (channel.message_encoding, schema.encoding) == ("json", "jsonschema")
+            assert json.loads(schema.data) == JSON_CHANNELS[topic][1]
+        else:
+            assert (channel.message_encoding, schema.encoding) == ("protobuf", "protobuf")
+            assert name in Schema(schema.data).types  # a FileDescriptorSet holding the type
         assert summary.statistics.channel_message_counts[channel.id] > 0, topic
+
+
+def test_every_foxglove_message_decodes_with_its_declared_schema(recorded):
+    """All messages of all Foxglove channels, strictly (the fixture decoded them), and
+    stamped with the tick's time."""
+    msgs = recorded["messages"]
+    for topic in FOXGLOVE_CHANNELS:
+        assert msgs[topic], topic
+        for log_time, message in msgs[topic]:
+            stamps = [message.get("timestamp")] if "timestamp" in message else []
+            stamps += [t.get("timestamp") for t in message.get("transforms", [])]
+            stamps += [e.get("timestamp") for e in message.get("entities", [])]
+            for stamp in filter(None, stamps):
+                ns = stamp.get("seconds", 0) * 10**9 + stamp.get("nanos", 0)
+                if topic not in (recording.ROBOTS_TOPIC, recording.REFERENCE_TOPIC):
+                    assert ns == log_time, topic  # stamped with the tick's time
+
+
+def test_a_message_that_breaks_its_schema_is_refused(recorded):
+    schema = recorded["schemas"][recording.TF_TOPIC]
+    decoder = Schema(schema.data)
+    with pytest.raises(SchemaError):
+        decoder.decode(schema.name, b"\x78\x01")  # field 15: not in foxglove.FrameTransforms
+    with pytest.raises(SchemaError):
+        decoder.decode(schema.name, b"\x09" + bytes(8))  # field 1 as a double: it is a message
 
 
 def test_per_tick_channels_hold_every_tick_and_visual_ones_20_hz(recorded):
     msgs = recorded["messages"]
     for topic in (recording.STATE_TOPIC, recording.POSES_TOPIC, recording.TIMING_TOPIC):
         assert [m["tick"] for _, m in msgs[topic]] == list(range(TICKS)), topic
-    for topic in (recording.TF_TOPIC, recording.SCENE_TOPIC, recording.FRONT_TOPIC):
+    for topic in (recording.TF_TOPIC, recording.SCENE_TOPIC, recording.FRONT_TOPIC, recording.METRICS_TOPIC):
         assert len(msgs[topic]) == math.ceil(TICKS / 5), topic  # every 5th tick of 100 Hz
     assert len(msgs[recording.STATUS_TOPIC]) >= math.ceil(TICKS / 10)
     assert len(msgs[recording.REFERENCE_TOPIC]) == math.ceil(TICKS / 100)
 
 
 def test_fleetctl_channels_validate_against_their_schemas(recorded):
-    for topic in (recording.STATE_TOPIC, recording.POSES_TOPIC, recording.TIMING_TOPIC,
-                  recording.STATUS_TOPIC, recording.EVENTS_TOPIC):
-        validator = jsonschema.Draft202012Validator(CHANNELS[topic][1])
-        for _, message in recorded["messages"][topic][:200]:
+    for topic, (_, schema) in JSON_CHANNELS.items():
+        validator = jsonschema.Draft202012Validator(schema)
+        items = recorded["messages"][topic]
+        for _, message in items[::37] + items[-3:]:
             validator.validate(message)
 
 
-# ---------------------------------------------------------------- Foxglove
-
-#: Field names of Foxglove's message schemas, from its documentation (docs.foxglove.dev,
-#: "Message schemas"), written here independently of fleetctl.sinks.foxglove.
-FOXGLOVE_FIELDS = {
-    "foxglove.FrameTransform": {"timestamp", "parent_frame_id", "child_frame_id", "translation", "rotation"},
-    "foxglove.SceneUpdate": {"deletions", "entities"},
-    "foxglove.SceneEntity": {"timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata", "arrows",
-                             "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"},
-    "foxglove.LinePrimitive": {"type", "pose", "thickness", "scale_invariant", "points", "color", "colors", "indices"},
-    "foxglove.CylinderPrimitive": {"pose", "size", "bottom_scale", "top_scale", "color"},
-    "foxglove.ArrowPrimitive": {"pose", "shaft_length", "shaft_diameter", "head_length", "head_diameter", "color"},
-    "foxglove.PosesInFrame": {"timestamp", "frame_id", "poses"},
-    "foxglove.Log": {"timestamp", "level", "message", "name", "file", "line"},
-}
-
-
-def test_our_foxglove_schemas_have_foxglove_field_names():
-    s = foxglove.SCHEMAS
-    entity = s["foxglove.SceneUpdate"]["properties"]["entities"]["items"]
-    found = {
-        "foxglove.FrameTransform": s["foxglove.FrameTransforms"]["properties"]["transforms"]["items"],
-        "foxglove.SceneUpdate": s["foxglove.SceneUpdate"],
-        "foxglove.SceneEntity": entity,
-        "foxglove.LinePrimitive": entity["properties"]["lines"]["items"],
-        "foxglove.CylinderPrimitive": entity["properties"]["cylinders"]["items"],
-        "foxglove.ArrowPrimitive": entity["properties"]["arrows"]["items"],
-        "foxglove.PosesInFrame": s["foxglove.PosesInFrame"],
-        "foxglove.Log": s["foxglove.Log"],
-    }
-    for name, schema in found.items():
-        assert set(schema["properties"]) == FOXGLOVE_FIELDS[name], name
-        assert schema.get("title") == name
-    time = s["foxglove.Log"]["properties"]["timestamp"]
-    assert set(time["properties"]) == {"sec", "nsec"} and time["properties"]["nsec"]["maximum"] == 999_999_999
-    assert [c["const"] for c in s["foxglove.Log"]["properties"]["level"]["oneOf"]] == [0, 1, 2, 3, 4, 5]
-
-
-@pytest.mark.parametrize("topic", [recording.TF_TOPIC, recording.SCENE_TOPIC, recording.ROBOTS_TOPIC,
-                                   recording.REFERENCE_TOPIC, recording.FRONT_TOPIC, recording.LOG_TOPIC])
-def test_foxglove_channels_validate_against_foxglove_schemas(recorded, topic):
-    validator = jsonschema.Draft202012Validator(foxglove.SCHEMAS[CHANNELS[topic][0]])
-    for log_time, message in recorded["messages"][topic]:
-        validator.validate(message)
-        stamp = message.get("timestamp") or _first_stamp(message)
-        if stamp is not None and topic not in (recording.ROBOTS_TOPIC, recording.REFERENCE_TOPIC):
-            assert stamp["sec"] * 10**9 + stamp["nsec"] == log_time  # stamped with the tick's time
-
-
-def _first_stamp(message: dict):
-    if message.get("transforms"):
-        return message["transforms"][0]["timestamp"]
-    if message.get("entities"):
-        return message["entities"][0]["timestamp"]
-    return None
-
-
-def test_the_schemas_reject_what_foxglove_would_not_read():
-    tf = jsonschema.Draft202012Validator(foxglove.SCHEMAS["foxglove.FrameTransforms"])
-    good = foxglove.frame_transforms(5, ["R1"], __import__("numpy").array([[1.0, 2.0, 0.5]]))
-    tf.validate(good)
-    bad = json.loads(json.dumps(good))
-    bad["transforms"][0]["parent_frame"] = bad["transforms"][0].pop("parent_frame_id")
-    with pytest.raises(jsonschema.ValidationError):
-        tf.validate(bad)
-    logv = jsonschema.Draft202012Validator(foxglove.SCHEMAS["foxglove.Log"])
-    with pytest.raises(jsonschema.ValidationError):
-        logv.validate(foxglove.log(0, "info", "x") | {"level": 7})
-    scene = jsonschema.Draft202012Validator(foxglove.SCHEMAS["foxglove.SceneUpdate"])
-    entity = foxglove.entity(0, "e")
-    del entity["models"]
-    with pytest.raises(jsonschema.ValidationError):
-        scene.validate({"deletions": [], "entities": [entity]})
+def test_the_state_encoder_writes_what_json_dumps_writes(short_run):
+    info, records = short_run
+    encode = StateEncoder(info)
+    for rec in records[::7]:
+        assert json.loads(encode(rec)) == json.loads(json.dumps(fleet_state(rec, info), default=json_value))
+    odd = records[3]
+    pose = odd.pose.copy()
+    pose[1, 0], pose[2, 1] = math.nan, -math.inf
+    odd = dataclasses.replace(odd, pose=pose, v=odd.v * 0 + 1e-300)
+    assert encode(odd) == json.dumps(fleet_state(odd, info), separators=(",", ":"), default=json_value).encode()
 
 
 def test_transforms_and_front_points_place_each_robot(recorded):
@@ -159,17 +143,17 @@ def test_transforms_and_front_points_place_each_robot(recorded):
         tick = round(log_time / 1e7)  # 100 Hz from clock 0
         for t, robot in zip(tf["transforms"], states[tick]["robots"]):
             assert t["parent_frame_id"] == "world" and t["child_frame_id"] == robot["id"]
-            assert t["translation"]["x"] == pytest.approx(robot["pose"]["x"], abs=1e-4)
-            assert t["translation"]["y"] == pytest.approx(robot["pose"]["y"], abs=1e-4)
+            assert t["translation"].get("x", 0.0) == robot["pose"]["x"]  # doubles, exactly
+            assert t["translation"].get("y", 0.0) == robot["pose"]["y"]
             q = t["rotation"]
-            angle = 2 * math.atan2(q["z"], q["w"]) - robot["pose"]["theta"]
-            assert math.remainder(angle, 2 * math.pi) == pytest.approx(0.0, abs=1e-5)
+            angle = 2 * math.atan2(q.get("z", 0.0), q.get("w", 0.0)) - robot["pose"]["theta"]
+            assert math.remainder(angle, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
     _, front = recorded["messages"][recording.FRONT_TOPIC][-1]
     last = recorded["messages"][recording.STATE_TOPIC][-1][1]
-    assert [p["position"]["x"] for p in front["poses"]] == pytest.approx([r["front"]["x"] for r in last["robots"]], abs=1e-4)
+    assert [p["position"]["x"] for p in front["poses"]] == [r["front"]["x"] for r in last["robots"]]
 
 
-def test_the_scene_draws_robots_the_hull_and_the_reference(recorded):
+def test_the_scene_draws_robots_the_hull_the_reference_and_the_arena(recorded, sim8_path):
     _, robots = recorded["messages"][recording.ROBOTS_TOPIC][0]
     assert [e["id"] for e in robots["entities"]] == [f"robot/R{k}" for k in range(1, 9)]
     assert all(e["frame_locked"] and e["frame_id"] == e["id"].split("/")[1] for e in robots["entities"])
@@ -180,7 +164,23 @@ def test_the_scene_draws_robots_the_hull_and_the_reference(recorded):
     assert hull["type"] == 1 and len(hull["points"]) == 4  # LINE_LOOP through the 4 leaders
     assert len(by_id["targets"]["spheres"]) == 8
     _, ref = recorded["messages"][recording.REFERENCE_TOPIC][0]
-    assert len(ref["entities"][0]["lines"][0]["points"]) > 100
+    by_id = {e["id"]: e for e in ref["entities"]}
+    assert len(by_id["reference_path"]["lines"][0]["points"]) > 100
+    if yaml.safe_load(sim8_path.read_text()).get("safety", {}).get("geofence"):
+        assert len(by_id["arena"]["lines"][0]["points"]) >= 3
+
+
+def test_metrics_hold_each_robots_error_and_nearest_neighbour(recorded):
+    states = {m["tick"]: m for _, m in recorded["messages"][recording.STATE_TOPIC]}
+    for _, m in recorded["messages"][recording.METRICS_TOPIC][::50]:
+        robots = states[m["tick"]]["robots"]
+        front = np.array([(r["front"]["x"], r["front"]["y"]) for r in robots])
+        target = np.array([(r["target"]["x"], r["target"]["y"]) for r in robots])
+        gaps = np.linalg.norm(front[:, None] - front[None], axis=2) + np.diag(np.full(len(robots), np.inf))
+        assert [r["id"] for r in m["robots"]] == [r["id"] for r in robots]
+        assert [r["error"] for r in m["robots"]] == pytest.approx(np.linalg.norm(front - target, axis=1), abs=1e-12)
+        assert [r["nearest"] for r in m["robots"]] == pytest.approx(gaps.min(axis=1), abs=1e-12)
+        assert m["min_distance"] == pytest.approx(gaps.min(), abs=1e-12)
 
 
 # ---------------------------------------------------------------- events, metadata
@@ -195,7 +195,8 @@ def test_events_are_recorded_with_their_reason_and_as_foxglove_logs(recorded):
     assert [(e["kind"], e["robots"]) for e in events[1:]] == [(e["kind"], e["robots"]) for e in run_events]
     logs = [m for _, m in recorded["messages"][recording.LOG_TOPIC]]
     assert len(logs) == len(events)
-    assert logs[-1]["message"] == "stop: duration" and logs[-1]["level"] == 2
+    assert logs[-1]["message"] == "stop: duration" and logs[-1]["level"] == 2  # foxglove.Log INFO
+    assert logs[-1]["name"] == "fleetctl"
 
 
 def test_metadata_and_attachments_describe_the_run(recorded, sim8_path):
@@ -203,19 +204,47 @@ def test_metadata_and_attachments_describe_the_run(recorded, sim8_path):
     run_meta = meta["fleetctl"]
     from fleetctl import __version__
 
-    assert run_meta["version"] == __version__
+    assert run_meta["version"] == __version__ and run_meta["foxglove_sdk"]
     assert run_meta["pose_source"] == "sim" and run_meta["robot_link"] == "sim" and run_meta["dry_run"] == "true"
     assert run_meta["host"] and run_meta["robots"] == ",".join(f"R{k}" for k in range(1, 9))
     assert att["fleet.yaml"] == sim8_path.read_bytes()
     resolved = Fleet.model_validate(json.loads(att["fleet.resolved.json"]))
     assert resolved == parse_fleet(sim8_path.read_text())[0]
     assert meta["recording"]["dropped"] == "0" and meta["recording"]["stop_reason"] == "duration"
+    assert int(meta["recording"]["written"]) == recorded["summary"].statistics.message_count
 
 
 def test_timing_holds_deadline_start_lateness_and_compute(recorded):
     for _, m in recorded["messages"][recording.TIMING_TOPIC][:50]:
         assert m["t_ns"] == m["tick"] * 10_000_000 and m["now_ns"] == m["t_ns"]  # a simulated clock
         assert m["lateness_s"] == 0.0 and m["compute_s"] > 0.0 and m["dropped"] == 0
+
+
+def test_the_recording_replays_and_recomputes_bit_for_bit(recorded):
+    rec = read_recording(recorded["path"])
+    assert rec.complete and rec.ticks == list(range(TICKS))
+    again = recompute(rec)
+    assert again.identical and again.ticks == TICKS
+
+
+# ---------------------------------------------------------------- the former format
+
+
+def test_a_recording_of_the_former_format_replays_and_recomputes_bit_for_bit():
+    """Made by the JSON-only writer (every channel JSON, hand-written Foxglove schemas)."""
+    rec = read_recording(LEGACY)
+    assert rec.complete and rec.ticks == list(range(151))
+    assert rec.channels[recording.TF_TOPIC] == "foxglove.FrameTransforms"
+    with LEGACY.open("rb") as f:
+        assert {c.message_encoding for c in make_reader(f).get_summary().channels.values()} == {"json"}
+    again = recompute(rec)
+    assert again.identical and again.ticks == 151 and again.differing == 0
+    from click.testing import CliRunner
+
+    from fleetctl.cli import main
+
+    out = CliRunner().invoke(main, ["replay", str(LEGACY), "--recompute"])
+    assert "151 ticks, 1208 commands through the control law: identical" in out.output, out.output
 
 
 # ---------------------------------------------------------------- raw inputs
@@ -361,5 +390,5 @@ def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tm
     rec = read_recording(path)
     assert rec.ticks == list(range(61))
     # tick k is written with 60 − k records behind it: the view is skipped while that is large
-    shown = [k for k in range(0, 61, 5) if k == 0 or 60 - k < recording._SHED_BACKLOG]
+    shown = [k for k in range(0, 61, 5) if k == 0 or 60 - k < recording.SHED_BACKLOG]
     assert rec.counts[recording.TF_TOPIC] == len(shown) < 13

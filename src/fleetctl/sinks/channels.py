@@ -1,0 +1,503 @@
+"""The channels of a run, as a recording and the live view carry them, and what goes on each.
+
+=========================  ============================  ===========================================
+topic                      schema (encoding)             rate
+=========================  ============================  ===========================================
+``/fleet/state``           ``fleetctl.FleetState``       every tick (the recording contract)
+                           (JSON, ``jsonschema``)
+``/fleet/poses``           ``fleetctl.PoseFrame`` (JSON) every tick: the frame the tick used, as the
+                                                         pose source delivered it
+``/fleet/timing``          ``fleetctl.LoopTiming`` (JSON) every tick: deadline, start, lateness, compute
+``/fleet/metrics``         ``fleetctl.Metrics`` (JSON)   ``visual_hz``: each robot's error ‖z − target‖
+                                                         and nearest neighbour, the smallest distance
+``/fleet/status``          ``fleetctl.Status`` (JSON)    ``status_hz`` (10 Hz), and at once when a field
+                                                         the safety gate reads changes
+``/fleet/events``          ``fleetctl.Event`` (JSON)     every safety and lifecycle event
+``/fleet/log``             ``foxglove.Log``              the same events, for Foxglove's Log panel
+``/fleet/tf``              ``foxglove.FrameTransforms``  ``visual_hz`` (20 Hz): world → each robot
+``/fleet/front_points``    ``foxglove.PosesInFrame``     ``visual_hz``: every robot's front point
+``/fleet/scene``           ``foxglove.SceneUpdate``      ``visual_hz``: leaders' hull, targets, m(t)
+``/fleet/scene/robots``    ``foxglove.SceneUpdate``      1 Hz and when a robot stops or resumes
+``/fleet/scene/reference`` ``foxglove.SceneUpdate``      1 Hz: the planned path and the arena
+=========================  ============================  ===========================================
+
+The Foxglove channels are the SDK's typed channels (protobuf, encoded by the SDK). The
+fleetctl channels are JSON with JSON schemas: Foxglove plots any field of them
+(``/fleet/state.robots[:]{id=="R1"}.v``), any JSON reader audits them, and the JSON of a
+float is its shortest repr, so a replay reads back the very doubles the loop used.
+
+Encoding cost decides the layout of the per-tick JSON: each message is one ``%`` format of
+a template built once per run (names, roles and keys are constant), filled from numpy
+arrays converted in bulk. That is what ``json.dumps`` of the same dict writes, at a
+fraction of the cost of building the dict.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import foxglove
+import numpy as np
+from foxglove.channels import FrameTransformsChannel, LogChannel, PosesInFrameChannel, SceneUpdateChannel
+
+from fleetctl.control.reference import trajectory_point
+from fleetctl.sinks import foxglove as fox
+from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA, json_value
+
+STATE_TOPIC = "/fleet/state"
+POSES_TOPIC = "/fleet/poses"
+TIMING_TOPIC = "/fleet/timing"
+METRICS_TOPIC = "/fleet/metrics"
+STATUS_TOPIC = "/fleet/status"
+EVENTS_TOPIC = "/fleet/events"
+LOG_TOPIC = "/fleet/log"
+TF_TOPIC = "/fleet/tf"
+SCENE_TOPIC = "/fleet/scene"
+ROBOTS_TOPIC = "/fleet/scene/robots"
+REFERENCE_TOPIC = "/fleet/scene/reference"
+FRONT_TOPIC = "/fleet/front_points"
+
+_NUM, _INT, _STR, _BOOL = {"type": "number"}, {"type": "integer"}, {"type": "string"}, {"type": "boolean"}
+_NUM_OR_NULL = {"type": ["number", "null"]}
+
+EVENT_SCHEMA = {
+    "title": "fleetctl.Event",
+    "type": "object",
+    "required": ["t", "tick", "kind", "reason", "robots", "level"],
+    "properties": {
+        "t": {"type": "number", "description": "s since the run's first tick"},
+        "tick": {"type": "integer", "description": "the tick during which it happened (ticks run: after the last)"},
+        "kind": _STR,
+        "reason": _STR,
+        "cause": {"type": ["string", "null"], "description": "the typed reason (a hold, or why the run ended)"},
+        "robots": {"type": "array", "items": _STR},
+        "level": _STR,
+        "data": {"type": "object"},
+    },
+}
+
+POSE_FRAME_SCHEMA = {
+    "title": "fleetctl.PoseFrame",
+    "description": "The pose frame a tick used, as the pose source delivered it (control frame; "
+    "times host monotonic ns; a non-finite coordinate is null)",
+    "type": "object",
+    "required": ["tick", "capture_ns", "receive_ns", "frame_number", "latency", "bodies"],
+    "properties": {
+        "tick": _INT,
+        "capture_ns": _INT,
+        "receive_ns": _INT,
+        "frame_number": _INT,
+        "latency": {"type": "object", "additionalProperties": _NUM, "description": "s"},
+        "bodies": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["name", "x", "y", "theta", "valid"],
+                "properties": {"name": _STR, "x": _NUM_OR_NULL, "y": _NUM_OR_NULL, "theta": _NUM_OR_NULL, "valid": _BOOL},
+            },
+        },
+    },
+}
+
+TIMING_SCHEMA = {
+    "title": "fleetctl.LoopTiming",
+    "type": "object",
+    "required": ["tick", "t_ns", "now_ns", "lateness_s", "compute_s", "dropped"],
+    "properties": {
+        "tick": _INT,
+        "t_ns": {"type": "integer", "description": "the tick's deadline, clock ns"},
+        "now_ns": {"type": "integer", "description": "clock ns at which the tick's work started"},
+        "lateness_s": {"type": "number", "description": "start − deadline, s"},
+        "compute_s": {"type": "number", "description": "the tick's work time, s"},
+        "dropped": {"type": "integer", "description": "records the recorder dropped so far"},
+        "send_failed": {"type": "array", "items": {"type": "string"}, "description": "robots whose send raised"},
+    },
+}
+
+METRICS_SCHEMA = {
+    "title": "fleetctl.Metrics",
+    "description": "What the plots of a session show, derived from the tick's state (m)",
+    "type": "object",
+    "required": ["t", "tick", "min_distance", "min_pair", "robots"],
+    "properties": {
+        "t": {"type": "number", "description": "s since start"},
+        "tick": _INT,
+        "min_distance": {"type": "number", "description": "smallest front-point distance of any pair, m"},
+        "min_pair": {"type": "string", "description": "the pair at that distance, 'Ri–Rj'"},
+        "robots": {
+            "type": "array",
+            "items": {
+                "type": "object",
+                "required": ["id", "error", "nearest", "speed"],
+                "properties": {
+                    "id": _STR,
+                    "error": {"type": "number", "description": "‖front − target‖, m (the main leader's: tracking)"},
+                    "nearest": {"type": "number", "description": "distance to the nearest other front point, m"},
+                    "speed": {"type": "number", "description": "‖u‖, m/s"},
+                },
+            },
+        },
+    },
+}
+
+_LINK = {
+    "type": "object",
+    "required": ["id", "connected", "lost", "link_age_s", "odometry", "wheel_velocities", "battery_v", "stalled",
+                 "motors_enabled", "detail"],
+    "properties": {
+        "id": _STR,
+        "connected": _BOOL,
+        "lost": _BOOL,
+        "link_age_s": {"type": ["number", "null"], "description": "s since the robot's last message (null: never)"},
+        "odometry": {"type": ["object", "null"], "description": "x, y (m), theta (rad), the robot's odometry frame"},
+        "wheel_velocities": {"type": ["object", "null"], "description": "left, right, m/s"},
+        "battery_v": {"type": ["number", "null"], "description": "V"},
+        "stalled": _BOOL,
+        "motors_enabled": _BOOL,
+        "detail": _STR,
+    },
+}
+
+STATUS_SCHEMA = {
+    "title": "fleetctl.Status",
+    "type": "object",
+    "required": ["t", "tick", "links", "source"],
+    "properties": {
+        "t": {"type": "number", "description": "s since start"},
+        "tick": _INT,
+        "links": {"type": "array", "items": _LINK},
+        "source": {"type": "object", "description": "the pose source's counters"},
+    },
+}
+
+#: topic → (schema name, JSON schema) of the fleetctl channels.
+JSON_CHANNELS: dict[str, tuple[str, dict]] = {
+    STATE_TOPIC: ("fleetctl.FleetState", FLEET_STATE_SCHEMA),
+    POSES_TOPIC: ("fleetctl.PoseFrame", POSE_FRAME_SCHEMA),
+    TIMING_TOPIC: ("fleetctl.LoopTiming", TIMING_SCHEMA),
+    METRICS_TOPIC: ("fleetctl.Metrics", METRICS_SCHEMA),
+    STATUS_TOPIC: ("fleetctl.Status", STATUS_SCHEMA),
+    EVENTS_TOPIC: ("fleetctl.Event", EVENT_SCHEMA),
+}
+
+#: topic → the SDK's typed channel of Foxglove's own schemas.
+FOXGLOVE_CHANNELS: dict[str, type] = {
+    LOG_TOPIC: LogChannel,
+    TF_TOPIC: FrameTransformsChannel,
+    FRONT_TOPIC: PosesInFrameChannel,
+    SCENE_TOPIC: SceneUpdateChannel,
+    ROBOTS_TOPIC: SceneUpdateChannel,
+    REFERENCE_TOPIC: SceneUpdateChannel,
+}
+
+#: topic → schema name, every channel.
+CHANNELS: dict[str, str] = {t: name for t, (name, _) in JSON_CHANNELS.items()} | {
+    t: f"foxglove.{cls.__name__.removesuffix('Channel')}" for t, cls in FOXGLOVE_CHANNELS.items()
+}
+
+#: The RobotStatus fields the safety gate reads: a change of any is recorded at once.
+GATE_STATUS_FIELDS = ("connected", "lost", "battery_v", "stalled", "motors_enabled")
+
+_BOOLS = np.array(["false", "true"], dtype=object)
+_JSON_NONFINITE = {math.inf: "Infinity", -math.inf: "-Infinity"}
+
+
+def _every(rate_hz: float, target_hz: float) -> int:
+    """Decimation: one tick in this many gives about ``target_hz`` (0: never)."""
+    return max(1, round(rate_hz / target_hz)) if target_hz > 0 else 0
+
+
+def _quote(text: str) -> str:
+    """A JSON string literal, safe inside a ``%`` template."""
+    return json.dumps(text).replace("%", "%%")
+
+
+def _numbers(a: np.ndarray, null: bool = False) -> np.ndarray:
+    """Python floats (object array) of ``a``; a non-finite one as JSON writes it: ``null``
+    when ``null``, else ``NaN`` / ``Infinity`` as ``json.dumps`` does."""
+    out = a.astype(object)
+    bad = ~np.isfinite(a)
+    if bad.any():
+        out[bad] = ["null" if null else _JSON_NONFINITE.get(float(x), "NaN") for x in a[bad]]
+    return out
+
+
+# ------------------------------------------------------------------ per-tick JSON
+
+
+class StateEncoder:
+    """The ``fleetctl.FleetState`` JSON of a tick, equal to ``json.dumps(fleet_state(...))``."""
+
+    _ROBOT = ('"pose":{"x":%s,"y":%s,"theta":%s},"pose_valid":%s,"front":{"x":%s,"y":%s},'
+              '"target":{"x":%s,"y":%s},"nominal":{"x":%s,"y":%s},"repulsive":{"x":%s,"y":%s},'
+              '"u":{"x":%s,"y":%s},"v":%s,"w":%s,"saturated":%s,"stopped":%s}')
+
+    def __init__(self, info: RunInfo):
+        robots = ",".join(f'{{"id":{_quote(i)},"role":{_quote(r)},' + self._ROBOT for i, r in zip(info.ids, info.roles))
+        self.template = '{"t":%s,"tick":%d,"reference":{"x":%s,"y":%s,"vx":%s,"vy":%s},"robots":[' + robots + "]}"
+        self.n = len(info.ids)
+
+    def __call__(self, r: TickRecord) -> bytes:
+        n = self.n
+        cells = np.empty((n, 18), dtype=object)
+        floats = np.concatenate([r.pose, r.front, r.target, r.nominal, r.repulsive, r.u,
+                                 np.reshape(r.v, (n, 1)), np.reshape(r.w, (n, 1))], axis=1, dtype=float)
+        values = _numbers(floats)
+        cells[:, 0:3] = values[:, 0:3]
+        cells[:, 3] = _BOOLS[np.asarray(r.pose_valid, dtype=bool).astype(np.intp)]
+        cells[:, 4:16] = values[:, 3:15]
+        cells[:, 16] = _BOOLS[np.asarray(r.saturated, dtype=bool).astype(np.intp)]
+        cells[:, 17] = _BOOLS[np.asarray(r.stopped, dtype=bool).astype(np.intp)]
+        head = _numbers(np.array([r.t, *r.ref_p[:2], *r.ref_v[:2]], dtype=float)).tolist()
+        return (self.template % (head[0], int(r.tick), *head[1:], *cells.ravel().tolist())).encode()
+
+
+class PoseFrameEncoder:
+    """The ``fleetctl.PoseFrame`` JSON of a frame (a template per set of body names)."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._template = ""
+
+    def __call__(self, tick: int, frame: Any) -> bytes:
+        names, lat = tuple(frame.bodies), tuple(frame.latency)
+        if (names, lat) != self._key:
+            self._key = (names, lat)
+            latency = ",".join(f"{_quote(k)}:%s" for k in lat)
+            bodies = ",".join(f'{{"name":{_quote(k)},"x":%s,"y":%s,"theta":%s,"valid":%s}}' for k in names)
+            self._template = ('{"tick":%d,"capture_ns":%d,"receive_ns":%d,"frame_number":%d,"latency":{'
+                              + latency + '},"bodies":[' + bodies + "]}")
+        bodies = list(frame.bodies.values())
+        xyz = np.array([(b.x, b.y, b.theta) for b in bodies], dtype=float).reshape(-1, 3)
+        cells = np.empty((len(bodies), 4), dtype=object)
+        cells[:, :3] = _numbers(xyz, null=True)
+        cells[:, 3] = _BOOLS[np.array([bool(b.valid) for b in bodies], dtype=np.intp)]
+        lats = [float(v) for v in frame.latency.values()]
+        return (self._template % (tick, int(frame.capture_ns), int(frame.receive_ns), int(frame.frame_number),
+                                  *lats, *cells.ravel().tolist())).encode()
+
+
+_TIMING = ('{"tick":%d,"t_ns":%d,"now_ns":%d,"lateness_s":%r,"compute_s":%r,"dropped":%d,"send_failed":%s}')
+
+
+def timing_json(rec: TickRecord, dropped: int) -> bytes:
+    """The ``fleetctl.LoopTiming`` JSON of a tick."""
+    failed = json.dumps(list(rec.send_failed)) if rec.send_failed else "[]"
+    return (_TIMING % (rec.tick, rec.t_ns, rec.now_ns, float(rec.lateness_s), float(rec.compute_s), dropped,
+                       failed)).encode()
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def pose_frame_message(tick: int, frame: Any) -> dict:
+    """``fleetctl.PoseFrame`` of the frame a tick used (every body, as delivered), as a dict."""
+    return {
+        "tick": tick,
+        "capture_ns": int(frame.capture_ns),
+        "receive_ns": int(frame.receive_ns),
+        "frame_number": int(frame.frame_number),
+        "latency": {k: float(v) for k, v in frame.latency.items()},
+        "bodies": [
+            {"name": name, "x": _finite(b.x), "y": _finite(b.y), "theta": _finite(b.theta), "valid": bool(b.valid)}
+            for name, b in frame.bodies.items()
+        ],
+    }
+
+
+def status_message(rec: TickRecord) -> dict:
+    """``fleetctl.Status`` of a tick: each link's RobotStatus and the pose source's counters."""
+    links = []
+    for rid, s in rec.link_status.items():
+        odo, wheels = s.odometry, s.wheel_velocities
+        links.append({
+            "id": rid,
+            "connected": bool(s.connected),
+            "lost": bool(s.lost),
+            "link_age_s": _finite(s.link_age_s),
+            "odometry": None if odo is None else {"x": float(odo[0]), "y": float(odo[1]), "theta": float(odo[2])},
+            "wheel_velocities": None if wheels is None else {"left": float(wheels[0]), "right": float(wheels[1])},
+            "battery_v": None if s.battery_v is None else float(s.battery_v),
+            "stalled": bool(s.stalled),
+            "motors_enabled": bool(s.motors_enabled),
+            "detail": str(s.detail),
+        })
+    return {"t": rec.t, "tick": rec.tick, "links": links, "source": dict(rec.source_status)}
+
+
+class MetricsEncoder:
+    """The ``fleetctl.Metrics`` JSON of a tick: per robot ‖front − target‖, nearest
+    neighbour and ‖u‖, and the closest pair."""
+
+    def __init__(self, info: RunInfo):
+        self.ids = info.ids
+        n = len(info.ids)
+        self.rows, self.cols = np.triu_indices(n, 1)
+        robots = ",".join(f'{{"id":{_quote(i)},"error":%s,"nearest":%s,"speed":%s}}' for i in info.ids)
+        self.template = '{"t":%s,"tick":%d,"min_distance":%s,"min_pair":%s,"robots":[' + robots + "]}"
+
+    def __call__(self, r: TickRecord) -> bytes:
+        n = len(self.ids)
+        d = np.asarray(r.distances, dtype=float)
+        if d.size != self.rows.size:  # a record without its distances: compute them
+            diff = r.front[self.rows] - r.front[self.cols]
+            d = np.hypot(diff[:, 0], diff[:, 1])
+        square = np.full((n, n), math.inf)
+        square[self.rows, self.cols] = d
+        square[self.cols, self.rows] = d
+        nearest = square.min(axis=1) if n > 1 else np.full(n, math.inf)
+        k = int(np.argmin(d)) if d.size else -1
+        closest = float(d[k]) if d.size else math.inf
+        pair = _quote(f"{self.ids[self.rows[k]]}–{self.ids[self.cols[k]]}") if d.size else '""'
+        error = np.hypot(*(r.front - r.target).T)
+        speed = np.hypot(*np.asarray(r.u, dtype=float).T)
+        cells = _numbers(np.stack([error, nearest, speed], axis=1)).ravel().tolist()
+        head = _numbers(np.array([r.t, closest]))
+        return (self.template % (head[0], r.tick, head[1], pair, *cells)).encode()
+
+
+# ------------------------------------------------------------------ the channels
+
+
+class FleetChannels:
+    """Every channel of a run in one Foxglove context, and what a tick puts on each.
+
+    A context carries its messages to the sinks opened on it: an MCAP file, the
+    WebSocket server, or both. ``only_subscribed`` skips building what no sink wants (a
+    live view nobody watches costs nothing).
+
+    :param visual_hz: rate of the Foxglove scene, transform, front-point and metrics channels.
+    :param status_hz: rate of link and pose-source status.
+    """
+
+    def __init__(self, context: foxglove.Context, info: RunInfo, *, visual_hz: float = 20.0,
+                 status_hz: float = 10.0, only_subscribed: bool = False):
+        self.info = info
+        rate = 1.0 / info.period_s
+        self.visual_every, self.status_every = _every(rate, visual_hz), _every(rate, status_hz)
+        self.reference_every = _every(rate, 1.0)
+        self.only_subscribed = only_subscribed
+        self.channels: dict[str, Any] = {}
+        for topic, (name, schema) in JSON_CHANNELS.items():
+            self.channels[topic] = foxglove.Channel(topic, schema=schema, context=context)
+        for topic, cls in FOXGLOVE_CHANNELS.items():
+            self.channels[topic] = cls(topic, context=context)
+        fleet = info.fleet
+        self.l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids])
+        self.reference_path = _reference_path(fleet)
+        self.arena = fox.arena_outline(fleet)
+        self.state = StateEncoder(info)
+        self.frame = PoseFrameEncoder()
+        self.metrics = MetricsEncoder(info)
+        self.written = 0
+        self.link_flags: tuple | None = None
+        self.stopped: tuple | None = None  # the robots as last drawn
+        self.robots_msg: Any = None
+        self.reference_msg: Any = None
+        self.t0_ns: int | None = None
+        self.pending: list[tuple[Event, int]] = []  # events before the first tick's time is known
+        self.seen_dropped = 0
+
+    def _wants(self, topic: str) -> bool:
+        return not self.only_subscribed or self.channels[topic].has_sinks()
+
+    def _log(self, topic: str, t_ns: int, message: Any) -> None:
+        self.channels[topic].log(message, log_time=max(0, int(t_ns)))
+        self.written += 1
+
+    def tick(self, rec: TickRecord, visual: bool = True, dropped: int = 0) -> None:
+        """Log a tick's messages; ``visual`` False skips the Foxglove view (when behind)."""
+        if self.t0_ns is None:
+            self.t0_ns = rec.t_ns  # the loop's start: tick 0's deadline
+            for event, tick in self.pending:
+                self._event(event, tick, self.t0_ns)
+            self.pending.clear()
+        t = rec.t_ns
+        if self._wants(STATE_TOPIC):
+            self._log(STATE_TOPIC, t, self.state(rec))
+        if rec.frame is not None and self._wants(POSES_TOPIC):
+            self._log(POSES_TOPIC, t, self.frame(rec.tick, rec.frame))
+        if self._wants(TIMING_TOPIC):
+            self._log(TIMING_TOPIC, t, timing_json(rec, dropped))
+        self._status(rec)
+        if visual and self.visual_every and rec.tick % self.visual_every == 0:
+            self._visual(rec)
+        if visual:
+            self._scene_constants(rec)
+        self._note_drops(t, dropped)
+
+    def _status(self, rec: TickRecord) -> None:
+        # Written on any change of what the safety gate reads, so a replay can rebuild
+        # every tick's gate input from the decimated channel.
+        flags = tuple(tuple(getattr(s, f) for f in GATE_STATUS_FIELDS) for s in rec.link_status.values())
+        due = self.status_every and rec.tick % self.status_every == 0
+        if due or flags != self.link_flags:
+            self.link_flags = flags
+            if self._wants(STATUS_TOPIC):
+                data = json.dumps(status_message(rec), separators=(",", ":"), default=json_value).encode()
+                self._log(STATUS_TOPIC, rec.t_ns, data)
+
+    def _visual(self, rec: TickRecord) -> None:
+        info, t = self.info, rec.t_ns
+        if self._wants(TF_TOPIC):
+            self._log(TF_TOPIC, t, fox.frame_transforms(t, info.ids, rec.pose))
+        if self._wants(FRONT_TOPIC):
+            self._log(FRONT_TOPIC, t, fox.poses_in_frame(t, rec.front, rec.pose[:, 2]))
+        if self._wants(SCENE_TOPIC):
+            self._log(SCENE_TOPIC, t, fox.scene_update(t, info.roles, rec.front, rec.target, rec.ref_p))
+        if self._wants(METRICS_TOPIC):
+            self._log(METRICS_TOPIC, t, self.metrics(rec))
+
+    def _scene_constants(self, rec: TickRecord) -> None:
+        """The robots (frame-locked: redrawn when one stops or resumes) and the planned
+        reference path, sent again every second so that a seek or a late viewer finds them."""
+        t, info = rec.t_ns, self.info
+        stopped = tuple(bool(s) for s in rec.stopped)
+        scheduled = self.reference_every and rec.tick % self.reference_every == 0
+        if stopped != self.stopped:
+            self.stopped = stopped
+            self.robots_msg = fox.robots_update(t, info.ids, info.roles, self.l, stopped)
+            self._log(ROBOTS_TOPIC, t, self.robots_msg)
+        elif scheduled and self._wants(ROBOTS_TOPIC):
+            self._log(ROBOTS_TOPIC, t, self.robots_msg)
+        if scheduled and len(self.reference_path) and self._wants(REFERENCE_TOPIC):
+            if self.reference_msg is None:
+                self.reference_msg = fox.reference_update(t, self.reference_path, self.arena)
+            self._log(REFERENCE_TOPIC, t, self.reference_msg)
+
+    def _note_drops(self, t_ns: int, dropped: int) -> None:
+        if dropped > self.seen_dropped:
+            text = f"recorder: queue full, {dropped - self.seen_dropped} record(s) dropped ({dropped} in all)"
+            self._log(LOG_TOPIC, t_ns, fox.log(t_ns, "warning", text))
+            self.seen_dropped = dropped
+
+    def event(self, event: Event, tick: int) -> None:
+        if self.t0_ns is None:
+            self.pending.append((event, tick))
+        else:
+            self._event(event, tick, self.t0_ns)
+
+    def flush_pending(self) -> None:
+        """Log the events still waiting for a first tick (a run that never ticked)."""
+        for event, tick in self.pending:
+            self._event(event, tick, self.info.start_ns)
+        self.pending.clear()
+
+    def _event(self, event: Event, tick: int, t0_ns: int) -> None:
+        t_ns = t0_ns + round(event.t * 1e9)
+        message = {**event.to_dict(), "tick": tick, "data": dict(event.data)}
+        self._log(EVENTS_TOPIC, t_ns, json.dumps(message, separators=(",", ":"), default=json_value).encode())
+        robots = f" [{', '.join(event.robots)}]" if event.robots else ""
+        self._log(LOG_TOPIC, t_ns, fox.log(t_ns, event.level, f"{event.kind}: {event.reason}{robots}"))
+
+
+def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> np.ndarray:
+    """m(t) sampled over the run (its duration, else one lap, else 60 s), k×2 in m."""
+    horizon = fleet.duration_s or getattr(fleet.trajectory, "period", None) or 60.0
+    ts = np.linspace(0.0, horizon, min(max_points, int(horizon / step_s) + 1))
+    return np.array([trajectory_point(fleet.trajectory, float(t)).p for t in ts])
+

@@ -1,0 +1,190 @@
+"""A sink that does its work on a thread of its own, behind a bounded queue.
+
+The loop only puts the tick's record on the queue (O(1), no encoding). A full queue drops
+the record and counts it, so a real-time loop never waits; events are never dropped. A
+loop on a simulated clock running ahead of the wall clock waits for room instead (no
+robot is delayed by it, and the record is kept): ``when_full``.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import structlog
+
+from fleetctl.reasons import Ending
+from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+
+log = structlog.get_logger(__name__)
+
+#: Records queued behind the worker beyond which a real-time run's worker skips the
+#: Foxglove view to catch up (the fleetctl channels are always complete).
+SHED_BACKLOG = 50
+
+
+@dataclass
+class WorkerStats:
+    """What the worker did: messages written, records dropped, its thread's CPU time (s)."""
+
+    written: int = 0
+    dropped: int = 0
+    writer_cpu_s: float = 0.0
+    finished: bool = False
+
+
+def runs_ahead(origin: tuple[int, int] | None, now_ns: int) -> bool:
+    """Whether the loop's clock has run well ahead of the wall clock since ``origin``
+    (clock ns, wall ns): a simulated clock, where waiting delays no robot."""
+    if origin is None:
+        return False
+    clock_s = (now_ns - origin[0]) * 1e-9
+    wall_s = (time.monotonic_ns() - origin[1]) * 1e-9
+    return clock_s > 2.0 * wall_s + 1.0
+
+
+class Work:
+    """The worker side of a :class:`QueuedSink`: called only from its thread."""
+
+    #: Wall-clock s between two calls of ``idle`` (also the queue's poll timeout).
+    idle_s = 0.25
+
+    def tick(self, rec: TickRecord, visual: bool = True) -> None: ...
+
+    def event(self, event: Event, tick: int) -> None: ...
+
+    def idle(self) -> None:
+        """Every ``idle_s`` of wall time (a recorder closes its chunk here)."""
+
+    def finish(self, reason: str, cpu_s: float) -> None: ...
+
+
+class QueuedSink(Sink):
+    """Base of the recorder and the live view: ``_open`` returns the :class:`Work`.
+
+    :param queue_size: records the loop may hand over before the worker catches up.
+    :param when_full: ``drop`` the record (and count it), ``wait`` for room, or ``auto``:
+        drop while the loop's clock keeps pace with the wall clock, wait when it runs well
+        ahead of it (a simulated dry run).
+    """
+
+    thread_name = "fleetctl-worker"
+
+    def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
+        if when_full not in ("auto", "drop", "wait"):
+            raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
+        self.when_full = when_full
+        self.stats = WorkerStats()
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._overflow: deque = deque()  # events are never dropped: they wait here
+        self._thread: threading.Thread | None = None
+        self._ticks = 0  # ticks handed over so far, to stamp events with their tick
+        self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
+
+    @property
+    def dropped(self) -> int:
+        return self.stats.dropped
+
+    @property
+    def written(self) -> int:
+        return self.stats.written
+
+    def _open(self, info: RunInfo) -> Work:
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- loop side
+
+    def on_start(self, info: RunInfo) -> None:
+        work = self._open(info)  # fails here, before any robot moves, if it cannot start
+        self._thread = threading.Thread(target=self._drain, args=(work,), name=self.thread_name, daemon=True)
+        self._thread.start()
+
+    def on_tick(self, record: TickRecord) -> None:
+        """Hand the record over: O(1); a full queue drops it (see ``when_full``)."""
+        item = ("tick", record, self._ticks)
+        self._ticks += 1
+        if self._origin is None:
+            self._origin = (record.now_ns, time.monotonic_ns())
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            if not (self._may_wait(record.now_ns) and self._wait_put(item)):
+                self.stats.dropped += 1
+
+    def _may_wait(self, now_ns: int) -> bool:
+        if self.when_full != "auto":
+            return self.when_full == "wait"
+        return runs_ahead(self._origin, now_ns)
+
+    def _wait_put(self, item: tuple, timeout_s: float = 10.0) -> bool:
+        try:
+            self._queue.put(item, timeout=timeout_s)
+            return True
+        except queue.Full:  # the worker is stuck: drop rather than hang the run
+            return False
+
+    def on_event(self, event: Event) -> None:
+        if self._thread is not None:
+            self._put_event(event)
+
+    def on_stop(self, ending: Ending) -> None:
+        """Finish after the last record; waits up to 10 s for the worker."""
+        if self._thread is None:
+            return
+        try:
+            self._queue.put(("stop", str(ending), self._ticks), timeout=5.0)
+        except queue.Full:
+            log.error("worker queue stuck; closing without the last records", sink=self.thread_name)
+        self._thread.join(timeout=10.0)
+        if self._thread.is_alive():
+            log.error("worker did not finish in 10 s", sink=self.thread_name)
+        self._thread = None
+
+    def _put_event(self, event: Event) -> None:
+        try:
+            self._queue.put_nowait(("event", event, self._ticks))
+        except queue.Full:
+            self._overflow.append(("event", event, self._ticks))  # deque.append never blocks
+
+    # -------------------------------------------------------------- worker side
+
+    def _drain(self, work: Work) -> None:
+        """Work through the queue until the stop item; always finishes."""
+        cpu0, reason = time.thread_time(), "worker failed"
+        last_idle = time.monotonic()
+        origin: tuple[int, int] | None = None
+        items = self._queue
+        try:
+            while True:
+                try:
+                    kind, payload, tick = items.get(timeout=work.idle_s)
+                except queue.Empty:
+                    kind = None
+                while self._overflow:
+                    work.event(*self._overflow.popleft()[1:])
+                if kind == "stop":
+                    reason = payload
+                    break
+                if kind == "tick":
+                    if origin is None:
+                        origin = (payload.now_ns, time.monotonic_ns())
+                    # Behind a real-time loop: skip the view to catch up.
+                    visual = items.qsize() < SHED_BACKLOG or runs_ahead(origin, payload.now_ns)
+                    work.tick(payload, visual=visual)
+                elif kind == "event":
+                    work.event(payload, tick)
+                if time.monotonic() - last_idle >= work.idle_s:
+                    work.idle()
+                    last_idle = time.monotonic()
+        except Exception:
+            log.exception("sink failed", sink=self.thread_name)
+        finally:
+            self.stats.writer_cpu_s = time.thread_time() - cpu0
+            try:
+                work.finish(reason, self.stats.writer_cpu_s)
+            finally:
+                self.stats.writer_cpu_s = time.thread_time() - cpu0  # closing the file included
+                self.stats.finished = True
