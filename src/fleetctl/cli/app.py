@@ -67,3 +67,6 @@ def main(ctx: click.Context, debug: bool, verbose: bool, log_json: bool) -> None
 
 for _command in (check, run, replay):
     main.add_command(_command)
+from fleetctl.cli.agents import COMMANDS as AGENT_COMMANDS  # noqa: E402
+for _command in AGENT_COMMANDS:
+    main.add_command(_command)

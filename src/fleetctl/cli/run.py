@@ -28,8 +28,9 @@ from fleetctl.sinks.verdict import Verdict
               help="Take the poses from a recording (open loop), through the replay pose source.")
 @limits_option
 @click.option("--force", is_flag=True, help="Run even if the preflight refuses (recorded as a warning).")
+@click.option("--agents", is_flag=True, help="With --dry-run: one agent process per robot, a world and a recorder over Zenoh.")
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict as JSON.")
-def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, force, as_json) -> None:
+def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, force, as_json, agents=False) -> None:
     """Run a fleet, then print the verdict of control-law.md §7."""
     from fleetctl.session.run import run_fleet
     from fleetctl.sinks.recorder import Recorder, default_path
@@ -39,6 +40,13 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     fleet, text = load(fleet_path, limits)
     sinks = [] if no_record else [Recorder(record_path or default_path())]
     duration = duration if duration is not None else fleet.duration_s
+    if agents:
+        from fleetctl.cli.agents import run_distributed
+
+        if not dry_run:
+            raise click.UsageError("--agents runs a distributed dry run: it needs --dry-run (in the lab, start `fleetctl agent` per robot)")
+        return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json,
+                               record_path=None if no_record else (record_path or default_path()))
     sinks.append(Progress(duration))
     poses = Adapter(kind="replay", settings={"path": poses_from}) if poses_from else None
     result = run_fleet(

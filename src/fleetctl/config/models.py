@@ -232,6 +232,13 @@ class Telemetry(_Model):
     connect: list[str] = Field(default_factory=list, description="Zenoh endpoints to connect to.")
     scouting: bool = Field(False, description="Multicast scouting (off: only the endpoints above).")
     state_rate_hz: PositiveFloat = Field(10.0, description="Rate of <prefix>/state messages, Hz.")
+    zenoh_config: str | None = Field(
+        None, description="A Zenoh JSON5 config file (TLS, user/password, access control); the keys above override "
+                          "its mode, scouting and, when given, its endpoints.")
+    neighbour_timeout_s: PositiveFloat = Field(
+        0.1, description="Distributed runs: how old a neighbour's broadcast may be before the agent holds, s.")
+    watchdog_s: PositiveFloat = Field(
+        2.0, description="Distributed dry runs: the simulated robot stops when its commands stop for this long, s.")
 
 
 class Adapter(_Model):

@@ -4,36 +4,175 @@ Key expressions, under ``telemetry.prefix`` (default ``fleetctl/<fleet name>``):
 
     <prefix>/state              fleetctl.FleetState JSON, at ``state_rate_hz``
     <prefix>/events             every safety and lifecycle event, JSON
-    <prefix>/cmd/stop           put anything: every robot stops and the run ends
-    <prefix>/cmd/resume/<id>    the operator confirms a reconnected robot may move
+    <prefix>/cmd/stop           any payload (empty, binary, huge): every robot stops, the run ends
+    <prefix>/cmd/resume/<id>    empty, or UTF-8 text up to MAX_COMMAND_BYTES: the operator
+                                confirms a reconnected robot may move
+    <prefix>/cmd/<anything else>  ignored, logged (rate-limited) and recorded as command_ignored
 
-The session talks only to the configured endpoints (no multicast scouting by default),
-so tests and dry runs stay on loopback.
+A stop never depends on its payload: it is acted on before the payload is looked at, so
+nothing a sender puts there can keep the robots moving. The session talks only to the
+configured endpoints (no multicast scouting by default), so tests and dry runs stay on
+loopback; ``telemetry.zenoh_config`` names a Zenoh JSON5 file whose TLS, user/password
+authentication and access control apply as Zenoh documents them (docs/distributed.md).
 """
 
 from __future__ import annotations
 
 import json
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import structlog
 import zenoh
 
 from fleetctl.config import Telemetry
-from fleetctl.reasons import End, Ending
+from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
 from fleetctl.sinks.state import fleet_state
 
 log = structlog.get_logger(__name__)
 
+#: Largest payload read from a command other than a stop (a stop acts on any size), bytes.
+MAX_COMMAND_BYTES = 4096
+#: Characters of a stop's payload kept in its reason.
+STOP_TEXT_CHARS = 200
+#: At most one log line per this many seconds about ignored commands (each is still an event).
+IGNORED_LOG_INTERVAL_S = 1.0
+
 
 def session_config(cfg: Telemetry) -> zenoh.Config:
-    """A peer session on exactly the configured endpoints."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"peer"')
+    """A peer session on exactly the configured endpoints.
+
+    With ``cfg.zenoh_config`` the file is the base (its TLS, authentication and access
+    control stay as written); mode and scouting are always set from ``cfg``, and the
+    endpoints when ``cfg`` lists any.
+    """
+    conf = zenoh.Config.from_file(cfg.zenoh_config) if cfg.zenoh_config else zenoh.Config()
+    if not cfg.zenoh_config:
+        conf.insert_json5("mode", '"peer"')
     conf.insert_json5("scouting/multicast/enabled", json.dumps(cfg.scouting))
-    conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
-    conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
+    conf.insert_json5("scouting/gossip/enabled", json.dumps(cfg.scouting))
+    if cfg.listen or not cfg.zenoh_config:
+        conf.insert_json5("listen/endpoints", json.dumps(cfg.listen))
+    if cfg.connect or not cfg.zenoh_config:
+        conf.insert_json5("connect/endpoints", json.dumps(cfg.connect))
     return conf
+
+
+def fleet_prefix(cfg: Telemetry, fleet_name: str) -> str:
+    return cfg.prefix or f"fleetctl/{fleet_name}"
+
+
+@dataclass(frozen=True)
+class Command:
+    """An operator command as understood: ``kind`` is stop, resume or ignored."""
+
+    kind: str
+    robot: str | None = None
+    detail: str = ""
+
+
+def _payload(sample) -> bytes:
+    try:
+        return sample.payload.to_bytes()
+    except Exception:  # a payload that cannot even be read is still a payload
+        return b""
+
+
+def stop_reason(data: bytes) -> str:
+    """What a stop's payload says, whatever it holds (never raises)."""
+    if not data:
+        return "no reason given"
+    if len(data) > MAX_COMMAND_BYTES:
+        return f"<{len(data)} bytes>"
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        return f"<{len(data)} bytes, not UTF-8>"
+    text = "".join(c if c.isprintable() else "?" for c in text)
+    return text[:STOP_TEXT_CHARS] or "no reason given"
+
+
+def parse_command(prefix: str, key: str, data: bytes, ids: Sequence[str]) -> Command:
+    """Classify a put on ``<prefix>/cmd/**`` (never raises)."""
+    rest = key[len(prefix) + len("/cmd/"):] if key.startswith(prefix + "/cmd/") else None
+    if rest == "stop":
+        return Command("stop", detail=stop_reason(data))
+    if rest is not None and rest.startswith("resume/"):
+        robot = rest[len("resume/"):]
+        if robot not in ids:
+            return Command("ignored", detail=f"resume of unknown robot {robot[:64]!r}")
+        if len(data) > MAX_COMMAND_BYTES:
+            return Command("ignored", robot, f"resume with a {len(data)}-byte payload (limit {MAX_COMMAND_BYTES})")
+        try:
+            data.decode("utf-8")
+        except UnicodeDecodeError:
+            return Command("ignored", robot, "resume with a payload that is not UTF-8")
+        return Command("resume", robot)
+    shown = key[:120] + ("…" if len(key) > 120 else "")
+    return Command("ignored", detail=f"unknown command {shown!r} ({len(data)} bytes)")
+
+
+class CommandPlane:
+    """Subscribes to ``<prefix>/cmd/**`` on ``session`` and hands each command over.
+
+    on_stop(Ending) and on_resume(robot id) run on Zenoh's thread; on_ignored(Event) too.
+    A stop is dispatched before anything else is done with the sample.
+    """
+
+    def __init__(self, session, prefix: str, ids: Sequence[str], clock_t: Callable[[], float],
+                 on_stop: Callable[[Ending], None], on_resume: Callable[[str], None],
+                 on_ignored: Callable[[Event], None]):
+        self.prefix, self.ids, self._t = prefix, tuple(ids), clock_t
+        self._on_stop, self._on_resume, self._on_ignored = on_stop, on_resume, on_ignored
+        self._lock = threading.Lock()
+        self.ignored = 0
+        self._logged_at = -1e9
+        self._stop_key = f"{prefix}/cmd/stop"
+        self._subs = [
+            session.declare_subscriber(self._stop_key, self._stop),
+            session.declare_subscriber(f"{prefix}/cmd/**", self._other),
+        ]
+
+    def _stop(self, sample) -> None:
+        try:
+            reason = stop_reason(_payload(sample))
+        except Exception:  # nothing in the payload may prevent the stop
+            reason = "payload not readable"
+        self._on_stop(Ending(End.OPERATOR, f"zenoh cmd/stop: {reason}"))
+
+    def _other(self, sample) -> None:
+        key = str(sample.key_expr)
+        if key == self._stop_key:
+            return  # handled by its own subscriber
+        try:
+            cmd = parse_command(self.prefix, key, _payload(sample), self.ids)
+            if cmd.kind == "resume":
+                self._on_resume(cmd.robot)
+                return
+            self._ignore(cmd)
+        except Exception as exc:  # Zenoh's thread must survive anything a sender puts
+            self._ignore(Command("ignored", detail=f"command not understood ({type(exc).__name__})"))
+
+    def _ignore(self, cmd: Command) -> None:
+        with self._lock:
+            self.ignored += 1
+            now = time.monotonic()
+            quiet = now - self._logged_at < IGNORED_LOG_INTERVAL_S
+            if not quiet:
+                self._logged_at = now
+            count = self.ignored
+        if not quiet:
+            log.warning("operator command ignored", detail=cmd.detail, ignored_so_far=count)
+        robots = (cmd.robot,) if cmd.robot else ()
+        self._on_ignored(Event(self._t(), EventKind.COMMAND_IGNORED, cmd.detail, robots, "warning"))
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()
+        self._subs = []
 
 
 class ZenohTelemetry(Sink):
@@ -41,27 +180,34 @@ class ZenohTelemetry(Sink):
 
     def __init__(self, cfg: Telemetry, fleet_name: str, loop):
         self.cfg = cfg
-        self.prefix = cfg.prefix or f"fleetctl/{fleet_name}"
+        self.prefix = fleet_prefix(cfg, fleet_name)
         self.loop = loop
         self.published = 0
         self._session = None
-        self._subscribers: list = []
+        self._plane: CommandPlane | None = None
         self._next_state_ns = 0
         self._info: RunInfo | None = None
+        self._ignored: list[Event] = []  # from Zenoh's thread, emitted on the loop's
+        self._ignored_lock = threading.Lock()
 
     def on_start(self, info: RunInfo) -> None:
         self._info = info
         self._session = zenoh.open(session_config(self.cfg))
         self._state = self._session.declare_publisher(f"{self.prefix}/state")
         self._events = self._session.declare_publisher(f"{self.prefix}/events")
-        self._subscribers = [
-            self._session.declare_subscriber(f"{self.prefix}/cmd/stop", self._on_stop_command),
-            self._session.declare_subscriber(f"{self.prefix}/cmd/resume/*", self._on_resume_command),
-        ]
+        self._plane = CommandPlane(self._session, self.prefix, self.loop.ids, self.loop._t,
+                                   self.loop.request_stop, self._resume, self._queue_ignored)
         log.info("telemetry", prefix=self.prefix, listen=self.cfg.listen, connect=self.cfg.connect)
 
     def on_tick(self, record: TickRecord) -> None:
-        if self._session is None or record.t_ns < self._next_state_ns:
+        if self._session is None:
+            return
+        if self._ignored:
+            with self._ignored_lock:
+                pending, self._ignored = self._ignored, []
+            for event in pending:
+                self.loop.emit_event(event)
+        if record.t_ns < self._next_state_ns:
             return
         self._next_state_ns = record.t_ns + int(1e9 / self.cfg.state_rate_hz)
         self._state.put(json.dumps(fleet_state(record, self._info)))
@@ -74,20 +220,17 @@ class ZenohTelemetry(Sink):
     def on_stop(self, ending: Ending) -> None:
         if self._session is None:
             return
-        for sub in self._subscribers:
-            sub.undeclare()
+        self._plane.close()
         self._state.undeclare()
         self._events.undeclare()
         self._session.close()
         self._session = None
 
-    # Zenoh calls these on its own threads; the loop acts on them at its next tick.
-    def _on_stop_command(self, sample) -> None:
-        text = sample.payload.to_string() or "no reason given"
-        self.loop.request_stop(Ending(End.OPERATOR, f"zenoh cmd/stop: {text}"))
+    def _resume(self, robot_id: str) -> None:
+        self.loop.safety.confirm_resume(robot_id)
+        log.info("operator confirmed resume", robot=robot_id)
 
-    def _on_resume_command(self, sample) -> None:
-        robot_id = str(sample.key_expr).rsplit("/", 1)[-1]
-        if robot_id in self.loop.ids:
-            self.loop.safety.confirm_resume(robot_id)
-            log.info("operator confirmed resume", robot=robot_id)
+    def _queue_ignored(self, event: Event) -> None:
+        with self._ignored_lock:
+            if len(self._ignored) < 100:  # a flood is counted in the log, not queued without bound
+                self._ignored.append(event)

@@ -1,0 +1,174 @@
+"""``run --dry-run --agents``: the world, one agent per robot and a recorder, as child
+processes around a Zenoh router on a loopback port; the verdict is read from the recording.
+
+Start-up: every child declares its liveliness token when ready; once all are up, this
+process puts ``<prefix>/start`` with a start instant ``START_LEAD_S`` ahead, so every
+agent ticks on the same grid. Ctrl-C (or SIGTERM) puts ``<prefix>/cmd/stop``, which every
+agent and the world act on; children still running after their grace time are
+terminated, then killed. No child outlives this process's return.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import structlog
+import zenoh
+
+from fleetctl.agents.net import free_loopback_port, hub_config
+from fleetctl.agents.wire import Keys, dumps
+from fleetctl.config import Fleet
+from fleetctl.reasons import EXIT_ERROR, EXIT_INTERRUPTED
+from fleetctl.sinks.telemetry import fleet_prefix
+
+log = structlog.get_logger(__name__)
+
+#: The start instant is put this far ahead of now, s.
+START_LEAD_S = 0.5
+#: How long the children may take to come up, s (8 agents import numpy and zenoh on 2 cores).
+READY_TIMEOUT_S = 90.0
+#: After the run: agents' grace to stop, the recorder's to finish its file, s.
+AGENT_GRACE_S = 10.0
+RECORDER_GRACE_S = 60.0
+
+
+@dataclass
+class AgentsResult:
+    exit_status: int
+    agent_status: dict[str, int | None]
+    record_path: Path | None
+    detail: str = ""
+    stopped_by_operator: bool = False
+    children: dict[str, int] = field(default_factory=dict)  # name -> pid
+
+
+def _cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "fleetctl", *args]
+
+
+def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path: Path | None,
+               delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0, faulty: tuple[str, ...] = (),
+               handle_signals: bool = True, on_ready=None, say=lambda _l: None) -> AgentsResult:
+    """Run the fleet distributed on this machine; returns every agent's exit status."""
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
+    ids = [r.id for r in fleet.robots]
+    hub = zenoh.open(hub_config(endpoint))
+    procs: dict[str, subprocess.Popen] = {}
+    stop = threading.Event()
+    tmp = None
+    if record_path is None:
+        tmp = tempfile.TemporaryDirectory(prefix="fleetctl-agents-")
+        record_path = Path(tmp.name) / "run.mcap"
+    previous = {}
+
+    def on_signal(signum, _frame):
+        stop.set()
+
+    if handle_signals and threading.current_thread() is threading.main_thread():
+        previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    alive: set[str] = set()
+    alive_lock = threading.Lock()
+
+    def on_token(sample):
+        name = str(sample.key_expr)[len(keys.prefix) + len("/alive/"):]
+        with alive_lock:
+            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+
+    token_sub = hub.liveliness().declare_subscriber(keys.alive, on_token, history=True)
+    try:
+        common = ["--fleet", fleet_path, "--connect", endpoint]
+        procs["world"] = _spawn(_cmd("world", *common))
+        procs["recorder"] = _spawn(_cmd("record", *common, "--out", str(record_path)))
+        for rid in ids:
+            extra = []
+            if rid in faulty or not faulty:
+                if delay_ms:
+                    extra += ["--broadcast-delay-ms", str(delay_ms)]
+                if loss:
+                    extra += ["--broadcast-loss", str(loss), "--seed", str(seed + ids.index(rid))]
+            procs[f"agent/{rid}"] = _spawn(_cmd("agent", *common, "--dry-run", "--robot", rid, "--duration", str(duration_s), *extra))
+        wanted = {f"agent/{rid}" for rid in ids} | {f"world/{fleet.name}", f"recorder/{fleet.name}"}
+        deadline = time.monotonic() + READY_TIMEOUT_S
+        while True:
+            with alive_lock:
+                missing = wanted - alive
+            if not missing:
+                break
+            dead = [name for name, p in procs.items() if p.poll() is not None]
+            if dead or stop.is_set() or time.monotonic() > deadline:
+                why = f"{', '.join(dead)} exited" if dead else "interrupted" if stop.is_set() else "timed out"
+                hub.put(keys.stop, "start-up aborted")
+                return _wind_down(procs, AgentsResult(EXIT_INTERRUPTED if stop.is_set() else EXIT_ERROR, {},
+                                                      None, f"start-up failed ({why}; waiting for {sorted(missing)})"))
+            stop.wait(0.05)
+        say(f"{len(ids)} agents, world and recorder ready on {endpoint}")
+        hub.put(keys.start, dumps({"t0_ns": time.time_ns() + round(START_LEAD_S * 1e9)}))
+        if on_ready:
+            on_ready(endpoint, {name: p.pid for name, p in procs.items()})
+        agents = {name: p for name, p in procs.items() if name.startswith("agent/")}
+        interrupted = False
+        while any(p.poll() is None for p in agents.values()):
+            if stop.wait(0.05) and not interrupted:
+                interrupted = True
+                hub.put(keys.stop, "interrupted")  # reaches every agent and the world
+        status = {name.split("/", 1)[1]: p.returncode for name, p in agents.items()}
+        result = AgentsResult(0, status, record_path, stopped_by_operator=interrupted,
+                              children={n: p.pid for n, p in procs.items()})
+        _wait(procs["recorder"], RECORDER_GRACE_S)
+        codes = set(status.values())
+        if EXIT_INTERRUPTED in codes or interrupted:
+            result.exit_status = EXIT_INTERRUPTED
+        elif codes - {0}:
+            result.exit_status = max(codes - {0})
+        if procs["recorder"].returncode not in (0, None):
+            result.detail = f"recorder exited with {procs['recorder'].returncode}"
+        return _wind_down(procs, result)
+    finally:
+        token_sub.undeclare()
+        hub.close()
+        for s, h in previous.items():
+            signal.signal(s, h)
+        if tmp is not None:  # the caller reads the verdict from it, then calls cleanup()
+            _keep_until_read.append(tmp)
+
+
+#: Temporary folders of unrecorded runs, removed by :func:`cleanup` once the verdict is read.
+_keep_until_read: list = []
+
+
+def cleanup() -> None:
+    while _keep_until_read:
+        _keep_until_read.pop().cleanup()
+
+
+def _spawn(cmd: list[str]) -> subprocess.Popen:
+    # Own session: a Ctrl-C at the terminal reaches this process, which stops the run in order.
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True)
+
+
+def _wait(proc: subprocess.Popen, timeout_s: float) -> int | None:
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        return proc.wait(timeout=timeout_s)
+    return None
+
+
+def _wind_down(procs: dict[str, subprocess.Popen], result: AgentsResult) -> AgentsResult:
+    """Agents first (they stop their robots), then the recorder, then the world."""
+    order = sorted(procs, key=lambda n: (n == "world", n == "recorder"))
+    for name in order:
+        p = procs[name]
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            if _wait(p, AGENT_GRACE_S if name != "recorder" else RECORDER_GRACE_S) is None:
+                p.kill()
+                p.wait(timeout=5.0)
+    return result

@@ -1,0 +1,234 @@
+"""The distributed run's commands: ``agent``, ``world``, ``poses``, ``record``, ``watch``,
+and the hand-off of ``run --dry-run --agents`` (docs/distributed.md)."""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+import signal
+import sys
+import threading
+
+import click
+
+from fleetctl.cli.options import duration_option, fleet_option, load
+from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK, End, Ending
+
+connect_option = click.option(
+    "--connect", multiple=True, metavar="ENDPOINT",
+    help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447; default: the fleet's telemetry.",
+)
+
+
+@contextlib.contextmanager
+def _signals_stop(request_stop):
+    """SIGINT and SIGTERM become an operator stop of this process's loop."""
+    def handler(signum, _frame):
+        request_stop(Ending(End.OPERATOR, signal.Signals(signum).name))
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _exit(ending: Ending) -> None:
+    status = ending.end.exit_status
+    sys.exit(EXIT_OK if status is None else status)
+
+
+@click.command()
+@fleet_option
+@click.option("--robot", "robot_id", required=True, help="The robot this agent drives (its id in the fleet file).")
+@connect_option
+@duration_option
+@click.option("--poses", "poses_from", type=click.Choice(["topic", "source"]), default="topic", show_default=True,
+              help="topic: <prefix>/pose/<id> (from `fleetctl poses` or `fleetctl world`); "
+                   "source: the fleet's pose source itself (Motive's multicast).")
+@click.option("--dry-run", is_flag=True, help="Drive the robot of `fleetctl world` instead of the fleet's link.")
+@click.option("--broadcast-delay-ms", type=click.FloatRange(min=0), default=0.0, help="Inject a delay into every broadcast, ms.")
+@click.option("--broadcast-loss", type=click.FloatRange(0, 1), default=0.0, help="Drop this fraction of the broadcasts.")
+@click.option("--seed", type=int, default=None, help="Seed of the injected loss.")
+@click.option("--wait-start", type=click.FloatRange(min=0), default=None,
+              help="Give up if no <prefix>/start arrives within this many seconds (default: wait).")
+def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcast_delay_ms, broadcast_loss, seed,
+          wait_start) -> None:
+    """One robot's law, safety gate and link; hears only its neighbours and what it senses."""
+    from fleetctl.agents.agent import Agent, Faults, open_own_link, open_pose_source
+    from fleetctl.agents.net import open_session
+    from fleetctl.session.clock import MonotonicClock
+
+    fleet, _ = load(fleet_path, None)
+    sys.setswitchinterval(0.0005)  # Zenoh's threads share the GIL with the tick
+    clock = MonotonicClock()
+    session = open_session(fleet.telemetry, connect)
+    try:
+        link = None if dry_run else open_own_link(fleet, robot_id, clock)  # None: the world's robot
+        source = open_pose_source(fleet, clock) if poses_from == "source" else None
+        faults = Faults(broadcast_delay_ms * 1e-3, broadcast_loss, seed)
+        a = Agent(fleet, robot_id, session, link=link, source=source, faults=faults, clock=clock)
+        with _signals_stop(a.request_stop):
+            a.open()
+            try:
+                ending = a.run(duration if duration is not None else fleet.duration_s, wait_start_s=wait_start)
+            finally:
+                a.close()
+    finally:
+        session.close()
+    _exit(ending)
+
+
+@click.command()
+@fleet_option
+@connect_option
+@click.option("--watchdog", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Stop a robot whose commands stop for this long, s (default: telemetry.watchdog_s).")
+def world(fleet_path, connect, watchdog) -> None:
+    """Simulated robots for a distributed dry run: commands in, poses out, over Zenoh."""
+    from fleetctl.agents.net import open_session
+    from fleetctl.agents.world import World
+
+    fleet, _ = load(fleet_path, None)
+    session = open_session(fleet.telemetry, connect)
+    try:
+        w = World(fleet, session, watchdog)
+        with _signals_stop(w.request_stop):
+            w.open()
+            try:
+                w.run()
+            finally:
+                w.close()
+    finally:
+        session.close()
+
+
+@click.command()
+@fleet_option
+@connect_option
+def poses(fleet_path, connect) -> None:
+    """One pose-source reader (NatNet in the lab) publishing every robot's pose on Zenoh."""
+    from fleetctl.agents.agent import open_pose_source
+    from fleetctl.agents.net import open_session
+    from fleetctl.agents.wire import Keys
+    from fleetctl.agents.world import PosePublisher
+    from fleetctl.session.clock import MonotonicClock
+    from fleetctl.sinks.telemetry import fleet_prefix
+
+    fleet, _ = load(fleet_path, None)
+    clock = MonotonicClock()
+    stop: list[Ending] = []
+    session = open_session(fleet.telemetry, connect)
+    try:
+        source = open_pose_source(fleet, clock)
+        pub = PosePublisher(fleet, session, Keys(fleet_prefix(fleet.telemetry, fleet.name)))
+        period = round(1e9 / fleet.rate_hz)
+        with _signals_stop(lambda e: (stop.append(e), clock.interrupt())):
+            source.start()
+            try:
+                last, deadline = None, clock.now_ns()
+                while not stop:
+                    frame = source.latest()
+                    if frame.frame_number != last:  # each new frame once
+                        last = frame.frame_number
+                        pub.publish(frame, clock.now_ns())
+                    deadline += period
+                    clock.sleep_until(deadline)
+            finally:
+                source.close()
+                pub.close()
+    finally:
+        session.close()
+
+
+@click.command()
+@fleet_option
+@connect_option
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default=None,
+              help="MCAP file (default: logs/<UTC time>.mcap).")
+@click.option("--idle", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
+              help="End once no tick has arrived for this long, s.")
+def record(fleet_path, connect, out_path, idle) -> None:
+    """Record a distributed run: every agent's rows, broadcasts, delays and events, as one MCAP."""
+    from fleetctl.agents.collector import Collector
+    from fleetctl.agents.net import open_session
+    from fleetctl.sinks.recorder import Recorder, default_path
+
+    fleet, text = load(fleet_path, None)
+    done = threading.Event()
+    session = open_session(fleet.telemetry, connect)
+    try:
+        c = Collector(fleet, text, session, [Recorder(out_path or default_path(), when_full="wait")])
+        with _signals_stop(lambda _e: done.set()):
+            c.open()
+            try:
+                c.run(done, idle_s=idle)
+            finally:
+                c.close()
+    finally:
+        session.close()
+
+
+@click.command()
+@fleet_option
+@connect_option
+@click.option("--rate", type=click.FloatRange(min=0.5, max=30), default=4.0, show_default=True, help="Refresh rate, Hz.")
+@click.option("--once", is_flag=True, help="Print one view after --for seconds and exit (scripts, tests).")
+@click.option("--for", "for_s", type=click.FloatRange(min=0), default=1.0, show_default=True,
+              help="With --once: how long to listen first, s.")
+def watch(fleet_path, connect, rate, once, for_s) -> None:
+    """A live view of a run (central or distributed) from any machine reaching its Zenoh endpoint."""
+    from fleetctl.agents.net import open_session
+    from fleetctl.agents.watch import Watcher, live
+
+    fleet, _ = load(fleet_path, None)
+    session = open_session(fleet.telemetry, connect)
+    try:
+        w = Watcher(fleet, session)
+        w.open()
+        try:
+            live(w, rate, once=once, for_s=for_s)
+        finally:
+            w.close()
+    finally:
+        session.close()
+
+
+COMMANDS = (agent, world, poses, record, watch)
+
+
+def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, record_path, as_json: bool) -> None:
+    """``run --dry-run --agents``: the same verdict as a central run, from the recording."""
+    import json
+
+    from fleetctl.agents.launch import cleanup, run_agents
+    from fleetctl.audit.recording import read_recording
+    from fleetctl.audit.report import verdict
+    from fleetctl.cli.run import format_verdict
+    from fleetctl.sinks.state import json_value
+
+    if fleet.followers == "exact":
+        raise click.UsageError("followers: exact couples every follower in one computation: it cannot run as agents")
+    record_path = None if record_path is None else Path(record_path)
+    result = run_agents(fleet_path, fleet, duration_s=duration, record_path=record_path,
+                        say=lambda line: click.echo(line, err=True))
+    try:
+        if result.record_path is None or not result.record_path.exists():
+            click.echo(f"error: {result.detail or 'no recording'}", err=True)
+            sys.exit(result.exit_status or EXIT_ERROR)
+        v = verdict(read_recording(result.record_path))
+        reason = "operator: stopped" if result.exit_status == 130 else "duration"
+        if as_json:
+            out = v.to_dict() | {"agents": result.agent_status, "reason": reason,
+                                 "record": str(record_path) if record_path else None}
+            click.echo(json.dumps(out, indent=2, default=json_value))
+        else:
+            click.echo(format_verdict(fleet, v, f"{reason}; {len(result.agent_status)} agents"))
+            if record_path:
+                click.echo(f"recorded to {record_path}")
+    finally:
+        cleanup()
+    if result.exit_status:
+        sys.exit(result.exit_status)
+    sys.exit(EXIT_OK if v.ok else EXIT_CLAIM)
