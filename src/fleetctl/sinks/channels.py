@@ -401,6 +401,7 @@ class FleetChannels:
         self.t0_ns: int | None = None
         self.pending: list[tuple[Event, int]] = []  # events before the first tick's time is known
         self.seen_dropped = 0
+        self.who = "recorder"  # who dropped records, in the drop warning
 
     def _wants(self, topic: str) -> bool:
         return not self.only_subscribed or self.channels[topic].has_sinks()
@@ -461,7 +462,8 @@ class FleetChannels:
         if stopped != self.stopped:
             self.stopped = stopped
             self.robots_msg = fox.robots_update(t, info.ids, info.roles, self.l, stopped)
-            self._log(ROBOTS_TOPIC, t, self.robots_msg)
+            if self._wants(ROBOTS_TOPIC):
+                self._log(ROBOTS_TOPIC, t, self.robots_msg)
         elif scheduled and self._wants(ROBOTS_TOPIC):
             self._log(ROBOTS_TOPIC, t, self.robots_msg)
         if scheduled and len(self.reference_path) and self._wants(REFERENCE_TOPIC):
@@ -470,8 +472,8 @@ class FleetChannels:
             self._log(REFERENCE_TOPIC, t, self.reference_msg)
 
     def _note_drops(self, t_ns: int, dropped: int) -> None:
-        if dropped > self.seen_dropped:
-            text = f"recorder: queue full, {dropped - self.seen_dropped} record(s) dropped ({dropped} in all)"
+        if dropped > self.seen_dropped and self._wants(LOG_TOPIC):
+            text = f"{self.who}: queue full, {dropped - self.seen_dropped} record(s) dropped ({dropped} in all)"
             self._log(LOG_TOPIC, t_ns, fox.log(t_ns, "warning", text))
             self.seen_dropped = dropped
 
@@ -489,10 +491,12 @@ class FleetChannels:
 
     def _event(self, event: Event, tick: int, t0_ns: int) -> None:
         t_ns = t0_ns + round(event.t * 1e9)
-        message = {**event.to_dict(), "tick": tick, "data": dict(event.data)}
-        self._log(EVENTS_TOPIC, t_ns, json.dumps(message, separators=(",", ":"), default=json_value).encode())
-        robots = f" [{', '.join(event.robots)}]" if event.robots else ""
-        self._log(LOG_TOPIC, t_ns, fox.log(t_ns, event.level, f"{event.kind}: {event.reason}{robots}"))
+        if self._wants(EVENTS_TOPIC):
+            message = {**event.to_dict(), "tick": tick, "data": dict(event.data)}
+            self._log(EVENTS_TOPIC, t_ns, json.dumps(message, separators=(",", ":"), default=json_value).encode())
+        if self._wants(LOG_TOPIC):
+            robots = f" [{', '.join(event.robots)}]" if event.robots else ""
+            self._log(LOG_TOPIC, t_ns, fox.log(t_ns, event.level, f"{event.kind}: {event.reason}{robots}"))
 
 
 def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> np.ndarray:
