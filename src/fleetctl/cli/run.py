@@ -16,6 +16,12 @@ from fleetctl.sinks.state import json_value
 from fleetctl.sinks.verdict import Verdict
 
 
+def _live_address(text: str) -> tuple[str, int]:
+    from fleetctl.sinks.live import parse_address
+
+    return parse_address(text)
+
+
 @click.command()
 @fleet_option
 @click.option("--dry-run", is_flag=True, help="Simulated poses and robots (no hardware).")
@@ -29,6 +35,9 @@ from fleetctl.sinks.verdict import Verdict
 @limits_option
 @click.option("--force", is_flag=True, help="Run even if the preflight refuses (recorded as a warning).")
 @click.option("--agents", is_flag=True, help="With --dry-run: one agent process per robot, a world and a recorder over Zenoh.")
+@click.option("--live", metavar="[HOST:]PORT", type=_live_address, is_flag=False, flag_value="127.0.0.1:8765",
+              expose_value=False, callback=lambda ctx, _, value: ctx.meta.update(live=value),
+              help="Serve the run to Foxglove (WebSocket; default 127.0.0.1:8765, loopback only).")
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict as JSON.")
 def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, force, as_json, agents=False) -> None:
     """Run a fleet, then print the verdict of control-law.md §7."""
@@ -39,6 +48,10 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
         raise click.UsageError("--poses-from drives the law open loop from a recording: it needs --dry-run")
     fleet, text = load(fleet_path, limits)
     sinks = [] if no_record else [Recorder(record_path or default_path())]
+    if live := click.get_current_context().meta.get("live"):
+        from fleetctl.sinks.live import LiveView
+
+        sinks.append(LiveView(*live))
     duration = duration if duration is not None else fleet.duration_s
     if agents:
         from fleetctl.cli.agents import run_distributed
