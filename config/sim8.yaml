@@ -62,3 +62,7 @@ sim:
     R6: {front: [-0.6, 0.5], theta: 0.7}
     R7: {front: [0.2, -0.6], theta: 3.0}
     R8: {front: [-0.9, -0.4], theta: 0.3}
+
+# The article's claims (control-law.md §7): errors below 1 mm after a 10 s transient and
+# at the end; followers inside the leaders' hull continuously since some t < 10 s.
+claims: {transient_s: 10, tracking_m: 0.001, formation_m: 0.001, containment_m: 0.001}

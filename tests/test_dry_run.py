@@ -36,7 +36,12 @@ def scenario(request):
     name, limits = request.param
     from conftest import CONFIG
 
-    result = run(CONFIG / f"{name}.yaml", dry_run=True, duration_s=72.0, limits=limits)
+    from fleetctl.config import load_fleet
+    from fleetctl.session.run import with_limits
+
+    # "free" is the article's unlimited run, whatever limits the fleet file sets for the lab
+    fleet = with_limits(load_fleet(CONFIG / f"{name}.yaml"), *(limits or (None, None)))
+    result = run_fleet(fleet, dry_run=True, duration_s=72.0)
     return request.param, result
 
 
@@ -44,6 +49,7 @@ def test_claims_hold(scenario):
     (name, limits), result = scenario
     v = result.verdict
     assert result.ending.end is End.DURATION and result.ticks == 7201
+    # the simulation holds the article's 1 mm, whatever tolerance the fleet file sets
     assert v.tracking_max_after < ERROR_TOLERANCE and v.tracking_final < ERROR_TOLERANCE
     assert max(v.formation_max_after.values()) < ERROR_TOLERANCE
     assert max(v.formation_final.values()) < ERROR_TOLERANCE
@@ -155,3 +161,16 @@ def test_limits_are_applied_once_and_each_robot_gets_the_recorded_command(lab4_p
 
     run_fleet(fleet, duration_s=5.0, shared=shared, sinks=[Compare()])
     assert seen["ticks"] == 501 and seen["saturated"] > 10  # the limits were exercised
+
+
+def test_a_fleet_files_claims_set_the_verdicts_tolerances(sim8_path):
+    """The same run judged by the article's 1 mm (sim8's claims) fails at 5 s; with the
+    fleet file's own tracking tolerance it holds, and the failure names the key."""
+    data = yaml.safe_load(sim8_path.read_text())
+    strict = run_fleet(parse_fleet(yaml.safe_dump(data))[0], duration_s=5.0).verdict
+    data["claims"] = {"transient_s": 4.0, "tracking_m": 0.05, "formation_m": 0.05}
+    loose = run_fleet(parse_fleet(yaml.safe_dump(data))[0], duration_s=5.0).verdict
+    failed = {c.name: c for c in strict.claims if not c.holds}
+    assert "tracking" in failed and "claims.tracking_m" in failed["tracking"].detail
+    assert loose.ok and strict.tracking_final == loose.tracking_final
+    assert "< 0.05 m" in next(c for c in loose.claims if c.name == "tracking").detail

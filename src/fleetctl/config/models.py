@@ -241,6 +241,18 @@ class Telemetry(_Model):
         2.0, description="Distributed dry runs: the simulated robot stops when its commands stop for this long, s.")
 
 
+class Claims(_Model):
+    """Tolerances of the verdict's claims (control-law.md §7). The defaults are the
+    article's simulation grade; a lab sets what its mocap noise, latency and command rate
+    allow (config/lab4.yaml). The safety claim is always the fleet's d."""
+
+    transient_s: NonNegFloat = Field(10.0, description="Convergence is judged from this time on, s.")
+    tracking_m: PositiveFloat = Field(1e-3, description="Main leader's tracking error after the transient and at the end, m.")
+    formation_m: PositiveFloat = Field(1e-3, description="Each secondary leader's formation error, same times, m.")
+    containment_m: PositiveFloat | None = Field(
+        None, description="Followers' containment error ‖z_F − (W⊗I)z_L‖, same times, m (none: only the hull is judged).")
+
+
 class Adapter(_Model):
     """Which adapter to use and its own settings (validated by the adapter's model)."""
 
@@ -298,6 +310,7 @@ class Fleet(_Model):
     pose_source: Adapter = Adapter()
     robot_link: Adapter = Adapter()
     sim: Sim = Sim()
+    claims: Claims = Claims()
 
     @property
     def ids(self) -> tuple[str, ...]:

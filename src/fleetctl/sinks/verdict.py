@@ -14,12 +14,44 @@ import numpy as np
 from fleetctl.control.geometry import inside_hull, pair_indices
 from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
 
-#: Errors must stay below this after the transient (control-law.md §7), m.
+#: The article's simulation-grade tolerance (control-law.md §7), m: the default of
+#: ``claims.tracking_m`` and ``claims.formation_m``.
 ERROR_TOLERANCE = 1e-3
-#: Claims about convergence are judged after this transient, s.
+#: Claims about convergence are judged after this transient by default, s.
 TRANSIENT_S = 10.0
 
 
+class Quantiles:
+    """Streaming percentiles of non-negative values in bounded memory: a histogram of
+    logarithmic bins 1 % wide from 1 ns up (zero has its own bin), so a percentile is
+    within 1 % of the exact one; the maximum is exact. 2,400 counters, whatever the run's length."""
+
+    _LO, _RATIO, _BINS = 1e-9, 1.01, 2400  # 1 ns · 1.01^2400 ≈ 2e1 s
+
+    def __init__(self) -> None:
+        self.counts = np.zeros(self._BINS + 1, dtype=np.int64)  # [0]: exactly zero
+        self.n = 0
+        self.max = 0.0
+        self._log_ratio = math.log(self._RATIO)
+
+    def add(self, x: float) -> None:
+        self.n += 1
+        self.max = max(self.max, x)
+        if x <= 0.0:
+            self.counts[0] += 1
+            return
+        k = int(math.log(max(x, self._LO) / self._LO) / self._log_ratio) + 1
+        self.counts[min(k, self._BINS)] += 1
+
+    def percentile(self, q: float) -> float:
+        """The ``q`` percentile (0–100): the geometric middle of its bin, capped by the maximum."""
+        if self.n == 0:
+            return math.nan
+        rank = q / 100.0 * (self.n - 1)
+        k = int(np.searchsorted(np.cumsum(self.counts), rank, side="right"))
+        if k == 0:
+            return 0.0
+        return min(self.max, self._LO * self._RATIO ** (k - 0.5))
 
 
 @dataclass
@@ -70,12 +102,15 @@ class Verdict:
 
 
 class Metrics(Sink):
-    """Loop sink that gathers the figures of a verdict."""
+    """Loop sink that gathers the figures of a verdict as the run goes: running extrema,
+    sums and the start of each follower's current stay in the hull, so its memory does not
+    grow with the run (the events aside). Lateness and compute percentiles come from
+    :class:`Quantiles` (within 1 %). ``claims`` (a ``Claims`` model) defaults to the fleet's."""
 
-    def __init__(self, transient_s: float = TRANSIENT_S, bounds: dict[str, float] | None = None):
-        self.transient_s = transient_s
+    def __init__(self, transient_s: float | None = None, bounds: dict[str, float] | None = None, claims=None):
+        self._transient_arg = transient_s
+        self._claims_arg = claims
         self.bounds = bounds
-        self._rows: list[dict] = []
         self._events: list[dict] = []
 
     def on_event(self, event: Event) -> None:
@@ -90,107 +125,130 @@ class Metrics(Sink):
         self.followers = [k for k, r in enumerate(info.roles) if r == "follower"]
         self.pairs = np.array(pair_indices(len(info.ids))).T
         self.d = info.fleet.avoidance.d
+        self.claims = self._claims_arg if self._claims_arg is not None else info.fleet.claims
+        self.transient_s = self._transient_arg if self._transient_arg is not None else self.claims.transient_s
         self.U = None if self.bounds is None else np.array([self.bounds[i] for i in info.ids])
+        n, nf = len(info.ids), len(self.followers)
+        self.ticks = 0
+        self.t_last = math.nan
+        self.err_last = np.zeros(n)
+        self.err_max_after = np.full(n, -math.inf)  # over ticks with t ≥ transient
+        self.any_after = False
+        self.inside_last = np.zeros(nf, dtype=bool)
+        self.inside_since: list[float | None] = [None] * nf
+        self.dmin, self.dmin_t, self.dmin_pair = math.inf, math.nan, 0
+        self.max_u = self.max_v = self.max_w = -math.inf
+        self.sat_ticks = np.zeros(n, dtype=np.int64)
+        self.sat_run = np.zeros(n, dtype=np.int64)
+        self.sat_longest = np.zeros(n, dtype=np.int64)
+        self.late, self.compute = Quantiles(), Quantiles()
+        self.nu_ok = True
 
     def on_tick(self, rec: TickRecord) -> None:
         z, err = rec.front, np.hypot(*(rec.front - rec.target).T)
         dist = rec.distances if len(z) > 1 else np.array([math.inf])
-        inside = (
-            inside_hull(z[self.followers], z[self.leaders]) if self.followers else np.zeros(0, dtype=bool)
-        )
+        self.ticks += 1
+        self.t_last = rec.t
+        self.err_last = err
+        if rec.t >= self.transient_s:
+            self.any_after = True
+            np.maximum(self.err_max_after, err, out=self.err_max_after)
+        if self.followers:
+            inside = inside_hull(z[self.followers], z[self.leaders])
+            for j, now_inside in enumerate(inside):
+                if not now_inside:
+                    self.inside_since[j] = None
+                elif self.inside_since[j] is None:
+                    self.inside_since[j] = float(rec.t)
+            self.inside_last = inside
         k = int(np.argmin(dist))
-        nu = np.hypot(*rec.nominal.T)
-        self._rows.append(
-            {
-                "t": rec.t,
-                "err": err,
-                "inside": inside,
-                "dmin": float(dist[k]),
-                "pair": k,
-                "u": float(np.hypot(*rec.u.T).max()),
-                "v": float(np.abs(rec.v).max()),
-                "w": float(np.abs(rec.w).max()),
-                "sat": rec.saturated.copy(),
-                "late": rec.lateness_s,
-                "compute": rec.compute_s,
-                "nu_ok": True if self.U is None else bool(np.all(nu <= self.U + 1e-9)),
-            }
-        )
+        if dist[k] < self.dmin:  # strict: the first tick of the closest approach, as argmin
+            self.dmin, self.dmin_t, self.dmin_pair = float(dist[k]), float(rec.t), k
+        self.max_u = max(self.max_u, float(np.hypot(*rec.u.T).max()))
+        self.max_v = max(self.max_v, float(np.abs(rec.v).max()))
+        self.max_w = max(self.max_w, float(np.abs(rec.w).max()))
+        sat = np.asarray(rec.saturated, dtype=bool)
+        self.sat_ticks += sat
+        self.sat_run = np.where(sat, self.sat_run + 1, 0)
+        np.maximum(self.sat_longest, self.sat_run, out=self.sat_longest)
+        self.late.add(rec.lateness_s * 1e3)
+        self.compute.add(rec.compute_s * 1e3)
+        if self.U is not None and self.nu_ok:
+            self.nu_ok = bool(np.all(np.hypot(*rec.nominal.T) <= self.U + 1e-9))
 
     def verdict(self) -> Verdict:
-        rows = self._rows
-        if not rows:
+        if not self.ticks:
             raise ValueError("no tick was run")
-        t = np.array([r["t"] for r in rows])
-        err = np.array([r["err"] for r in rows])
-        inside = np.array([r["inside"] for r in rows]).reshape(len(rows), -1)
-        dmin = np.array([r["dmin"] for r in rows])
-        after = t >= self.transient_s
-        if not after.any():
-            after = t >= t[-1]
-        k = int(np.argmin(dmin))
-        pr = self.pairs[rows[k]["pair"]] if len(self.pairs) else (0, 0)
+        err_last = self.err_last
+        after = self.err_max_after if self.any_after else err_last  # a short run: judged at its end
+        pr = self.pairs[self.dmin_pair] if len(self.pairs) else (0, 0)
         dt = self.info.period_s
-        sat = np.array([r["sat"] for r in rows])
-        late = np.array([r["late"] for r in rows]) * 1e3
-        comp = np.array([r["compute"] for r in rows]) * 1e3
-        ids = self.ids
+        ids, fl = self.ids, self.followers
         v = Verdict(
-            duration_s=float(t[-1]),
-            ticks=len(rows),
-            tracking_final=float(err[-1, self.main]),
-            tracking_max_after=float(err[after, self.main].max()),
-            formation_final={ids[i]: float(err[-1, i]) for i in self.secondary},
-            formation_max_after={ids[i]: float(err[after, i].max()) for i in self.secondary},
-            containment_final=float(err[-1, self.followers].max()) if self.followers else 0.0,
-            containment_max_after=float(err[after][:, self.followers].max()) if self.followers else 0.0,
-            followers_inside_at_end={ids[f]: bool(inside[-1, j]) for j, f in enumerate(self.followers)},
-            followers_inside_since={ids[f]: _since(t, inside[:, j]) for j, f in enumerate(self.followers)},
-            min_distance=float(dmin[k]),
-            min_distance_t=float(t[k]),
+            duration_s=float(self.t_last),
+            ticks=self.ticks,
+            tracking_final=float(err_last[self.main]),
+            tracking_max_after=float(after[self.main]),
+            formation_final={ids[i]: float(err_last[i]) for i in self.secondary},
+            formation_max_after={ids[i]: float(after[i]) for i in self.secondary},
+            containment_final=float(err_last[fl].max()) if fl else 0.0,
+            containment_max_after=float(after[fl].max()) if fl else 0.0,
+            followers_inside_at_end={ids[f]: bool(self.inside_last[j]) for j, f in enumerate(fl)},
+            followers_inside_since={ids[f]: self.inside_since[j] for j, f in enumerate(fl)},
+            min_distance=float(self.dmin),
+            min_distance_t=float(self.dmin_t),
             min_distance_pair=(ids[pr[0]], ids[pr[1]]),
-            max_u=max(r["u"] for r in rows),
-            max_v=max(r["v"] for r in rows),
-            max_w=max(r["w"] for r in rows),
-            saturated_s={rid: float(sat[:, i].sum() * dt) for i, rid in enumerate(ids)},
-            saturated_longest_s={rid: _longest_run(sat[:, i]) * dt for i, rid in enumerate(ids)},
-            lateness_p50_ms=float(np.percentile(late, 50)),
-            lateness_p99_ms=float(np.percentile(late, 99)),
-            lateness_max_ms=float(late.max()),
-            compute_p50_ms=float(np.percentile(comp, 50)),
-            compute_p99_ms=float(np.percentile(comp, 99)),
+            max_u=self.max_u,
+            max_v=self.max_v,
+            max_w=self.max_w,
+            saturated_s={rid: float(self.sat_ticks[i] * dt) for i, rid in enumerate(ids)},
+            saturated_longest_s={rid: float(self.sat_longest[i]) * dt for i, rid in enumerate(ids)},
+            lateness_p50_ms=float(self.late.percentile(50)),
+            lateness_p99_ms=float(self.late.percentile(99)),
+            lateness_max_ms=float(self.late.max),
+            compute_p50_ms=float(self.compute.percentile(50)),
+            compute_p99_ms=float(self.compute.percentile(99)),
         )
         v.events = list(self._events)
-        v.claims = self._claims(v, all(r["nu_ok"] for r in rows))
+        v.claims = self._claims(v, self.nu_ok)
         return v
 
     def _claims(self, v: Verdict, nu_ok: bool) -> list[Claim]:
-        tol, tr = ERROR_TOLERANCE, self.transient_s
+        c, tr = self.claims, self.transient_s
         form_after = max(v.formation_max_after.values(), default=0.0)
         form_final = max(v.formation_final.values(), default=0.0)
         since = [s for s in v.followers_inside_since.values()]
         entered = max((s for s in since if s is not None), default=0.0)
         contained = all(v.followers_inside_at_end.values()) and all(s is not None and s < tr for s in since)
+        cont_tol = c.containment_m
+        cont_err = max(v.containment_max_after, v.containment_final)
+        close = cont_tol is None or not v.followers_inside_since or cont_err < cont_tol
+        error_note = "" if cont_tol is None or not v.followers_inside_since else (
+            f"; error {v.containment_max_after:.2e} m max for t ≥ {tr:g} s, {v.containment_final:.2e} m final"
+            f" ({'<' if close else '≥'} {cont_tol:g} m)")
+        track_ok = v.tracking_max_after < c.tracking_m and v.tracking_final < c.tracking_m
+        form_ok = form_after < c.formation_m and form_final < c.formation_m
         out = [
             Claim(
                 "tracking",
-                v.tracking_max_after < tol and v.tracking_final < tol,
+                track_ok,
                 f"main leader error {v.tracking_max_after:.2e} m max for t ≥ {tr:g} s, "
-                f"{v.tracking_final:.2e} m final (< {tol:g} m)",
+                f"{v.tracking_final:.2e} m final " + _tolerance(track_ok, c.tracking_m, "tracking_m"),
             ),
             Claim(
                 "formation",
-                form_after < tol and form_final < tol,
-                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s, {form_final:.2e} m final",
+                form_ok,
+                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s, {form_final:.2e} m final "
+                + _tolerance(form_ok, c.formation_m, "formation_m"),
             ),
             Claim(
                 "containment",
-                contained,
-                "every follower inside the leaders' hull at the end, continuously since "
+                contained and close,
+                ("every follower inside the leaders' hull at the end, continuously since "
                 f"{entered:.2f} s (< {tr:g} s)"
                 if contained
                 else "a follower is outside the hull at the end or entered it too late: "
-                + ", ".join(f"{k} since {s}" for k, s in v.followers_inside_since.items()),
+                + ", ".join(f"{k} since {s}" for k, s in v.followers_inside_since.items())) + error_note,
             ),
             Claim(
                 "safety",
@@ -204,18 +262,6 @@ class Metrics(Sink):
         return out
 
 
-def _longest_run(flags: np.ndarray) -> int:
-    """Length of the longest run of True in ``flags``."""
-    best = run = 0
-    for f in flags:
-        run = run + 1 if f else 0
-        best = max(best, run)
-    return best
-
-
-def _since(t: np.ndarray, inside: np.ndarray) -> float | None:
-    """Start of the final run of ``inside`` (None if outside at the end)."""
-    if not inside[-1]:
-        return None
-    outside = np.flatnonzero(~inside)
-    return float(t[0]) if len(outside) == 0 else float(t[outside[-1] + 1])
+def _tolerance(holds: bool, tol: float, key: str) -> str:
+    """What a claim was held to; a failure names the fleet-file key that sets it."""
+    return f"(< {tol:g} m)" if holds else f"(not < {tol:g} m, the fleet file's claims.{key})"
