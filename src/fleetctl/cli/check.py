@@ -16,14 +16,17 @@ from fleetctl.session.preflight import simulate as simulate_fleet
 @click.command()
 @fleet_option
 @limits_option
-@click.option("--simulate", is_flag=True, help="Also run the preflight simulation from sim.initial.")
+@click.option("--simulate", is_flag=True,
+              help="Also run the preflight simulation from sim.initial, judged as `run` judges a lab fleet.")
 @duration_option
 def check(fleet_path: str, limits, simulate: bool, duration) -> None:
     """Validate a fleet file and print its plan: robots, graph, W, δ_min and C1–C5."""
     fleet, _ = load(fleet_path, limits)
     click.echo(format_plan(fleet, fleet.plan()))
     if simulate:
-        verdict = simulate_fleet(fleet, duration_s=duration)
+        # judged as `run` judges it: a fleet on lab adapters needs the limits a lab run needs
+        for_lab = not (fleet.pose_source.kind == "sim" and fleet.robot_link.kind == "sim")
+        verdict = simulate_fleet(fleet, duration_s=duration, for_lab=for_lab)
         click.echo("\n" + str(verdict))
         if not verdict.safe:
             sys.exit(EXIT_REFUSED)

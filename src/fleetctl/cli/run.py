@@ -10,8 +10,9 @@ import click
 
 from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
 from fleetctl.config import Adapter, Fleet
-from fleetctl.reasons import EXIT_CLAIM, EXIT_OK
-from fleetctl.sinks.progress import Progress
+from fleetctl.reasons import EXIT_CLAIM, EXIT_OK, End
+from fleetctl.sinks.console import Console
+from fleetctl.sinks.progress import EventTable, Holds, Progress
 from fleetctl.sinks.state import json_value
 from fleetctl.sinks.verdict import Verdict
 
@@ -60,29 +61,42 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
             raise click.UsageError("--agents runs a distributed dry run: it needs --dry-run (in the lab, start `fleetctl agent` per robot)")
         return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json,
                                record_path=None if no_record else (record_path or default_path()))
-    sinks.append(Progress(duration))
+    holds, table = Holds(), EventTable()
+    # keys are read only from a terminal, and only while the wall clock paces the run
+    console = Console(holds, enabled=realtime or not dry_run)
+    sinks += [holds, table, console, Progress(duration, holds, keys=console.keys)]
     poses = Adapter(kind="replay", settings={"path": poses_from}) if poses_from else None
-    result = run_fleet(
-        fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses, force=force,
-        say=lambda line: click.echo(line, err=True),
-    )
+    with console:
+        result = run_fleet(
+            fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses,
+            force=force, say=lambda line: click.echo(line, err=True), on_loop=console.attach,
+        )
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # every robot is stopped: let the verdict print
     v = result.verdict
+    by_operator = result.ending.end is End.OPERATOR
     if as_json:
         record = str(result.record_path) if result.record_path else None
-        out = v.to_dict() | {"reason": str(result.ending), "end": result.ending.end.value, "record": record}
+        out = v.to_dict() | {"reason": str(result.ending), "end": result.ending.end.value, "record": record,
+                             "partial": result.ending.end is not End.DURATION}
         click.echo(json.dumps(out, indent=2, default=json_value))
     else:
-        click.echo(format_verdict(fleet, v, str(result.ending)))
+        if by_operator:
+            click.echo(f"stopped by the operator at t = {v.duration_s:.2f} s ({result.ending.detail or 'stop'}); "
+                       "every robot commanded to stop")
+        click.echo(format_verdict(fleet, v, str(result.ending), partial=result.ending.end is not End.DURATION))
+        click.echo(table.format())
         if result.record_path:
             click.echo(f"recorded to {result.record_path}")
     status = result.ending.end.exit_status
     sys.exit(status if status is not None else EXIT_OK if v.ok else EXIT_CLAIM)
 
 
-def format_verdict(fleet: Fleet, v: Verdict, reason: str) -> str:
+def format_verdict(fleet: Fleet, v: Verdict, reason: str, partial: bool = False) -> str:
+    """The verdict as the operator reads it; ``partial``: the run ended before its
+    duration, so its figures are those of the part that ran."""
     lines = [
-        f"{fleet.name}: {v.duration_s:.2f} s, {v.ticks} ticks ({reason})",
+        f"{fleet.name}: {v.duration_s:.2f} s, {v.ticks} ticks ({reason})"
+        + ("; PARTIAL run: the figures below cover only what ran" if partial else ""),
         f"  tracking error (main leader)   final {v.tracking_final:.2e} m, max after transient {v.tracking_max_after:.2e} m",
     ]
     for rid in v.formation_final:
@@ -105,5 +119,7 @@ def format_verdict(fleet: Fleet, v: Verdict, reason: str) -> str:
         lines.append("  saturated                      " + ", ".join(f"{k} {s:.2f} s" for k, s in saturated.items()))
     lines.append("claims:")
     lines += [f"  [{'ok' if c.holds else 'FAIL'}] {c.name}: {c.detail}" for c in v.claims]
-    lines.append("verdict: " + ("every claim holds" if v.ok else "a claim FAILED"))
+    failed = [c.name for c in v.claims if not c.holds]
+    verdict = "every claim holds" if v.ok else "a claim FAILED (" + ", ".join(failed) + ")"
+    lines.append(("verdict of the partial run: " if partial else "verdict: ") + verdict)
     return "\n".join(lines)

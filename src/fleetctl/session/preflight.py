@@ -41,8 +41,13 @@ class PreflightVerdict:
             + ("SAFE for the lab" if self.safe else "REFUSED")
         )
         v = self.verdict
+        longest = max(v.saturated_longest_s.items(), key=lambda kv: kv[1], default=("—", 0.0))
+        form = max(v.formation_max_after.values(), default=0.0)
         lines = [head, f"  closest approach {v.min_distance:.4f} m at t = {v.min_distance_t:.2f} s "
-                       f"({v.min_distance_pair[0]}–{v.min_distance_pair[1]})"]
+                       f"({v.min_distance_pair[0]}–{v.min_distance_pair[1]}); largest |v| {v.max_v:.2f} m/s,"
+                       f" |w| {v.max_w:.2f} rad/s; longest saturation {longest[1]:.2f} s ({longest[0]})",
+                 f"  predicted errors after the transient: tracking {v.tracking_max_after * 1e3:.1f} mm, "
+                 f"formation {form * 1e3:.1f} mm, containment {v.containment_max_after * 1e3:.1f} mm"]
         lines += [f"  - {f}" for f in self.findings] + [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
 
@@ -141,7 +146,9 @@ def measured_poses(fleet: Fleet, source: PoseSource, clock: Clock, timeout_s: fl
         if not missing:
             return {rid: (p.x, p.y, p.theta) for rid, p in poses.items()}
         clock.sleep_until(clock.now_ns() + 10_000_000)
-    raise PoseSourceError(f"no tracked pose within {timeout_s:g} s for {', '.join(missing)}")
+    describe = getattr(source, "describe_failure", None)  # a pose source that can say what arrived
+    detail = f" {describe()}" if callable(describe) else ""
+    raise PoseSourceError(f"no tracked pose within {timeout_s:g} s for {', '.join(missing)}.{detail}")
 
 
 def preflight(fleet: Fleet, source: PoseSource, clock: Clock, duration: float | None, force: bool,

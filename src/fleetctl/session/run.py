@@ -26,6 +26,7 @@ from fleetctl.session.clock import Clock, MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.session.preflight import preflight
 from fleetctl.sinks.base import Event, RunInfo, Sink
+from fleetctl.sinks.progress import EventLog
 from fleetctl.sinks.verdict import Metrics, Verdict
 
 log = structlog.get_logger(__name__)
@@ -109,7 +110,8 @@ def run_fleet(
     the_plan = fleet.plan()
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
-    loop = ControlLoop(fleet, source, links, clock, [metrics, *sinks])
+    # events are logged at their own level (holds and stops as warnings) by EventLog
+    loop = ControlLoop(fleet, source, links, clock, [metrics, *sinks, EventLog()], log_events=False)
     if fleet.telemetry.enabled:
         from fleetctl.sinks.telemetry import ZenohTelemetry
 
@@ -120,6 +122,7 @@ def run_fleet(
     with _operator_stop(loop) if handle_signals else contextlib.nullcontext():
         try:
             source.start()
+            started = (clock.now_ns(), _frames(source))
             check = None
             if not dry_run and fleet.safety.preflight.enabled:
                 say("preflight: simulating the fleet from the poses measured now (Ctrl-C: no robot moves)")
@@ -134,6 +137,9 @@ def run_fleet(
             if not loop.stop_requested:
                 for link in links.values():
                     link.connect()
+                if not dry_run:
+                    for line in device_lines(fleet, source, links, clock, started):
+                        say(line)
             if on_loop:
                 on_loop(loop)
             running = True
@@ -146,6 +152,49 @@ def run_fleet(
         raise RunAborted(ending)
     record = next((s.path for s in sinks if s.path), None)
     return RunResult(ending, metrics.verdict(), the_plan, record, loop.ticks)
+
+
+def _frames(source) -> int | None:
+    status = source.status() if hasattr(source, "status") else {}
+    return status.get("frames_received")
+
+
+def device_lines(fleet: Fleet, source, links, clock: Clock, started: tuple[int, int | None]) -> list[str]:
+    """One line per device as it answered at start: the mocap (application, version,
+    transport, frame rate, bodies) and each robot's link (model, battery, command rate)."""
+    st = dict(source.status()) if hasattr(source, "status") else {}
+    server = st.get("server") or {}
+    head = f"mocap: {type(source).__name__}"
+    if server:
+        head = f"mocap: {server.get('app')} {server.get('app_version')}, NatNet {server.get('natnet_version')}"
+    if st.get("transport"):
+        head += f" over {st['transport']}"
+    frames, (t0, f0) = st.get("frames_received"), started
+    dt = (clock.now_ns() - t0) * 1e-9
+    if frames is not None and f0 is not None and dt > 0.2:
+        head += f", {(frames - f0) / dt:.0f} frames/s"
+    wanted = st.get("bodies") or {}
+    unresolved = st.get("unresolved_bodies") or []
+    if wanted:
+        head += ", bodies " + ", ".join(f"{b}={i}" for b, i in wanted.items())
+    if unresolved:
+        head += "; NOT streamed: " + ", ".join(map(str, unresolved))
+    lines = [head]
+    for rid, link in links.items():
+        status = link.status()
+        what = status.detail.split(";", 1)[0] if status.detail else type(link).__name__
+        line = f"robot {rid}: {what}, {'connected' if status.connected else 'NOT connected'}"
+        if status.battery_v is not None:
+            line += f", battery {status.battery_v:.1f} V"
+        line += ", motors on" if status.motors_enabled else ", motors off"
+        capacity = getattr(link, "capacity_hz", None)
+        rate = getattr(getattr(link, "settings", None), "command_rate_hz", None)
+        if capacity is not None and rate is not None:
+            line += f"; {rate:g} setpoints/s of the {capacity:.1f} its link carries"
+            if rate > capacity:
+                line += " (lower robot_link.settings.command_rate_hz)"
+        lines.append(line)
+    return lines
 
 
 def run(

@@ -1,0 +1,153 @@
+"""The operator's console on the run's terminal: one key confirms that the robots whose
+link came back may move again, another stops the run (every robot is commanded to stop).
+
+Only a terminal is read, in cbreak mode (keys arrive one by one, Ctrl-C still works), and
+restored on the way out, however the run ends; piped or CI standard input is never read.
+The keys show on the progress line (:meth:`Console.keys`).
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import sys
+import threading
+from typing import Any
+
+import structlog
+
+from fleetctl.reasons import End, Ending, Hold
+from fleetctl.sinks.base import Sink, TickRecord
+from fleetctl.sinks.progress import Holds
+
+log = structlog.get_logger(__name__)
+
+RESUME_KEY, STOP_KEY = "r", "q"
+#: How often the reader looks at its stop flag, s (select's timeout).
+POLL_S = 0.1
+
+
+class Console(Sink):
+    """Reads keys from ``fd`` (default: standard input, if it is a terminal) on a thread
+    of its own while the run goes. Use it as a context manager around the run and hand
+    :meth:`attach` to ``run_fleet(on_loop=...)``.
+
+    :param holds: the run's :class:`Holds`, to know who waits for a confirmation.
+    :param fd: a file descriptor to read (a test passes a pipe); None: stdin when a TTY.
+    :param enabled: False: no console at all (a dry run on the simulated clock).
+    """
+
+    def __init__(self, holds: Holds, fd: int | None = None, enabled: bool = True):
+        self.holds = holds
+        self.loop: Any = None
+        if not enabled:
+            fd = None
+        elif fd is None:
+            fd = sys.stdin.fileno() if _is_tty(sys.stdin) else None
+        self.fd = fd
+        self._saved: list | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._reconnected: list[str] = []  # held for a lost link, and the link answers again
+
+    @property
+    def enabled(self) -> bool:
+        return self.fd is not None
+
+    # ------------------------------------------------------------------ lifecycle
+
+    def __enter__(self) -> Console:
+        if self.fd is not None and os.isatty(self.fd):
+            import termios
+            import tty
+
+            self._saved = termios.tcgetattr(self.fd)
+            tty.setcbreak(self.fd)  # keys one by one, no echo; Ctrl-C still a signal
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def attach(self, loop: Any) -> None:
+        """Called with the loop before its first tick: start reading keys."""
+        self.loop = loop
+        if self.fd is not None and self._thread is None:
+            self._thread = threading.Thread(target=self._read, name="console", daemon=True)
+            self._thread.start()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2 * POLL_S + 1.0)
+            self._thread = None
+        if self._saved is not None:
+            import termios
+
+            termios.tcsetattr(self.fd, termios.TCSADRAIN, self._saved)
+            self._saved = None
+
+    # ------------------------------------------------------------------ the sink
+
+    def on_tick(self, rec: TickRecord) -> None:
+        waiting = []
+        for rid in self.holds.waiting_for_operator():
+            status = rec.link_status.get(rid)
+            if status is not None and status.connected and not status.lost:
+                waiting.append(rid)
+        with self._lock:
+            self._reconnected = waiting
+
+    def on_stop(self, ending: Ending) -> None:
+        self._stop.set()
+
+    def keys(self) -> str:
+        """What the progress line shows: ``r: resume R2 · q: stop`` (empty without a console)."""
+        if not self.enabled:
+            return ""
+        with self._lock:
+            waiting = list(self._reconnected)
+        head = f"{RESUME_KEY}: resume {','.join(waiting)} · " if waiting else ""
+        return f"{head}{STOP_KEY}: stop"
+
+    # ------------------------------------------------------------------ keys
+
+    def press(self, key: str) -> str | None:
+        """Act on one key; what it did (for the log), or None if nothing."""
+        if self.loop is None:
+            return None
+        if key == STOP_KEY:
+            self.loop.request_stop(Ending(End.OPERATOR, f"console key {STOP_KEY!r}"))
+            return "stop"
+        if key == RESUME_KEY:
+            with self._lock:
+                waiting = list(self._reconnected)
+            for rid in waiting:
+                self.loop.safety.confirm_resume(rid)
+            if waiting:
+                log.warning("operator confirmed resume", robots=waiting)
+                return "resume " + ",".join(waiting)
+            log.warning("no reconnected robot waits for a confirmation", held=sorted(
+                rid for rid, hs in self.holds.held().items() if Hold.LINK_LOST in hs))
+        return None
+
+    def _read(self) -> None:
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self.fd], [], [], POLL_S)
+                if not ready:
+                    continue
+                data = os.read(self.fd, 64)
+            except OSError:
+                return
+            if not data:  # end of input: the console is gone, the run goes on
+                return
+            for key in data.decode("utf-8", "replace").lower():
+                self.press(key)
+
+
+def _is_tty(stream: Any) -> bool:
+    try:
+        return stream.isatty()
+    except (AttributeError, ValueError):
+        return False

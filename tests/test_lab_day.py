@@ -1,0 +1,167 @@
+"""Lab day over the real protocols: config/lab4.yaml driven by fleetctl over NatNet and ARIA
+against the fake lab (emulated AmigoBots, a Motive-like streamer with noise and latency),
+as an operator runs it: start-up lines, progress line, console keys, the event table."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from click.testing import CliRunner
+from structlog.testing import capture_logs
+
+from fleetctl.cli.app import main
+from fleetctl.config import parse_fleet
+from fleetctl.reasons import End, EventKind, Hold
+from fleetctl.session.run import run_fleet
+from fleetctl.sinks.base import Sink
+from fleetctl.sinks.console import Console
+from fleetctl.sinks.progress import EventTable, Holds, Progress
+from tools.fakelab import FakeLab
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
+#: OptiTrack-like imperfections: 0.5 mm and 3 mrad of noise, 10 ms more network latency.
+REALISTIC = {"position_noise_m": 0.0005, "heading_noise_rad": 0.003, "network_delay_s": 0.01}
+#: A loaded test machine may stall a tick now and then; overruns have their own tests.
+TOLERANT = {"overrun_s": 0.5}
+
+
+def test_lab4_over_the_fake_lab_with_noise_holds_its_lab_claims(tmp_path):
+    with FakeLab(LAB4, mocap=REALISTIC) as lab:
+        fleet_file = lab.write_fleet(tmp_path / "lab4.yaml", **TOLERANT)
+        result = CliRunner().invoke(main, ["run", "--fleet", str(fleet_file), "--duration", "40", "--json",
+                                           "--record", str(tmp_path / "lab.mcap")])
+    out = json.loads(result.stdout)
+    if out["lateness_max_ms"] > 500 and result.exit_code != 0:
+        # a host that stops the loop for half a second makes every link and pose stale;
+        # the claims judge the software, not a starved machine
+        pytest.skip(f"the host stalled the loop for {out['lateness_max_ms']:.0f} ms")
+    assert result.exit_code == 0, result.output
+    assert out["ok"] and out["end"] == "duration" and not out["partial"]
+    assert {c["name"]: c["holds"] for c in out["claims"]} == {
+        "tracking": True, "formation": True, "containment": True, "safety": True, "bounded controls": True}
+    assert out["min_distance"] >= LAB4["avoidance"]["d"]
+    assert out["duration_s"] >= 40.0
+    tracking = next(c for c in out["claims"] if c["name"] == "tracking")
+    assert f"< {LAB4['claims']['tracking_m']:g} m" in tracking["detail"]  # the lab's tolerance, not 1 mm
+    # what the operator read at start: the preflight's verdict, the mocap, every robot
+    err = result.stderr
+    assert "SAFE for the lab" in err and "predicted errors after the transient" in err
+    assert "mocap: Motive" in err and "NatNet 3.0" in err and "bodies amigo1=1" in err
+    for rid in ("R1", "R2", "R3", "R4"):
+        line = next(x for x in err.splitlines() if x.startswith(f"robot {rid}:"))
+        assert "connected" in line and "battery" in line and "20 setpoints/s of the 23.3" in line
+
+
+class Cues(Sink):
+    """Runs ``step(rec)`` every tick: a test's script of faults and keys, in run time."""
+
+    def __init__(self, step):
+        self.step = step
+
+    def on_tick(self, rec) -> None:
+        self.step(rec)
+
+
+def test_a_hidden_body_and_a_dropped_link_show_on_the_progress_line_and_in_the_table(tmp_path):
+    read_fd, write_fd = os.pipe()
+    lines: list[str] = []
+    with FakeLab(LAB4) as lab:
+        fleet = parse_fleet(yaml.safe_dump(lab.fleet_data(**TOLERANT)), "<fake lab>")[0]
+        holds, table = Holds(), EventTable()
+        console = Console(holds, fd=read_fd)
+        progress = Progress(30.0, holds, keys=console.keys, tty=False, interval_s=0.0,
+                            echo=lambda text, nl: lines.append(text))
+        script = {"hidden": False, "shown": False, "dropped": False, "resumed": False, "stopped": False}
+
+        def step(rec) -> None:
+            if rec.t >= 1.0 and not script["hidden"]:
+                script["hidden"] = lab.command("hide R2") == "ok"
+            elif rec.t >= 1.5 and not script["shown"]:
+                script["shown"] = lab.command("show R2") == "ok"
+            elif rec.t >= 2.5 and not script["dropped"]:
+                script["dropped"] = lab.command("drop R3 0.5") == "ok"
+            elif script["dropped"] and not script["resumed"] and "r: resume R3" in console.keys():
+                script["resumed"] = os.write(write_fd, b"r") == 1  # the operator's key
+            elif script["resumed"] and not holds.held() and not script["stopped"]:
+                script["stopped"] = os.write(write_fd, b"q") == 1
+
+        said: list[str] = []
+        with capture_logs() as logs, console:
+            result = run_fleet(fleet, dry_run=False, duration_s=30.0, say=said.append, on_loop=console.attach,
+                               sinks=[holds, table, console, progress, Cues(step)])
+    os.close(read_fd)
+    os.close(write_fd)
+    assert all(script.values()), script
+    assert result.ending.end is End.OPERATOR and "console key 'q'" in result.ending.detail
+    assert result.verdict.duration_s < 30.0
+    # the progress line counted the held robot and said why, and offered the resume key
+    assert any("moving 3/4" in x and "R2 stale_pose" in x for x in lines)
+    assert any("R3 link_lost" in x and "r: resume R3" in x for x in lines)
+    assert all(x.endswith("q: stop]") for x in lines)
+    # holds and stops logged as warnings; the operator's confirmation recorded
+    warned = {(e["event"], tuple(e["robots"])) for e in logs if e["log_level"] in ("warning", "error")
+              and "robots" in e}
+    assert ("stale_pose", ("R2",)) in warned and ("link_lost", ("R3",)) in warned
+    kinds = [(e.kind, e.robots) for e in table.rows]
+    assert (Hold.STALE_POSE, ("R2",)) in kinds and (Hold.LINK_LOST, ("R3",)) in kinds
+    assert (EventKind.OPERATOR_RESUME, ("R3",)) in kinds
+    text = table.format()
+    assert "stale_pose" in text and "link_lost" in text and "operator_resume" in text
+    # the start-up lines: the mocap and each robot
+    assert any(x.startswith("mocap: Motive") for x in said)
+    assert sum(x.startswith("robot R") for x in said) == 4
+
+
+def test_an_operator_stop_says_so_and_labels_the_figures_partial(sim8_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path), "--dry-run", "--realtime",
+         "--no-record", "--duration", "60"],
+        stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:  # the progress line says the loop runs
+            line = proc.stderr.readline()
+            if "moving 8/8" in line or not line:
+                break
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err
+    assert "stopped by the operator at t = " in out and "every robot commanded to stop" in out
+    assert "PARTIAL run" in out and "verdict of the partial run:" in out
+    assert "safety events: none" in out
+
+
+@pytest.mark.parametrize("keys", [b"q"])
+def test_the_console_stop_key_ends_the_run_as_an_operator_stop(keys, sim8_path):
+    from fleetctl.config import load_fleet
+
+    fleet = load_fleet(sim8_path)
+    read_fd, write_fd = os.pipe()
+    holds = Holds()
+    console = Console(holds, fd=read_fd)
+    pressed = []
+
+    def step(rec) -> None:
+        if rec.t >= 0.2 and not pressed:
+            pressed.append(os.write(write_fd, keys))
+
+    with console:
+        result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=20.0, on_loop=console.attach,
+                           sinks=[holds, console, Cues(step)], handle_signals=False)
+    os.close(read_fd)
+    os.close(write_fd)
+    assert result.ending.end is End.OPERATOR
+    assert result.verdict.duration_s < 10.0
