@@ -222,6 +222,9 @@ def test_a_torn_recording_is_read_up_to_the_break(recorded, tmp_path):
     assert recompute(rec).identical  # what is left replays exactly
     out = _replay(torn, "--recompute")
     assert "TRUNCATED" in out.output and "identical" in out.output
+    assert out.exit_code == 6, out.output  # a cut file is never "ok", whatever its verdict
+    as_json = _replay(torn, "--json")
+    assert as_json.exit_code == 6 and json.loads(as_json.stdout)["complete"] is False
 
 
 def test_a_file_that_is_not_a_recording_fails_in_one_line(tmp_path):
@@ -231,6 +234,11 @@ def test_a_file_that_is_not_a_recording_fails_in_one_line(tmp_path):
         read_recording(junk)
     out = _replay(junk)
     assert out.exit_code == 1 and out.output.startswith("error: RecordingError:")
+    for path in (junk, tmp_path / "missing.mcap"):
+        out = _replay(path, "--json")
+        assert out.exit_code == 1
+        error = json.loads(out.stdout)["error"]  # a script parsing stdout gets JSON, not text
+        assert error["type"] in ("RecordingError", "FileNotFoundError") and error["message"]
 
 
 def test_the_articles_simulation_recorded_and_audited(tmp_path, sim8_path):

@@ -2,22 +2,28 @@
 
 Exit status as ``fleetctl run``: 0 every claim holds (and, with ``--recompute``, the law
 reproduces every recorded command), 1 an unreadable file, 3 a claim failed or a command
-differs.
+differs, 6 the file is cut (a crash, a full disk: no summary or footer), whatever the
+verdict of the part that was read. With ``--json`` an error is JSON too:
+``{"error": {"type": ..., "message": ...}}``.
 """
 
 from __future__ import annotations
 
 import json
 import sys
+from pathlib import Path
 
 import click
 
-from fleetctl.reasons import EXIT_CLAIM, EXIT_OK
+from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK
 from fleetctl.sinks.state import json_value
+
+#: A recording cut short (no summary or footer): audited up to the break, never "ok".
+EXIT_INCOMPLETE = 6
 
 
 @click.command("replay")
-@click.argument("log_path", metavar="LOG.mcap", type=click.Path(exists=True, dir_okay=False))
+@click.argument("log_path", metavar="LOG.mcap", type=click.Path(dir_okay=False))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--plots", "plots_dir", type=click.Path(file_okay=False), default=None,
               help="Write trajectories, errors, controls and distances PNG plots into this folder.")
@@ -27,6 +33,23 @@ from fleetctl.sinks.state import json_value
               help="With --recompute: differences listed in full.")
 def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int) -> None:
     """Audit a recording: metrics and verdict, safety events, plots, re-computation."""
+    if not as_json:
+        if not Path(log_path).is_file():
+            raise click.BadParameter(f"{log_path!r} is not a file", param_hint="LOG.mcap")
+        _replay(log_path, as_json, plots_dir, recompute, listed)
+        return
+    try:
+        if not Path(log_path).is_file():
+            raise FileNotFoundError(f"{log_path}: no such file")
+        _replay(log_path, as_json, plots_dir, recompute, listed)
+    except (SystemExit, click.exceptions.Exit):
+        raise
+    except Exception as exc:  # the caller parses stdout: the error is JSON as well
+        click.echo(json.dumps({"error": {"type": type(exc).__name__, "message": str(exc)}}, indent=2))
+        sys.exit(EXIT_ERROR)
+
+
+def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int) -> None:
     from fleetctl.audit.recompute import recompute as recompute_recording
     from fleetctl.audit.recording import read_recording, series
     from fleetctl.audit.report import report, verdict
@@ -48,6 +71,11 @@ def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool,
     else:
         click.echo(format_report(rec, out, v, again))
     failed = not v.ok or (again is not None and not again.identical)
+    if not rec.complete:
+        if not as_json:
+            click.echo(f"exit {EXIT_INCOMPLETE}: the recording is cut ({rec.truncation}); "
+                       "the figures above cover what was read", err=True)
+        sys.exit(EXIT_INCOMPLETE)
     sys.exit(EXIT_CLAIM if failed else EXIT_OK)
 
 
