@@ -68,13 +68,18 @@ class FakeLab:
         free one, see :attr:`control_port`; None: no control port).
     :param script: a file of commands (one a line, ``#`` comments) run at start.
     :param output: where script replies go (a callable taking one line).
+    :param body_offset: (forward m, left m, heading rad) of every rigid body from its
+        robot: the pivot sits that far from the wheel axis, in the robot's frame, and the
+        body's heading is turned by that much, as a body built carelessly in Motive.
     """
 
     def __init__(self, fleet_data: dict[str, Any], *, natnet_version: str = "3.0", mocap_hz: float = 120.0,
                  command_port: int = 0, base_port: int = 0, model: str = "amigo",
                  mocap: dict[str, Any] | None = None, control_port: int | None = None,
-                 script: str | Path | None = None, output=print, **emulator_options):
+                 script: str | Path | None = None, output=print,
+                 body_offset: tuple[float, float, float] = (0.0, 0.0, 0.0), **emulator_options):
         self.data = fleet_data
+        self.body_offset = tuple(float(x) for x in body_offset)
         self.fleet = parse_fleet(yaml.safe_dump(fleet_data), "<fake lab>")[0]
         self.robots: dict[str, AmigoBotEmulator] = {}
         for k, r in enumerate(self.fleet.robots):
@@ -98,7 +103,12 @@ class FakeLab:
         self.quit_requested = threading.Event()
 
     def _feed(self) -> dict[str, tuple[float, float, float]]:
-        return {body: self.robots[rid].true_pose() for body, rid in self._body_robot.items()}
+        poses = {body: self.robots[rid].true_pose() for body, rid in self._body_robot.items()}
+        fwd, left, turn = self.body_offset
+        if fwd or left or turn:
+            poses = {body: (x + fwd * math.cos(th) - left * math.sin(th), y + fwd * math.sin(th) + left * math.cos(th),
+                            th + turn) for body, (x, y, th) in poses.items()}
+        return poses
 
     def start(self) -> FakeLab:
         try:
@@ -412,6 +422,10 @@ def _parser() -> argparse.ArgumentParser:
                              "(0 = a free one; default none)")
     parser.add_argument("--script", metavar="FILE",
                         help="run the console commands in FILE at start (sleep SECONDS between)")
+    parser.add_argument("--body-offset", type=float, nargs=3, default=(0.0, 0.0, 0.0),
+                        metavar=("FORWARD", "LEFT", "HEADING"),
+                        help="every rigid body's pivot this far from the wheel axis (m, robot frame) "
+                             "and its heading turned by HEADING rad: rehearse fleetctl probe --calibrate")
     add_mocap_options(parser)
     return parser
 
@@ -426,7 +440,7 @@ def main(argv: list[str] | None = None) -> int:
     lab = FakeLab(data, natnet_version=args.natnet_version, mocap_hz=args.mocap_rate,
                   command_port=args.command_port, base_port=args.base_port, model=args.model,
                   mocap=mocap_options(args), control_port=args.control_port, script=args.script,
-                  output=say)
+                  output=say, body_offset=args.body_offset)
 
     def stop(*_: object) -> None:
         raise KeyboardInterrupt  # ends a blocking read of the console, too

@@ -70,3 +70,4 @@ for _command in (check, run, replay):
 from fleetctl.cli.agents import COMMANDS as AGENT_COMMANDS  # noqa: E402
 for _command in AGENT_COMMANDS:
     main.add_command(_command)
+main.add_command(__import__("fleetctl.cli.probe", fromlist=["probe"]).probe)
