@@ -31,17 +31,21 @@ EXIT_INCOMPLETE = 6
               help="Feed the recorded poses through the control law again and compare the commands.")
 @click.option("--show", "listed", type=int, default=10, show_default=True,
               help="With --recompute: differences listed in full.")
-def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int) -> None:
+@click.option("--compare-sim", is_flag=True,
+              help="Simulate the same fleet from the recording's first measured poses and set the two side "
+                   "by side (with --plots: compare_*.png overlays).")
+def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int,
+           compare_sim: bool = False) -> None:
     """Audit a recording: metrics and verdict, safety events, plots, re-computation."""
     if not as_json:
         if not Path(log_path).is_file():
             raise click.BadParameter(f"{log_path!r} is not a file", param_hint="LOG.mcap")
-        _replay(log_path, as_json, plots_dir, recompute, listed)
+        _replay(log_path, as_json, plots_dir, recompute, listed, compare_sim)
         return
     try:
         if not Path(log_path).is_file():
             raise FileNotFoundError(f"{log_path}: no such file")
-        _replay(log_path, as_json, plots_dir, recompute, listed)
+        _replay(log_path, as_json, plots_dir, recompute, listed, compare_sim)
     except (SystemExit, click.exceptions.Exit):
         raise
     except Exception as exc:  # the caller parses stdout: the error is JSON as well
@@ -49,7 +53,8 @@ def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool,
         sys.exit(EXIT_ERROR)
 
 
-def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int) -> None:
+def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int,
+            compare_sim: bool = False) -> None:
     from fleetctl.audit.recompute import recompute as recompute_recording
     from fleetctl.audit.recording import read_recording, series
     from fleetctl.audit.report import report, verdict
@@ -61,15 +66,27 @@ def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool
     again = recompute_recording(rec, listed=max(listed, 0)) if recompute else None
     if again is not None:
         out["recompute"] = again.to_dict()
+    comparison = None
+    if compare_sim:
+        from fleetctl.audit.compare import compare_sim as compare
+
+        comparison = compare(rec, s)
+        out["compare_sim"] = comparison.to_dict()
     if plots_dir:
         from fleetctl.audit.plots import write_plots
 
         avoid = rec.fleet.avoidance
         out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.width, plots_dir)]
+        if comparison is not None:
+            from fleetctl.audit.compare import write_compare_plots
+
+            out["plots"] += [str(p) for p in write_compare_plots(comparison, avoid.d, plots_dir)]
     if as_json:
         click.echo(json.dumps(out, indent=2, default=json_value))
     else:
         click.echo(format_report(rec, out, v, again))
+        if comparison is not None:
+            click.echo(comparison.format())
     failed = not v.ok or (again is not None and not again.identical)
     if not rec.complete:
         if not as_json:
