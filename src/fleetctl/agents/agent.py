@@ -40,8 +40,8 @@ from fleetctl.types import RobotStatus
 
 log = structlog.get_logger(__name__)
 
-#: A stage's tick runs this fraction of a period after the previous stage's.
-STAGE_OFFSET = 0.25
+#: A stage's tick runs this fraction of a period after the previous stage's (1.5 ms at 100 Hz).
+STAGE_OFFSET = 0.15
 #: A healthy stand-in for the rows of robots this agent does not drive.
 _OTHER = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
 
@@ -148,6 +148,7 @@ class Agent:
         self.faults = faults
         self._rng = random.Random(faults.seed)
         self._outbox: deque[tuple[int, bytes]] = deque()
+        self.delays: deque[float] = deque(maxlen=100_000)  # neighbours' broadcasts: publish to arrival, s
         self.inbox = _Inbox()
         self.link = link or WorldLink(robot_id, session, self.keys)
         self.source = source
@@ -204,6 +205,7 @@ class Agent:
     def _on_broadcast(self, sample) -> None:
         msg = BroadcastMsg.decode(sample.payload.to_bytes())
         if msg is not None:
+            self.delays.append((time.time_ns() - msg.stamp_ns) * 1e-9)  # publish to arrival (wall clocks)
             with self.inbox.lock:
                 old = self.inbox.heard.get(msg.robot)
                 if old is None or msg.tick >= old[0].tick:
@@ -288,9 +290,13 @@ class Agent:
             except Exception as exc:  # the robot's stop is tried even if a step failed
                 log.warning(f"{what} failed", robot=self.robot_id, error=str(exc))
         level = "info" if ending.end in (End.DURATION, End.OPERATOR) else "error"
+        delays = np.array(self.delays) * 1e3
+        measured = {} if not len(delays) else {
+            "delay_ms_p50": float(np.median(delays)), "delay_ms_p99": float(np.quantile(delays, 0.99)),
+            "delay_ms_max": float(delays.max()), "heard": len(delays)}
         self._emit(Event(self._t(), EventKind.STOP, str(ending), (self.robot_id,), level, cause=ending.end,
                          data={"by": f"agent/{self.robot_id}", "ticks": self.ticks, "skipped": self.skipped,
-                               "broadcasts_sent": self.sent, "broadcasts_dropped": self.dropped}))
+                               "broadcasts_sent": self.sent, "broadcasts_dropped": self.dropped, **measured}))
 
     def _t(self) -> float:
         return 0.0 if self._t0_mono is None else (self.clock.now_ns() - self._t0_mono) * 1e-9

@@ -213,7 +213,7 @@ class Collector:
             v[j], w[j] = num(row.get("v")), num(row.get("w"))
             valid[j], saturated[j], stopped[j] = bool(row.get("pose_valid")), bool(row.get("saturated")), bool(row.get("stopped"))
             age[j] = num(row.get("pose_age_s"))
-            if not math.isfinite(ref[0]):
+            if not math.isfinite(ref[0]) and rid in rows:  # a carried row's reference is its own tick's
                 ref = _vec(row, "ref", 4)
             lateness = max(lateness, num(row.get("lateness_s")) or 0.0)
             compute = max(compute, num(row.get("compute_s")) or 0.0)

@@ -11,6 +11,7 @@ terminated, then killed. No child outlives this process's return.
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import subprocess
 import sys
@@ -150,9 +151,22 @@ def cleanup() -> None:
         _keep_until_read.pop().cleanup()
 
 
+#: Niceness of the children where the user may raise priority (root, CAP_SYS_NICE): ten
+#: real-time loops on one machine must not wait behind its other work.
+CHILD_NICE = -10
+
+
+def _raise_priority() -> None:
+    try:
+        os.nice(CHILD_NICE)
+    except OSError:  # not permitted: normal priority
+        pass
+
+
 def _spawn(cmd: list[str]) -> subprocess.Popen:
     # Own session: a Ctrl-C at the terminal reaches this process, which stops the run in order.
-    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True)
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True,
+                            preexec_fn=_raise_priority)
 
 
 def _wait(proc: subprocess.Popen, timeout_s: float) -> int | None:

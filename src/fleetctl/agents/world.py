@@ -32,7 +32,7 @@ from fleetctl.types import PoseFrame
 log = structlog.get_logger(__name__)
 
 #: The world publishes poses this long before each tick of the grid, so agents use a fresh one, s.
-POSE_LEAD_S = 0.001
+POSE_LEAD_S = 0.003
 
 
 class PosePublisher:

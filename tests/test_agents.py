@@ -1,0 +1,189 @@
+"""The decentralized law as processes: 8 agents, the world and the recorder on loopback
+Zenoh, against the central dry run of the same fleet (docs/distributed.md, "Measured").
+
+Each run is real time; DURATION_S keeps a test under a minute on a 2-core machine (start-up
+of ten Python processes takes ~10 s there)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from fleetctl.agents.launch import run_agents
+from fleetctl.agents.net import config_for
+from fleetctl.audit.recording import read_recording, series
+from fleetctl.audit.report import verdict
+from fleetctl.config import load_fleet_with_source
+from fleetctl.errors import ConfigError
+from fleetctl.reasons import EXIT_INTERRUPTED
+from fleetctl.session.run import run_fleet
+from fleetctl.sinks.base import Sink
+
+DURATION_S = 20.0
+#: Largest front-point distance between the distributed and the central run at the same
+#: tick, m (measured on loopback at 100 Hz: docs/distributed.md).
+TRAJECTORY_BOUND_M = 0.05
+
+
+class _Fronts(Sink):
+    def __init__(self):
+        self.front = []
+
+    def on_tick(self, record):
+        self.front.append(record.front.copy())
+
+
+@pytest.fixture(scope="module")
+def central(sim8_path_module):
+    fleet, text = load_fleet_with_source(sim8_path_module)
+    fronts = _Fronts()
+    result = run_fleet(fleet, text, dry_run=True, duration_s=DURATION_S, sinks=[fronts])
+    return result.verdict, np.array(fronts.front)
+
+
+@pytest.fixture(scope="module")
+def sim8_path_module():
+    from tests.conftest import CONFIG
+
+    return CONFIG / "sim8.yaml"
+
+
+def _claims(v) -> dict[str, bool]:
+    return {c.name: c.holds for c in v.claims}
+
+
+def test_sim8_as_eight_agent_processes_gets_the_central_verdict(central, sim8_path_module, tmp_path):
+    out = tmp_path / "agents.mcap"
+    proc = subprocess.run(
+        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path_module), "--dry-run", "--agents",
+         "--duration", str(DURATION_S), "--record", str(out), "--json"],
+        capture_output=True, text=True, timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
+    printed = json.loads(proc.stdout)
+    assert set(printed["agents"].values()) == {0}
+    central_verdict, central_front = central
+    rec = read_recording(out)
+    v = verdict(rec)  # what `fleetctl replay` prints
+    assert _claims(v) == _claims(central_verdict)
+    assert all(_claims(v).values()), [c for c in v.claims if not c.holds]
+    assert v.min_distance >= 0.2
+    s = series(rec)
+    assert len(s.t) == round(DURATION_S * 100) + 1  # every tick recorded
+    gap = np.linalg.norm(s.front - central_front[: len(s.t)], axis=-1)
+    print(f"front-point gap to the central run: max {gap.max():.4f} m, p99 {np.quantile(gap, 0.99):.4f} m, "
+          f"final {gap[-1].max():.5f} m")
+    assert gap.max() < TRAJECTORY_BOUND_M
+    delays = [a["heard_age_s"] for st in rec.status for a in st["source"]["agents"].values() if "heard_age_s" in a]
+    assert delays and any(d for d in delays)  # every agent's measured delays are in the recording
+
+
+def test_delayed_and_lossy_broadcasts_keep_the_fleet_apart(sim8_path_module, tmp_path):
+    fleet, _ = load_fleet_with_source(sim8_path_module)
+    result = run_agents(str(sim8_path_module), fleet, duration_s=DURATION_S, record_path=tmp_path / "faults.mcap",
+                        delay_ms=20.0, loss=0.05, seed=3, handle_signals=False)
+    assert result.exit_status == 0, result
+    rec = read_recording(tmp_path / "faults.mcap")
+    v = verdict(rec)
+    lags = [lag for st in rec.status for a in st["source"]["agents"].values()
+            for lag in (a.get("heard_lag_ticks") or {}).values()]
+    stops = [e for e in rec.events if e["kind"] == "stop" and e.get("data", {}).get("by", "").startswith("agent/")]
+    dropped = sum(e["data"]["broadcasts_dropped"] for e in stops)
+    sent = sum(e["data"]["broadcasts_sent"] for e in stops)
+    print(f"20 ms + 5 % loss: min distance {v.min_distance:.4f} m, tracking max after transient "
+          f"{v.tracking_max_after:.2e} m, formation {max(v.formation_max_after.values()):.2e} m, "
+          f"containment {v.containment_max_after:.2e} m, lag p50 {np.median(lags):.0f} ticks, "
+          f"dropped {dropped} of {sent + dropped}")
+    assert v.min_distance >= 0.2
+    assert np.median(lags) >= 2  # the delay was there: 20 ms is two ticks
+    assert 0.02 < dropped / (sent + dropped) < 0.09
+
+
+def test_a_killed_agent_stops_its_robot_and_its_listeners_hold(sim8_path_module, tmp_path):
+    fleet, _ = load_fleet_with_source(sim8_path_module)
+    victim = "R2"  # a follower; R1 listens to it
+    killed = {}
+
+    def on_ready(endpoint, pids):
+        def kill_when_running():
+            s = zenoh.open(config_for(fleet.telemetry, [endpoint]))
+            seen = threading.Event()
+            sub = s.declare_subscriber(f"fleetctl/sim8/agent/{victim}/tick",
+                                       lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= 300 and seen.set())
+            try:
+                if seen.wait(60.0):
+                    os.kill(pids[f"agent/{victim}"], signal.SIGKILL)
+                    killed["t"] = time.monotonic()
+            finally:
+                sub.undeclare()
+                s.close()
+
+        killer = threading.Thread(target=kill_when_running, name="test-killer")
+        killer.start()
+        killed["thread"] = killer
+
+    result = run_agents(str(sim8_path_module), fleet, duration_s=10.0, record_path=tmp_path / "kill.mcap",
+                        handle_signals=False, on_ready=on_ready)
+    killed["thread"].join(timeout=10.0)
+    assert "t" in killed
+    assert result.agent_status[victim] == -signal.SIGKILL
+    assert {k: c for k, c in result.agent_status.items() if k != victim} == {k: 0 for k in result.agent_status if k != victim}
+    rec = read_recording(tmp_path / "kill.mcap")
+    ev = rec.events
+    watchdog = [e for e in ev if e["kind"] == "link_lost" and e["robots"] == [victim]]
+    assert watchdog and watchdog[0]["data"]["by"] == "world"
+    assert 4.5 <= watchdog[0]["t"] <= 6.0  # killed at ~3 s, the world's 2 s watchdog
+    held = [e for e in ev if e["kind"] == "stale_neighbour" and e["robots"] == ["R1"] and victim in e["reason"] and e["t"] > 3.0]
+    assert held, "R1, which listens to R2, holds with the reason"
+    s = series(rec)
+    k = s.ids.index(victim)
+    late = s.t > watchdog[0]["t"] + 0.1
+    moved = np.linalg.norm(np.diff(s.pose[late, k, :2], axis=0), axis=-1).sum()
+    assert moved < 1e-9, "the victim's robot stopped"
+    others = [j for j, rid in enumerate(s.ids) if rid not in (victim, "R1")]
+    assert not s.stopped[late][:, others].all(axis=0).any(), "robots that do not listen to R2 go on"
+
+
+def test_exact_followers_are_refused_for_agents(sim8_path_module):
+    import yaml
+
+    from fleetctl.agents.agent import Agent
+    from fleetctl.config import parse_fleet
+
+    data = yaml.safe_load(sim8_path_module.read_text())
+    data["followers"] = "exact"
+    fleet = parse_fleet(yaml.safe_dump(data))[0]
+    with pytest.raises(ConfigError, match="exact"):
+        Agent(fleet, "R1", session=None)
+
+
+def test_ctrl_c_stops_every_child_and_exits_130(sim8_path_module, tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path_module), "--dry-run", "--agents",
+         "--duration", "60", "--record", str(tmp_path / "int.mcap")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    try:
+        deadline = time.monotonic() + 90.0
+        line = ""
+        while "ready" not in line and time.monotonic() < deadline:
+            line = proc.stderr.readline()
+        assert "ready" in line
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=90)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == EXIT_INTERRUPTED, err[-2000:]
+    assert "operator" in out
+    pattern = f"fleetctl (agent|world|record) --fleet {sim8_path_module}"
+    children = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
+    assert not children, "every child process ended"
