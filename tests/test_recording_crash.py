@@ -63,7 +63,7 @@ def test_sigkill_leaves_a_file_replay_reads_up_to_the_last_second(tmp_path):
     assert 0.0 <= lost_s <= 1.0, f"lost {lost_s:.3f} s of ticks"
     assert "fleet.resolved.json" in rec.attachments and rec.events[0]["kind"] == "start"
     out = CliRunner().invoke(main, ["replay", str(path)])
-    assert out.exit_code in (0, 3), out.output
+    assert out.exit_code in (0, 3, 6), out.output  # 6: replay's status for a cut file
     assert "TRUNCATED" in out.output and f"ticks: {len(rec.ticks)} (0–{rec.ticks[-1]})" in out.output
 
 

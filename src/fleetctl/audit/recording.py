@@ -40,6 +40,9 @@ try:
 except ImportError:  # pragma: no cover - mcap installs it
     pass
 
+#: The length a chunk has on disk while the SDK's writer still fills it.
+_OPEN_CHUNK = 2**64 - 1
+
 #: The channels read and decoded; the Foxglove ones are only counted.
 _DECODED = (STATE_TOPIC, POSES_TOPIC, TIMING_TOPIC, STATUS_TOPIC, EVENTS_TOPIC)
 
@@ -122,6 +125,9 @@ def read_recording(path: str | Path) -> Recording:
 
 
 def _torn(at: int, size: int, exc: Exception) -> str:
+    if str(_OPEN_CHUNK) in str(exc):  # the SDK writes a chunk's length when it closes it
+        return (f"the file stops inside the chunk being written (byte {at} of {size}; no summary or footer: "
+                "the recorder did not close it)")
     if at >= size:  # the reader ran out of bytes: cut at a record boundary, or inside the last record
         cut = "" if isinstance(exc, EndOfFile) else "; its last record is cut short"
         return f"the file stops at byte {size} with no summary or footer (the recorder did not close it){cut}"

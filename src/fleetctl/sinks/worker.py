@@ -83,6 +83,7 @@ class QueuedSink(Sink):
         self._thread: threading.Thread | None = None
         self._ticks = 0  # ticks handed over so far, to stamp events with their tick
         self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
+        self._period_ns = 0
 
     @property
     def dropped(self) -> int:
@@ -98,6 +99,7 @@ class QueuedSink(Sink):
     # -------------------------------------------------------------- loop side
 
     def on_start(self, info: RunInfo) -> None:
+        self._period_ns = round(info.period_s * 1e9)
         work = self._open(info)  # fails here, before any robot moves, if it cannot start
         self._thread = threading.Thread(target=self._drain, args=(work,), name=self.thread_name, daemon=True)
         self._thread.start()
@@ -151,11 +153,30 @@ class QueuedSink(Sink):
 
     # -------------------------------------------------------------- worker side
 
+    def _yield_to_loop(self, rec: TickRecord, work_ns: int) -> None:
+        """On the wall clock, start no work that would still hold the interpreter when the
+        loop wakes for its next tick: wait until that tick is done instead. The loop then
+        never waits for this thread at its deadline (its lateness stays its own)."""
+        now = time.monotonic_ns()
+        if abs(now - rec.now_ns) > 10**9:  # not the host's monotonic clock: nothing to align with
+            return
+        period, guard = self._period_ns, 200_000
+        next_ns = rec.t_ns + period
+        if period <= 0:
+            return
+        while next_ns <= now:  # behind the loop: align with its coming deadline
+            next_ns += period
+        if now + work_ns + guard > next_ns:
+            busy = max(int(rec.compute_s * 1e9), 0) + guard  # the loop's own tick, after its deadline
+            time.sleep(min(period, next_ns + busy - now) * 1e-9)
+
     def _drain(self, work: Work) -> None:
         """Work through the queue until the stop item; always finishes."""
         cpu0, reason = time.thread_time(), "worker failed"
         last_idle = time.monotonic()
         origin: tuple[int, int] | None = None
+        tick_ns = idle_ns = 0  # how long the work of a tick, and of an idle call, takes (wall ns)
+        last: TickRecord | None = None
         items = self._queue
         try:
             while True:
@@ -171,13 +192,23 @@ class QueuedSink(Sink):
                 if kind == "tick":
                     if origin is None:
                         origin = (payload.now_ns, time.monotonic_ns())
+                    ahead = runs_ahead(origin, payload.now_ns)
+                    if not ahead:
+                        self._yield_to_loop(payload, tick_ns)
                     # Behind a real-time loop: skip the view to catch up.
-                    visual = items.qsize() < SHED_BACKLOG or runs_ahead(origin, payload.now_ns)
+                    visual = items.qsize() < SHED_BACKLOG or ahead
+                    t = time.monotonic_ns()
                     work.tick(payload, visual=visual)
+                    tick_ns = max(int(0.9 * tick_ns + 0.1 * (time.monotonic_ns() - t)), time.monotonic_ns() - t)
+                    last = payload
                 elif kind == "event":
                     work.event(payload, tick)
                 if time.monotonic() - last_idle >= work.idle_s:
+                    if last is not None and not runs_ahead(origin, last.now_ns):
+                        self._yield_to_loop(last, idle_ns)
+                    t = time.monotonic_ns()
                     work.idle()
+                    idle_ns = time.monotonic_ns() - t
                     last_idle = time.monotonic()
         except Exception:
             log.exception("sink failed", sink=self.thread_name)
