@@ -174,3 +174,84 @@ def test_operator_confirmation_is_an_event(lab4_path):
     gate.confirm_resume("R2")
     d = gate.check(_input(0.0))
     assert [(e.kind, e.robots) for e in d.events] == [("operator_resume", ("R2",))]
+
+
+def _with_counters(errors, **extra):
+    return RobotStatus(connected=True, link_age_s=0.05, battery_v=12.5, motors_enabled=True,
+                       counters={"frames": 1000 + errors, "bad_checksum": errors, **extra})
+
+
+def test_link_errors_growing_fast_raise_one_warning_per_second(lab4_path):
+    from fleetctl.reasons import EventKind
+
+    gate, _ = _gate(lab4_path)
+    events = []
+    # R2's link gains 1 error every 0.1 s (10 per second), R1's gains 1 every 0.25 s (4 per second)
+    for k in range(40):  # 4 s at 10 Hz
+        t = k * 0.1
+        statuses = [_with_counters(int(t / 0.25)), _with_counters(k, resyncs=k // 2), OK, OK]
+        events += [(t, e) for e in gate.check(_input(t, statuses=statuses)).events]
+    warned = [(t, e) for t, e in events if e.kind == EventKind.LINK_ERRORS]
+    assert warned and all(e.robots == ("R2",) and e.level == "warning" for _, e in warned)
+    times = [t for t, _ in warned]
+    assert all(b - a >= 1.0 - 1e-9 for a, b in zip(times, times[1:]))  # rate-limited
+    assert len(times) >= 3  # it keeps warning while the errors keep coming
+    first = warned[0][1]
+    assert first.data["errors"] > 5 and first.data["counters"]["bad_checksum"] > 0
+    assert first.data["counters"]["resyncs"] > 0
+    assert not gate.check(_input(4.0, statuses=[OK] * N)).stopped.any()  # a warning, not a stop
+
+
+def test_link_errors_counted_from_the_first_report_not_from_zero(lab4_path):
+    """A link that comes up with old errors in its cumulative counters is not flagged."""
+    gate, _ = _gate(lab4_path)
+    for k in range(20):
+        statuses = [_with_counters(500), OK, OK, OK]
+        assert not [e for e in gate.check(_input(k * 0.1, statuses=statuses)).events if e.kind == "link_errors"]
+    # then 6 errors at once: flagged
+    d = gate.check(_input(2.0, statuses=[_with_counters(506), OK, OK, OK]))
+    assert [e.robots for e in d.events if e.kind == "link_errors"] == [("R1",)]
+
+
+def test_the_distance_rule_finds_the_same_pairs_with_a_tree_as_among_all_pairs():
+    """Above DENSE_PAIRS_MAX robots the gate looks for close pairs with a KD-tree; the robots
+    it e-stops are those the all-pairs rule stops."""
+    from fleetctl.config.scenarios import scenario_fleet
+    from fleetctl.session import gate as gate_module
+
+    fleet = scenario_fleet("grid", 100)
+    ids = [r.id for r in fleet.robots]
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        z = rng.uniform(0, 4, (100, 2))  # dense enough for a few close pairs
+        z[rng.random(100) < 0.1] = np.nan  # some never seen
+        inp = GateInput(t=0.0, z=z, theta=rng.uniform(-3, 3, 100), v=rng.uniform(-0.5, 0.5, 100),
+                        w=rng.uniform(-2, 2, 100), fresh=np.ones(100, bool), statuses=[OK] * 100,
+                        send_failed=np.zeros(100, bool), lateness_s=0.0)
+        tree = SafetyGate(fleet, ids, np.full(100, 0.15)).check(inp)
+        dense_max = gate_module.DENSE_PAIRS_MAX
+        try:
+            gate_module.DENSE_PAIRS_MAX = 1000
+            dense = SafetyGate(fleet, ids, np.full(100, 0.15)).check(inp)
+        finally:
+            gate_module.DENSE_PAIRS_MAX = dense_max
+        assert tree.estop == dense.estop
+        assert (tree.stopped == dense.stopped).all()
+        assert trial or tree.estop  # the first configuration has close pairs: the test bites
+
+
+def test_close_pairs_are_every_pair_within_the_radius():
+    from scipy.spatial import cKDTree
+
+    from fleetctl.session.gate import close_pairs
+
+    rng = np.random.default_rng(7)
+    for trial in range(100):
+        n = int(rng.integers(2, 400))
+        z = rng.uniform(-5, 5, (n, 2)) * rng.uniform(0.05, 2.0)
+        if trial % 10 == 0:
+            z[: n // 2] = z[0]  # many points in one cell
+        r, s = close_pairs(z, 0.3)
+        assert (r < s).all()
+        found = sorted(zip(r.tolist(), s.tolist()))
+        assert found == sorted(map(tuple, cKDTree(z).query_pairs(0.3, output_type="ndarray").tolist()))

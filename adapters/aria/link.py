@@ -155,7 +155,7 @@ class AriaRobotLink(RobotLinkBase):
         self._write_now(command(Command.E_STOP), None)
 
     def _status(self) -> RobotStatus:
-        summary = _summary(self.link_counters())  # before the state lock, which it takes
+        counters = self.link_counters()  # before the state lock, which it takes
         now = time.monotonic()
         with self._state_lock:
             age = now - self._last_sip_t if self._last_sip_t is not None else math.inf
@@ -169,7 +169,8 @@ class AriaRobotLink(RobotLinkBase):
                 battery_v=self._battery_v,
                 stalled=self._stalled,
                 motors_enabled=self._motors_enabled,
-                detail=f"{self._detail}; {summary}",
+                detail=f"{self._detail}; {_summary(counters)}",
+                counters=counters,
             )
 
     def _close(self) -> None:

@@ -64,6 +64,7 @@ class RobotStatus:
     stalled: a wheel reports a stall.
     motors_enabled: the robot reports its motors enabled.
     detail: a short human-readable note (last error, robot model, ...).
+    counters: the link's cumulative counters (errors by kind, frames, bytes), if it keeps any.
     """
 
     connected: bool = False
@@ -75,3 +76,4 @@ class RobotStatus:
     stalled: bool = False
     motors_enabled: bool = False
     detail: str = ""
+    counters: Mapping[str, int] | None = None

@@ -8,13 +8,19 @@ stop (an e-stop for the distance rule). Every change of state is an
 :class:`~fleetctl.sinks.base.Event` carrying its :class:`~fleetctl.reasons.Hold`.
 
 The state is a boolean matrix (robot × reason), so a tick costs array operations, not a
-loop over robots.
+loop over robots: the links' statuses arrive as arrays (:class:`LinkStatuses`) and close
+pairs are found through a grid of cells above a few dozen robots, not among all n² pairs.
+
+A link that reports error counters (``RobotStatus.counters``) raises a ``link_errors``
+warning when they grow by more than :data:`LINK_ERRORS_MAX` within
+:data:`LINK_ERRORS_WINDOW_S`, at most once per robot per window: an early sign of a bad
+cable or radio, before the link is lost.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +37,16 @@ ROBOT_HOLDS = tuple(sorted((Hold.BATTERY, Hold.ESTOP, Hold.GEOFENCE, Hold.LINK_L
                             Hold.STALE_NEIGHBOUR, Hold.STALE_POSE, Hold.STALL), key=lambda h: h.value))
 _COL = {h: j for j, h in enumerate(ROBOT_HOLDS)}
 
+#: The counters of ``RobotStatus.counters`` that count errors (ARIA's link_counters names).
+ERROR_COUNTERS = ("bad_checksum", "resyncs", "timeouts", "rejected", "refused", "write_errors", "reconnects")
+#: More errors than this within LINK_ERRORS_WINDOW_S raise a link_errors warning.
+LINK_ERRORS_MAX = 5
+LINK_ERRORS_WINDOW_S = 1.0
+_ERROR_SLOTS = 10  # the window is tracked in slots of WINDOW / SLOTS
+
+#: Up to this many robots, the distance rule compares all pairs (cheaper than a tree).
+DENSE_PAIRS_MAX = 24
+
 
 @dataclass
 class GateInput:
@@ -45,7 +61,7 @@ class GateInput:
     v: np.ndarray
     w: np.ndarray
     fresh: np.ndarray
-    statuses: Sequence[RobotStatus]
+    statuses: Sequence[RobotStatus] | LinkStatuses
     send_failed: np.ndarray
     lateness_s: float
     distances: np.ndarray | None = None  # pairwise ‖z_r − z_s‖ (triu order), if the caller has them
@@ -61,24 +77,40 @@ class Decision:
 
 
 @dataclass(frozen=True)
-class _Statuses:
-    """The links' statuses as arrays over the fleet."""
+class LinkStatuses:
+    """The links' statuses as arrays over the fleet (what the gate reads of RobotStatus).
+
+    counters: per robot its ``RobotStatus.counters`` (None where it keeps none), or None
+    when no robot's link keeps any.
+    """
 
     lost: np.ndarray  # as the link reports it
     connected: np.ndarray
     battery_v: np.ndarray  # NaN: not reported
     stalled: np.ndarray
     motors: np.ndarray
+    counters: Sequence[Mapping[str, int] | None] | None = None
 
     @classmethod
-    def of(cls, statuses: Sequence[RobotStatus]) -> _Statuses:
-        lost = np.fromiter((s.lost for s in statuses), bool, len(statuses))
-        connected = np.fromiter((s.connected for s in statuses), bool, len(statuses))
-        battery = np.fromiter((math.nan if s.battery_v is None else s.battery_v for s in statuses), float,
-                              len(statuses))
-        stalled = np.fromiter((s.stalled for s in statuses), bool, len(statuses))
-        motors = np.fromiter((s.motors_enabled for s in statuses), bool, len(statuses))
-        return cls(lost, connected, battery, stalled, motors)
+    def of(cls, statuses: Sequence[RobotStatus]) -> LinkStatuses:
+        n = len(statuses)
+        lost = np.fromiter((s.lost for s in statuses), bool, n)
+        connected = np.fromiter((s.connected for s in statuses), bool, n)
+        battery = np.fromiter((math.nan if s.battery_v is None else s.battery_v for s in statuses), float, n)
+        stalled = np.fromiter((s.stalled for s in statuses), bool, n)
+        motors = np.fromiter((s.motors_enabled for s in statuses), bool, n)
+        counters = [s.counters for s in statuses]
+        return cls(lost, connected, battery, stalled, motors,
+                   counters if any(c is not None for c in counters) else None)
+
+    @classmethod
+    def empty(cls, n: int) -> LinkStatuses:
+        """n robots whose links have not reported: not connected (filled in by the caller)."""
+        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, math.nan),
+                   np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
+
+
+_Statuses = LinkStatuses  # the earlier private name
 
 
 class SafetyGate:
@@ -90,7 +122,7 @@ class SafetyGate:
         self.ids = tuple(ids)
         self.l = l
         n = len(ids)
-        self._pairs = pair_indices(n)
+        self._pairs = pair_indices(n) if n <= DENSE_PAIRS_MAX else None  # n² / 2 pairs: only for a few robots
         self.d = fleet.avoidance.d
         self.hard = self.cfg.hard_distance_m or 0.75 * self.d
         self.active = np.zeros((n, len(ROBOT_HOLDS)), dtype=bool)  # why each robot is stopped
@@ -104,6 +136,9 @@ class SafetyGate:
         self._pending_confirmations: list[int] = []
         self._overruns = 0
         self._on_time_since = math.nan
+        self._errors_at = np.full((n, _ERROR_SLOTS), -1, dtype=np.int64)  # error totals at slot starts
+        self._errors_slot = -1
+        self._errors_warned = np.full(n, -math.inf)  # t of each robot's last link_errors event
 
     def confirm_resume(self, robot_id: str) -> None:
         """The operator's confirmation that a reconnected robot may move again (from any
@@ -135,16 +170,18 @@ class SafetyGate:
             events.append(Event(inp.t, EventKind.OPERATOR_RESUME, "the operator confirmed the robot may resume",
                                 (self.ids[k],)))
         before, holds_before = self.active.copy(), set(self.holds)
-        status = _Statuses.of(inp.statuses)
+        status = inp.statuses if isinstance(inp.statuses, LinkStatuses) else LinkStatuses.of(inp.statuses)
         self._poses(inp)
         self._neighbours(inp)
         self._links(inp, status)
         events += self._health(inp, status)
+        if status.counters is not None:
+            events += self._link_errors(inp.t, status.counters)
         estop = self._distance(inp)
         self._fence(inp)
         self._overrun(inp)
         ending = self._policies(inp)
-        stopped = self.active.any(axis=1) | bool(self.holds)
+        stopped = _any_row(self.active) | bool(self.holds)
         events += self._changes(inp.t, before, holds_before)
         if ending:
             events.append(Event(inp.t, EventKind.STOP_ALL, ending.detail, level="error", cause=End.SAFETY))
@@ -163,7 +200,7 @@ class SafetyGate:
         if inp.heard_fresh is not None:
             self.active[:, _COL[Hold.STALE_NEIGHBOUR]] = ~inp.heard_fresh
 
-    def _links(self, inp: GateInput, status: _Statuses) -> None:
+    def _links(self, inp: GateInput, status: LinkStatuses) -> None:
         """Lost links stop their robot; a recovered one resumes by the configured rule."""
         lost, since = status.lost | inp.send_failed | ~status.connected, self._healthy_since
         since[lost] = math.nan
@@ -178,7 +215,7 @@ class SafetyGate:
             ok = inp.t - since >= self.cfg.link_resume_s
         self.active[:, col] = lost | (was & ~(recovering & ok))
 
-    def _health(self, inp: GateInput, status: _Statuses) -> list[Event]:
+    def _health(self, inp: GateInput, status: LinkStatuses) -> list[Event]:
         """Battery (warning once, stop latched), stall (latched), motors switched off."""
         warn, stop = self.cfg.battery_warn_v, self.cfg.battery_stop_v
         b = status.battery_v
@@ -195,7 +232,7 @@ class SafetyGate:
         self._motors(inp.t, status)
         return events
 
-    def _motors(self, t: float, status: _Statuses) -> None:
+    def _motors(self, t: float, status: LinkStatuses) -> None:
         """Motors switched off on the robot → commanded zero, so it does not leap to an old
         setpoint when they come back; resumes after pose_resume_s with motors on. A lost
         link is the link rule's."""
@@ -208,6 +245,34 @@ class SafetyGate:
         col = _COL[Hold.MOTORS_OFF]
         self.active[:, col] = (self.active[:, col] & ~(on & (t - since >= self.cfg.pose_resume_s))) | off
 
+    def _link_errors(self, t: float, counters: Sequence[Mapping[str, int] | None]) -> list[Event]:
+        """A warning when a link's error counters grew by more than LINK_ERRORS_MAX over the
+        last window (measured from the start of the slot a window ago, so between 0.9 and
+        1 window), rate-limited to one per robot per window. Counters are cumulative."""
+        totals = np.fromiter((-1 if c is None else sum(int(c.get(k, 0)) for k in ERROR_COUNTERS)
+                              for c in counters), np.int64, len(counters))
+        slot_s = LINK_ERRORS_WINDOW_S / _ERROR_SLOTS
+        slot = math.floor(t / slot_s)
+        hist = self._errors_at
+        new = (hist[:, 0] < 0) & (totals >= 0)
+        hist[new] = totals[new, None]  # first report: its totals are the baseline
+        if slot != self._errors_slot:
+            # slots skipped by a gap in ticks hold the totals of the gap's start
+            for j in range(max(self._errors_slot + 1, slot - _ERROR_SLOTS + 1), slot + 1):
+                hist[:, j % _ERROR_SLOTS] = np.where(totals >= 0, totals, -1)
+            self._errors_slot = slot
+        oldest = hist[:, (slot + 1) % _ERROR_SLOTS]
+        grown = np.where((totals >= 0) & (oldest >= 0), totals - np.minimum(oldest, totals), 0)
+        fire = (grown > LINK_ERRORS_MAX) & (t - self._errors_warned >= LINK_ERRORS_WINDOW_S)
+        events = []
+        for k in np.flatnonzero(fire):
+            self._errors_warned[k] = t
+            counts = {key: int(counters[k].get(key, 0)) for key in ERROR_COUNTERS}
+            events.append(Event(t, EventKind.LINK_ERRORS,
+                                f"{int(grown[k])} link errors within {LINK_ERRORS_WINDOW_S:g} s",
+                                (self.ids[k],), "warning", data={"errors": int(grown[k]), "counters": counts}))
+        return events
+
     def _ahead(self, inp: GateInput, horizon_s: float) -> np.ndarray:
         """Where the commanded (v, w) take the front points in ``horizon_s``."""
         return inp.z + front_velocity(inp.v, inp.w, inp.theta, self.l) * horizon_s
@@ -218,14 +283,25 @@ class SafetyGate:
         at the commanded velocities, so that the robots brake before the limit. (Above d
         the law itself keeps the pair apart; a straight-line prediction there would only
         cry wolf during the avoidance manoeuvres.)"""
-        r, s = self._pairs
         seen = ~np.isnan(inp.z[:, 0])
-        both = seen[r] & seen[s]
-        if not both.any():
-            return []
-        now = pairwise_distances(inp.z) if inp.distances is None else inp.distances
-        later = pairwise_distances(self._ahead(inp, self.cfg.distance_lookahead_s))
-        close = np.flatnonzero(both & ((now < self.hard) | ((now < self.d) & (later < self.hard))))
+        if len(self.ids) <= DENSE_PAIRS_MAX:
+            r, s = self._pairs
+            both = seen[r] & seen[s]
+            if not both.any():
+                return []
+            now = pairwise_distances(inp.z) if inp.distances is None else inp.distances
+            later = pairwise_distances(self._ahead(inp, self.cfg.distance_lookahead_s))
+            close = np.flatnonzero(both & ((now < self.hard) | ((now < self.d) & (later < self.hard))))
+        else:
+            # both rules need the pair closer than max(hard, d) now: only those are checked
+            idx = np.flatnonzero(seen)
+            if len(idx) < 2:
+                return []
+            r, s = close_pairs(inp.z[idx], max(self.hard, self.d))
+            r, s = idx[r], idx[s]
+            now = _distance(inp.z, r, s)
+            ahead = self._ahead(inp, self.cfg.distance_lookahead_s)
+            close = np.flatnonzero((now < self.hard) | ((now < self.d) & (_distance(ahead, r, s) < self.hard)))
         if len(close) == 0:
             return []
         hit = np.zeros(len(self.ids), dtype=bool)
@@ -257,11 +333,12 @@ class SafetyGate:
 
     def _policies(self, inp: GateInput) -> Ending | None:
         for hold, policy in ((Hold.STALE_POSE, self.cfg.on_stale_pose), (Hold.LINK_LOST, self.cfg.on_link_lost)):
-            affected = [self.ids[k] for k in np.flatnonzero(self.held(hold))]
+            held = self.held(hold)
             if policy == "hold_all":
-                (self.holds.add if affected else self.holds.discard)(hold)
-            elif policy == "stop_all" and affected:
-                return Ending(End.SAFETY, f"{hold.value} ({', '.join(affected)}) with policy stop_all")
+                (self.holds.add if held.any() else self.holds.discard)(hold)
+            elif policy == "stop_all" and held.any():
+                affected = ", ".join(self.ids[k] for k in np.flatnonzero(held))
+                return Ending(End.SAFETY, f"{hold.value} ({affected}) with policy stop_all")
         # a pose source that delivers nothing has every robot stale: all are stopped already
         (self.holds.add if not inp.fresh.any() else self.holds.discard)(Hold.NO_POSES)
         if self.cfg.on_hard_distance == "all" and self.held(Hold.ESTOP).any():
@@ -270,7 +347,7 @@ class SafetyGate:
 
     def _changes(self, t: float, before: np.ndarray, holds_before: set[Hold]) -> list[Event]:
         out = []
-        for k in np.flatnonzero((before != self.active).any(axis=1)):
+        for k in np.flatnonzero(_any_row(before != self.active)):
             rid = (self.ids[k],)
             for j in np.flatnonzero(self.active[k] & ~before[k]):
                 h = ROBOT_HOLDS[j]
@@ -283,3 +360,62 @@ class SafetyGate:
         for h in sorted(holds_before - self.holds, key=lambda h: h.value):
             out.append(Event(t, EventKind.RELEASE, f"hold cleared: {h.value}", self.ids, cause=h))
         return out
+
+
+def _distance(z: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
+    """‖z_r − z_s‖ for the given pairs, m."""
+    d = z[r] - z[s]
+    return np.hypot(d[:, 0], d[:, 1])
+
+
+#: The cells a cell's pairs are looked for in: itself and half its 8 neighbours, so each
+#: pair of cells is visited once.
+_CELL_OFFSETS = ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1))
+
+
+def close_pairs(z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(r, s), r < s, of every pair of points (k×2, finite) at most ``radius`` apart.
+
+    Points are sorted into square cells of side ``radius``; a pair can only lie in one
+    cell or two neighbouring ones, so the work grows with the points and their close
+    neighbours, not with all k² pairs (the same pairs as a KD-tree's ``query_pairs``, at
+    a fraction of its cost for a fleet spread over an arena).
+    """
+    n = len(z)
+    cell = np.floor(z / radius).astype(np.int64)
+    cell -= cell.min(axis=0)
+    width = int(cell[:, 1].max()) + 3  # a column of padding on each side: no wrap-around
+    key = cell[:, 0] * width + cell[:, 1] + 1
+    order = np.argsort(key, kind="stable")
+    sorted_key = key[order]
+    rows, cols = [], []
+    for dx, dy in _CELL_OFFSETS:
+        target = sorted_key + (dx * width + dy)
+        hi = np.searchsorted(sorted_key, target, "right")
+        if dx == 0 and dy == 0:
+            lo = np.arange(1, n + 1)  # within its own cell: only the points after this one
+            hi = np.maximum(hi, lo)
+        else:
+            lo = np.searchsorted(sorted_key, target, "left")
+        count = hi - lo
+        total = int(count.sum())
+        if total:
+            start = np.cumsum(count) - count
+            rows.append(order[np.repeat(np.arange(n), count)])
+            cols.append(order[np.arange(total) - np.repeat(start - lo, count)])
+    if not rows:
+        none = np.zeros(0, dtype=np.intp)
+        return none, none
+    r, s = np.concatenate(rows), np.concatenate(cols)
+    d = z[r] - z[s]
+    keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius
+    r, s = r[keep], s[keep]
+    return np.minimum(r, s), np.maximum(r, s)
+
+
+def _any_row(a: np.ndarray) -> np.ndarray:
+    """``a.any(axis=1)`` of a C-contiguous boolean matrix; 8 columns read as one 64-bit word
+    (numpy's boolean reduction over short rows costs more than the rest of a rule)."""
+    if a.shape[1] == 8 and a.flags.c_contiguous:
+        return a.view(np.uint64)[:, 0] != 0
+    return a.any(axis=1)
