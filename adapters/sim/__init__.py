@@ -4,11 +4,18 @@ The robots integrate the unicycle exactly between commands (constant (v, w) arcs
 pose source samples the world like a mocap system would, with optional noise, latency and
 frame loss (the fleet file's ``sim`` section). Both stamp times with the run's clock, so a
 dry run on a simulated clock and a real-time run take the same path.
+
+At scale the fleet, not the robot, is the unit: a frame's bodies are a view over the
+world's arrays (:class:`BodyArrays`, built into ``BodyPose`` objects only when read one
+by one), and the links declare the ``fleet_links`` capability, through which the loop
+sends every command and reads every status as arrays in one call (:class:`SimFleetLinks`).
+Each link still works alone, as any robot link does.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,9 +32,41 @@ from fleetctl import (
     integrate_arc,
 )
 
-__all__ = ["SimPoseSource", "SimRobotLink", "SimWorld"]
+__all__ = ["BodyArrays", "SimFleetLinks", "SimPoseSource", "SimRobotLink", "SimWorld"]
 
 _WORLD_KEY = "sim.world"
+
+#: The capability of a link that belongs to a fleet-level link object (``fleet_links()``):
+#: the loop then sends and reads statuses for all its robots at once.
+FLEET_LINKS = "fleet_links"
+
+
+class BodyArrays(Mapping):
+    """A frame's bodies as arrays: ``names`` (k), ``pose`` (k×3: x, y m, θ rad, control
+    frame) and ``valid`` (k), read as a Mapping of :class:`BodyPose` on demand. A consumer
+    that knows it (the loop) takes ``arrays()`` and never builds the objects."""
+
+    __slots__ = ("names", "pose", "valid", "_index")
+
+    def __init__(self, names: tuple[str, ...], pose: np.ndarray, valid: np.ndarray, index: dict[str, int]):
+        self.names, self.pose, self.valid, self._index = names, pose, valid, index
+
+    def arrays(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
+        return self.names, self.pose, self.valid
+
+    def __getitem__(self, name: str) -> BodyPose:
+        k = self._index[name]
+        x, y, th = self.pose[k]
+        return BodyPose(float(x), float(y), float(th), bool(self.valid[k]))
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
 
 
 @dataclass
@@ -82,6 +121,12 @@ class SimWorld:
         self.advance()
         self.cmd[self.index[robot_id]] = (v, w)
 
+    def command_many(self, rows: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
+        """Commands for the robots ``rows`` (world order), all at one instant."""
+        self.advance()
+        self.cmd[rows, 0] = v
+        self.cmd[rows, 1] = w
+
     def snapshot_at(self, t_ns: int) -> _Snapshot:
         """The newest snapshot taken at or before t_ns (the oldest kept, if none)."""
         for snap in reversed(self.history):
@@ -98,7 +143,9 @@ class SimPoseSource(PoseSourceBase):
         self._context = context
         self._sim = context.fleet.sim
         self._rng = np.random.default_rng(self._sim.seed)
-        self._bodies = [(r.body_key, r.id) for r in context.fleet.robots]
+        self._names = tuple(r.body_key for r in context.fleet.robots)  # world order
+        self._name_index = {name: k for k, name in enumerate(self._names)}
+        self._valid = np.ones(len(self._names), dtype=bool)
         self._world: SimWorld | None = None
         self._last: PoseFrame | None = None
         self._frames = 0
@@ -119,7 +166,8 @@ class SimPoseSource(PoseSourceBase):
         if self._sim.noise_m or self._sim.noise_rad:
             noise = self._rng.normal(0.0, 1.0, pose.shape) * (self._sim.noise_m, self._sim.noise_m, self._sim.noise_rad)
             pose = pose + noise
-        bodies = {body: BodyPose(*map(float, pose[world.index[rid]]), True) for body, rid in self._bodies}
+        # a snapshot's array is never written after it is taken, so the frame may share it
+        bodies = BodyArrays(self._names, pose, self._valid, self._name_index)
         self._frames += 1
         self._last = PoseFrame(bodies, snap.t_ns, now, self._frames, {"simulated": self._sim.latency_s})
         return self._last
@@ -128,16 +176,81 @@ class SimPoseSource(PoseSourceBase):
         return {"frames": self._frames, "lost": self._lost}
 
 
+class SimFleetLinks:
+    """Every simulated robot of one world as arrays (the ``fleet_links`` capability).
+
+    ids: the robots, world order. ``member(robot_id)``: the link object it speaks for (a
+    wrapper around that link is not it, so the loop drives the wrapper robot by robot).
+    ``send(rows, v, w)`` commands the robots ``rows`` (indices
+    into ids) and returns which of them could not be commanded (a closed link);
+    ``statuses()`` the links' status fields as arrays over ids; ``status(k)`` one robot's
+    :class:`RobotStatus` from such arrays.
+    """
+
+    def __init__(self, world: SimWorld):
+        self.world = world
+        self.ids = tuple(world.ids)
+        n = len(self.ids)
+        self.opened = np.zeros(n, dtype=bool)  # connect() was called
+        self.closed = np.zeros(n, dtype=bool)
+        self._members: dict[str, SimRobotLink] = {}
+
+    def member(self, robot_id: str) -> SimRobotLink | None:
+        return self._members.get(robot_id)
+
+    @classmethod
+    def of(cls, world: SimWorld) -> SimFleetLinks:
+        links = getattr(world, "_fleet_links", None)
+        if links is None:
+            links = world._fleet_links = cls(world)
+        return links
+
+    def send(self, rows: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        failed = self.closed[rows]
+        ok = ~failed
+        self.world.command_many(rows[ok], v[ok], w[ok])
+        return failed
+
+    def statuses(self) -> dict[str, np.ndarray]:
+        up = self.opened & ~self.closed
+        n = len(self.ids)
+        return {
+            "connected": up, "lost": np.zeros(n, dtype=bool), "link_age_s": np.where(self.opened, 0.0, np.inf),
+            "battery_v": np.full(n, np.nan), "stalled": np.zeros(n, dtype=bool), "motors_enabled": up,
+            "odometry": self.world.pose.copy(), "known": self.opened.copy(),
+        }
+
+    @staticmethod
+    def status(arrays: Mapping[str, np.ndarray], k: int) -> RobotStatus:
+        """What ``SimRobotLink.status()`` reported when ``arrays`` were read."""
+        if not arrays["known"][k]:
+            return RobotStatus()
+        x, y, th = arrays["odometry"][k]
+        up = bool(arrays["connected"][k])
+        return RobotStatus(connected=up, link_age_s=0.0, odometry=(float(x), float(y), float(th)),
+                           motors_enabled=up, detail="simulated")
+
+
 class SimRobotLink(RobotLinkBase):
     """A loopback robot: commands move the simulated world's robot exactly."""
+
+    capabilities = frozenset({FLEET_LINKS})
 
     def __init__(self, robot, settings, context: AdapterContext):
         super().__init__(robot.id)
         self._context = context
         self._world: SimWorld | None = None
+        self._fleet: SimFleetLinks | None = None
 
     def _connect(self) -> None:
         self._world = SimWorld.of(self._context)
+        self._fleet = SimFleetLinks.of(self._world)
+        self._fleet.opened[self._world.index[self.robot_id]] = True
+        self._fleet._members[self.robot_id] = self
+
+    def fleet_links(self) -> SimFleetLinks | None:
+        """The fleet-level links this robot belongs to (None before ``connect``)."""
+        return self._fleet
 
     def _send(self, v: float, w: float) -> None:
         self._world.command(self.robot_id, v, w)
@@ -145,6 +258,10 @@ class SimRobotLink(RobotLinkBase):
     def _stop(self) -> None:
         if self._world is not None:
             self._world.command(self.robot_id, 0.0, 0.0)
+
+    def _close(self) -> None:
+        if self._fleet is not None:
+            self._fleet.closed[self._world.index[self.robot_id]] = True
 
     def _status(self) -> RobotStatus:
         if self._world is None:

@@ -7,6 +7,18 @@ Deadlines advance by one period from the previous deadline on the loop's clock (
 ``sleep(period)``), so compute time does not accumulate as drift; lateness and compute
 time are measured every tick. Whatever ends the loop (duration, operator stop, an error),
 every link is told to stop and is closed.
+
+A tick's cost is arrays over the fleet, not a loop over robots, wherever the adapters
+allow it (both are duck-typed, so an adapter needs nothing from this module):
+
+- a frame whose ``bodies`` has ``arrays() -> (names, pose k×3, valid k)`` is copied into
+  the fleet's arrays at once (else body by body, as a NatNet frame is);
+- links that declare :data:`FLEET_LINKS` and return a fleet-level object from
+  ``fleet_links()`` (whose ``member(robot_id)`` is that very link) are commanded with one ``send(rows, v, w) -> failed`` and read with one
+  ``statuses() -> arrays`` per group (``status(arrays, k)`` builds one RobotStatus on
+  demand, for a sink that reads ``TickRecord.link_status``); other links, one call each;
+- the all-pairs distances of ``TickRecord.distances`` (n²/2 of them) are computed only
+  when a sink needs them (a sink without ``needs_distances = False`` does).
 """
 
 from __future__ import annotations
@@ -14,7 +26,7 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 
 import numpy as np
 import structlog
@@ -27,14 +39,17 @@ from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
 from fleetctl.session.clock import Clock
-from fleetctl.session.gate import GateInput, SafetyGate
+from fleetctl.session.gate import GateInput, LinkStatuses, SafetyGate
 from fleetctl.sinks.base import Event, Sink, TickRecord
-from fleetctl.types import PoseFrame
+from fleetctl.types import PoseFrame, RobotStatus
 
 log = structlog.get_logger(__name__)
 
 #: How long stop_all waits for each link to close, s.
 CLOSE_TIMEOUT_S = 3.0
+
+#: The capability of a link that belongs to a fleet-level link object (``fleet_links()``).
+FLEET_LINKS = "fleet_links"
 
 
 class FleetPoses:
@@ -49,12 +64,20 @@ class FleetPoses:
         self.seen = np.zeros(n, dtype=bool)  # ever tracked
         self.tracked = np.zeros(n, dtype=bool)  # tracked in the newest frame
         self._frame_ns = -(2**62)
+        self._index = {body: k for k, body in enumerate(self.bodies)}
+        self._names: tuple | None = None  # the body names of the last array frame, and where they go
+        self._rows = self._cols = np.zeros(0, dtype=np.intp)
 
     def update(self, frame: PoseFrame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(fresh, age s) per robot. Fresh: tracked and younger than the timeout; a body the
         newest frame marks untracked is stale at once, not after the timeout."""
         if frame.capture_ns > self._frame_ns:
             self._frame_ns = frame.capture_ns
+            arrays = getattr(frame.bodies, "arrays", None)
+            if arrays is not None:
+                self._update_arrays(*arrays(), frame.capture_ns)
+                age = (now_ns - self.pose_ns) * 1e-9
+                return self.seen & self.tracked & (age <= self.timeout_s), age
             for k, body in enumerate(self.bodies):
                 pose = frame.bodies.get(body)
                 if pose is None:
@@ -66,6 +89,55 @@ class FleetPoses:
                     self.seen[k] = True
         age = (now_ns - self.pose_ns) * 1e-9
         return self.seen & self.tracked & (age <= self.timeout_s), age
+
+    def _update_arrays(self, names: tuple, pose: np.ndarray, valid: np.ndarray, capture_ns: int) -> None:
+        """The body-by-body update above, for a frame given as arrays (same values)."""
+        if names is not self._names:
+            found = [(self._index[name], j) for j, name in enumerate(names) if name in self._index]
+            self._rows = np.array([k for k, _ in found], dtype=np.intp)
+            self._cols = np.array([j for _, j in found], dtype=np.intp)
+            self._names = names
+        rows, cols = self._rows, self._cols
+        ok = valid[cols]
+        self.tracked[rows] = ok
+        rows, cols = rows[ok], cols[ok]
+        self.pose[rows] = pose[cols]
+        self.pose_ns[rows] = capture_ns
+        self.seen[rows] = True
+
+
+class _LinkGroup:
+    """Robots whose links share one fleet-level link object: rows (the loop's order) and
+    their indices in the object's ``ids``."""
+
+    def __init__(self, fleet_links, rows: list[int], local: list[int]):
+        self.links = fleet_links
+        self.rows = np.array(rows, dtype=np.intp)
+        self.local = np.array(local, dtype=np.intp)
+
+
+class _StatusView(Mapping):
+    """``TickRecord.link_status``: robot id → RobotStatus, the fleet-level groups' built
+    only when read (a sink that reads none costs nothing)."""
+
+    __slots__ = ("_ids", "_index", "_objects", "_owner", "_arrays")
+
+    def __init__(self, ids, index, objects, owner, arrays):
+        self._ids, self._index, self._objects, self._owner, self._arrays = ids, index, objects, owner, arrays
+
+    def __getitem__(self, rid: str) -> RobotStatus:
+        k = self._index[rid]
+        status = self._objects[k]
+        if status is None:
+            group, local = self._owner[k]
+            status = self._objects[k] = group.links.status(self._arrays[group], local)
+        return status
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._ids)
+
+    def __len__(self) -> int:
+        return len(self._ids)
 
 
 class ControlLoop:
@@ -90,6 +162,10 @@ class ControlLoop:
         self.broadcast = Broadcast.silent(len(self.ids))  # what every robot published last tick
         self.safety = SafetyGate(fleet, self.ids, self.l)
         self._send_failed = np.zeros(len(self.ids), dtype=bool)
+        self._index = {rid: k for k, rid in enumerate(self.ids)}
+        self._groups: list[_LinkGroup] | None = None  # resolved at the first tick (links connect first)
+        self._single: list[int] = []
+        self._owner: dict[int, tuple[_LinkGroup, int]] = {}
         self._stop_request: Ending | None = None
         self.t0_ns = clock.now_ns()
         self.ticks = 0
@@ -135,9 +211,16 @@ class ControlLoop:
         Each link gets its own thread (stop, then close), so a stuck link delays no other
         robot's stop; each is waited for at most CLOSE_TIMEOUT_S.
         """
+        grouped = {rid: g for g in (self._groups or ()) for rid in (self.ids[k] for k in g.rows)}
+        alone = [(rid, link) for rid, link in self.links.items() if rid not in grouped]
+        # a fleet-level group is in-process and never blocks: one worker stops all its robots
+        batches = [[(self.ids[k], self.links[self.ids[k]]) for k in g.rows] for g in (self._groups or ())]
         workers = [
             threading.Thread(target=_stop_and_close, args=(rid, link), name=f"stop-{rid}", daemon=True)
-            for rid, link in self.links.items()
+            for rid, link in alone
+        ] + [
+            threading.Thread(target=_stop_and_close_all, args=(batch,), name=f"stop-group-{j}", daemon=True)
+            for j, batch in enumerate(batches) if batch
         ]
         for worker in workers:
             worker.start()
@@ -171,8 +254,12 @@ class ControlLoop:
         sensed = np.where(seen[:, None], z, np.nan)
         out, sent = self.law.step(t, self.broadcast.heard(z, th), sensed)
         v, w, u, saturated = unicycle_command(out.u, th, self.l, self.v_max, self.w_max)
-        statuses = [link.status() for link in self.links.values()]
-        distances = pairwise_distances(z)  # once a tick, for the gate and the sinks
+        if self._groups is None:
+            self._group_links()
+        statuses, link_status = self._statuses()
+        # all pairs only for a sink that wants them (once a tick, shared with the gate)
+        wanted = any(getattr(sink, "needs_distances", True) for sink in self.sinks)
+        distances = pairwise_distances(z) if wanted else None
         decision = self.safety.check(
             GateInput(t, sensed, th, v, w, fresh, statuses, self._send_failed, lateness_s, distances)
         )
@@ -189,27 +276,96 @@ class ControlLoop:
             target=out.target, nominal=out.nominal, repulsive=out.repulsive, u=u, v=v, w=w,
             saturated=saturated & ~decision.stopped, stopped=decision.stopped, lateness_s=lateness_s,
             compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns, frame=frame,
-            link_status=dict(zip(self.ids, statuses)),
-            send_failed=tuple(rid for rid, failed in zip(self.ids, self._send_failed) if failed),
+            link_status=link_status,
+            send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)),
             source_status=dict(self.source.status()),
         )
         for sink in self.sinks:
             sink.on_tick(record)
         self.ticks += 1
 
-    def _send(self, v: np.ndarray, w: np.ndarray, estop: list[int]) -> None:
-        """Send every command; a link that fails is reported to the gate next tick."""
+    def _group_links(self) -> None:
+        """Sort the links into fleet-level groups (one call per group a tick) and the rest."""
+        groups: dict[int, tuple] = {}
+        single = []
         for k, rid in enumerate(self.ids):
             link = self.links[rid]
-            try:
-                if k in estop and ESTOP in link.capabilities:
+            fleet_links = link.fleet_links() if FLEET_LINKS in getattr(link, "capabilities", ()) else None
+            if fleet_links is None or fleet_links.member(rid) is not link:  # e.g. a wrapper
+                single.append(k)
+                continue
+            entry = groups.setdefault(id(fleet_links), (fleet_links, [], []))
+            entry[1].append(k)
+            entry[2].append(fleet_links.ids.index(rid))
+        self._groups = [_LinkGroup(*entry) for entry in groups.values()]
+        self._single = single
+        self._owner = {int(k): (g, int(j)) for g in self._groups for k, j in zip(g.rows, g.local)}
+
+    def _statuses(self) -> tuple[Sequence[RobotStatus] | LinkStatuses, Mapping[str, RobotStatus]]:
+        """The gate's statuses and the record's robot id → status mapping."""
+        if not self._groups:
+            statuses = [self.links[rid].status() for rid in self.ids]
+            return statuses, dict(zip(self.ids, statuses))
+        n = len(self.ids)
+        out = LinkStatuses.empty(n)
+        objects: list[RobotStatus | None] = [None] * n
+        arrays = {}
+        for g in self._groups:
+            a = arrays[g] = g.links.statuses()
+            out.connected[g.rows] = a["connected"][g.local]
+            out.lost[g.rows] = a["lost"][g.local]
+            out.battery_v[g.rows] = a["battery_v"][g.local]
+            out.stalled[g.rows] = a["stalled"][g.local]
+            out.motors[g.rows] = a["motors_enabled"][g.local]
+        if self._single:
+            ones = [self.links[self.ids[k]].status() for k in self._single]
+            part = LinkStatuses.of(ones)
+            rows = np.array(self._single, dtype=np.intp)
+            for name in ("connected", "lost", "battery_v", "stalled", "motors"):
+                getattr(out, name)[rows] = getattr(part, name)
+            if part.counters is not None:
+                counters = [None] * n
+                for k, c in zip(self._single, part.counters):
+                    counters[k] = c
+                out = LinkStatuses(out.lost, out.connected, out.battery_v, out.stalled, out.motors, counters)
+            for k, status in zip(self._single, ones):
+                objects[k] = status
+        return out, _StatusView(self.ids, self._index, objects, self._owner, arrays)
+
+    def _send(self, v: np.ndarray, w: np.ndarray, estop: list[int]) -> None:
+        """Send every command; a link that fails is reported to the gate next tick."""
+        for k in estop:  # a group's robot with an e-stop: the e-stop alone, its zero goes with the group
+            link = self.links[self.ids[k]]
+            if k in self._owner and ESTOP in link.capabilities:
+                try:
                     link.estop()
-                link.send(v[k], w[k])
-                self._send_failed[k] = False
+                except FleetError as exc:
+                    log.warning("e-stop failed", robot=self.ids[k], error=str(exc))
+        for g in self._groups or ():
+            try:
+                failed = np.asarray(g.links.send(g.local, v[g.rows], w[g.rows]), dtype=bool)
             except FleetError as exc:
-                if not self._send_failed[k]:
-                    log.warning("send failed", robot=rid, error=str(exc))
-                self._send_failed[k] = True
+                log.warning("send failed", robots=[self.ids[k] for k in g.rows], error=str(exc))
+                failed = np.ones(len(g.rows), dtype=bool)
+            for k in g.rows[failed & ~self._send_failed[g.rows]]:
+                log.warning("send failed", robot=self.ids[k], error="link closed")
+            self._send_failed[g.rows] = failed
+        stops = set(estop)
+        for k in (range(len(self.ids)) if self._groups is None else self._single):
+            self._send_one(k, v, w, estop=k in stops)
+
+    def _send_one(self, k: int, v: np.ndarray, w: np.ndarray, estop: bool) -> None:
+        rid = self.ids[k]
+        link = self.links[rid]
+        try:
+            if estop and ESTOP in link.capabilities:
+                link.estop()
+            link.send(v[k], w[k])
+            self._send_failed[k] = False
+        except FleetError as exc:
+            if not self._send_failed[k]:
+                log.warning("send failed", robot=rid, error=str(exc))
+            self._send_failed[k] = True
 
     def emit_event(self, event: Event) -> None:
         """Log an event and hand it to every sink."""
@@ -221,6 +377,11 @@ class ControlLoop:
 
 def _or_inf(limit: float | None) -> float:
     return math.inf if limit is None else limit
+
+
+def _stop_and_close_all(batch: list[tuple[str, RobotLink]]) -> None:
+    for robot_id, link in batch:
+        _stop_and_close(robot_id, link)
 
 
 def _stop_and_close(robot_id: str, link: RobotLink) -> None:
