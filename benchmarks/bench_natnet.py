@@ -71,7 +71,7 @@ def receive_path(n_bodies: int):
     ctx = AdapterContext(fleet=types.SimpleNamespace(robots=robots), clock=MonotonicClock())
     source = NatNetPoseSource({"clock_frequency_hz": 3_312_787}, ctx)
     source._resolve()
-    source._sequence.accept = lambda number, capture: True  # every repeat is "new"
+    source._sequence.accept = lambda *frame: True  # every repeat is "new"
     lay = layout_for((3, 0))
     t = [0]
 

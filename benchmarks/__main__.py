@@ -1,0 +1,287 @@
+"""fleetctl's benchmarks in one table, each figure beside a baseline measured in the same run.
+
+    .venv/bin/python -m benchmarks [--quick] [--json] [--only tick,pacing,natnet,latency]
+
+- tick: the cost of one tick's work (poses, law, (v, w) mapping, safety gate, sending to
+  the simulated links; sinks excluded) on a simulated clock at N = 8, 100, 1000: median
+  and p99, against the same tick with an all-pairs (O(N²)) repulsion and distance rule,
+  whose commands are checked equal to ours (to 1e-9 relative: sums in another order).
+- pacing: the loop on the wall clock, 100, 500 and 1000 Hz at N = 8 and 100 Hz at
+  N = 1000: achieved rate and lateness p50/p99/max, against a loop that sleeps one
+  period after each tick's work.
+- natnet: decoding the real NatNet 3.0 captures and synthetic frames of 8 and 100 bodies,
+  against the PyPI natnet 0.3.0 on the same bytes (see bench_natnet.py).
+- latency: NatNet streamer → fleetctl → AmigoBot emulator on loopback (tools.fakelab):
+  from a frame's send to the first command the robot receives from the tick that used it,
+  p50/p99, and that less the time the ARIA link held the command for its rate limit.
+
+Exit status 0 always (figures are for reading; targets are printed beside them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import structlog
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from fleetctl.config.scenarios import scenario_fleet  # noqa: E402
+from fleetctl.control import law as law_module  # noqa: E402
+from fleetctl.session import gate as gate_module  # noqa: E402
+from fleetctl.session.adapters import open_adapters  # noqa: E402
+from fleetctl.session.clock import MonotonicClock, SimClock  # noqa: E402
+from fleetctl.session.loop import ControlLoop  # noqa: E402
+from fleetctl.sinks.base import Sink  # noqa: E402
+
+ROWS: list[dict] = []
+
+
+def row(section: str, case: str, ours: float, base: float | None, unit: str, target: str = "",
+        ok: bool | None = None, base_name: str = "", note: str = "") -> None:
+    ratio = None if base is None or not ours else base / ours
+    ROWS.append({"section": section, "case": case, "ours": ours, "baseline": base, "unit": unit,
+                 "ratio": ratio, "target": target, "ok": ok, "baseline_name": base_name, "note": note})
+
+
+# ------------------------------------------------------------------ tick cost
+
+
+class _Timing(Sink):
+    needs_distances = False  # what a tick costs without a sink that asks for all n² distances
+
+    def __init__(self):
+        self.compute, self.late, self.now_ns, self.v, self.w = [], [], [], [], []
+
+    def on_tick(self, rec):
+        self.compute.append(rec.compute_s)
+        self.late.append(rec.lateness_s)
+        self.now_ns.append(rec.now_ns)
+        self.v.append(rec.v.copy())
+        self.w.append(rec.w.copy())
+
+
+def _fleet(n: int, rate_hz: float = 100.0):
+    return scenario_fleet("ring" if n < 9 else "grid", n, rate_hz)
+
+
+def _loop(fleet, clock, keep_commands: bool = True):
+    source, links, _, _ = open_adapters(fleet, clock, dry_run=True)
+    source.start()
+    for link in links.values():
+        link.connect()
+    timing = _Timing()
+    if not keep_commands:
+        timing.v = timing.w = _Discard()
+    return ControlLoop(fleet, source, links, clock, [timing], log_events=False), timing, source
+
+
+class _Discard(list):
+    def append(self, _):
+        pass
+
+
+def dense_repulsion(z, field, active=None):
+    """The law's repulsion over all n² pairs (the textbook form): the baseline."""
+    psi = np.zeros_like(z)
+    if not field.enabled or len(z) < 2:
+        return psi
+    idx = np.arange(len(z)) if active is None else np.flatnonzero(active)
+    p = z[idx]
+    diff = p[:, None, :] - p[None, :, :]
+    beta = np.hypot(diff[..., 0], diff[..., 1])
+    np.fill_diagonal(beta, np.inf)
+    gain = field.epsilon * law_module.rho(beta, field.d, field.width, field.rho_max)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        unit = np.nan_to_num(diff / beta[..., None])
+    psi[idx] = np.einsum("rs,rsk->rk", gain, unit) @ law_module.P_FOCUS.T
+    return psi
+
+
+@contextlib.contextmanager
+def all_pairs():
+    """The O(N²) tick: all-pairs repulsion, all-pairs distance rule, all distances computed."""
+    saved = law_module.repulsion, gate_module.DENSE_PAIRS_MAX
+    law_module.repulsion, gate_module.DENSE_PAIRS_MAX = dense_repulsion, 10**9
+    _Timing.needs_distances = True
+    try:
+        yield
+    finally:
+        law_module.repulsion, gate_module.DENSE_PAIRS_MAX = saved
+        _Timing.needs_distances = False
+
+
+def tick_cost(n: int, seconds: float) -> tuple[np.ndarray, list, list]:
+    loop, timing, source = _loop(_fleet(n), SimClock())
+    loop.run(seconds)
+    source.close()
+    return np.array(timing.compute[1:]) * 1e6, timing.v, timing.w  # the first tick builds caches
+
+
+def bench_tick(quick: bool) -> None:
+    targets = {8: 100.0, 1000: 2000.0}
+    for n in (8, 100, 1000):
+        seconds = (1.0 if n == 1000 else 3.0) if quick else (5.0 if n == 1000 else 20.0)
+        ours, v, w = tick_cost(n, seconds)
+        with all_pairs():
+            base, vb, wb = tick_cost(n, seconds if n < 1000 else seconds / 2)
+        k = min(len(v), len(vb))
+        same = all(np.allclose(a, b, rtol=1e-9, atol=1e-12) for a, b in zip(v[:k] + w[:k], vb[:k] + wb[:k]))
+        med, p99 = float(np.median(ours)), float(np.percentile(ours, 99))
+        t = targets.get(n)
+        row("tick", f"N = {n:4d} median", med, float(np.median(base)), "µs",
+            f"≤ {t:g} µs" + (", ≥ 20× all-pairs" if n == 1000 else "") if t else "",
+            None if t is None else med <= t and (n != 1000 or np.median(base) / med >= 20), "all-pairs tick",
+            "same commands" if same else "COMMANDS DIFFER")
+        row("tick", f"N = {n:4d} p99", p99, float(np.percentile(base, 99)), "µs", base_name="all-pairs tick")
+
+
+# ------------------------------------------------------------------ pacing
+
+
+def paced(n: int, rate_hz: float, seconds: float) -> dict:
+    loop, timing, source = _loop(_fleet(n, rate_hz), MonotonicClock(), keep_commands=False)
+    loop.run(seconds)
+    source.close()
+    late = np.array(timing.late[1:]) * 1e3
+    span = (timing.now_ns[-1] - timing.now_ns[1]) * 1e-9
+    return {"rate": (len(timing.now_ns) - 2) / span, "p50": float(np.percentile(late, 50)),
+            "p99": float(np.percentile(late, 99)), "max": float(late.max())}
+
+
+def sleep_period(n: int, rate_hz: float, seconds: float) -> dict:
+    """The naive loop: the tick's work, then time.sleep(period). Lateness against the
+    schedule it means to keep (start + k periods)."""
+    loop, timing, source = _loop(_fleet(n, rate_hz), SimClock(), keep_commands=False)
+    period, ticks, starts = 1.0 / rate_hz, max(2, round(seconds * rate_hz)), []
+    for _ in range(ticks):
+        starts.append(time.monotonic())
+        loop.step(loop.clock.now_ns())
+        loop.clock.advance(loop.period_ns)
+        time.sleep(period)
+    loop.stop_all(_ending())
+    source.close()
+    late = (np.array(starts) - starts[0] - np.arange(ticks) * period) * 1e3
+    return {"rate": (ticks - 1) / (starts[-1] - starts[0]), "p50": float(np.percentile(late, 50)),
+            "p99": float(np.percentile(late, 99)), "max": float(late.max())}
+
+
+def _ending():
+    from fleetctl.reasons import End, Ending
+
+    return Ending(End.DURATION)
+
+
+def bench_pacing(quick: bool) -> None:
+    seconds = 1.5 if quick else 5.0
+    for n, rate in ((8, 100.0), (8, 500.0), (8, 1000.0), (1000, 100.0)):
+        ours, naive = paced(n, rate, seconds), sleep_period(n, rate, seconds)
+        case = f"N = {n:4d} at {rate:4.0f} Hz"
+        holds = ours["rate"] >= 0.99 * rate
+        target = "holds" + (", p99 < 0.3 ms" if (n, rate) == (8, 1000.0) else "")
+        ok = holds and (ours["p99"] < 0.3 if (n, rate) == (8, 1000.0) else True)
+        if (n, rate) in ((8, 1000.0), (1000, 100.0)):
+            ok_target = ok
+        else:
+            target, ok_target = "", None
+        row("pacing", case + " rate", ours["rate"], naive["rate"], "Hz", target, ok_target, "sleep(period) loop")
+        for q in ("p50", "p99", "max"):
+            row("pacing", case + f" late {q}", ours[q], naive[q], "ms", base_name="sleep(period) loop")
+
+
+# ------------------------------------------------------------------ natnet
+
+
+def bench_natnet(quick: bool) -> None:
+    try:
+        from benchmarks import bench_natnet as bn
+    except ImportError as exc:  # natnet 0.3.0 is a benchmark-only dependency
+        row("natnet", f"skipped: {exc}", math.nan, None, "")
+        return
+    from fleetctl_adapters.natnet import decode_frame
+    from fleetctl_adapters.natnet.layout import layout_for
+
+    repeat = 3 if quick else 7
+    lay = layout_for((3, 0))
+    real = [(bn.DATA / name).read_bytes() for name in bn.REAL]
+    ours = bn.per_frame_us(lambda p: decode_frame(p, lay), real, repeat)
+    peer = bn.per_frame_us(bn.peer_decode, real, repeat)
+    row("natnet", "real 3.0 captures", ours, peer, "µs/frame", "≥ 25×", peer / ours >= 25, "natnet 0.3.0")
+    for n in (8, 100):
+        packet = [bn.synthetic_frame(n)]
+        o = bn.per_frame_us(lambda p: decode_frame(p, lay), packet, repeat)
+        t = bn.per_frame_us(bn.peer_decode, packet, repeat)
+        row("natnet", f"{n:3d} bodies", o, t, "µs/frame", "≥ 20×" if n == 100 else "",
+            (t / o >= 20) if n == 100 else None, "natnet 0.3.0")
+
+
+# ------------------------------------------------------------------ latency
+
+
+def bench_latency(quick: bool) -> None:
+    from benchmarks.latency import frame_to_command
+
+    seconds = 3.0 if quick else 8.0
+    result = frame_to_command(seconds)
+    for q in ("p50", "p99"):
+        row("latency", f"frame → command {q}", result["added_" + q], result["total_" + q], "ms",
+            "p99 < 1 ms" if q == "p99" else "", result["added_p99"] < 1.0 if q == "p99" else None,
+            "end to end, rate limit included", note=f"{result['samples']} frames")
+
+
+# ------------------------------------------------------------------ the table
+
+SECTIONS = {"tick": bench_tick, "pacing": bench_pacing, "natnet": bench_natnet, "latency": bench_latency}
+
+
+def _fmt(x) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float) and math.isnan(x):
+        return "n/a"
+    return f"{x:.3f}" if abs(x) < 10 else f"{x:.1f}" if abs(x) < 1000 else f"{x:.0f}"
+
+
+def table(rows: list[dict]) -> str:
+    head = f"{'section':8} {'case':32} {'ours':>10} {'baseline':>10} {'unit':9} {'ratio':>7}  {'target':28} ok"
+    out = [head, "-" * len(head)]
+    for r in rows:
+        ratio = "" if r["ratio"] is None else f"{r['ratio']:.1f}×"
+        ok = "" if r["ok"] is None else ("yes" if r["ok"] else "NO")
+        note = f"  ({r['baseline_name']}{'; ' + r['note'] if r['note'] else ''})" if r["baseline_name"] else ""
+        out.append(f"{r['section']:8} {r['case']:32} {_fmt(r['ours']):>10} {_fmt(r['baseline']):>10} "
+                   f"{r['unit']:9} {ratio:>7}  {r['target']:28} {ok}{note}")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="CI-sized runs (seconds, not minutes)")
+    parser.add_argument("--json", action="store_true", help="print the rows as JSON instead of the table")
+    parser.add_argument("--only", default=",".join(SECTIONS), help="comma list of sections: " + ", ".join(SECTIONS))
+    args = parser.parse_args(argv)
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    for name in args.only.split(","):
+        if name not in SECTIONS:
+            parser.error(f"unknown section {name!r}")
+        SECTIONS[name](args.quick)
+    if args.json:
+        print(json.dumps({"python": sys.version.split()[0], "rows": ROWS}, indent=1))
+    else:
+        print(f"fleetctl benchmarks (CPython {sys.version.split()[0]}{', quick' if args.quick else ''})")
+        print(table(ROWS))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

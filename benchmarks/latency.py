@@ -1,0 +1,123 @@
+"""Frame-to-command latency over the real protocols on loopback.
+
+A fake lab (``tools.fakelab``: a NatNet streamer and one AmigoBot emulator per robot of
+config/lab4.yaml) and fleetctl's real adapters (NatNet pose source, ARIA links) in one
+process, on the wall clock. For every frame the loop used, in the first tick that used it:
+
+    sent   the streamer sent the frame (its send time, host monotonic)
+    recv   fleetctl's NatNet client received it (PoseFrame.receive_ns)
+    tick   the tick that first used it started (TickRecord.now_ns)
+    done   that tick handed its commands to the links (tick start + compute time)
+    cmd    the robot received its first command after ``done`` (emulator's log)
+
+``total`` = cmd − sent. The ARIA link writes setpoints at most ``command_rate_hz`` times a
+second within the serial byte budget, so ``cmd − done`` is mostly the rate limit's wait;
+its smallest value over the run is the write itself (loopback and the emulator). So the
+latency fleetctl adds, less the rate limit, is ``added`` = (done − sent) + min(cmd − done).
+``done − sent`` still holds the wait for the next tick (up to one period): reported too,
+as ``wait``, and ``added − wait`` is what fleetctl's code costs on the way.
+
+    .venv/bin/python -m benchmarks.latency [--seconds 5] [--rate 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+import structlog
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from fleetctl.config import parse_fleet  # noqa: E402
+from fleetctl.session.adapters import open_adapters  # noqa: E402
+from fleetctl.session.clock import MonotonicClock  # noqa: E402
+from fleetctl.session.loop import ControlLoop  # noqa: E402
+from fleetctl.sinks.base import Sink  # noqa: E402
+
+
+class _Ticks(Sink):
+    needs_distances = False
+
+    def __init__(self):
+        self.rows: list[tuple[int, int, int, int]] = []  # frame number, receive ns, tick ns, done ns
+
+    def on_tick(self, rec):
+        if rec.frame is not None and rec.frame.frame_number > 0:
+            self.rows.append((rec.frame.frame_number, rec.frame.receive_ns, rec.now_ns,
+                              rec.now_ns + round(rec.compute_s * 1e9)))
+
+
+def frame_to_command(seconds: float = 5.0, rate_hz: float | None = None, mocap_hz: float = 120.0) -> dict:
+    """Run lab4 on the fake lab for ``seconds``; latency percentiles in ms (see the module)."""
+    from tools.fakelab import FakeLab
+
+    data = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
+    if rate_hz:
+        data["rate_hz"] = rate_hz
+    lab = FakeLab(data, mocap_hz=mocap_hz).start()
+    try:
+        fleet = parse_fleet(yaml.safe_dump(lab.fleet_data()), "<fake lab>")[0]
+        clock = MonotonicClock()
+        source, links, _, _ = open_adapters(fleet, clock, dry_run=False)
+        source.start()
+        for link in links.values():
+            link.connect()
+        ticks = _Ticks()
+        loop = ControlLoop(fleet, source, links, clock, [ticks], log_events=False)
+        loop.run(seconds)
+        source.close()
+        sent = {f.frame_number: f.send_ns for f in lab.streamer.sent}
+        commands = sorted(round(c.t * 1e9) for robot in lab.robots.values() for c in robot.core.log
+                          if c.name in ("VEL", "RVEL", "VEL2"))
+    finally:
+        lab.close()
+    first: dict[int, tuple] = {}
+    for row in ticks.rows:
+        first.setdefault(row[0], row)
+    samples = []
+    for number, (_, recv, tick, done) in sorted(first.items()):
+        j = bisect.bisect_left(commands, done)
+        if number in sent and j < len(commands):
+            samples.append((sent[number], recv, tick, done, commands[j]))
+    s = np.array(samples, dtype=np.int64)
+    if len(s) == 0:
+        raise RuntimeError("no frame reached a robot as a command")
+    sent_, recv, tick, done, cmd = s.T
+    write = (cmd - done).min()
+    total, added, wait = (cmd - sent_) * 1e-6, (done - sent_ + write) * 1e-6, (tick - recv) * 1e-6
+    own = added - wait
+    out = {"samples": len(s), "write_ms": write * 1e-6}
+    for name, x in (("total", total), ("added", added), ("wait", wait), ("own", own),
+                    ("transit", (recv - sent_) * 1e-6), ("compute", (done - tick) * 1e-6)):
+        out[name + "_p50"] = float(np.percentile(x, 50))
+        out[name + "_p99"] = float(np.percentile(x, 99))
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=5.0)
+    parser.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default: lab4's)")
+    args = parser.parse_args(argv)
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    r = frame_to_command(args.seconds, args.rate)
+    print(f"{r['samples']} frames; ms p50 / p99")
+    for name, what in (("total", "frame sent → first command at the robot"),
+                       ("added", "the same, less the ARIA rate limit's wait"),
+                       ("wait", "  of which: waiting for the next tick"),
+                       ("own", "  of which: NatNet transit, decode, compute, send, write"),
+                       ("transit", "  (streamer → NatNet client)"), ("compute", "  (tick start → commands handed over)")):
+        print(f"  {what:58} {r[name + '_p50']:8.3f} / {r[name + '_p99']:8.3f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
