@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 import threading
 
 import jsonschema
@@ -392,3 +393,40 @@ def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tm
     # tick k is written with 60 − k records behind it: the view is skipped while that is large
     shown = [k for k in range(0, 61, 5) if k == 0 or 60 - k < recording.SHED_BACKLOG]
     assert rec.counts[recording.TF_TOPIC] == len(shown) < 13
+
+
+# ---------------------------------------------------------------- the Foxglove layout
+
+
+def _resolve(message: dict, fields: str):
+    """A Foxglove message path's value (``.a.b``, ``.robots[:]{id=="R1"}.v``), or KeyError."""
+    value = message
+    for name, _, wanted in re.findall(r'\.(\w+)(\[:\]\{id=="([^"]+)"\})?', fields):
+        value = value[name]
+        if wanted:
+            (value,) = [item for item in value if item["id"] == wanted]
+    return value
+
+
+def test_the_layout_shows_recorded_channels_and_plots_recorded_fields(recorded):
+    layout = json.loads((ROOT / "config" / "foxglove-layout.json").read_text())
+    panels = layout["configById"]
+    assert {p.split("!")[0] for p in panels} >= {"3D", "Plot", "RosOut"}
+    scene = next(c for p, c in panels.items() if p.startswith("3D!"))
+    assert set(scene["topics"]) <= set(CHANNELS) and recording.ROBOTS_TOPIC in scene["topics"]
+    assert panels["RosOut!events"]["topicToRender"] == recording.LOG_TOPIC
+    paths = [p["value"] for c in panels.values() for p in c.get("paths", [])]
+    assert len(paths) > 30
+    for path in paths:
+        topic, fields = path[: path.index(".")], path[path.index("."):]
+        _, message = recorded["messages"][topic][-1]
+        assert isinstance(_resolve(message, fields), float), path
+    assert set(_leaves(layout["layout"])) == set(panels)  # every panel placed, none missing
+
+
+def _leaves(node):
+    if isinstance(node, str):
+        yield node
+    else:
+        yield from _leaves(node["first"])
+        yield from _leaves(node["second"])
