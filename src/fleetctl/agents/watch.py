@@ -20,6 +20,7 @@ from rich.text import Text
 
 from fleetctl.agents.wire import Keys, loads
 from fleetctl.config import Fleet
+from fleetctl.reasons import Hold
 from fleetctl.sinks.telemetry import fleet_prefix
 
 #: A robot whose row is older than this is shown as lost, s.
@@ -60,7 +61,8 @@ def _f(x, fmt: str = "{:+.2f}") -> str:
 def update_from_state(view: View, state: dict, now_s: float) -> None:
     """A central run's ``fleetctl.FleetState`` message."""
     view.source = "central"
-    view.lateness_s = state.get("lateness_s", math.nan) if isinstance(state.get("lateness_s"), (int, float)) else math.nan
+    late = state.get("lateness_s")
+    view.lateness_s = float(late) if isinstance(late, (int, float)) else math.nan
     for r in state.get("robots", []):
         rv = view.robots.get(r.get("id"))
         if rv is None:
@@ -70,9 +72,9 @@ def update_from_state(view: View, state: dict, now_s: float) -> None:
         rv.pose = (pose.get("x"), pose.get("y"), pose.get("theta"))
         rv.front = (front.get("x"), front.get("y"))
         rv.v, rv.w = r.get("v"), r.get("w")
-        rv.pose_age_s = r.get("pose_age_s", math.nan)
+        rv.pose_age_s = r.get("pose_age_s", math.nan)  # not in FleetState: shown as —
         rv.stopped = bool(r.get("stopped"))
-        rv.holds = tuple(r.get("holds") or r.get("reasons") or ())
+        rv.holds = tuple(r.get("holds") or rv.holds)  # FleetState carries none: the events tell
         rv.tick, rv.seen_s = state.get("tick", -1), now_s
         rv.lateness_s = view.lateness_s
 
@@ -93,6 +95,23 @@ def update_from_row(view: View, row: dict, now_s: float) -> None:
     rv.tick, rv.seen_s = row.get("tick", -1), now_s
 
 
+def update_from_event(view: View, event: dict) -> None:
+    """An event: kept for the list, and a robot's holds followed (a central run's state has none)."""
+    view.events.append(event)
+    kind, cause = event.get("kind"), event.get("cause")
+    for rid in event.get("robots") or ():
+        rv = view.robots.get(rid)
+        if rv is None:
+            continue
+        if kind in _HOLDS:
+            rv.holds = tuple(sorted({*rv.holds, kind}))
+        elif kind == "resume" and cause:
+            rv.holds = tuple(h for h in rv.holds if h != cause)
+
+
+_HOLDS = {h.value for h in Hold}
+
+
 def render(view: View, now_s: float):
     """The view as a rich renderable (a table of robots and the latest events)."""
     table = Table(title=f"{view.fleet} — {view.source}", expand=False)
@@ -111,7 +130,7 @@ def render(view: View, now_s: float):
         x, y, th = rv.pose
         table.add_row(rv.robot, f"{_f(x)}, {_f(y)}, {_f(th)}", f"{_f(rv.front[0])}, {_f(rv.front[1])}",
                       f"{_f(rv.v)}, {_f(rv.w)}", _f(rv.pose_age_s, "{:.3f} s"), state,
-                      _f(None if rv.lateness_s is None else rv.lateness_s * 1e3 if isinstance(rv.lateness_s, (int, float)) else None, "{:.2f} ms"))
+                      _f(rv.lateness_s * 1e3 if isinstance(rv.lateness_s, (int, float)) else None, "{:.2f} ms"))
     lines = [Text(f"{_f(e.get('t'), '{:7.2f}')} {e.get('kind')}: {e.get('reason')} {e.get('robots') or ''}")
              for e in view.events]
     return Group(table, *lines)
@@ -151,7 +170,7 @@ class Watcher:
         o = loads(sample.payload.to_bytes())
         if o is not None:
             with self.lock:
-                self.view.events.append(o)
+                update_from_event(self.view, o)
 
 
 def live(w: Watcher, rate_hz: float, once: bool = False, for_s: float = 1.0) -> None:
