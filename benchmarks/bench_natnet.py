@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import timeit
 from pathlib import Path
@@ -29,7 +30,9 @@ from fleetctl_adapters.natnet import NatNetPoseSource, decode_frame  # noqa: E40
 from fleetctl_adapters.natnet.layout import layout_for  # noqa: E402
 from tools.natnet_streamer import BodyState, FrameContent, encode_frame  # noqa: E402
 
-DATA = ROOT.parent / "shared" / "data" / "natnet" / "python_natnet" / "test_data"
+#: The captures (read in place, never copied); FLEETCTL_NATNET_DATA points elsewhere.
+DATA = Path(os.environ.get("FLEETCTL_NATNET_DATA",
+                           ROOT.parent / "shared" / "data" / "natnet" / "python_natnet" / "test_data"))
 REAL = ["mocapframe_packet_v3.bin", "mocapframe_packet_occluded_v3.bin"]
 PEER_VERSION = natnet.Version(3, 0, 0, 0)
 

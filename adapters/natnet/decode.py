@@ -240,11 +240,15 @@ def _read_bodies(
 
 def _skip_marker_sets(d: bytes, off: int, end: int, n: int) -> int:
     check_count(n, off, end, 5, "marker set")  # at least a NUL and a count each
+    find, unpack = d.find, I32.unpack_from
     for _ in range(n):
-        off = cstring_end(d, off, end) + 1
-        (k,) = I32.unpack_from(d, off)
-        off += 4
-        check_count(k, off, end, 12, "marker-set marker")
+        z = find(b"\0", off, end)
+        if z < 0:
+            cstring_end(d, off, end)  # raises the precise error
+        (k,) = unpack(d, z + 1)
+        off = z + 5
+        if k < 0 or 12 * k > end - off:
+            check_count(k, off, end, 12, "marker-set marker")
         off += 12 * k
     return off
 
@@ -300,5 +304,6 @@ def _finish(
         latency, tc, sub, ts, mid, rcv, tx, ps, pf, params, tag = lay.split_suffix(values)
     if tag != 0:
         raise DecodeError("wrong_version", f"end-of-data tag {tag}, expected 0")
-    return FrameOfData(frame_number, bodies, tc, sub, ts, mid, rcv, tx, ps, pf, params,
-                       latency, lay.version, d, spans)
+    # tuple.__new__: the NamedTuple's Python-level __new__ costs a fifth of a small frame
+    return _new(FrameOfData, (frame_number, bodies, tc, sub, ts, mid, rcv, tx, ps, pf, params,
+                              latency, lay.version, d, spans))
