@@ -147,8 +147,8 @@ def test_a_killed_agent_stops_its_robot_and_its_listeners_hold(sim8_path_module,
     late = s.t > watchdog[0]["t"] + 0.1
     moved = np.linalg.norm(np.diff(s.pose[late, k, :2], axis=0), axis=-1).sum()
     assert moved < 1e-9, "the victim's robot stopped"
-    others = [j for j, rid in enumerate(s.ids) if rid not in (victim, "R1")]
-    assert not s.stopped[late][:, others].all(axis=0).any(), "robots that do not listen to R2 go on"
+    waiting = {r for e in ev if e["kind"] == "stale_neighbour" and victim in e["reason"] and e["t"] > 3.0 for r in e["robots"]}
+    assert waiting == {"R1"}, "only R2's listener holds for it; the others go on by the policy"
 
 
 def test_exact_followers_are_refused_for_agents(sim8_path_module):
@@ -173,9 +173,20 @@ def test_ctrl_c_stops_every_child_and_exits_130(sim8_path_module, tmp_path):
     try:
         deadline = time.monotonic() + 90.0
         line = ""
-        while "ready" not in line and time.monotonic() < deadline:
+        while "agents, world and recorder ready on" not in line and time.monotonic() < deadline:
             line = proc.stderr.readline()
-        assert "ready" in line
+        assert "ready on" in line
+        endpoint = line.split("ready on ")[1].strip()
+        fleet, _ = load_fleet_with_source(sim8_path_module)
+        watcher = zenoh.open(config_for(fleet.telemetry, [endpoint]))
+        running = threading.Event()
+        sub = watcher.declare_subscriber("fleetctl/sim8/agent/R1/tick",
+                                         lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= 100 and running.set())
+        try:
+            assert running.wait(60.0), "the agents run"
+        finally:
+            sub.undeclare()
+            watcher.close()
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=90)
     finally:
@@ -183,7 +194,7 @@ def test_ctrl_c_stops_every_child_and_exits_130(sim8_path_module, tmp_path):
             proc.kill()
             proc.wait()
     assert proc.returncode == EXIT_INTERRUPTED, err[-2000:]
-    assert "operator" in out
+    assert "operator" in out, err[-2000:]
     pattern = f"fleetctl (agent|world|record) --fleet {sim8_path_module}"
     children = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
     assert not children, "every child process ended"

@@ -203,7 +203,7 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
     import json
 
     from fleetctl.agents.launch import cleanup, run_agents
-    from fleetctl.audit.recording import read_recording
+    from fleetctl.audit.recording import RecordingError, read_recording
     from fleetctl.audit.report import verdict
     from fleetctl.cli.run import format_verdict
     from fleetctl.sinks.state import json_value
@@ -215,9 +215,15 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
                         say=lambda line: click.echo(line, err=True))
     try:
         if result.record_path is None or not result.record_path.exists():
-            click.echo(f"error: {result.detail or 'no recording'}", err=True)
+            why = result.detail or ("stopped by the operator before the first tick" if result.exit_status == 130
+                                    else "no recording")
+            click.echo(f"error: {why}", err=True)
             sys.exit(result.exit_status or EXIT_ERROR)
-        v = verdict(read_recording(result.record_path))
+        try:
+            v = verdict(read_recording(result.record_path))
+        except RecordingError as exc:  # stopped before a tick was recorded
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(result.exit_status or EXIT_ERROR)
         reason = "operator: stopped" if result.exit_status == 130 else "duration"
         if as_json:
             out = v.to_dict() | {"agents": result.agent_status, "reason": reason,
