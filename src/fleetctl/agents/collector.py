@@ -3,7 +3,9 @@
 Every agent publishes its row of tick k on ``<prefix>/agent/<id>/tick``. A tick is handed
 to the sinks once every robot's row has arrived, or ``LATE_TICKS`` ticks later with the
 missing rows filled from the robot's newest pose (marked stopped: its agent is silent).
-The rows keep what each agent broadcast (front point, fed-forward velocity, heading, turn
+In a dry run (poses from ``fleetctl world``, numbered by tick) the recorded poses and front
+points are the robots' true ones at each tick, so the verdict judges where the robots were;
+how far each agent's own view was from them is kept as ``seen_front_error_m``. The rows keep what each agent broadcast (front point, fed-forward velocity, heading, turn
 rate) and the delays it measured (pose age; every neighbour's broadcast age and tick lag,
 in the tick's ``source_status["agents"]``, which the recorder writes to ``/fleet/status``).
 """
@@ -41,7 +43,7 @@ def _vec(row: dict, key: str, size: int = 2) -> list[float]:
 class Collector:
     """Subscribes to a distributed run and feeds ``sinks`` ticks and events in order."""
 
-    def __init__(self, fleet: Fleet, fleet_text: str, session, sinks, dry_run: bool = True):
+    def __init__(self, fleet: Fleet, fleet_text: str, session, sinks, dry_run: bool = False):
         self.fleet, self.session, self.sinks = fleet, session, list(sinks)
         self.keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
         self.ids = tuple(r.id for r in fleet.robots)
@@ -51,6 +53,8 @@ class Collector:
         self.fleet_text, self.dry_run = fleet_text, dry_run
         self._rows: dict[int, dict[str, dict]] = {}
         self._poses: dict[str, PoseMsg] = {}
+        self.truth = dry_run  # poses come from `fleetctl world`, numbered by tick
+        self._truth: dict[int, dict[str, PoseMsg]] = {}
         self._lock = threading.Lock()
         self._items: queue.Queue = queue.Queue()
         self._newest = -1
@@ -91,6 +95,10 @@ class Collector:
         if msg is not None and msg.robot in self.index:
             with self._lock:
                 self._poses[msg.robot] = msg
+                if self.truth:  # the world's pose of grid tick msg.frame
+                    self._truth.setdefault(msg.frame, {})[msg.robot] = msg
+                    while len(self._truth) > 4 * LATE_TICKS:
+                        del self._truth[min(self._truth)]
 
     def _on_tick(self, sample) -> None:
         row = loads(sample.payload.to_bytes())
@@ -227,6 +235,14 @@ class Collector:
             agents[rid] = {"heard_age_s": row.get("heard_age_s", {}), "heard_lag_ticks": row.get("heard_lag_ticks", {}),
                            "pose_age_s": row.get("pose_age_s"), "holds": row.get("holds", []),
                            "lateness_s": row.get("lateness_s")}
+        with self._lock:
+            truth = self._truth.get(k, {})
+        seen_front = front.copy()
+        for rid, msg in truth.items():  # where the robots were, not where their agents saw them
+            j = self.index[rid]
+            pose[j] = (msg.x, msg.y, msg.theta)
+            front[j] = front_point(msg.x, msg.y, msg.theta, self.l[j])
+            agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - front[j]))) if rid in rows else None
         t_ns = (self.t0_mono or 0) + k * self.period_ns
         bodies = {self.fleet.robot(rid).body_key: BodyPose(*map(float, pose[j]), bool(np.isfinite(pose[j]).all()))
                   for j, rid in enumerate(self.ids)}

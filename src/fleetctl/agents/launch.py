@@ -88,7 +88,7 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
     try:
         common = ["--fleet", fleet_path, "--connect", endpoint]
         procs["world"] = _spawn(_cmd("world", *common))
-        procs["recorder"] = _spawn(_cmd("record", *common, "--out", str(record_path)))
+        procs["recorder"] = _spawn(_cmd("record", *common, "--dry-run", "--out", str(record_path)))
         for rid in ids:
             extra = []
             if rid in faulty or not faulty:

@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from dataclasses import replace
 
 import numpy as np
 import structlog
@@ -205,4 +206,7 @@ class World:
     def _publish(self) -> None:
         with self._lock:
             frame = self.source.latest()
-        self.poses.publish(frame, self.sim.now_ns())
+        # The frame number is the grid tick (−1 before the start): the recorder takes the
+        # robots' true poses of tick k from it.
+        step = self.step if self._t0_mono is not None else -1
+        self.poses.publish(replace(frame, frame_number=step), self.sim.now_ns())

@@ -149,7 +149,8 @@ def poses(fleet_path, connect) -> None:
               help="MCAP file (default: logs/<UTC time>.mcap).")
 @click.option("--idle", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
               help="End once no tick has arrived for this long, s.")
-def record(fleet_path, connect, out_path, idle) -> None:
+@click.option("--dry-run", is_flag=True, help="The poses come from `fleetctl world`: record the robots' true poses.")
+def record(fleet_path, connect, out_path, idle, dry_run) -> None:
     """Record a distributed run: every agent's rows, broadcasts, delays and events, as one MCAP."""
     from fleetctl.agents.collector import Collector
     from fleetctl.agents.net import open_session
@@ -159,7 +160,7 @@ def record(fleet_path, connect, out_path, idle) -> None:
     done = threading.Event()
     session = open_session(fleet.telemetry, connect)
     try:
-        c = Collector(fleet, text, session, [Recorder(out_path or default_path(), when_full="wait")])
+        c = Collector(fleet, text, session, [Recorder(out_path or default_path(), when_full="wait")], dry_run=dry_run)
         with _signals_stop(lambda _e: done.set()):
             c.open()
             try:
