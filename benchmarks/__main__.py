@@ -49,7 +49,12 @@ ROWS: list[dict] = []
 
 def row(section: str, case: str, ours: float, base: float | None, unit: str, target: str = "",
         ok: bool | None = None, base_name: str = "", note: str = "") -> None:
-    ratio = None if base is None or not ours else base / ours
+    """One figure beside its baseline; ratio: how many times better ours is (a rate is
+    better higher, a time lower)."""
+    if base is None or not ours or not base:
+        ratio = None
+    else:
+        ratio = ours / base if unit == "Hz" else base / ours
     ROWS.append({"section": section, "case": case, "ours": ours, "baseline": base, "unit": unit,
                  "ratio": ratio, "target": target, "ok": ok, "baseline_name": base_name, "note": note})
 
@@ -111,7 +116,7 @@ def dense_repulsion(z, field, active=None):
 @contextlib.contextmanager
 def all_pairs():
     """The O(N²) tick: all-pairs repulsion, all-pairs distance rule, all distances computed."""
-    saved = law_module.repulsion, gate_module.DENSE_PAIRS_MAX
+    saved = law_module.repulsion, getattr(gate_module, "DENSE_PAIRS_MAX", None)  # None: before it existed
     law_module.repulsion, gate_module.DENSE_PAIRS_MAX = dense_repulsion, 10**9
     _Timing.needs_distances = True
     try:
@@ -237,6 +242,9 @@ def bench_latency(quick: bool) -> None:
         row("latency", f"frame → command {q}", result["added_" + q], result["total_" + q], "ms",
             "p99 < 1 ms" if q == "p99" else "", result["added_p99"] < 1.0 if q == "p99" else None,
             "end to end, rate limit included", note=f"{result['samples']} frames")
+    for q in ("p50", "p99"):  # the two parts of the above: the wait for a tick, and the code's own
+        row("latency", f"  wait for the tick {q}", result["wait_" + q], None, "ms")
+        row("latency", f"  transit+decode+tick+write {q}", result["own_" + q], None, "ms")
 
 
 # ------------------------------------------------------------------ the table
