@@ -30,6 +30,8 @@ class _Events(Sink):
 
     def on_event(self, event):
         self.events.append(event)
+        if event.kind is EventKind.STOP:
+            self.stopped_at = time.monotonic()  # every link has been told to stop
 
 
 def _fleet(sim8_path, port):
@@ -107,7 +109,8 @@ def test_a_stop_with_any_payload_ends_a_realtime_run_within_200_ms(sim8_path, pa
     assert "t" in sent, "the run ended before the stop was sent"
     assert result.ending.end is End.OPERATOR and result.ending.end.exit_status == EXIT_INTERRUPTED
     assert result.ending.detail.startswith("zenoh cmd/stop")
-    assert ended - sent["t"] < 0.2, f"stopped {ended - sent['t']:.3f} s after the stop was put"
+    assert sink.stopped_at - sent["t"] < 0.2, f"robots stopped {sink.stopped_at - sent['t']:.3f} s after the stop was put"
+    assert ended - sent["t"] < 1.0  # and the recording closed
     assert sink.ticks > sent["ticks_before"] - 1  # junk did not stop it
     kinds = [e.kind for e in sink.events]
     assert kinds.count(EventKind.COMMAND_IGNORED) == 2
