@@ -68,13 +68,16 @@ robot_link:
 # the containment error at 3.4 mm; final errors 0.8-1.5 mm; the follower inside the hull
 # since 3.6 s; closest approach 0.351 m. The tolerances leave 2.2x (formation) to 6x
 # (containment) of margin on those peaks. A hold (stale pose, lost link, overrun) stops
-# robots and the errors grow while it lasts (11 cm after a 1 s overrun hold): such a run
-# is judged as it is.
+# robots and the errors grow while it lasts (11 cm after a 1 s overrun hold; 22 cm in a
+# rehearsal on a loaded host): the law is then judged again recovery_s after the hold
+# ends, and the hold itself is in the run's table of safety events.
 claims:
   transient_s: 10       # s
   tracking_m: 0.02      # m, main leader R4
   formation_m: 0.05     # m, secondary leaders R2, R3
   containment_m: 0.02   # m, follower R1 (‖z_F − W z_L‖), and inside the hull
+  recovery_s: 10        # s after a hold before errors count again (measured: back under
+                        # the tolerances within 8 s of a 1 s overrun hold)
 
 safety:
   geofence: {min: [-2.5, -2.0], max: [2.5, 2.0], margin: 0.15}   # m, the arena

@@ -165,3 +165,42 @@ def test_the_console_stop_key_ends_the_run_as_an_operator_stop(keys, sim8_path):
     os.close(write_fd)
     assert result.ending.end is End.OPERATOR
     assert result.verdict.duration_s < 10.0
+
+
+def test_a_hold_is_excused_for_recovery_s_and_only_when_the_fleet_file_says_so(lab4_path):
+    """Errors that grow while robots are held count, unless claims.recovery_s excuses the
+    time until that long after the hold; the verdict says how long it excused."""
+    import numpy as np
+
+    from fleetctl.config import load_fleet
+    from fleetctl.control.geometry import pairwise_distances
+    from fleetctl.sinks.base import RunInfo, TickRecord
+    from fleetctl.sinks.verdict import Metrics
+
+    fleet = load_fleet(lab4_path)
+    # R1, the follower, inside the triangle of the leaders R2, R3, R4
+    front = np.array([[0.3, -1.0], [-0.3, -1.2], [0.3, -0.6], [0.9, -1.2]])
+
+    def verdict(recovery_s):
+        claims = fleet.claims.model_copy(update={"recovery_s": recovery_s})
+        m = Metrics(claims=claims)
+        m.on_start(RunInfo.of(fleet, "", ("sim", "sim"), True, 0))
+        for k in range(2001):  # 20 s at 100 Hz; a hold from 12 to 13 s, 10 cm of error during it
+            t = k * 0.01
+            held = 12.0 <= t < 13.0
+            err = 0.1 if 12.0 <= t < 16.0 else 0.001
+            target = front - [err, 0.0]
+            n = len(front)
+            m.on_tick(TickRecord(
+                tick=k, t=t, t_ns=k * 10_000_000, ref_p=np.zeros(2), ref_v=np.zeros(2), pose=np.zeros((n, 3)),
+                pose_valid=np.ones(n, bool), pose_age_s=np.zeros(n), front=front, distances=pairwise_distances(front),
+                target=target, nominal=np.zeros((n, 2)), repulsive=np.zeros((n, 2)), u=np.zeros((n, 2)),
+                v=np.zeros(n), w=np.zeros(n), saturated=np.zeros(n, bool), stopped=np.full(n, held),
+                lateness_s=0.0, compute_s=0.0))
+        return m.verdict()
+
+    strict, excused = verdict(None), verdict(5.0)
+    assert abs(strict.tracking_max_after - 0.1) < 1e-9 and not strict.ok
+    assert abs(excused.tracking_max_after - 0.001) < 1e-9 and excused.ok, [c.detail for c in excused.claims]
+    assert excused.holds == 1 and abs(excused.recovery_excused_s - 6.0) < 0.02  # 12 s to 13 + 5 s
+    assert "6.0 s of recovery after 1 hold" in next(c for c in excused.claims if c.name == "tracking").detail

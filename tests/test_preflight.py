@@ -116,3 +116,28 @@ def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, after_s)
     assert proc.returncode == 130, out
     assert "Traceback" not in out and "Aborted" not in out
     assert "stopped by the operator" in out or "operator: SIGINT" in out
+
+
+def test_check_simulate_and_run_agree_on_a_lab_fleet(lab4_path, tmp_path):
+    """A fleet on lab adapters without limits: check --simulate refuses it as run would."""
+    data = yaml.safe_load(lab4_path.read_text())
+    data["limits"].update(v_max=None, w_max=None)
+    path = tmp_path / "unlimited.yaml"
+    path.write_text(yaml.safe_dump(data))
+    result = CliRunner().invoke(main, ["check", "--fleet", str(path), "--simulate", "--duration", "5"])
+    assert result.exit_code == EXIT_REFUSED and "no speed or turn-rate limit" in result.output
+    result = CliRunner().invoke(main, ["check", "--fleet", str(lab4_path), "--simulate", "--duration", "5"])
+    assert result.exit_code == 0 and "SAFE for the lab" in result.output
+
+
+def test_a_body_that_never_arrives_is_named_with_what_did_arrive(lab4_path, tmp_path):
+    """The start-up failure says which robot has no pose and what the mocap sent instead."""
+    from tools.fakelab import FakeLab
+
+    with FakeLab(yaml.safe_load(lab4_path.read_text())) as lab:
+        assert lab.command("hide R2") == "ok"
+        path = lab.write_fleet(tmp_path / "lab4.yaml")
+        result = CliRunner().invoke(main, ["run", "--fleet", str(path), "--no-record", "--duration", "1"])
+    assert result.exit_code == 1
+    assert "no tracked pose within 5 s for R2" in result.output
+    assert "'amigo2' (id 2) is streamed but never tracked" in result.output

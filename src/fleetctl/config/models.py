@@ -251,6 +251,9 @@ class Claims(_Model):
     formation_m: PositiveFloat = Field(1e-3, description="Each secondary leader's formation error, same times, m.")
     containment_m: PositiveFloat | None = Field(
         None, description="Followers' containment error ‖z_F − (W⊗I)z_L‖, same times, m (none: only the hull is judged).")
+    recovery_s: NonNegFloat | None = Field(
+        None, description="After a safety stop or hold of any robot, convergence is judged again only this long "
+        "after it ends, s (none: a hold's errors count; the hold is in the event table either way).")
 
 
 class Adapter(_Model):

@@ -194,6 +194,12 @@ def device_lines(fleet: Fleet, source, links, clock: Clock, started: tuple[int, 
             if rate > capacity:
                 line += " (lower robot_link.settings.command_rate_hz)"
         lines.append(line)
+    rates = {getattr(getattr(link, "settings", None), "command_rate_hz", None) for link in links.values()} - {None}
+    if rates and fleet.rate_hz > max(rates):
+        lines.append(f"note: the loop computes {fleet.rate_hz:g} commands/s and each link writes its newest at "
+                     f"{max(rates):g}/s; a link_saturated warning says just that (nothing queues). If it says "
+                     "requested_hz above the link's capacity_hz for command_rate_hz itself, lower "
+                     "robot_link.settings.command_rate_hz")
     return lines
 
 

@@ -79,8 +79,13 @@ class EventLog(Sink):
     """Logs every event at its own level: holds and stops as warnings (or errors), the
     rest as info, so an operator without ``--verbose`` still sees what stopped a robot."""
 
+    def __init__(self):
+        self.tty = sys.stderr.isatty()
+
     def on_event(self, event: Event) -> None:
         level = event.level if event.level in ("warning", "error") else "info"
+        if self.tty and level != "info":  # clear the progress line this one replaces
+            sys.stderr.write("\r\x1b[K")
         if isinstance(event.kind, Hold) and level == "info":
             level = "warning"
         getattr(log, level)(event.kind.value, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))

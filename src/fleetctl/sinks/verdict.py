@@ -90,6 +90,8 @@ class Verdict:
     compute_p99_ms: float
     claims: list[Claim] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
+    holds: int = 0  # episodes with a robot stopped or the fleet held
+    recovery_excused_s: float = 0.0  # s after the transient not judged: recovering from a hold
 
     @property
     def ok(self) -> bool:
@@ -134,6 +136,10 @@ class Metrics(Sink):
         self.err_last = np.zeros(n)
         self.err_max_after = np.full(n, -math.inf)  # over ticks with t ≥ transient
         self.any_after = False
+        self.recovery_s = self.claims.recovery_s
+        self.judge_from = self.transient_s  # t from which errors count; moved on by holds
+        self.holds, self._was_stopped = 0, False
+        self.excused_s = 0.0
         self.inside_last = np.zeros(nf, dtype=bool)
         self.inside_since: list[float | None] = [None] * nf
         self.dmin, self.dmin_t, self.dmin_pair = math.inf, math.nan, 0
@@ -150,9 +156,17 @@ class Metrics(Sink):
         self.ticks += 1
         self.t_last = rec.t
         self.err_last = err
-        if rec.t >= self.transient_s:
+        stopped = bool(np.any(rec.stopped))
+        if stopped and not self._was_stopped:
+            self.holds += 1
+        self._was_stopped = stopped
+        if stopped and self.recovery_s is not None:
+            self.judge_from = max(self.judge_from, rec.t + self.recovery_s)
+        if rec.t >= self.judge_from:
             self.any_after = True
             np.maximum(self.err_max_after, err, out=self.err_max_after)
+        elif rec.t >= self.transient_s:
+            self.excused_s += self.info.period_s
         if self.followers:
             inside = inside_hull(z[self.followers], z[self.leaders])
             for j, now_inside in enumerate(inside):
@@ -210,11 +224,15 @@ class Metrics(Sink):
             compute_p99_ms=float(self.compute.percentile(99)),
         )
         v.events = list(self._events)
+        v.holds, v.recovery_excused_s = self.holds, self.excused_s
         v.claims = self._claims(v, self.nu_ok)
         return v
 
     def _claims(self, v: Verdict, nu_ok: bool) -> list[Claim]:
         c, tr = self.claims, self.transient_s
+        excused = (f" (outside {self.excused_s:.1f} s of recovery after {self.holds} hold"
+                   f"{'s' if self.holds != 1 else ''}, claims.recovery_s = {self.recovery_s:g} s)"
+                   if self.excused_s > 0 else "")
         form_after = max(v.formation_max_after.values(), default=0.0)
         form_final = max(v.formation_final.values(), default=0.0)
         since = [s for s in v.followers_inside_since.values()]
@@ -232,13 +250,13 @@ class Metrics(Sink):
             Claim(
                 "tracking",
                 track_ok,
-                f"main leader error {v.tracking_max_after:.2e} m max for t ≥ {tr:g} s, "
+                f"main leader error {v.tracking_max_after:.2e} m max for t ≥ {tr:g} s{excused}, "
                 f"{v.tracking_final:.2e} m final " + _tolerance(track_ok, c.tracking_m, "tracking_m"),
             ),
             Claim(
                 "formation",
                 form_ok,
-                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s, {form_final:.2e} m final "
+                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s{excused}, {form_final:.2e} m final "
                 + _tolerance(form_ok, c.formation_m, "formation_m"),
             ),
             Claim(
