@@ -64,7 +64,7 @@ def test_sim8_as_eight_agent_processes_gets_the_central_verdict(central, sim8_pa
     proc = subprocess.run(
         [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path_module), "--dry-run", "--agents",
          "--duration", str(DURATION_S), "--record", str(out), "--json"],
-        capture_output=True, text=True, timeout=150,
+        capture_output=True, text=True, timeout=150, check=False,
     )
     assert proc.returncode == 0, proc.stderr[-2000:] + proc.stdout[-2000:]
     printed = json.loads(proc.stdout)
@@ -196,5 +196,5 @@ def test_ctrl_c_stops_every_child_and_exits_130(sim8_path_module, tmp_path):
     assert proc.returncode == EXIT_INTERRUPTED, err[-2000:]
     assert "operator" in out, err[-2000:]
     pattern = f"fleetctl (agent|world|record) --fleet {sim8_path_module}"
-    children = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True).stdout.split()
+    children = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True, check=False).stdout.split()
     assert not children, "every child process ended"

@@ -15,7 +15,12 @@ from fleetctl.reasons import EXIT_INTERRUPTED, End, EventKind
 from fleetctl.session.run import run_fleet
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.recorder import Recorder
-from fleetctl.sinks.telemetry import MAX_COMMAND_BYTES, parse_command, session_config, stop_reason
+from fleetctl.sinks.telemetry import (
+    MAX_COMMAND_BYTES,
+    parse_command,
+    session_config,
+    stop_reason,
+)
 
 IDS = ("R1", "R2")
 
@@ -48,7 +53,7 @@ def test_a_stop_is_understood_whatever_its_payload():
     assert stop_reason(b"") == "no reason given"
     assert stop_reason(b"\xff\xfe\x00") == "<3 bytes, not UTF-8>"
     assert stop_reason(b"x" * (MAX_COMMAND_BYTES + 1)) == f"<{MAX_COMMAND_BYTES + 1} bytes>"
-    assert stop_reason("bumper\x1b[2J".encode()) == "bumper?[2J"
+    assert stop_reason(b"bumper\x1b[2J") == "bumper?[2J"
     assert parse_command("p", "p/cmd/stop", b"\xff", IDS).kind == "stop"
 
 

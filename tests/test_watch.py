@@ -9,7 +9,15 @@ import zenoh
 from rich.console import Console
 
 from fleetctl.agents.net import free_loopback_port
-from fleetctl.agents.watch import View, RobotView, Watcher, render, update_from_event, update_from_row, update_from_state
+from fleetctl.agents.watch import (
+    RobotView,
+    View,
+    Watcher,
+    render,
+    update_from_event,
+    update_from_row,
+    update_from_state,
+)
 from fleetctl.audit.recording import read_recording
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, Ending

@@ -124,8 +124,8 @@ class Agent:
     def __init__(self, fleet: Fleet, robot_id: str, session, *, link=None, source=None,
                  faults: Faults = Faults(), clock=None):
         if fleet.followers == "exact":
-            raise ConfigError([f"followers: exact couples every follower in one computation; "
-                               f"an agent computes one robot (use followers: decentralized)"])
+            raise ConfigError([("followers: exact couples every follower in one computation; "
+                                "an agent computes one robot (use followers: decentralized)")])
         self.fleet, self.session = fleet, session
         self.law = ContainmentLaw(fleet.law_spec())
         self.ids = tuple(self.law.graph.ids)

@@ -156,17 +156,14 @@ def cleanup() -> None:
 CHILD_NICE = -10
 
 
-def _raise_priority() -> None:
-    try:
-        os.nice(CHILD_NICE)
-    except OSError:  # not permitted: normal priority
-        pass
-
-
 def _spawn(cmd: list[str]) -> subprocess.Popen:
     # Own session: a Ctrl-C at the terminal reaches this process, which stops the run in order.
-    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True,
-                            preexec_fn=_raise_priority)
+    proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, start_new_session=True)
+    try:
+        os.setpriority(os.PRIO_PROCESS, proc.pid, CHILD_NICE)
+    except OSError:  # not permitted: normal priority
+        pass
+    return proc
 
 
 def _wait(proc: subprocess.Popen, timeout_s: float) -> int | None:

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 from typing import Any
 
 
-
 class Keys:
     """The key expressions under one fleet prefix."""
 

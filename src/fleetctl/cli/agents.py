@@ -4,10 +4,10 @@ and the hand-off of ``run --dry-run --agents`` (docs/distributed.md)."""
 from __future__ import annotations
 
 import contextlib
-from pathlib import Path
 import signal
 import sys
 import threading
+from pathlib import Path
 
 import click
 
