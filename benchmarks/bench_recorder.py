@@ -1,21 +1,21 @@
-"""What the MCAP recorder costs the control loop, at N = 8 and N = 100 robots.
+"""What recording costs the control loop: the recorder on the Foxglove SDK against the
+former all-JSON writer and against no recording, in the same run.
 
     .venv/bin/python benchmarks/bench_recorder.py [--quick] [--json]
 
-1. Cost per tick, on a simulated clock (as fast as the machine runs), with and without
-   the recorder, alternated and repeated (medians):
-   - loop side: the time ``Recorder.on_tick`` takes on the loop's thread;
-   - writer: CPU time of the recorder's thread per tick (serialising and writing);
-   - process: CPU time of the whole process per tick, and its increase over the baseline;
-   - file: bytes per tick.
-2. Real time at 100 Hz (the wall clock, simulated robots, as ``run --dry-run --realtime``),
-   with and without the recorder: achieved rate, lateness p50 / p99 / max, and ticks more
-   than 2 ms late. A probe first measures how late this host wakes a plain 10 ms sleep,
-   since a shared or virtual machine's own stalls show in every run.
+1. Cost per tick on a simulated clock (as fast as the machine runs), N = 8 and N = 100,
+   three ways alternated and repeated (medians): no recording, the former writer (every
+   channel JSON through ``json.dumps`` of dicts, the ``mcap`` library's writer), the
+   recorder (Foxglove SDK: its MCAP writer, Foxglove types encoded natively, fleetctl
+   channels from per-run JSON templates). Figures: the writer thread's CPU per tick, the
+   loop's own time in ``on_tick``, the whole process's CPU per tick, bytes per tick.
+2. Real time (the wall clock, simulated robots, as ``run --dry-run --realtime``): N = 8 at
+   500 Hz and N = 100 at 100 Hz, the same three ways: lateness p50 / p99 / max and ticks
+   dropped. A probe first measures how late this host wakes a plain wait, since a shared
+   or virtual machine's own stalls show in every run.
 
-The fleets are built here: 4 leaders (a diamond around the main leader, scaled with N)
-and N − 4 followers in a ring, each listening to two leaders and the next follower, as in
-config/sim8.yaml.
+Targets: writer CPU ≤ 100 µs a tick at N = 8 and ≤ 1 ms at N = 100; lateness p99 with
+recording within 0.1 ms of recording off.
 """
 
 from __future__ import annotations
@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import math
 import statistics
 import tempfile
 import threading
@@ -32,138 +31,204 @@ from pathlib import Path
 
 import numpy as np
 import structlog
+from mcap.writer import CompressionType, Writer
 
-from fleetctl.config import Fleet, parse_fleet
-from fleetctl.sinks.recorder import Recorder
+from fleetctl.config.scenarios import ring_fleet
+from fleetctl.control.geometry import hull_outline
 from fleetctl.session.run import run_fleet
+from fleetctl.sinks.base import RunInfo, TickRecord
+from fleetctl.sinks.channels import JSON_CHANNELS, pose_frame_message, status_message
+from fleetctl.sinks.recorder import Recorder
+from fleetctl.sinks.state import fleet_state, json_value
+from fleetctl.sinks.worker import QueuedSink, Work
+
+# ------------------------------------------------------------------ the former writer
+#
+# The baseline: what the recorder did before it moved to the SDK, kept here in brief —
+# the same channels and rates, every message a dict through json.dumps, the visual ones
+# with the hand-written Foxglove JSON layout, written by the mcap library.
 
 
-def ring_fleet(n: int, rate_hz: float = 100.0) -> Fleet:
-    """N robots: followers R1…R(N−4) in a ring, leaders R(N−3)…RN (RN the main leader)."""
-    m = n - 4
-    scale = 1.5 * max(1.0, math.sqrt(n / 8))  # room in the hull for the followers
-    leaders = [f"R{m + k}" for k in range(1, 5)]
-    main = leaders[-1]
-    c = [(-0.6, -0.6), (-1.2, 0.0), (-0.6, 0.6)]
-    graph: dict = {leaders[k]: {main: [c[k][0] * scale, c[k][1] * scale]} for k in range(3)}
-    for i in range(1, m + 1):
-        graph[f"R{i}"] = [leaders[(i - 1) % 4], leaders[i % 4], f"R{i % m + 1}"]
-    radius = max(2.0, 0.45 * m / (2 * math.pi))  # ≥ 0.45 m between followers at the start
-    initial = {
-        f"R{i}": {"front": [radius * math.cos(a), radius * math.sin(a)], "theta": a + math.pi}
-        for i, a in ((i, 2 * math.pi * (i - 1) / m) for i in range(1, m + 1))
-    }
-    for k, rid in enumerate(leaders):
-        a = k * math.pi / 2
-        initial[rid] = {"front": [0.5 * scale * math.cos(a) - 0.5, 0.5 * scale * math.sin(a)], "theta": 0.0}
-    robots = [{"id": f"R{i}", "role": "follower"} for i in range(1, m + 1)]
-    robots += [{"id": rid, "role": "leader"} for rid in leaders[:3]] + [{"id": main, "role": "main_leader"}]
-    data = {
-        "version": 1, "name": f"ring{n}", "rate_hz": rate_hz, "duration_s": 72, "limits": {"l": 0.15},
-        "robots": robots, "graph": graph,
-        "trajectory": {"kind": "lemniscate", "center": [0, 0], "a": 2.0, "b": 2.0, "period": 72},
-        "formation": {"rotation": "trajectory_heading", "scaling": {"kind": "cosine", "amplitude": 0.25, "period": 72}},
-        "gains": {"k_m": 1.0, "k_f": 2.0, "k_c": 3.0},
-        "avoidance": {"d": 0.2, "epsilon": 0.5, "w": 0.1, "rho_max": 50},
-        "sim": {"initial": initial},
-    }
-    return parse_fleet(json.dumps(data), f"<ring{n}>")[0]
+def _stamp(t_ns: int) -> dict:
+    sec, nsec = divmod(max(0, int(t_ns)), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def _pose(xy, zw=(0.0, 1.0)) -> dict:
+    return {"position": {"x": xy[0], "y": xy[1], "z": 0.0}, "orientation": {"x": 0.0, "y": 0.0, "z": zw[0], "w": zw[1]}}
+
+
+def _yaws(theta) -> list:
+    half = 0.5 * np.asarray(theta, dtype=float)
+    return np.round(np.stack([np.sin(half), np.cos(half)], axis=-1), 6).tolist()
+
+
+def _entity(t_ns: int, eid: str, **primitives) -> dict:
+    out = {"timestamp": _stamp(t_ns), "frame_id": "world", "id": eid, "lifetime": {"sec": 0, "nsec": 0},
+           "frame_locked": False, "metadata": []}
+    for name in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        out[name] = primitives.pop(name, [])
+    return out
+
+
+def _former_visual(t_ns: int, info: RunInfo, rec: TickRecord) -> list[tuple[str, dict]]:
+    stamp, planar = _stamp(t_ns), np.round(rec.pose[:, :2], 4).tolist()
+    tf = {"transforms": [{"timestamp": stamp, "parent_frame_id": "world", "child_frame_id": rid,
+                          "translation": {"x": xy[0], "y": xy[1], "z": 0.0},
+                          "rotation": {"x": 0.0, "y": 0.0, "z": zw[0], "w": zw[1]}}
+                         for rid, xy, zw in zip(info.ids, planar, _yaws(rec.pose[:, 2]))]}
+    front = {"timestamp": stamp, "frame_id": "world",
+             "poses": [_pose(xy, zw) for xy, zw in zip(np.round(rec.front, 4).tolist(), _yaws(rec.pose[:, 2]))]}
+    leaders = [k for k, r in enumerate(info.roles) if r != "follower"]
+    hull, polygon = hull_outline(rec.front[leaders])
+    color = {"r": 0.9, "g": 0.5, "b": 0.1, "a": 1.0}
+    line = {"type": 1 if polygon else 0, "pose": _pose((0.0, 0.0)), "thickness": 0.02, "scale_invariant": False,
+            "points": [{"x": x, "y": y, "z": 0.0} for x, y in np.round(hull, 4).tolist()], "color": color,
+            "colors": [], "indices": []}
+    size = {"x": 0.05, "y": 0.05, "z": 0.05}
+    targets = [{"pose": _pose(xy), "size": size, "color": color} for xy in np.round(rec.target, 4).tolist()]
+    scene = {"deletions": [], "entities": [_entity(t_ns, "leaders_hull", lines=[line]),
+                                           _entity(t_ns, "targets", spheres=targets)]}
+    return [("/fleet/tf", tf), ("/fleet/front_points", front), ("/fleet/scene", scene)]
+
+
+class _FormerWork(Work):
+    def __init__(self, path: Path, info: RunInfo):
+        self.info, self.idle_s = info, 0.25
+        self.file = path.open("wb")
+        self.writer = Writer(self.file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
+        self.writer.start(profile="", library="former")
+        self.channels = {}
+        for topic in (*JSON_CHANNELS, "/fleet/tf", "/fleet/front_points", "/fleet/scene"):
+            schema = JSON_CHANNELS.get(topic, (topic, {}))[1]
+            sid = self.writer.register_schema(name=topic, encoding="jsonschema", data=json.dumps(schema).encode())
+            self.channels[topic] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self.encode = json.JSONEncoder(separators=(",", ":"), default=json_value).encode
+
+    def _add(self, topic: str, t_ns: int, message: dict) -> None:
+        self.writer.add_message(self.channels[topic], t_ns, self.encode(message).encode(), t_ns)
+
+    def tick(self, rec: TickRecord, visual: bool = True) -> None:
+        t = rec.t_ns
+        self._add("/fleet/state", t, fleet_state(rec, self.info))
+        if rec.frame is not None:
+            self._add("/fleet/poses", t, pose_frame_message(rec.tick, rec.frame))
+        self._add("/fleet/timing", t, {"tick": rec.tick, "t_ns": rec.t_ns, "now_ns": rec.now_ns,
+                                       "lateness_s": rec.lateness_s, "compute_s": rec.compute_s, "dropped": 0,
+                                       "send_failed": list(rec.send_failed)})
+        if rec.tick % 10 == 0:
+            self._add("/fleet/status", t, status_message(rec))
+        if visual and rec.tick % 5 == 0:
+            for topic, message in _former_visual(t, self.info, rec):
+                self._add(topic, t, message)
+
+    def idle(self) -> None:
+        self.writer.flush()
+
+    def finish(self, reason: str, cpu_s: float) -> None:
+        self.writer.finish()
+        self.file.close()
+
+
+class FormerRecorder(QueuedSink):
+    thread_name = "former-recorder"
+
+    def __init__(self, path: Path):
+        super().__init__()
+        self.path = path
+
+    def _open(self, info: RunInfo) -> Work:
+        return _FormerWork(self.path, info)
+
+
+# ------------------------------------------------------------------ measuring
+
+WRITERS = {"off": None, "former": FormerRecorder, "sdk": Recorder}
 
 
 class _Probe:
-    """Sink measuring the run from its first tick to its stop: process CPU, wall, tick starts."""
+    """Sink measuring the run from its first tick to its stop: process CPU, wall, lateness."""
+
+    path = None
 
     def __init__(self) -> None:
-        self.now_ns: list[int] = []
         self.late_ms: list[float] = []
 
+    def on_start(self, info) -> None:
+        pass
+
+    def on_event(self, event) -> None:
+        pass
+
     def on_tick(self, rec) -> None:
-        if not self.now_ns:
+        if not self.late_ms:
             self.cpu0, self.wall0 = time.process_time(), time.perf_counter()
-        self.now_ns.append(rec.now_ns)
         self.late_ms.append(rec.lateness_s * 1e3)
 
-    def on_stop(self, reason: str) -> None:
+    def on_stop(self, ending) -> None:
         self.cpu_s, self.wall_s = time.process_time() - self.cpu0, time.perf_counter() - self.wall0
 
 
 class _Timed:
-    """Forwards to a Recorder and times its ``on_tick`` on the loop's thread."""
+    """Forwards to a writer sink and times its ``on_tick`` on the loop's thread."""
 
-    def __init__(self, recorder: Recorder) -> None:
-        self.recorder, self.on_tick_ns = recorder, 0
+    path = None
+
+    def __init__(self, sink) -> None:
+        self.sink, self.on_tick_ns = sink, 0
 
     def on_start(self, info) -> None:
-        self.recorder.on_start(info)
+        self.sink.on_start(info)
 
     def on_tick(self, rec) -> None:
         t = time.perf_counter_ns()
-        self.recorder.on_tick(rec)
+        self.sink.on_tick(rec)
         self.on_tick_ns += time.perf_counter_ns() - t
 
     def on_event(self, event) -> None:
-        self.recorder.on_event(event)
+        self.sink.on_event(event)
 
-    def on_stop(self, reason: str) -> None:
-        self.recorder.on_stop(reason)
+    def on_stop(self, ending) -> None:
+        self.sink.on_stop(ending)
 
 
-def _run(fleet: Fleet, duration_s: float, record: Path | None, realtime: bool) -> dict:
+def _run(n: int, rate_hz: float, duration_s: float, writer: str, folder: Path, realtime: bool) -> dict:
+    fleet = ring_fleet(n, rate_hz=rate_hz)
     probe = _Probe()
-    timed = _Timed(Recorder(record)) if record else None
+    path = folder / f"{writer}-{n}-{rate_hz:g}-{time.monotonic_ns()}.mcap"
+    timed = _Timed(WRITERS[writer](path)) if WRITERS[writer] else None
     sinks = [timed, probe] if timed else [probe]  # the probe stops last: after the writer's join
-    result = run_fleet(fleet, dry_run=True, realtime=realtime, duration_s=duration_s, sinks=sinks)
+    result = run_fleet(fleet, dry_run=True, realtime=realtime, duration_s=duration_s, sinks=sinks, force=True,
+                       handle_signals=False)
     ticks = result.ticks
-    out = {"ticks": ticks, "cpu_us": probe.cpu_s / ticks * 1e6, "wall_us": probe.wall_s / ticks * 1e6}
-    span_s = (probe.now_ns[-1] - probe.now_ns[0]) * 1e-9
     late = np.array(probe.late_ms)
-    out |= {"rate_hz": (ticks - 1) / span_s, "late_p50_ms": float(np.percentile(late, 50)),
-            "late_p90_ms": float(np.percentile(late, 90)),
-            "late_p99_ms": float(np.percentile(late, 99)), "late_max_ms": float(late.max()),
-            "late_over_2ms": int(np.sum(late > 2.0))}
+    out = {"ticks": ticks, "cpu_us": probe.cpu_s / ticks * 1e6, "late_p50_ms": float(np.percentile(late, 50)),
+           "late_p99_ms": float(np.percentile(late, 99)), "late_max_ms": float(late.max())}
     if timed:
-        stats = timed.recorder.stats
+        stats = timed.sink.stats
         out |= {"on_tick_us": timed.on_tick_ns / ticks * 1e-3, "writer_us": stats.writer_cpu_s / ticks * 1e6,
-                "dropped": stats.dropped, "bytes_per_tick": record.stat().st_size / ticks}
+                "dropped": stats.dropped, "bytes_per_tick": path.stat().st_size / ticks}
+        path.unlink()
     return out
 
 
 def _median(runs: list[dict], key: str) -> float:
-    return statistics.median(r[key] for r in runs)
+    return statistics.median(r[key] for r in runs if key in r)
 
 
-def cost(n: int, duration_s: float, repeats: int, folder: Path) -> dict:
-    """Per-tick cost of recording, on a simulated clock, alternating with the baseline."""
-    fleet = ring_fleet(n)
-    base, rec = [], []
-    for k in range(repeats):
-        base.append(_run(fleet, duration_s, None, realtime=False))
-        rec.append(_run(fleet, duration_s, folder / f"cost{n}-{k}.mcap", realtime=False))
-    return {
-        "n": n, "ticks": rec[0]["ticks"],
-        "base_cpu_us": _median(base, "cpu_us"), "rec_cpu_us": _median(rec, "cpu_us"),
-        "base_wall_us": _median(base, "wall_us"), "rec_wall_us": _median(rec, "wall_us"),
-        "on_tick_us": _median(rec, "on_tick_us"), "writer_us": _median(rec, "writer_us"),
-        "bytes_per_tick": _median(rec, "bytes_per_tick"), "dropped": max(r["dropped"] for r in rec),
-    }
+def compare(n: int, rate_hz: float, duration_s: float, repeats: int, folder: Path, realtime: bool) -> dict:
+    """The three ways, alternated ``repeats`` times; medians of each figure."""
+    runs: dict[str, list[dict]] = {w: [] for w in WRITERS}
+    for _ in range(repeats):
+        for w in WRITERS:
+            runs[w].append(_run(n, rate_hz, duration_s, w, folder, realtime))
+    keys = ("cpu_us", "late_p50_ms", "late_p99_ms", "late_max_ms", "on_tick_us", "writer_us", "bytes_per_tick",
+            "dropped")
+    return {"n": n, "rate_hz": rate_hz, "ticks": runs["off"][0]["ticks"], "realtime": realtime,
+            **{w: {k: _median(rs, k) for k in keys if k in rs[0]} for w, rs in runs.items()}}
 
 
-def realtime(n: int, duration_s: float, repeats: int, folder: Path) -> dict:
-    """The loop at 100 Hz on the wall clock, with and without recording (alternated)."""
-    fleet = ring_fleet(n)
-    runs: dict[str, list[dict]] = {"off": [], "on": []}
-    for k in range(repeats):
-        runs["off"].append(_run(fleet, duration_s, None, realtime=True))
-        runs["on"].append(_run(fleet, duration_s, folder / f"rt{n}-{k}.mcap", realtime=True))
-    keys = ("rate_hz", "late_p50_ms", "late_p90_ms", "late_p99_ms", "late_max_ms", "late_over_2ms")
-    out = {"n": n, "ticks": runs["on"][0]["ticks"]}
-    for mode, rs in runs.items():
-        out[mode] = {key: _median(rs, key) for key in keys}
-    out["on"]["dropped"] = max(r["dropped"] for r in runs["on"])
-    return out
-
-
-def sleep_probe(seconds: float = 5.0, period_s: float = 0.01) -> dict:
+def sleep_probe(seconds: float = 3.0, period_s: float = 0.002) -> dict:
     """How late this host wakes a thread from a plain ``period_s`` wait (ms)."""
     wake = threading.Event()
     late = []
@@ -176,39 +241,41 @@ def sleep_probe(seconds: float = 5.0, period_s: float = 0.01) -> dict:
 
 
 def _print(costs: list[dict], rts: list[dict], probe: dict) -> None:
-    print("recorder cost per tick (simulated clock, medians; with the recorder the wall time per tick is")
-    print("the writer's when it is the slower: a simulated clock waits for it rather than drop)")
-    print(f"  {'N':>4} {'ticks':>6} {'loop on_tick':>13} {'writer CPU':>11} {'process CPU base→rec':>22} "
-          f"{'wall base→rec':>17} {'bytes':>7} {'dropped':>8}")
+    print("cost per tick, simulated clock (medians); writer = the writer thread's CPU, loop = on_tick on the loop")
+    print(f"  {'N':>4} {'writer':>7} {'writer CPU':>11} {'loop':>8} {'process CPU':>12} {'bytes':>7}")
     for c in costs:
-        print(f"  {c['n']:>4} {c['ticks']:>6} {c['on_tick_us']:>10.1f} µs {c['writer_us']:>8.0f} µs "
-              f"{c['base_cpu_us']:>8.0f} → {c['rec_cpu_us']:>6.0f} µs (+{c['rec_cpu_us'] - c['base_cpu_us']:.0f})"
-              f" {c['base_wall_us']:>6.0f} → {c['rec_wall_us']:>5.0f} µs {c['bytes_per_tick']:>7.0f} {c['dropped']:>8}")
-    print(f"\nhost wake-up lateness of a plain 10 ms wait: p50 {probe['p50_ms']:.3f}, p99 {probe['p99_ms']:.3f}, "
+        for w in WRITERS:
+            m = c[w]
+            extra = (f"{m['writer_us']:>8.0f} µs {m['on_tick_us']:>5.1f} µs" if w != "off" else f"{'':>11} {'':>8}")
+            size = f"{m['bytes_per_tick']:>7.0f}" if w != "off" else ""
+            print(f"  {c['n']:>4} {w:>7} {extra} {m['cpu_us']:>9.0f} µs {size}")
+    print(f"\nhost wake-up lateness of a plain 2 ms wait: p50 {probe['p50_ms']:.3f}, p99 {probe['p99_ms']:.3f}, "
           f"max {probe['max_ms']:.1f} ms")
-    print("real time at 100 Hz (medians)")
-    print(f"  {'N':>4} {'record':>6} {'rate':>9} {'lateness p50':>13} {'p90':>9} {'p99':>9} {'max':>9} {'>2 ms':>6}")
+    print("real time (medians)")
+    print(f"  {'N':>4} {'rate':>7} {'writer':>7} {'lateness p50':>13} {'p99':>9} {'max':>9} {'p99 − off':>10} "
+          f"{'dropped':>8}")
     for r in rts:
-        for mode in ("off", "on"):
-            m = r[mode]
-            print(f"  {r['n']:>4} {mode:>6} {m['rate_hz']:>6.2f} Hz {m['late_p50_ms']:>10.3f} ms "
-                  f"{m['late_p90_ms']:>6.2f} ms {m['late_p99_ms']:>6.2f} ms {m['late_max_ms']:>6.1f} ms "
-                  f"{m['late_over_2ms']:>6.0f}")
-        print(f"  {'':>4} {'':>6} recorder dropped {r['on']['dropped']} of {r['ticks']} ticks")
+        off = r["off"]["late_p99_ms"]
+        for w in WRITERS:
+            m = r[w]
+            print(f"  {r['n']:>4} {r['rate_hz']:>4.0f} Hz {w:>7} {m['late_p50_ms']:>10.3f} ms {m['late_p99_ms']:>6.3f} ms "
+                  f"{m['late_max_ms']:>6.2f} ms {m['late_p99_ms'] - off:>+7.3f} ms {m.get('dropped', 0):>8.0f}")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="shorter runs (about 30 s in all)")
+    parser.add_argument("--quick", action="store_true", help="shorter runs, one repeat")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
-    repeats, sim_s, rt_s = (1, 5.0, 4.0) if args.quick else (3, 10.0, 10.0)
+    repeats, sim_s, rt_s = (1, 5.0, 5.0) if args.quick else (3, 10.0, 10.0)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        costs = [cost(8, 2 * sim_s, repeats, folder), cost(100, sim_s, repeats, folder)]
+        costs = [compare(8, 100.0, 2 * sim_s, repeats, folder, realtime=False),
+                 compare(100, 100.0, sim_s, repeats, folder, realtime=False)]
         probe = sleep_probe()
-        rts = [realtime(8, rt_s, max(1, repeats - 1), folder), realtime(100, rt_s, max(1, repeats - 1), folder)]
+        rts = [compare(8, 500.0, rt_s, repeats, folder, realtime=True),
+               compare(100, 100.0, rt_s, repeats, folder, realtime=True)]
     if args.json:
         print(json.dumps({"cost": costs, "realtime": rts, "host_sleep": probe}, indent=2))
     else:
