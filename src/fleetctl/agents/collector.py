@@ -51,6 +51,8 @@ class Collector:
         self.l = np.array([fleet.limit(r, "l") for r in fleet.robots])
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.fleet_text, self.dry_run = fleet_text, dry_run
+        graph = fleet.compiled_graph()
+        self._w, self._followers, self._leaders = graph.containment_matrix(), graph.followers, graph.leaders
         self._rows: dict[int, dict[str, dict]] = {}
         self._poses: dict[str, PoseMsg] = {}
         self.truth = dry_run  # poses come from `fleetctl world`, numbered by tick
@@ -175,11 +177,13 @@ class Collector:
             if not (len(rows) == len(self.ids) or everything or self._newest - k >= LATE_TICKS):
                 return
             del self._rows[k]
+            # a tick every agent skipped: each robot kept its last command (rows carried)
+            gap = range(self._emitted + 1, k) if self._emitted >= 0 else range(0)
             self._emitted = k
-            record = self._record(k, rows)
-            self.ticks += 1
-            for sink in self.sinks:
-                sink.on_tick(record)
+            for record in [*(self._record(g, {}) for g in gap), self._record(k, rows)]:
+                self.ticks += 1
+                for sink in self.sinks:
+                    sink.on_tick(record)
 
     def _record(self, k: int, rows: dict[str, dict]) -> TickRecord:
         n = len(self.ids)
@@ -243,6 +247,9 @@ class Collector:
             pose[j] = (msg.x, msg.y, msg.theta)
             front[j] = front_point(msg.x, msg.y, msg.theta, self.l[j])
             agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - front[j]))) if rid in rows else None
+        # A follower's agent knows only its neighbours' positions; its containment point
+        # W z_L (all leaders) is computed here, from the recorded leaders.
+        target[self._followers] = self._w @ front[self._leaders]
         t_ns = (self.t0_mono or 0) + k * self.period_ns
         bodies = {self.fleet.robot(rid).body_key: BodyPose(*map(float, pose[j]), bool(np.isfinite(pose[j]).all()))
                   for j, rid in enumerate(self.ids)}
