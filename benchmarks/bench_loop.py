@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/bench_loop.py [--seconds 3]
 
+(The fuller table, with baselines, is ``python -m benchmarks``.)
+
 1. Cost per tick (law, (v, w) mapping, simulated links and pose source) for N robots, on a
    simulated clock, against the N = 8 baseline measured in the same run.
 2. Pacing at 100 Hz on the monotonic clock for N = 8 and N = 100: achieved rate and lateness
@@ -20,13 +22,15 @@ import logging
 import numpy as np
 import structlog
 
+from fleetctl.reasons import End, Ending
 from fleetctl.session.clock import MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.session.run import open_adapters
 from fleetctl.config.scenarios import ring_fleet
+from fleetctl.sinks.base import Sink
 
 
-class _Timing:
+class _Timing(Sink):
     def __init__(self):
         self.compute, self.late, self.t_ns = [], [], []
 
@@ -72,7 +76,7 @@ def sleep_period_baseline(n: int, seconds: float) -> dict:
         loop.step(loop.clock.now_ns())
         loop.clock.advance(loop.period_ns)
         time.sleep(period)
-    loop.stop_all("done")
+    loop.stop_all(Ending(End.DURATION))
     source.close()
     late = (np.array(starts) - starts[0] - np.arange(ticks) * period) * 1e3
     return {"rate": (ticks - 1) / (starts[-1] - starts[0]), "p50": np.percentile(late, 50),
