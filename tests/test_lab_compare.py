@@ -47,3 +47,43 @@ def test_a_noisy_experiment_deviates_and_the_largest_deviation_is_printed(lab4_p
     assert 0.001 < dev["largest_m"] < 0.1
     assert all(v > 0 for v in dev["max_deviation_m"].values())
     assert dev["largest_robot"] in ("R1", "R2", "R3", "R4")
+
+
+def test_the_aria_link_model_holds_rounds_and_ramps_as_an_amigobot():
+    """At 20 setpoints/s a 100 Hz loop's commands are held 5 ticks, carried in whole mm/s
+    and deg/s, and reached through the AmigoBot's acceleration ramps."""
+    import math
+
+    from fleetctl.session.aria_model import ACCEL, DECEL, AriaModel, AriaModelLink
+    from fleetctl.session.clock import SimClock
+
+    class Wheels:
+        capabilities = frozenset()
+
+        def __init__(self):
+            self.sent = []
+
+        def send(self, v, w):
+            self.sent.append((v, w))
+
+    clock, inner = SimClock(), Wheels()
+    link = AriaModelLink(inner, AriaModel(command_rate_hz=20.0), clock)
+    for _ in range(152):  # 1.52 s at 100 Hz, asking 0.3004 m/s and 0.5 rad/s all along
+        link.send(0.3004, 0.5)
+        clock.sleep_until(clock.now_ns() + 10_000_000)
+    v = [s[0] for s in inner.sent]
+    # the ramp: ACCEL m/s² from rest (1 s to 0.3 m/s), never faster; whole mm/s
+    assert all(b - a <= ACCEL * 0.01 + 1e-12 for a, b in zip(v, v[1:]))
+    assert 0.28 < v[99] < 0.3 and v[-1] == 0.3
+    assert inner.sent[-1][1] == math.radians(29)  # 0.5 rad/s is 28.6°/s: 29 whole degrees
+    # a new command waits for the next write (every 5 ticks at 20/s), then the robot
+    # slows at its deceleration, faster than it sped up
+    before = len(inner.sent)
+    for _ in range(10):
+        link.send(0.0, 0.0)
+        clock.sleep_until(clock.now_ns() + 10_000_000)
+    slowed = [s[0] for s in inner.sent[before:]]
+    held = next(k for k, x in enumerate(slowed) if x < 0.3)
+    assert held == 3  # written at tick 150, the setpoint stands until tick 155
+    steps = [a - b for a, b in zip(slowed[held:], slowed[held + 1:])]
+    assert steps and all(abs(d - DECEL * 0.01) < 1e-9 for d in steps)

@@ -91,7 +91,7 @@ def test_a_hidden_body_and_a_dropped_link_show_on_the_progress_line_and_in_the_t
                 script["dropped"] = lab.command("drop R3 0.5") == "ok"
             elif script["dropped"] and not script["resumed"] and "r: resume R3" in console.keys():
                 script["resumed"] = os.write(write_fd, b"r") == 1  # the operator's key
-            elif script["resumed"] and not holds.held() and not script["stopped"]:
+            elif script["resumed"] and Hold.LINK_LOST not in holds.robot["R3"] and not script["stopped"]:
                 script["stopped"] = os.write(write_fd, b"q") == 1
 
         said: list[str] = []

@@ -264,9 +264,10 @@ def test_colliding_fleet_is_refused_then_forced(tmp_path):
         assert "REFUSED" in out and "collision predicted" in out
         assert all(not r.motors_enabled for r in lab.robots.values())  # nothing moved
         record = tmp_path / "forced.mcap"
-        forced = _fleetctl(["run", "--fleet", str(fleet), "--duration", "2", "--force", "--record", str(record)])
+        # as long as the refused run, so the preflight predicts the same collision
+        forced = _fleetctl(["run", "--fleet", str(fleet), "--duration", "5", "--force", "--record", str(record)])
         out, _ = forced.communicate(timeout=60)
-        assert forced.returncode in (0, 3), out
+        assert forced.returncode in (0, 3, 5), out  # the gate may e-stop the pair it drives together
     with record.open("rb") as f:
         events = [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/fleet/events"]
     assert any(e["kind"] == "preflight_forced" for e in events)

@@ -49,6 +49,7 @@ class Comparison:
 
     ids: tuple[str, ...]
     start: dict[str, tuple[float, float, float]]
+    link_model: bool
     duration_s: float
     ticks: int
     max_deviation_m: dict[str, float]
@@ -68,13 +69,14 @@ class Comparison:
 
     def to_dict(self) -> dict:
         return {k: getattr(self, k) for k in (
-            "start", "duration_s", "ticks", "max_deviation_m", "max_deviation_t", "final_deviation_m",
+            "start", "link_model", "duration_s", "ticks", "max_deviation_m", "max_deviation_t", "final_deviation_m",
             "largest_robot", "min_distance_exp", "min_distance_sim", "max_error_diff_m", "max_v_diff",
             "max_w_diff")} | {"largest_m": self.largest_m}
 
     def format(self) -> str:
-        lines = [f"compared with the simulation from the recording's first measured poses ({self.ticks} ticks, "
-                 f"{self.duration_s:.2f} s):",
+        robots = "robots driven as the ARIA link drives AmigoBots" if self.link_model else "ideal robots"
+        lines = [f"compared with the simulation from the recording's first measured poses ({robots}; "
+                 f"{self.ticks} ticks, {self.duration_s:.2f} s):",
                  f"  largest deviation {self.largest_m * 1e3:.1f} mm ({self.largest_robot} at t = "
                  f"{self.max_deviation_t[self.largest_robot]:.2f} s)"]
         for rid in self.ids:
@@ -97,8 +99,9 @@ def first_measured_poses(rec: Recording, s: Series) -> dict[str, tuple[float, fl
     return out
 
 
-def simulate_from(fleet, initial: dict, duration_s: float) -> dict[str, np.ndarray]:
-    """The fleet on the simulated adapters and clock from ``initial`` poses, ideal mocap."""
+def simulate_from(fleet, initial: dict, duration_s: float, link_model: bool = False) -> dict[str, np.ndarray]:
+    """The fleet on the simulated adapters and clock from ``initial`` poses, ideal mocap;
+    ``link_model``: robots driven as the ARIA link drives AmigoBots (session.aria_model)."""
     from fleetctl.session.adapters import INITIAL_POSES_KEY, open_adapters
     from fleetctl.session.clock import SimClock
     from fleetctl.session.loop import ControlLoop
@@ -109,6 +112,10 @@ def simulate_from(fleet, initial: dict, duration_s: float) -> dict[str, np.ndarr
     })
     clock, collect = SimClock(), _Collect()
     source, links, _, kinds = open_adapters(ideal, clock, dry_run=True, shared={INITIAL_POSES_KEY: initial})
+    if link_model:
+        from fleetctl.session.aria_model import aria_like
+
+        links = aria_like(ideal, links, clock)
     loop = ControlLoop(ideal, source, links, clock, [collect], log_events=False)
     collect.on_start(RunInfo.of(ideal, "", kinds, True, clock.now_ns()))
     with source:
@@ -121,7 +128,11 @@ def simulate_from(fleet, initial: dict, duration_s: float) -> dict[str, np.ndarr
 def compare_sim(rec: Recording, s: Series | None = None) -> Comparison:
     s = s or series(rec)
     start = first_measured_poses(rec, s)
-    sim = simulate_from(rec.fleet, start, float(s.t[-1]))
+    # a lab run is set beside robots driven as its link drove them; a dry run beside its own kind
+    from fleetctl.audit.recording import run_info
+
+    lab = not run_info(rec).dry_run
+    sim = simulate_from(rec.fleet, start, float(s.t[-1]), link_model=lab)
     n = min(len(s.t), len(sim["t"]))
     exp_front, sim_front = s.front[:n], sim["front"][:n]
     dev = np.hypot(*(exp_front - sim_front).transpose(2, 0, 1))  # T×N
@@ -135,7 +146,7 @@ def compare_sim(rec: Recording, s: Series | None = None) -> Comparison:
               "exp_v": s.v[:n], "sim_v": sim["v"][:n], "exp_w": s.w[:n], "sim_w": sim["w"][:n],
               "ref": s.ref[:n, :2], "dev": dev}
     return Comparison(
-        ids=ids, start=start, duration_s=float(s.t[n - 1]), ticks=n,
+        ids=ids, start=start, link_model=lab, duration_s=float(s.t[n - 1]), ticks=n,
         max_deviation_m=max_dev,
         max_deviation_t={rid: float(s.t[k[j]]) for j, rid in enumerate(ids)},
         final_deviation_m={rid: float(dev[-1, j]) for j, rid in enumerate(ids)},

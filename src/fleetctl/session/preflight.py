@@ -16,6 +16,7 @@ from fleetctl.config import Fleet
 from fleetctl.errors import FleetError, PoseSourceError
 from fleetctl.reasons import End, Ending
 from fleetctl.session.adapters import INITIAL_POSES_KEY, PoseSource, open_adapters
+from fleetctl.session.aria_model import aria_like
 from fleetctl.session.clock import Clock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.sinks.base import RunInfo, Sink, TickRecord
@@ -79,6 +80,7 @@ def _simulated_verdict(fleet: Fleet, duration_s: float, shared: dict,
     clock = SimClock()
     metrics, cancel = Metrics(bounds=fleet.plan().bounds), _Cancel(cancelled)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run=True, shared=shared)
+    links = aria_like(fleet, links, clock)  # robots driven over ARIA: its rate, resolution, ramps
     loop = cancel.loop = ControlLoop(fleet, source, links, clock, [metrics, cancel], log_events=False)
     metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns()))
     with source:
