@@ -430,3 +430,13 @@ def _leaves(node):
     else:
         yield from _leaves(node["first"])
         yield from _leaves(node["second"])
+
+
+def test_metrics_are_computed_off_the_loop_when_the_loop_skips_distances(short_run):
+    from fleetctl.sinks.channels import MetricsEncoder
+
+    info, records = short_run
+    rec = records[-1]
+    encode = MetricsEncoder(info)
+    assert Recorder.needs_distances is False and rec.distances is not None
+    assert encode(dataclasses.replace(rec, distances=None)) == encode(rec)

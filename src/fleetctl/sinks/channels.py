@@ -342,8 +342,8 @@ class MetricsEncoder:
 
     def __call__(self, r: TickRecord) -> bytes:
         n = len(self.ids)
-        d = np.asarray(r.distances, dtype=float)
-        if d.size != self.rows.size:  # a record without its distances: compute them
+        d = None if r.distances is None else np.asarray(r.distances, dtype=float)
+        if d is None or d.size != self.rows.size:  # not computed for this tick: here, off the loop
             diff = r.front[self.rows] - r.front[self.cols]
             d = np.hypot(diff[:, 0], diff[:, 1])
         square = np.full((n, n), math.inf)

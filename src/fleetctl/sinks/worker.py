@@ -72,6 +72,8 @@ class QueuedSink(Sink):
     """
 
     thread_name = "fleetctl-worker"
+    #: The loop need not compute all-pairs distances for this sink: its thread does, when it needs them.
+    needs_distances = False
 
     def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
         if when_full not in ("auto", "drop", "wait"):
