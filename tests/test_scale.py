@@ -95,3 +95,26 @@ def test_a_frame_missing_some_bodies_keeps_their_last_pose():
     assert fresh.tolist() == [False, False, True]  # a untracked, b absent, c fresh
     assert poses.pose[2].tolist() == [1.0, 2.0, 3.0] and poses.seen.tolist() == [False, False, True]
     assert frame.bodies["a"].valid is False and "x" in frame.bodies and len(frame.bodies) == 3
+
+
+def test_the_record_carries_the_gates_statuses_as_arrays():
+    fleet = scenario_fleet("grid", 16)
+    for wrap in (False, True):
+        clock = SimClock()
+        source, links, _, _ = open_adapters(fleet, clock, dry_run=True)
+        source.start()
+        for link in links.values():
+            link.connect()
+        if wrap:
+            links = {rid: _OneByOne(link) for rid, link in links.items()}
+        seen = []
+
+        class _Arrays(Sink):
+            needs_distances = False
+
+            def on_tick(self, rec):
+                seen.append(rec.link_arrays)
+
+        ControlLoop(fleet, source, links, clock, [_Arrays()], log_events=False).run(0.05)
+        source.close()
+        assert len(seen) == 6 and all(a.connected.all() and a.motors.all() and not a.lost.any() for a in seen)

@@ -290,8 +290,11 @@ class SafetyGate:
             if not both.any():
                 return []
             now = pairwise_distances(inp.z) if inp.distances is None else inp.distances
+            near = both & (now < max(self.hard, self.d))  # both rules need this: usually no pair
+            if not near.any():
+                return []
             later = pairwise_distances(self._ahead(inp, self.cfg.distance_lookahead_s))
-            close = np.flatnonzero(both & ((now < self.hard) | ((now < self.d) & (later < self.hard))))
+            close = np.flatnonzero(near & ((now < self.hard) | ((now < self.d) & (later < self.hard))))
         else:
             # both rules need the pair closer than max(hard, d) now: only those are checked
             idx = np.flatnonzero(seen)

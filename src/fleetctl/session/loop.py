@@ -277,6 +277,7 @@ class ControlLoop:
             saturated=saturated & ~decision.stopped, stopped=decision.stopped, lateness_s=lateness_s,
             compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns, frame=frame,
             link_status=link_status,
+            link_arrays=statuses,
             send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)),
             source_status=dict(self.source.status()),
         )
@@ -301,11 +302,11 @@ class ControlLoop:
         self._single = single
         self._owner = {int(k): (g, int(j)) for g in self._groups for k, j in zip(g.rows, g.local)}
 
-    def _statuses(self) -> tuple[Sequence[RobotStatus] | LinkStatuses, Mapping[str, RobotStatus]]:
+    def _statuses(self) -> tuple[LinkStatuses, Mapping[str, RobotStatus]]:
         """The gate's statuses and the record's robot id → status mapping."""
         if not self._groups:
             statuses = [self.links[rid].status() for rid in self.ids]
-            return statuses, dict(zip(self.ids, statuses))
+            return LinkStatuses.of(statuses), dict(zip(self.ids, statuses))
         n = len(self.ids)
         out = LinkStatuses.empty(n)
         objects: list[RobotStatus | None] = [None] * n

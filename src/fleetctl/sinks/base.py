@@ -73,6 +73,7 @@ class TickRecord:
     link_status: dict = field(default_factory=dict)  # robot id -> RobotStatus
     send_failed: tuple[str, ...] = ()  # robots whose send raised this tick
     source_status: dict = field(default_factory=dict)  # the pose source's counters
+    link_arrays: Any = None  # the statuses the gate read, as arrays over the fleet (session.gate.LinkStatuses)
 
 
 @dataclass(frozen=True, slots=True)
