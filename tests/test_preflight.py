@@ -70,11 +70,14 @@ def test_run_refuses_then_force_runs_with_a_recorded_warning(colliding, tmp_path
 
 
 def _fleetctl(*args):
+    import signal
     import subprocess
     import sys
 
+    # the child starts with Ctrl-C's default action, as from a shell, whatever this process does with it
     return subprocess.Popen([sys.executable, "-m", "fleetctl", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True)
+                            stderr=subprocess.STDOUT, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
 def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path):

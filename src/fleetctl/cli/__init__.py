@@ -12,6 +12,7 @@ no robot is connected, so the command ends at once with 130 and one line.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 from typing import Any
@@ -20,9 +21,11 @@ EXIT_INTERRUPTED = 130
 
 
 def _stopped_early(signum: int, _frame: Any) -> None:
-    print(f"stopped by the operator ({signal.Signals(signum).name}) before any robot was commanded",
-          file=sys.stderr)
-    raise SystemExit(EXIT_INTERRUPTED)
+    # No robot is connected outside a run (a run takes the signals itself), so end now: an
+    # exception could be swallowed by whatever module is loading.
+    print(f"stopped by the operator ({signal.Signals(signum).name}); no robot was being commanded",
+          file=sys.stderr, flush=True)
+    os._exit(EXIT_INTERRUPTED)
 
 
 def entry() -> None:
