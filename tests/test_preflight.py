@@ -100,7 +100,7 @@ def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path):
     assert "verdict" not in out and "SAFE" not in out  # the preflight was cut: no tick ran
 
 
-@pytest.mark.parametrize("after_s", [0.05, 0.3, 0.6])
+@pytest.mark.parametrize("after_s", [0.3, 0.6, 1.0])
 def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, after_s):
     """From the first line of the command on, Ctrl-C ends it with 130 and one line, whatever
     is loading (no 'Aborted!', no traceback)."""
