@@ -116,7 +116,8 @@ def test_recompute_reproduces_every_command_bit_for_bit(recorded):
 
 
 def _rewrite(src, dst, edit) -> None:
-    """Copy a recording, passing every message's JSON through ``edit(topic, message)``."""
+    """Copy a recording, passing every JSON message through ``edit(topic, message)``
+    (Foxglove's own channels, protobuf, are copied as they are)."""
     with open(src, "rb") as f, open(dst, "wb") as out:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -132,7 +133,9 @@ def _rewrite(src, dst, edit) -> None:
         for m in reader.iter_metadata():
             writer.add_metadata(m.name, m.metadata)
         for _, channel, message in reader.iter_messages(log_time_order=False):
-            data = json.dumps(edit(channel.topic, json.loads(message.data))).encode()
+            data = message.data
+            if channel.message_encoding == "json":
+                data = json.dumps(edit(channel.topic, json.loads(data))).encode()
             writer.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time)
         writer.finish()
 
