@@ -98,7 +98,7 @@ def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool
 
 def format_report(rec, out: dict, v, again) -> str:
     """The report as text: file, session, timing, the verdict, recompute, events, plots."""
-    from fleetctl.cli.run import format_verdict
+    from fleetctl.cli.verdict import format_verdict
 
     lines = _header(out)
     lines.append(format_verdict(rec.fleet, v, out["stop_reason"] or "no stop recorded"))

@@ -9,12 +9,12 @@ import sys
 import click
 
 from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
+from fleetctl.cli.verdict import format_verdict
 from fleetctl.config import Adapter, Fleet
 from fleetctl.reasons import EXIT_CLAIM, EXIT_OK, End
 from fleetctl.sinks.console import Console
 from fleetctl.sinks.progress import EventTable, Holds, Progress
 from fleetctl.sinks.state import json_value
-from fleetctl.sinks.verdict import Verdict
 
 
 def _live_address(text: str) -> tuple[str, int]:
@@ -71,7 +71,17 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
             fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses,
             force=force, say=lambda line: click.echo(line, err=True), on_loop=console.attach,
         )
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # every robot is stopped: let the verdict print
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # every robot is stopped: let the verdict print
+    try:
+        _report(fleet, result, table, as_json)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    status = result.ending.end.exit_status
+    sys.exit(status if status is not None else EXIT_OK if result.verdict.ok else EXIT_CLAIM)
+
+
+def _report(fleet: Fleet, result, table: EventTable, as_json: bool) -> None:
+    """The verdict, the safety events and where the run was recorded."""
     v = result.verdict
     by_operator = result.ending.end is End.OPERATOR
     if as_json:
@@ -87,39 +97,3 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
         click.echo(table.format())
         if result.record_path:
             click.echo(f"recorded to {result.record_path}")
-    status = result.ending.end.exit_status
-    sys.exit(status if status is not None else EXIT_OK if v.ok else EXIT_CLAIM)
-
-
-def format_verdict(fleet: Fleet, v: Verdict, reason: str, partial: bool = False) -> str:
-    """The verdict as the operator reads it; ``partial``: the run ended before its
-    duration, so its figures are those of the part that ran."""
-    lines = [
-        f"{fleet.name}: {v.duration_s:.2f} s, {v.ticks} ticks ({reason})"
-        + ("; PARTIAL run: the figures below cover only what ran" if partial else ""),
-        f"  tracking error (main leader)   final {v.tracking_final:.2e} m, max after transient {v.tracking_max_after:.2e} m",
-    ]
-    for rid in v.formation_final:
-        lines.append(
-            f"  formation error {rid:<14} final {v.formation_final[rid]:.2e} m, max after transient {v.formation_max_after[rid]:.2e} m"
-        )
-    if v.followers_inside_since:
-        lines.append(f"  containment error              final {v.containment_final:.2e} m, max after transient {v.containment_max_after:.2e} m")
-        for rid, since in v.followers_inside_since.items():
-            state = f"inside since {since:.2f} s" if since is not None else "OUTSIDE at the end"
-            lines.append(f"  follower {rid:<21} {state}")
-    lines += [
-        f"  minimum distance               {v.min_distance:.4f} m at t = {v.min_distance_t:.2f} s ({v.min_distance_pair[0]}–{v.min_distance_pair[1]})",
-        f"  largest ‖u‖, |v|, |w|          {v.max_u:.2f} m/s, {v.max_v:.2f} m/s, {v.max_w:.2f} rad/s",
-        f"  loop lateness p50/p99/max      {v.lateness_p50_ms:.3f} / {v.lateness_p99_ms:.3f} / {v.lateness_max_ms:.3f} ms;"
-        f" compute p50/p99 {v.compute_p50_ms:.3f} / {v.compute_p99_ms:.3f} ms",
-    ]
-    saturated = {k: s for k, s in v.saturated_s.items() if s > 0}
-    if saturated:
-        lines.append("  saturated                      " + ", ".join(f"{k} {s:.2f} s" for k, s in saturated.items()))
-    lines.append("claims:")
-    lines += [f"  [{'ok' if c.holds else 'FAIL'}] {c.name}: {c.detail}" for c in v.claims]
-    failed = [c.name for c in v.claims if not c.holds]
-    verdict = "every claim holds" if v.ok else "a claim FAILED (" + ", ".join(failed) + ")"
-    lines.append(("verdict of the partial run: " if partial else "verdict: ") + verdict)
-    return "\n".join(lines)
