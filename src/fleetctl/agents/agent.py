@@ -20,18 +20,19 @@ import random
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import structlog
 
-from fleetctl.agents.wire import BroadcastMsg, Keys, PoseMsg, cmd_vel, tick_payload
+from fleetctl.agents.links import Faults, WorldLink, event_payload, inf_or, listens_to, stage_of, wall_to_mono_ns
+from fleetctl.agents.wire import BroadcastMsg, Keys, PoseMsg, tick_payload
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point, unicycle_command
 from fleetctl.control.law import Broadcast, ContainmentLaw
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
-from fleetctl.session.adapters import ESTOP, AdapterContext, RobotLinkBase
+from fleetctl.session.adapters import ESTOP
 from fleetctl.session.clock import MonotonicClock
 from fleetctl.session.gate import GateInput, SafetyGate
 from fleetctl.sinks.base import Event
@@ -46,60 +47,20 @@ STAGE_OFFSET = 0.15
 _OTHER = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
 
 
-@dataclass(frozen=True)
-class Faults:
-    """Faults injected into this agent's outgoing broadcasts (tests, rehearsals).
+@dataclass
+class _Hearing:
+    """How this tick's broadcasts were heard: age (s) and lag (ticks) per neighbour, and the
+    neighbours not heard in time."""
 
-    delay_s: every broadcast is published this late (rounded up to the agent's next tick);
-    loss: the probability that a broadcast is dropped; seed: the drop draws.
-    """
-
-    delay_s: float = 0.0
-    loss: float = 0.0
-    seed: int | None = None
+    age_s: dict[str, float] = field(default_factory=dict)
+    lag_ticks: dict[str, int] = field(default_factory=dict)
+    stale: list[str] = field(default_factory=list)
 
 
-def wall_to_mono_ns(wall_ns: int) -> int:
-    """A wall-clock instant on this host's monotonic clock."""
-    return wall_ns - (time.time_ns() - time.monotonic_ns())
-
-
-def stage_of(law: ContainmentLaw, i: int) -> int:
-    g = law.graph
-    return 0 if i == g.main else 1 if i in set(g.secondary.tolist()) else 2
-
-
-def listens_to(law: ContainmentLaw, i: int) -> list[int]:
-    """Whose broadcasts robot i needs: its graph neighbours (and the main leader's heading
-    for a secondary leader)."""
-    g = law.graph
-    out = set(g.leader_src[g.leader_dst == i].tolist()) | set(g.follower_src[g.follower_dst == i].tolist())
-    if i in set(g.secondary.tolist()):
-        out.add(int(g.main))
-    return sorted(out)
-
-
-class WorldLink(RobotLinkBase):
-    """A robot link to ``fleetctl world``: commands go out on ``<prefix>/cmd_vel/<id>``."""
-
-    def __init__(self, robot_id: str, session, keys: Keys):
-        super().__init__(robot_id)
-        self._pub = session.declare_publisher(keys.cmd_vel(robot_id))
-        self._connected = False
-        self.tick = -1
-
-    def _connect(self) -> None:
-        self._connected = True
-
-    def _send(self, v: float, w: float) -> None:
-        self._pub.put(cmd_vel(v, w, self.tick, time.time_ns()))
-
-    def _status(self) -> RobotStatus:
-        return RobotStatus(connected=self._connected and not self.closed, link_age_s=0.0,
-                           motors_enabled=self._connected and not self.closed, detail="world over zenoh")
-
-    def _close(self) -> None:
-        self._pub.undeclare()
+def _link_row(status: RobotStatus) -> dict:
+    return {"connected": status.connected, "lost": status.lost, "motors_enabled": status.motors_enabled,
+            "link_age_s": status.link_age_s if math.isfinite(status.link_age_s) else None,
+            "battery_v": status.battery_v, "detail": status.detail}
 
 
 class _Inbox:
@@ -135,8 +96,8 @@ class Agent:
         n = len(self.ids)
         robots = [fleet.robot(r) for r in self.ids]
         self.l = np.array([fleet.limit(r, "l") for r in robots])
-        self.v_max = np.array([_inf(fleet.limit(r, "v_max")) for r in robots])
-        self.w_max = np.array([_inf(fleet.limit(r, "w_max")) for r in robots])
+        self.v_max = np.array([inf_or(fleet.limit(r, "v_max")) for r in robots])
+        self.w_max = np.array([inf_or(fleet.limit(r, "w_max")) for r in robots])
         self.bodies = [r.body_key for r in robots]
         self.radius = fleet.avoidance.d + fleet.avoidance.width
         self.period_ns = round(1e9 / fleet.rate_hz)
@@ -302,7 +263,7 @@ class Agent:
         return 0.0 if self._t0_mono is None else (self.clock.now_ns() - self._t0_mono) * 1e-9
 
     def _emit(self, event: Event) -> None:
-        self._pub_events.put(_event_payload(event))
+        self._pub_events.put(event_payload(event))
 
     # ------------------------------------------------------------------ one tick
 
@@ -333,59 +294,91 @@ class Agent:
     def _tick(self, k: int, deadline_ns: int) -> None:
         start = self.clock.now_ns()
         work = time.perf_counter_ns()
-        i, n, cfg = self.i, self._n, self.fleet
+        i = self.i
         t = k * self.period_ns * 1e-9
         lateness = (start - deadline_ns) * 1e-9
         pose, valid, age, sensed = self._own_pose(start)
-        fresh = valid and age <= cfg.safety.pose_timeout_s
+        fresh = valid and age <= self.fleet.safety.pose_timeout_s
         zi = front_point(pose[0], pose[1], pose[2], self.l[i])
-        heard = Broadcast(np.full((n, 2), np.nan), np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n))
-        heard.z[i], heard.theta[i] = zi, pose[2]
         sensed[i] = zi
-        heard_age, heard_lag, stale = {}, {}, []
-        with self.inbox.lock:
-            got = {j: self.inbox.heard.get(self.ids[j]) for j in self.neighbours}
-        for j, entry in got.items():
-            rid = self.ids[j]
-            if entry is None:
-                stale.append(rid)
-                continue
-            msg, rx = entry
-            heard.z[j], heard.nu[j], heard.theta[j], heard.w[j] = msg.z, msg.nu, msg.theta, msg.w
-            heard_age[rid] = (start - rx) * 1e-9
-            heard_lag[rid] = k - msg.tick
-            if heard_age[rid] > cfg.telemetry.neighbour_timeout_s or not np.isfinite(msg.z).all():
-                stale.append(rid)
+        heard, hearing = self._hear(k, start, zi, pose[2])
         out, sent = self.law.step(t, heard, sensed, rows=[i])
         u = out.u[[i]]
         if not np.isfinite(u).all():
             u = np.zeros_like(u)  # a neighbour never heard: held below, and no NaN reaches the link
         v, w, _, saturated = unicycle_command(u, pose[[2]], self.l[[i]], self.v_max[[i]], self.w_max[[i]])
         status = self.link.status()
-        vv, ww = np.zeros(n), np.zeros(n)
-        vv[i], ww[i] = v[0], w[0]
-        theta = np.zeros(n)
-        theta[i] = pose[2]
-        fresh_all = np.ones(n, dtype=bool)
-        fresh_all[i] = fresh
-        heard_fresh = np.ones(n, dtype=bool)
-        heard_fresh[i] = not stale
+        decision = self._decide(t, sensed, pose[2], (v[0], w[0]), fresh, status, lateness, not hearing.stale)
+        stopped = bool(decision.stopped[i])
+        command = (0.0, 0.0) if stopped else (float(v[0]), float(w[0]))
+        failed = self._send(k, decision, command)
+        self._report(decision, hearing.stale)
+        nu = (0.0, 0.0) if stopped else tuple(map(float, sent.nu[i]))
+        self._publish(k, BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, zi)), nu,
+                                      float(pose[2]), command[1], stopped).encode(), start)
+        row = {
+            "tick": k, "t": t, "stamp_ns": time.time_ns(), "pose": pose.tolist(), "pose_valid": bool(fresh),
+            "pose_age_s": float(age), "front": zi.tolist(), "target": out.target[i].tolist(),
+            "nominal": out.nominal[i].tolist(), "repulsive": out.repulsive[i].tolist(), "u": u[0].tolist(),
+            "v": command[0], "w": command[1], "saturated": bool(saturated[0]) and not stopped, "stopped": stopped,
+            "holds": self._holds(), "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
+            "ref": [*map(float, out.reference.p), *map(float, out.reference.v)],
+            "heard_age_s": hearing.age_s, "heard_lag_ticks": hearing.lag_ticks, "send_failed": failed,
+            "link": _link_row(status),
+        }
+        self._pub_tick.put(tick_payload(self.robot_id, row))
+        self.ticks += 1
+
+    def _hear(self, k: int, now_ns: int, zi: np.ndarray, theta_i: float) -> tuple[Broadcast, _Hearing]:
+        """The law's input: this robot's own row, its neighbours' newest broadcasts (NaN for
+        the rest of the fleet), and how old and how many ticks behind each one is."""
+        i, n = self.i, self._n
+        heard = Broadcast(np.full((n, 2), np.nan), np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n))
+        heard.z[i], heard.theta[i] = zi, theta_i
+        hearing = _Hearing()
+        with self.inbox.lock:
+            got = {j: self.inbox.heard.get(self.ids[j]) for j in self.neighbours}
+        for j, entry in got.items():
+            rid = self.ids[j]
+            if entry is None:
+                hearing.stale.append(rid)
+                continue
+            msg, rx = entry
+            heard.z[j], heard.nu[j], heard.theta[j], heard.w[j] = msg.z, msg.nu, msg.theta, msg.w
+            hearing.age_s[rid] = (now_ns - rx) * 1e-9
+            hearing.lag_ticks[rid] = k - msg.tick
+            if hearing.age_s[rid] > self.fleet.telemetry.neighbour_timeout_s or not np.isfinite(msg.z).all():
+                hearing.stale.append(rid)
+        return heard, hearing
+
+    def _decide(self, t: float, sensed: np.ndarray, theta_i: float, command: tuple[float, float], fresh: bool,
+                status: RobotStatus, lateness: float, heard_fresh: bool):
+        """The gate on this robot's row alone (the others' rows stand in as healthy and still)."""
+        i, n = self.i, self._n
+        v, w, theta = np.zeros(n), np.zeros(n), np.zeros(n)
+        v[i], w[i], theta[i] = command[0], command[1], theta_i
+        fresh_all, heard_all = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
+        fresh_all[i], heard_all[i] = fresh, heard_fresh
         statuses = [_OTHER] * n
         statuses[i] = status
-        decision = self.gate.check(GateInput(t, sensed, theta, vv, ww, fresh_all, statuses, np.zeros(n, dtype=bool),
-                                             lateness, None, heard_fresh))
-        stopped = bool(decision.stopped[i])
-        v_cmd, w_cmd = (0.0, 0.0) if stopped else (float(v[0]), float(w[0]))
-        failed = False
+        return self.gate.check(GateInput(t, sensed, theta, v, w, fresh_all, statuses, np.zeros(n, dtype=bool),
+                                         lateness, None, heard_all))
+
+    def _send(self, k: int, decision, command: tuple[float, float]) -> bool:
+        """Command the robot (an e-stop first if the gate says so); whether the link failed."""
         if isinstance(self.link, WorldLink):
             self.link.tick = k
         try:
-            if i in decision.estop and ESTOP in self.link.capabilities:
+            if self.i in decision.estop and ESTOP in self.link.capabilities:
                 self.link.estop()
-            self.link.send(v_cmd, w_cmd)
+            self.link.send(*command)
+            return False
         except FleetError as exc:
-            failed = True
             log.warning("send failed", robot=self.robot_id, error=str(exc))
+            return True
+
+    def _report(self, decision, stale: list[str]) -> None:
+        """This robot's events (a stale neighbour named), and a policy's end of the run."""
         for event in decision.events:
             if self.robot_id in event.robots:
                 if event.kind is Hold.STALE_NEIGHBOUR:
@@ -393,24 +386,9 @@ class Agent:
                 self._emit(replace(event, robots=(self.robot_id,)))
         if decision.ending:
             self.request_stop(decision.ending)
-        nu = (0.0, 0.0) if stopped else tuple(map(float, sent.nu[i]))
-        self._publish(k, BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, zi)), nu,
-                                      float(pose[2]), w_cmd, stopped).encode(), start)
-        holds = sorted(h.value for h in self.gate.reasons(self.robot_id)) + sorted(h.value for h in self.gate.holds)
-        row = {
-            "tick": k, "t": t, "stamp_ns": time.time_ns(), "pose": pose.tolist(), "pose_valid": bool(fresh),
-            "pose_age_s": float(age), "front": zi.tolist(), "target": out.target[i].tolist(),
-            "nominal": out.nominal[i].tolist(), "repulsive": out.repulsive[i].tolist(), "u": u[0].tolist(),
-            "v": v_cmd, "w": w_cmd, "saturated": bool(saturated[0]) and not stopped, "stopped": stopped,
-            "holds": holds, "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
-            "ref": [*map(float, out.reference.p), *map(float, out.reference.v)],
-            "heard_age_s": heard_age, "heard_lag_ticks": heard_lag, "send_failed": failed,
-            "link": {"connected": status.connected, "lost": status.lost, "motors_enabled": status.motors_enabled,
-                     "link_age_s": status.link_age_s if math.isfinite(status.link_age_s) else None,
-                     "battery_v": status.battery_v, "detail": status.detail},
-        }
-        self._pub_tick.put(tick_payload(self.robot_id, row))
-        self.ticks += 1
+
+    def _holds(self) -> list[str]:
+        return sorted(h.value for h in self.gate.reasons(self.robot_id)) + sorted(h.value for h in self.gate.holds)
 
     def _publish(self, k: int, payload: bytes, now_ns: int) -> None:
         """Publish this tick's broadcast, through the injected delay and loss."""
@@ -422,31 +400,3 @@ class Agent:
         while self._outbox and self._outbox[0][0] <= now_ns + self.period_ns // 2:
             self._pub_bc.put(self._outbox.popleft()[1])
             self.sent += 1
-
-
-def _event_payload(event: Event) -> bytes:
-    from fleetctl.agents.wire import dumps
-
-    return dumps({**event.to_dict(), "data": dict(event.data)})
-
-
-def _inf(x: float | None) -> float:
-    return math.inf if x is None else x
-
-
-def open_own_link(fleet: Fleet, robot_id: str, clock) -> object:
-    """The fleet's robot link for this robot alone, through the adapter registry."""
-    from fleetctl.registry import ROBOT_LINK_GROUP, load_adapter, validate_settings
-
-    cls = load_adapter(ROBOT_LINK_GROUP, fleet.robot_link.kind)
-    return cls(fleet.robot(robot_id), validate_settings(cls, fleet.robot_link.settings),
-               AdapterContext(fleet=fleet, clock=clock))
-
-
-def open_pose_source(fleet: Fleet, clock) -> object:
-    """The fleet's pose source (NatNet in the lab), through the adapter registry."""
-    from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter, validate_settings
-
-    cls = load_adapter(POSE_SOURCE_GROUP, fleet.pose_source.kind)
-    return cls(validate_settings(cls, fleet.pose_source.settings), AdapterContext(fleet=fleet, clock=clock))
-

@@ -88,7 +88,7 @@ class Collector:
     def _on_start(self, sample) -> None:
         o = loads(sample.payload.to_bytes()) or {}
         if isinstance(o.get("t0_ns"), int):
-            from fleetctl.agents.agent import wall_to_mono_ns
+            from fleetctl.agents.links import wall_to_mono_ns
 
             self._items.put(("start", wall_to_mono_ns(o["t0_ns"])))
 
@@ -186,81 +186,54 @@ class Collector:
                     sink.on_tick(record)
 
     def _record(self, k: int, rows: dict[str, dict]) -> TickRecord:
-        n = len(self.ids)
-        pose, front = np.full((n, 3), np.nan), np.full((n, 2), np.nan)
-        target, nominal, repulsive, u = (np.zeros((n, 2)) for _ in range(4))
-        v, w = np.zeros(n), np.zeros(n)
-        valid, saturated, stopped = np.zeros(n, bool), np.zeros(n, bool), np.ones(n, bool)
-        age = np.full(n, math.nan)
-        ref = [math.nan] * 4
-        lateness = compute = 0.0
-        statuses, agents, failed = {}, {}, []
+        c = _Columns(len(self.ids))
         for j, rid in enumerate(self.ids):
-            row = rows.get(rid)
-            if row is None and rid in self._last and k - self._last[rid]["tick"] <= LATE_TICKS:
-                # a tick its agent skipped (starved): the robot keeps its last command, as it does
-                with self._lock:
-                    msg = self._poses.get(rid)
-                row = dict(self._last[rid])
-                if msg is not None:
-                    row["pose"] = [msg.x, msg.y, msg.theta]
-                    row["front"] = front_point(msg.x, msg.y, msg.theta, self.l[j]).tolist()
-                row["lateness_s"] = row["compute_s"] = 0.0
-                self.skipped += 1
-            elif row is None:
-                with self._lock:
-                    msg = self._poses.get(rid)
-                if msg is not None:  # its agent is silent: where the robot is, stopped
-                    pose[j] = (msg.x, msg.y, msg.theta)
-                    front[j] = front_point(msg.x, msg.y, msg.theta, self.l[j])
-                statuses[rid] = RobotStatus(connected=False, lost=True, detail="agent silent")
-                agents[rid] = {"silent": True}
-                self.filled += 1
-                continue
-            else:
-                self._last[rid] = row
-            pose[j] = _vec(row, "pose", 3)
-            front[j], target[j] = _vec(row, "front"), _vec(row, "target")
-            nominal[j], repulsive[j], u[j] = _vec(row, "nominal"), _vec(row, "repulsive"), _vec(row, "u")
-            v[j], w[j] = num(row.get("v")), num(row.get("w"))
-            valid[j], saturated[j], stopped[j] = bool(row.get("pose_valid")), bool(row.get("saturated")), bool(row.get("stopped"))
-            age[j] = num(row.get("pose_age_s"))
-            if not math.isfinite(ref[0]) and rid in rows:  # a carried row's reference is its own tick's
-                ref = _vec(row, "ref", 4)
-            lateness = max(lateness, num(row.get("lateness_s")) or 0.0)
-            compute = max(compute, num(row.get("compute_s")) or 0.0)
-            link = row.get("link") or {}
-            statuses[rid] = RobotStatus(connected=bool(link.get("connected")), lost=bool(link.get("lost")),
-                                        link_age_s=num(link.get("link_age_s")) if link.get("link_age_s") is not None else math.inf,
-                                        battery_v=link.get("battery_v"), motors_enabled=bool(link.get("motors_enabled")),
-                                        detail=str(link.get("detail", "")))
-            if row.get("send_failed"):
-                failed.append(rid)
-            agents[rid] = {"heard_age_s": row.get("heard_age_s", {}), "heard_lag_ticks": row.get("heard_lag_ticks", {}),
-                           "pose_age_s": row.get("pose_age_s"), "holds": row.get("holds", []),
-                           "lateness_s": row.get("lateness_s")}
+            c.take(j, rid, self._row_of(k, j, rid, rows), own_tick=rid in rows)
         with self._lock:
             truth = self._truth.get(k, {})
-        seen_front = front.copy()
+        seen_front = c.front.copy()
         for rid, msg in truth.items():  # where the robots were, not where their agents saw them
             j = self.index[rid]
-            pose[j] = (msg.x, msg.y, msg.theta)
-            front[j] = front_point(msg.x, msg.y, msg.theta, self.l[j])
-            agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - front[j]))) if rid in rows else None
+            c.pose[j] = (msg.x, msg.y, msg.theta)
+            c.front[j] = front_point(msg.x, msg.y, msg.theta, self.l[j])
+            c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j]))) if rid in rows else None
         # A follower's agent knows only its neighbours' positions; its containment point
         # W z_L (all leaders) is computed here, from the recorded leaders.
-        target[self._followers] = self._w @ front[self._leaders]
+        c.target[self._followers] = self._w @ c.front[self._leaders]
         t_ns = (self.t0_mono or 0) + k * self.period_ns
-        bodies = {self.fleet.robot(rid).body_key: BodyPose(*map(float, pose[j]), bool(np.isfinite(pose[j]).all()))
+        bodies = {self.fleet.robot(rid).body_key: BodyPose(*map(float, c.pose[j]), bool(np.isfinite(c.pose[j]).all()))
                   for j, rid in enumerate(self.ids)}
-        frame = PoseFrame(bodies, t_ns, t_ns, k)
         return TickRecord(
-            tick=k, t=k * self.period_ns * 1e-9, t_ns=t_ns, ref_p=np.array(ref[:2]), ref_v=np.array(ref[2:]),
-            pose=pose, pose_valid=valid, pose_age_s=age, front=front, distances=pairwise_distances(front),
-            target=target, nominal=nominal, repulsive=repulsive, u=u, v=v, w=w, saturated=saturated,
-            stopped=stopped, lateness_s=lateness, compute_s=compute, now_ns=t_ns, frame=frame,
-            link_status=statuses, send_failed=tuple(failed), source_status={"agents": agents, "rows": len(rows)},
+            tick=k, t=k * self.period_ns * 1e-9, t_ns=t_ns, ref_p=np.array(c.ref[:2]), ref_v=np.array(c.ref[2:]),
+            pose=c.pose, pose_valid=c.valid, pose_age_s=c.age, front=c.front, distances=pairwise_distances(c.front),
+            target=c.target, nominal=c.nominal, repulsive=c.repulsive, u=c.u, v=c.v, w=c.w, saturated=c.saturated,
+            stopped=c.stopped, lateness_s=c.lateness, compute_s=c.compute, now_ns=t_ns,
+            frame=PoseFrame(bodies, t_ns, t_ns, k), link_status=c.statuses, send_failed=tuple(c.failed),
+            source_status={"agents": c.agents, "rows": len(rows)},
         )
+
+    def _row_of(self, k: int, j: int, rid: str, rows: dict[str, dict]) -> dict | None:
+        """Robot rid's row at tick k: its own; its last one if its agent skipped this tick
+        (a starved agent's robot keeps its last command, as a real one does); a silent row
+        if its agent is silent (the robot is recorded where it is, stopped)."""
+        row = rows.get(rid)
+        if row is not None:
+            self._last[rid] = row
+            return row
+        with self._lock:
+            msg = self._poses.get(rid)
+        if rid in self._last and k - self._last[rid]["tick"] <= LATE_TICKS:
+            row = dict(self._last[rid])
+            if msg is not None:
+                row["pose"] = [msg.x, msg.y, msg.theta]
+                row["front"] = front_point(msg.x, msg.y, msg.theta, self.l[j]).tolist()
+            row["lateness_s"] = row["compute_s"] = 0.0
+            self.skipped += 1
+            return row
+        self.filled += 1
+        if msg is None:
+            return {"silent_pose": (math.nan,) * 3, "silent_front": (math.nan,) * 2}
+        return {"silent_pose": (msg.x, msg.y, msg.theta), "silent_front": front_point(msg.x, msg.y, msg.theta, self.l[j])}
 
     def _event(self, o: dict) -> None:
         try:
@@ -275,3 +248,49 @@ class Collector:
             return
         for sink in self.sinks:
             sink.on_event(event)
+
+
+class _Columns:
+    """One tick of the fleet assembled from the agents' rows (a robot without a row is
+    stopped, its pose unknown)."""
+
+    def __init__(self, n: int):
+        self.pose, self.front = np.full((n, 3), np.nan), np.full((n, 2), np.nan)
+        self.target, self.nominal, self.repulsive, self.u = (np.zeros((n, 2)) for _ in range(4))
+        self.v, self.w = np.zeros(n), np.zeros(n)
+        self.valid, self.saturated, self.stopped = np.zeros(n, bool), np.zeros(n, bool), np.ones(n, bool)
+        self.age = np.full(n, math.nan)
+        self.ref = [math.nan] * 4
+        self.lateness = self.compute = 0.0
+        self.statuses: dict[str, RobotStatus] = {}
+        self.agents: dict[str, dict] = {}
+        self.failed: list[str] = []
+
+    def take(self, j: int, rid: str, row: dict, own_tick: bool) -> None:
+        if "silent_pose" in row:  # its agent is silent: where the robot is, stopped
+            self.pose[j], self.front[j] = row["silent_pose"], row["silent_front"]
+            self.statuses[rid] = RobotStatus(connected=False, lost=True, detail="agent silent")
+            self.agents[rid] = {"silent": True}
+            return
+        self.pose[j] = _vec(row, "pose", 3)
+        self.front[j], self.target[j] = _vec(row, "front"), _vec(row, "target")
+        self.nominal[j], self.repulsive[j], self.u[j] = _vec(row, "nominal"), _vec(row, "repulsive"), _vec(row, "u")
+        self.v[j], self.w[j] = num(row.get("v")), num(row.get("w"))
+        self.valid[j], self.saturated[j] = bool(row.get("pose_valid")), bool(row.get("saturated"))
+        self.stopped[j] = bool(row.get("stopped"))
+        self.age[j] = num(row.get("pose_age_s"))
+        if not math.isfinite(self.ref[0]) and own_tick:  # a carried row's reference is its own tick's
+            self.ref = _vec(row, "ref", 4)
+        self.lateness = max(self.lateness, num(row.get("lateness_s")) or 0.0)
+        self.compute = max(self.compute, num(row.get("compute_s")) or 0.0)
+        link = row.get("link") or {}
+        age = num(link.get("link_age_s")) if link.get("link_age_s") is not None else math.inf
+        self.statuses[rid] = RobotStatus(connected=bool(link.get("connected")), lost=bool(link.get("lost")),
+                                         link_age_s=age, battery_v=link.get("battery_v"),
+                                         motors_enabled=bool(link.get("motors_enabled")),
+                                         detail=str(link.get("detail", "")))
+        if row.get("send_failed"):
+            self.failed.append(rid)
+        self.agents[rid] = {"heard_age_s": row.get("heard_age_s", {}), "heard_lag_ticks": row.get("heard_lag_ticks", {}),
+                            "pose_age_s": row.get("pose_age_s"), "holds": row.get("holds", []),
+                            "lateness_s": row.get("lateness_s")}

@@ -86,53 +86,18 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
 
     token_sub = hub.liveliness().declare_subscriber(keys.alive, on_token, history=True)
     try:
-        common = ["--fleet", fleet_path, "--connect", endpoint]
-        procs["world"] = _spawn(_cmd("world", *common))
-        procs["recorder"] = _spawn(_cmd("record", *common, "--dry-run", "--out", str(record_path)))
-        for rid in ids:
-            extra = []
-            if rid in faulty or not faulty:
-                if delay_ms:
-                    extra += ["--broadcast-delay-ms", str(delay_ms)]
-                if loss:
-                    extra += ["--broadcast-loss", str(loss), "--seed", str(seed + ids.index(rid))]
-            procs[f"agent/{rid}"] = _spawn(_cmd("agent", *common, "--dry-run", "--robot", rid, "--duration", str(duration_s), *extra))
+        procs.update(_spawn_all(fleet_path, ids, endpoint, record_path, duration_s, delay_ms, loss, seed, faulty))
         wanted = {f"agent/{rid}" for rid in ids} | {f"world/{fleet.name}", f"recorder/{fleet.name}"}
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        while True:
-            with alive_lock:
-                missing = wanted - alive
-            if not missing:
-                break
-            dead = [name for name, p in procs.items() if p.poll() is not None]
-            if dead or stop.is_set() or time.monotonic() > deadline:
-                why = f"{', '.join(dead)} exited" if dead else "interrupted" if stop.is_set() else "timed out"
-                hub.put(keys.stop, "start-up aborted")
-                return _wind_down(procs, AgentsResult(EXIT_INTERRUPTED if stop.is_set() else EXIT_ERROR, {},
-                                                      None, f"start-up failed ({why}; waiting for {sorted(missing)})"))
-            stop.wait(0.05)
+        why = _wait_ready(procs, wanted, alive, alive_lock, stop)
+        if why is not None:
+            hub.put(keys.stop, "start-up aborted")
+            return _wind_down(procs, AgentsResult(EXIT_INTERRUPTED if stop.is_set() else EXIT_ERROR, {}, None,
+                                                  f"start-up failed ({why})"))
         say(f"{len(ids)} agents, world and recorder ready on {endpoint}")
         hub.put(keys.start, dumps({"t0_ns": time.time_ns() + round(START_LEAD_S * 1e9)}))
         if on_ready:
             on_ready(endpoint, {name: p.pid for name, p in procs.items()})
-        agents = {name: p for name, p in procs.items() if name.startswith("agent/")}
-        interrupted = False
-        while any(p.poll() is None for p in agents.values()):
-            if stop.wait(0.05) and not interrupted:
-                interrupted = True
-                hub.put(keys.stop, "interrupted")  # reaches every agent and the world
-        status = {name.split("/", 1)[1]: p.returncode for name, p in agents.items()}
-        result = AgentsResult(0, status, record_path, stopped_by_operator=interrupted,
-                              children={n: p.pid for n, p in procs.items()})
-        _wait(procs["recorder"], RECORDER_GRACE_S)
-        codes = set(status.values())
-        if EXIT_INTERRUPTED in codes or interrupted:
-            result.exit_status = EXIT_INTERRUPTED
-        elif codes - {0}:
-            result.exit_status = max(codes - {0})
-        if procs["recorder"].returncode not in (0, None):
-            result.detail = f"recorder exited with {procs['recorder'].returncode}"
-        return _wind_down(procs, result)
+        return _wind_down(procs, _supervise(procs, hub, keys, stop, record_path))
     finally:
         token_sub.undeclare()
         hub.close()
@@ -140,6 +105,64 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
             signal.signal(s, h)
         if tmp is not None:  # the caller reads the verdict from it, then calls cleanup()
             _keep_until_read.append(tmp)
+
+
+def _spawn_all(fleet_path: str, ids: list[str], endpoint: str, record_path: Path, duration_s: float,
+               delay_ms: float, loss: float, seed: int, faulty: tuple[str, ...]) -> dict[str, subprocess.Popen]:
+    """The world, the recorder and one agent per robot, faults injected where asked."""
+    common = ["--fleet", fleet_path, "--connect", endpoint]
+    procs = {"world": _spawn(_cmd("world", *common)),
+             "recorder": _spawn(_cmd("record", *common, "--dry-run", "--out", str(record_path)))}
+    for rid in ids:
+        extra = []
+        if rid in faulty or not faulty:
+            if delay_ms:
+                extra += ["--broadcast-delay-ms", str(delay_ms)]
+            if loss:
+                extra += ["--broadcast-loss", str(loss), "--seed", str(seed + ids.index(rid))]
+        procs[f"agent/{rid}"] = _spawn(_cmd("agent", *common, "--dry-run", "--robot", rid,
+                                            "--duration", str(duration_s), *extra))
+    return procs
+
+
+def _wait_ready(procs: dict[str, subprocess.Popen], wanted: set[str], alive: set[str], alive_lock,
+                stop: threading.Event) -> str | None:
+    """Until every child's liveliness token is up; why not, if one exited, the operator
+    stopped or READY_TIMEOUT_S passed."""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while True:
+        with alive_lock:
+            missing = wanted - alive
+        if not missing:
+            return None
+        dead = [name for name, p in procs.items() if p.poll() is not None]
+        if dead or stop.is_set() or time.monotonic() > deadline:
+            why = f"{', '.join(dead)} exited" if dead else "interrupted" if stop.is_set() else "timed out"
+            return f"{why}; waiting for {sorted(missing)}"
+        stop.wait(0.05)
+
+
+def _supervise(procs: dict[str, subprocess.Popen], hub, keys: Keys, stop: threading.Event,
+               record_path: Path) -> AgentsResult:
+    """Until every agent exits (a stop from the operator is put for all of them); the result."""
+    agents = {name: p for name, p in procs.items() if name.startswith("agent/")}
+    interrupted = False
+    while any(p.poll() is None for p in agents.values()):
+        if stop.wait(0.05) and not interrupted:
+            interrupted = True
+            hub.put(keys.stop, "interrupted")  # reaches every agent and the world
+    status = {name.split("/", 1)[1]: p.returncode for name, p in agents.items()}
+    result = AgentsResult(0, status, record_path, stopped_by_operator=interrupted,
+                          children={n: p.pid for n, p in procs.items()})
+    _wait(procs["recorder"], RECORDER_GRACE_S)
+    codes = set(status.values())
+    if EXIT_INTERRUPTED in codes or interrupted:
+        result.exit_status = EXIT_INTERRUPTED
+    elif codes - {0}:
+        result.exit_status = max(codes - {0})
+    if procs["recorder"].returncode not in (0, None):
+        result.detail = f"recorder exited with {procs['recorder'].returncode}"
+    return result
 
 
 #: Temporary folders of unrecorded runs, removed by :func:`cleanup` once the verdict is read.

@@ -140,7 +140,7 @@ class World:
     def _on_start(self, sample) -> None:
         o = loads(sample.payload.to_bytes()) or {}
         if isinstance(o.get("t0_ns"), int) and self._t0_mono is None:
-            from fleetctl.agents.agent import wall_to_mono_ns
+            from fleetctl.agents.links import wall_to_mono_ns
 
             self._t0_mono = wall_to_mono_ns(o["t0_ns"])
             self.wall.interrupt()
@@ -197,7 +197,7 @@ class World:
         for rid in events:
             log.warning("watchdog", robot=rid)
             reason = f"world watchdog: no command for {self.watchdog_ns * 1e-9:g} s, robot stopped"
-            from fleetctl.agents.agent import _event_payload
+            from fleetctl.agents.links import event_payload as _event_payload
 
             self._events.put(_event_payload(Event(self.step * self.period_ns * 1e-9, Hold.LINK_LOST, reason, (rid,),
                                                   "error", cause=Hold.LINK_LOST, data={"by": "world"})))

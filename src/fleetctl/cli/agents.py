@@ -56,7 +56,8 @@ def _exit(ending: Ending) -> None:
 def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcast_delay_ms, broadcast_loss, seed,
           wait_start) -> None:
     """One robot's law, safety gate and link; hears only its neighbours and what it senses."""
-    from fleetctl.agents.agent import Agent, Faults, open_own_link, open_pose_source
+    from fleetctl.agents.agent import Agent
+    from fleetctl.agents.links import Faults, open_own_link, open_pose_source
     from fleetctl.agents.net import open_session
     from fleetctl.session.clock import MonotonicClock
 
@@ -109,7 +110,7 @@ def world(fleet_path, connect, watchdog) -> None:
 @connect_option
 def poses(fleet_path, connect) -> None:
     """One pose-source reader (NatNet in the lab) publishing every robot's pose on Zenoh."""
-    from fleetctl.agents.agent import open_pose_source
+    from fleetctl.agents.links import open_pose_source
     from fleetctl.agents.net import open_session
     from fleetctl.agents.wire import Keys
     from fleetctl.agents.world import PosePublisher

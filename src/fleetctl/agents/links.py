@@ -1,0 +1,94 @@
+"""What an agent plugs into: its own link and pose source through the adapter registry,
+the world's link for a dry run, the faults a rehearsal injects, and the fleet's time grid."""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+from fleetctl.agents.wire import Keys, cmd_vel, dumps
+from fleetctl.config import Fleet
+from fleetctl.control.law import ContainmentLaw
+from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter, validate_settings
+from fleetctl.session.adapters import AdapterContext, RobotLinkBase
+from fleetctl.sinks.base import Event
+from fleetctl.types import RobotStatus
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Faults injected into this agent's outgoing broadcasts (tests, rehearsals).
+
+    delay_s: every broadcast is published this late (rounded up to the agent's next tick);
+    loss: the probability that a broadcast is dropped; seed: the drop draws.
+    """
+
+    delay_s: float = 0.0
+    loss: float = 0.0
+    seed: int | None = None
+
+
+def wall_to_mono_ns(wall_ns: int) -> int:
+    """A wall-clock instant on this host's monotonic clock."""
+    return wall_ns - (time.time_ns() - time.monotonic_ns())
+
+
+def stage_of(law: ContainmentLaw, i: int) -> int:
+    g = law.graph
+    return 0 if i == g.main else 1 if i in set(g.secondary.tolist()) else 2
+
+
+def listens_to(law: ContainmentLaw, i: int) -> list[int]:
+    """Whose broadcasts robot i needs: its graph neighbours (and the main leader's heading
+    for a secondary leader)."""
+    g = law.graph
+    out = set(g.leader_src[g.leader_dst == i].tolist()) | set(g.follower_src[g.follower_dst == i].tolist())
+    if i in set(g.secondary.tolist()):
+        out.add(int(g.main))
+    return sorted(out)
+
+
+class WorldLink(RobotLinkBase):
+    """A robot link to ``fleetctl world``: commands go out on ``<prefix>/cmd_vel/<id>``."""
+
+    def __init__(self, robot_id: str, session, keys: Keys):
+        super().__init__(robot_id)
+        self._pub = session.declare_publisher(keys.cmd_vel(robot_id))
+        self._connected = False
+        self.tick = -1
+
+    def _connect(self) -> None:
+        self._connected = True
+
+    def _send(self, v: float, w: float) -> None:
+        self._pub.put(cmd_vel(v, w, self.tick, time.time_ns()))
+
+    def _status(self) -> RobotStatus:
+        return RobotStatus(connected=self._connected and not self.closed, link_age_s=0.0,
+                           motors_enabled=self._connected and not self.closed, detail="world over zenoh")
+
+    def _close(self) -> None:
+        self._pub.undeclare()
+
+
+def event_payload(event: Event) -> bytes:
+    return dumps({**event.to_dict(), "data": dict(event.data)})
+
+
+def inf_or(x: float | None) -> float:
+    return math.inf if x is None else x
+
+
+def open_own_link(fleet: Fleet, robot_id: str, clock) -> object:
+    """The fleet's robot link for this robot alone, through the adapter registry."""
+    cls = load_adapter(ROBOT_LINK_GROUP, fleet.robot_link.kind)
+    return cls(fleet.robot(robot_id), validate_settings(cls, fleet.robot_link.settings),
+               AdapterContext(fleet=fleet, clock=clock))
+
+
+def open_pose_source(fleet: Fleet, clock) -> object:
+    """The fleet's pose source (NatNet in the lab), through the adapter registry."""
+    cls = load_adapter(POSE_SOURCE_GROUP, fleet.pose_source.kind)
+    return cls(validate_settings(cls, fleet.pose_source.settings), AdapterContext(fleet=fleet, clock=clock))
+
