@@ -9,6 +9,7 @@ import dataclasses
 import json
 import math
 import re
+import struct
 import threading
 
 import jsonschema
@@ -19,17 +20,18 @@ from mcap.reader import make_reader
 from protobuf_schema import Schema, SchemaError
 
 from fleetctl.audit.recompute import recompute
-from fleetctl.audit.recording import read_recording
+from fleetctl.audit.recording import decode_message, read_recording
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.run import run, run_fleet
 from fleetctl.sinks import recorder as recording
 from fleetctl.sinks.base import Event, Sink
-from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, StateEncoder
+from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, StateEncoder, pose_frame_message
 from fleetctl.sinks.recorder import CHANNELS, Recorder
 from fleetctl.sinks.state import fleet_state, json_value
 
 from conftest import ROOT
+
 
 DURATION_S = 72.0
 TICKS = 7201  # 72 s at 100 Hz, ticks 0..7200
@@ -126,6 +128,15 @@ def test_fleetctl_channels_validate_against_their_schemas(recorded):
             validator.validate(message)
 
 
+def _bits(node):
+    """A decoded message with every float as its bit pattern (NaN equals NaN)."""
+    if isinstance(node, dict):
+        return {k: _bits(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_bits(v) for v in node]
+    return struct.pack("<d", node) if type(node) is float else node
+
+
 def test_the_state_encoder_writes_what_json_dumps_writes(short_run):
     info, records = short_run
     encode = StateEncoder(info)
@@ -134,8 +145,31 @@ def test_the_state_encoder_writes_what_json_dumps_writes(short_run):
     odd = records[3]
     pose = odd.pose.copy()
     pose[1, 0], pose[2, 1] = math.nan, -math.inf
-    odd = dataclasses.replace(odd, pose=pose, v=odd.v * 0 + 1e-300)
-    assert encode(odd) == json.dumps(fleet_state(odd, info), separators=(",", ":"), default=json_value).encode()
+    odd = dataclasses.replace(odd, pose=pose, v=odd.v * 0 + 1e-300, w=odd.w * 0 - 5e-324)
+    data = encode(odd)
+    assert b"NaN" not in data and b"Infinity" not in data  # valid JSON: a non-finite number is null
+    message = json.loads(data)
+    assert message["robots"][1]["pose"]["x"] is None and message["robots"][2]["pose"]["y"] is None
+    expected = fleet_state(odd, info)
+    expected["robots"][2]["pose"]["y"] = math.nan  # a null reads back as NaN
+    assert _bits(decode_message(recording.STATE_TOPIC, data)) == _bits(json.loads(json.dumps(expected)))
+
+
+def test_the_per_tick_encoders_round_trip_every_float_bit_for_bit(short_run):
+    from fleetctl.sinks.channels import MetricsEncoder, PoseFrameEncoder, timing_json
+
+    info, records = short_run
+    state, frame, metrics = StateEncoder(info), PoseFrameEncoder(), MetricsEncoder(info)
+    rng = np.random.default_rng(7)
+    for rec in records[::11]:
+        scale = 10.0 ** rng.uniform(-300, 300, size=rec.pose.shape)
+        rec = dataclasses.replace(rec, pose=rng.standard_normal(rec.pose.shape) * scale, lateness_s=rng.random() * 1e-7)
+        msg = json.loads(state(rec))
+        got = np.array([[r["pose"]["x"], r["pose"]["y"], r["pose"]["theta"]] for r in msg["robots"]])
+        assert got.tobytes() == rec.pose.tobytes()
+        assert json.loads(timing_json(rec, 3))["lateness_s"] == rec.lateness_s
+        assert json.loads(frame(rec.tick, rec.frame)) == pose_frame_message(rec.tick, rec.frame)
+        json.loads(metrics(rec))
 
 
 def test_transforms_and_front_points_place_each_robot(recorded):

@@ -17,9 +17,11 @@ from __future__ import annotations
 
 import bisect
 import json
+import math
 import struct
 from pathlib import Path
 
+import orjson
 from mcap.exceptions import InvalidMagic, McapError
 from mcap.records import Channel, Message
 from mcap.stream_reader import StreamReader
@@ -114,7 +116,7 @@ def _read_frames(path: Path) -> tuple[list[tuple[int, dict]], str | None]:
                 if isinstance(record, Channel):
                     topics[record.id] = record.topic
                 elif isinstance(record, Message) and topics.get(record.channel_id) == POSES_TOPIC:
-                    out.append((record.log_time, json.loads(record.data)))
+                    out.append((record.log_time, _decode(record.data)))
         except InvalidMagic:
             raise
         except _TORN as exc:
@@ -122,15 +124,26 @@ def _read_frames(path: Path) -> tuple[list[tuple[int, dict]], str | None]:
     return sorted(out, key=lambda m: m[1]["tick"]), None
 
 
+def _decode(data: bytes) -> dict:
+    """A frame as recorded: orjson's JSON (a non-finite number null), or the stdlib's of
+    older recordings (NaN tokens)."""
+    try:
+        return orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+
+
 def _frame(msg: dict, shift_ns: int) -> PoseFrame:
-    """A recorded frame with its times moved by ``shift_ns`` (to the recording's start)."""
+    """A recorded frame with its times moved by ``shift_ns`` (to the recording's start);
+    a null coordinate or latency (not finite when recorded) is NaN."""
 
     def num(x):
-        return float("nan") if x is None else x
+        return math.nan if x is None else x
 
     bodies = {b["name"]: BodyPose(num(b["x"]), num(b["y"]), num(b["theta"]), b["valid"]) for b in msg["bodies"]}
     return PoseFrame(
-        bodies, msg["capture_ns"] + shift_ns, msg["receive_ns"] + shift_ns, msg["frame_number"], dict(msg["latency"])
+        bodies, msg["capture_ns"] + shift_ns, msg["receive_ns"] + shift_ns, msg["frame_number"],
+        {k: num(v) for k, v in msg["latency"].items()},
     )
 
 

@@ -8,12 +8,14 @@
 from __future__ import annotations
 
 import json
+import math
 import struct
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
+import orjson
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
@@ -162,7 +164,7 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
     rec.counts[topic] = rec.counts.get(topic, 0) + 1
     if topic not in _DECODED:
         return
-    msg = json.loads(data)
+    msg = decode_message(topic, data)
     if topic == STATE_TOPIC:
         rec.states[msg["tick"]] = msg
     elif topic == POSES_TOPIC:
@@ -173,6 +175,67 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
         rec.status.append(msg)
     else:
         rec.events.append(msg)
+
+
+def decode_message(topic: str, data: bytes) -> dict:
+    """A message of a fleetctl channel as the readers take it: JSON written by orjson (a
+    non-finite number is ``null``) or by the stdlib in recordings of before (``NaN``,
+    ``Infinity`` tokens), the nulls that stood for NaN read back as NaN."""
+    try:
+        msg = orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+    if b"null" in data and topic in _NAN_AGAIN:
+        _NAN_AGAIN[topic](msg)
+    return msg
+
+
+# A recording writes a non-finite number as null; where the messages of the former format
+# held NaN (a robot never seen, a latency not measured), they are read back as NaN, so
+# every reader sees the numbers the loop had. Where null has a meaning of its own (a link
+# that never answered, a battery not reported, a coordinate of /fleet/poses), it stays.
+
+
+def _nan(x):
+    return math.nan if x is None else x
+
+
+def _state_nan(msg: dict) -> dict:
+    ref = msg.get("reference")
+    if isinstance(ref, dict):
+        msg["reference"] = {k: _nan(v) for k, v in ref.items()}
+    for r in msg.get("robots", ()):
+        for key, value in r.items():
+            if value is None:
+                r[key] = math.nan
+            elif isinstance(value, dict):
+                r[key] = {k: _nan(v) for k, v in value.items()}
+    return msg
+
+
+def _frame_nan(msg: dict) -> dict:
+    latency = msg.get("latency")
+    if isinstance(latency, dict):
+        msg["latency"] = {k: _nan(v) for k, v in latency.items()}
+    return msg
+
+
+def _timing_nan(msg: dict) -> dict:
+    for key in ("lateness_s", "compute_s"):
+        if key in msg:
+            msg[key] = _nan(msg[key])
+    return msg
+
+
+def _status_nan(msg: dict) -> dict:
+    for link in msg.get("links", ()):
+        for key in ("odometry", "wheel_velocities"):
+            if isinstance(link.get(key), dict):
+                link[key] = {k: _nan(v) for k, v in link[key].items()}
+    return msg
+
+
+_NAN_AGAIN = {STATE_TOPIC: _state_nan, POSES_TOPIC: _frame_nan, TIMING_TOPIC: _timing_nan, STATUS_TOPIC: _status_nan}
 
 
 # ------------------------------------------------------------------ series and verdict

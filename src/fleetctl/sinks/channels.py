@@ -24,28 +24,33 @@ topic                      schema (encoding)             rate
 The Foxglove channels are the SDK's typed channels (protobuf, encoded by the SDK). The
 fleetctl channels are JSON with JSON schemas: Foxglove plots any field of them
 (``/fleet/state.robots[:]{id=="R1"}.v``), any JSON reader audits them, and the JSON of a
-float is its shortest repr, so a replay reads back the very doubles the loop used.
+float is its shortest repr, so a replay reads back the very doubles the loop used. A
+number that is not finite is written ``null`` (valid JSON; recordings of before wrote
+``NaN`` / ``Infinity`` tokens, which the readers still take); where it stood for NaN, the
+recording's reader gives NaN again.
 
-Encoding cost decides the layout of the per-tick JSON: each message is one ``%`` format of
-a template built once per run (names, roles and keys are constant), filled from numpy
-arrays converted in bulk. That is what ``json.dumps`` of the same dict writes, at a
-fraction of the cost of building the dict.
+Encoding cost decides the layout of the per-tick JSON: the numbers of a message go through
+one orjson call (numpy arrays natively, in Rust), and its tokens fill a bytes ``%``
+template built once per run (names, roles and keys are constant). That is what
+``json.dumps`` of the same dict holds, without building the dict or formatting a float
+in Python.
 """
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any
 
 import foxglove
 import numpy as np
+import orjson
 from foxglove.channels import FrameTransformsChannel, LogChannel, PosesInFrameChannel, SceneUpdateChannel
 
 from fleetctl.control.reference import trajectory_point
 from fleetctl.sinks import foxglove as fox
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA, json_value
+from fleetctl.types import BodyPose
 
 STATE_TOPIC = "/fleet/state"
 POSES_TOPIC = "/fleet/poses"
@@ -201,8 +206,8 @@ CHANNELS: dict[str, str] = {t: name for t, (name, _) in JSON_CHANNELS.items()} |
 #: The RobotStatus fields the safety gate reads: a change of any is recorded at once.
 GATE_STATUS_FIELDS = ("connected", "lost", "battery_v", "stalled", "motors_enabled")
 
-_BOOLS = np.array(["false", "true"], dtype=object)
-_JSON_NONFINITE = {math.inf: "Infinity", -math.inf: "-Infinity"}
+_OPT = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
+_BOOLS = np.array([b"false", b"true"], dtype=object)
 
 
 def _every(rate_hz: float, target_hz: float) -> int:
@@ -210,84 +215,118 @@ def _every(rate_hz: float, target_hz: float) -> int:
     return max(1, round(rate_hz / target_hz)) if target_hz > 0 else 0
 
 
-def _quote(text: str) -> str:
-    """A JSON string literal, safe inside a ``%`` template."""
-    return json.dumps(text).replace("%", "%%")
+def dumps(message: Any) -> bytes:
+    """JSON of a message (orjson: a float as its shortest repr, a non-finite one as null;
+    numpy values, sets and other objects through :func:`~fleetctl.sinks.state.json_value`)."""
+    return orjson.dumps(message, default=json_value, option=_OPT)
 
 
-def _numbers(a: np.ndarray, null: bool = False) -> np.ndarray:
-    """Python floats (object array) of ``a``; a non-finite one as JSON writes it: ``null``
-    when ``null``, else ``NaN`` / ``Infinity`` as ``json.dumps`` does."""
-    out = a.astype(object)
-    bad = ~np.isfinite(a)
-    if bad.any():
-        out[bad] = ["null" if null else _JSON_NONFINITE.get(float(x), "NaN") for x in a[bad]]
-    return out
+def _quote(text: str) -> bytes:
+    """A JSON string literal, safe inside a bytes ``%`` template."""
+    return orjson.dumps(text).replace(b"%", b"%%")
+
+
+def _tokens(values: Any) -> list[bytes]:
+    """The JSON of each item of a flat float array (or list of numbers and bools), in order:
+    one orjson call for all of them; a non-finite number is ``null``."""
+    data = orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY)
+    return data[1:-1].split(b",") if len(data) > 2 else []
+
+
+def _bools(a: Any) -> list[bytes]:
+    return _BOOLS[np.asarray(a, dtype=bool).astype(np.intp)].tolist()
 
 
 # ------------------------------------------------------------------ per-tick JSON
 
 
 class StateEncoder:
-    """The ``fleetctl.FleetState`` JSON of a tick, equal to ``json.dumps(fleet_state(...))``."""
+    """The ``fleetctl.FleetState`` JSON of a tick: what ``json.dumps(fleet_state(...))``
+    holds, a non-finite number written as ``null``. A bytes template built once per run
+    (ids, roles and keys are constant), filled with the tokens of one orjson call over
+    the tick's numbers."""
 
-    _ROBOT = ('"pose":{"x":%s,"y":%s,"theta":%s},"pose_valid":%s,"front":{"x":%s,"y":%s},'
-              '"target":{"x":%s,"y":%s},"nominal":{"x":%s,"y":%s},"repulsive":{"x":%s,"y":%s},'
-              '"u":{"x":%s,"y":%s},"v":%s,"w":%s,"saturated":%s,"stopped":%s}')
+    _ROBOT = (b'"pose":{"x":%b,"y":%b,"theta":%b},"pose_valid":%b,"front":{"x":%b,"y":%b},'
+              b'"target":{"x":%b,"y":%b},"nominal":{"x":%b,"y":%b},"repulsive":{"x":%b,"y":%b},'
+              b'"u":{"x":%b,"y":%b},"v":%b,"w":%b,"saturated":%b,"stopped":%b}')
+    _HEAD = 6  # t, tick, reference x, y, vx, vy
+    _WIDTH = 18  # tokens per robot
 
     def __init__(self, info: RunInfo):
-        robots = ",".join(f'{{"id":{_quote(i)},"role":{_quote(r)},' + self._ROBOT for i, r in zip(info.ids, info.roles))
-        self.template = '{"t":%s,"tick":%d,"reference":{"x":%s,"y":%s,"vx":%s,"vy":%s},"robots":[' + robots + "]}"
-        self.n = len(info.ids)
+        robots = b",".join(b'{"id":' + _quote(i) + b',"role":' + _quote(r) + b"," + self._ROBOT
+                           for i, r in zip(info.ids, info.roles))
+        self.template = b'{"t":%b,"tick":%b,"reference":{"x":%b,"y":%b,"vx":%b,"vy":%b},"robots":[' + robots + b"]}"
+        self.n = n = len(info.ids)
+        self.buffer = np.zeros(self._HEAD + self._WIDTH * n)  # the tick's numbers, in template order
+        self.cells = self.buffer[self._HEAD:].reshape(n, self._WIDTH)
 
     def __call__(self, r: TickRecord) -> bytes:
-        n = self.n
-        cells = np.empty((n, 18), dtype=object)
-        floats = np.concatenate([r.pose, r.front, r.target, r.nominal, r.repulsive, r.u,
-                                 np.reshape(r.v, (n, 1)), np.reshape(r.w, (n, 1))], axis=1, dtype=float)
-        values = _numbers(floats)
-        cells[:, 0:3] = values[:, 0:3]
-        cells[:, 3] = _BOOLS[np.asarray(r.pose_valid, dtype=bool).astype(np.intp)]
-        cells[:, 4:16] = values[:, 3:15]
-        cells[:, 16] = _BOOLS[np.asarray(r.saturated, dtype=bool).astype(np.intp)]
-        cells[:, 17] = _BOOLS[np.asarray(r.stopped, dtype=bool).astype(np.intp)]
-        head = _numbers(np.array([r.t, *r.ref_p[:2], *r.ref_v[:2]], dtype=float)).tolist()
-        return (self.template % (head[0], int(r.tick), *head[1:], *cells.ravel().tolist())).encode()
+        b, c, n = self.buffer, self.cells, self.n
+        b[0], b[2:4], b[4:6] = r.t, r.ref_p[:2], r.ref_v[:2]
+        c[:, 0:3] = r.pose
+        c[:, 4:6] = r.front
+        c[:, 6:8] = r.target
+        c[:, 8:10] = r.nominal
+        c[:, 10:12] = r.repulsive
+        c[:, 12:14] = r.u
+        c[:, 14] = np.reshape(r.v, n)
+        c[:, 15] = np.reshape(r.w, n)
+        toks = _tokens(b)
+        toks[1] = b"%d" % r.tick
+        h, w = self._HEAD, self._WIDTH
+        toks[h + 3::w] = _bools(r.pose_valid)
+        toks[h + 16::w] = _bools(r.saturated)
+        toks[h + 17::w] = _bools(r.stopped)
+        return self.template % tuple(toks)
 
 
 class PoseFrameEncoder:
-    """The ``fleetctl.PoseFrame`` JSON of a frame (a template per set of body names)."""
+    """The ``fleetctl.PoseFrame`` JSON of a frame (a template per set of body names; a
+    non-finite number is ``null``). Bodies given as arrays (``bodies.arrays()``, the
+    simulated source's) are encoded from them; :class:`~fleetctl.types.BodyPose` objects
+    by orjson natively (a dataclass: its fields x, y, theta, valid in order)."""
 
     def __init__(self) -> None:
-        self._key: tuple | None = None
-        self._template = ""
+        self._names: tuple | None = None
+        self._template = b""
+        self._valid = np.zeros(0, dtype=bool)
 
     def __call__(self, tick: int, frame: Any) -> bytes:
-        names, lat = tuple(frame.bodies), tuple(frame.latency)
-        if (names, lat) != self._key:
-            self._key = (names, lat)
-            latency = ",".join(f"{_quote(k)}:%s" for k in lat)
-            bodies = ",".join(f'{{"name":{_quote(k)},"x":%s,"y":%s,"theta":%s,"valid":%s}}' for k in names)
-            self._template = ('{"tick":%d,"capture_ns":%d,"receive_ns":%d,"frame_number":%d,"latency":{'
-                              + latency + '},"bodies":[' + bodies + "]}")
-        bodies = list(frame.bodies.values())
-        xyz = np.array([(b.x, b.y, b.theta) for b in bodies], dtype=float).reshape(-1, 3)
-        cells = np.empty((len(bodies), 4), dtype=object)
-        cells[:, :3] = _numbers(xyz, null=True)
-        cells[:, 3] = _BOOLS[np.array([bool(b.valid) for b in bodies], dtype=np.intp)]
-        lats = [float(v) for v in frame.latency.values()]
-        return (self._template % (tick, int(frame.capture_ns), int(frame.receive_ns), int(frame.frame_number),
-                                  *lats, *cells.ravel().tolist())).encode()
+        bodies = frame.bodies
+        names = tuple(bodies)
+        if names != self._names:
+            self._names = names
+            self._template = (b'{"tick":%d,"capture_ns":%d,"receive_ns":%d,"frame_number":%d,"latency":%b,'
+                              b'"bodies":[' + b",".join(b'{"name":' + _quote(k) + b",%b}" for k in names) + b"]}")
+        head = (tick, int(frame.capture_ns), int(frame.receive_ns), int(frame.frame_number),
+                orjson.dumps({k: float(v) for k, v in frame.latency.items()}))
+        return self._template % (*head, *self._bodies(bodies, len(names)))
 
-
-_TIMING = ('{"tick":%d,"t_ns":%d,"now_ns":%d,"lateness_s":%r,"compute_s":%r,"dropped":%d,"send_failed":%s}')
+    @staticmethod
+    def _bodies(bodies: Any, n: int) -> list[bytes]:
+        """Each body's ``"x":…,"y":…,"theta":…,"valid":…``, in order."""
+        if not n:
+            return []
+        arrays = getattr(bodies, "arrays", None)
+        if arrays is not None:
+            _, pose, valid = arrays()
+            toks = _tokens(np.asarray(pose, dtype=float).ravel())
+            flags = _bools(valid)
+            return [b'"x":%b,"y":%b,"theta":%b,"valid":%b' % row
+                    for row in zip(toks[0::3], toks[1::3], toks[2::3], flags)]
+        values = list(bodies.values())
+        if all(type(b) is BodyPose for b in values):
+            parts = orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2].split(b"},{")
+            if len(parts) == n:
+                return parts
+        return [orjson.dumps({"x": float(b.x), "y": float(b.y), "theta": float(b.theta), "valid": bool(b.valid)})[1:-1]
+                for b in values]
 
 
 def timing_json(rec: TickRecord, dropped: int) -> bytes:
     """The ``fleetctl.LoopTiming`` JSON of a tick."""
-    failed = json.dumps(list(rec.send_failed)) if rec.send_failed else "[]"
-    return (_TIMING % (rec.tick, rec.t_ns, rec.now_ns, float(rec.lateness_s), float(rec.compute_s), dropped,
-                       failed)).encode()
+    return orjson.dumps({"tick": rec.tick, "t_ns": rec.t_ns, "now_ns": rec.now_ns, "lateness_s": float(rec.lateness_s),
+                         "compute_s": float(rec.compute_s), "dropped": dropped, "send_failed": list(rec.send_failed)})
 
 
 def _finite(x: float) -> float | None:
@@ -331,14 +370,16 @@ def status_message(rec: TickRecord) -> dict:
 
 class MetricsEncoder:
     """The ``fleetctl.Metrics`` JSON of a tick: per robot ‖front − target‖, nearest
-    neighbour and ‖u‖, and the closest pair."""
+    neighbour and ‖u‖, and the closest pair (a non-finite number is ``null``)."""
 
     def __init__(self, info: RunInfo):
         self.ids = info.ids
         n = len(info.ids)
         self.rows, self.cols = np.triu_indices(n, 1)
-        robots = ",".join(f'{{"id":{_quote(i)},"error":%s,"nearest":%s,"speed":%s}}' for i in info.ids)
-        self.template = '{"t":%s,"tick":%d,"min_distance":%s,"min_pair":%s,"robots":[' + robots + "]}"
+        robots = b",".join(b'{"id":' + _quote(i) + b',"error":%b,"nearest":%b,"speed":%b}' for i in info.ids)
+        self.template = b'{"t":%b,"tick":%d,"min_distance":%b,"min_pair":%b,"robots":[' + robots + b"]}"
+        self.buffer = np.zeros(2 + 3 * n)
+        self.cells = self.buffer[2:].reshape(n, 3)
 
     def __call__(self, r: TickRecord) -> bytes:
         n = len(self.ids)
@@ -349,15 +390,15 @@ class MetricsEncoder:
         square = np.full((n, n), math.inf)
         square[self.rows, self.cols] = d
         square[self.cols, self.rows] = d
-        nearest = square.min(axis=1) if n > 1 else np.full(n, math.inf)
         k = int(np.argmin(d)) if d.size else -1
-        closest = float(d[k]) if d.size else math.inf
-        pair = _quote(f"{self.ids[self.rows[k]]}–{self.ids[self.cols[k]]}") if d.size else '""'
-        error = np.hypot(*(r.front - r.target).T)
-        speed = np.hypot(*np.asarray(r.u, dtype=float).T)
-        cells = _numbers(np.stack([error, nearest, speed], axis=1)).ravel().tolist()
-        head = _numbers(np.array([r.t, closest]))
-        return (self.template % (head[0], r.tick, head[1], pair, *cells)).encode()
+        pair = _quote(f"{self.ids[self.rows[k]]}–{self.ids[self.cols[k]]}") if d.size else b'""'
+        b, c = self.buffer, self.cells
+        b[0], b[1] = r.t, d[k] if d.size else math.inf
+        c[:, 0] = np.hypot(*(r.front - r.target).T)
+        c[:, 1] = square.min(axis=1) if n > 1 else math.inf
+        c[:, 2] = np.hypot(*np.asarray(r.u, dtype=float).T)
+        toks = _tokens(b)
+        return self.template % (toks[0], r.tick, toks[1], pair, *toks[2:])
 
 
 # ------------------------------------------------------------------ the channels
@@ -434,13 +475,12 @@ class FleetChannels:
     def _status(self, rec: TickRecord) -> None:
         # Written on any change of what the safety gate reads, so a replay can rebuild
         # every tick's gate input from the decimated channel.
-        flags = tuple(tuple(getattr(s, f) for f in GATE_STATUS_FIELDS) for s in rec.link_status.values())
+        flags = _gate_flags(rec)
         due = self.status_every and rec.tick % self.status_every == 0
         if due or flags != self.link_flags:
             self.link_flags = flags
             if self._wants(STATUS_TOPIC):
-                data = json.dumps(status_message(rec), separators=(",", ":"), default=json_value).encode()
-                self._log(STATUS_TOPIC, rec.t_ns, data)
+                self._log(STATUS_TOPIC, rec.t_ns, dumps(status_message(rec)))
 
     def _visual(self, rec: TickRecord) -> None:
         info, t = self.info, rec.t_ns
@@ -457,7 +497,7 @@ class FleetChannels:
         """The robots (frame-locked: redrawn when one stops or resumes) and the planned
         reference path, sent again every second so that a seek or a late viewer finds them."""
         t, info = rec.t_ns, self.info
-        stopped = tuple(bool(s) for s in rec.stopped)
+        stopped = tuple(np.asarray(rec.stopped, dtype=bool).tolist())
         scheduled = self.reference_every and rec.tick % self.reference_every == 0
         if stopped != self.stopped:
             self.stopped = stopped
@@ -493,10 +533,19 @@ class FleetChannels:
         t_ns = t0_ns + round(event.t * 1e9)
         if self._wants(EVENTS_TOPIC):
             message = {**event.to_dict(), "tick": tick, "data": dict(event.data)}
-            self._log(EVENTS_TOPIC, t_ns, json.dumps(message, separators=(",", ":"), default=json_value).encode())
+            self._log(EVENTS_TOPIC, t_ns, dumps(message))
         if self._wants(LOG_TOPIC):
             robots = f" [{', '.join(event.robots)}]" if event.robots else ""
             self._log(LOG_TOPIC, t_ns, fox.log(t_ns, event.level, f"{event.kind}: {event.reason}{robots}"))
+
+
+def _gate_flags(rec: TickRecord) -> tuple:
+    """What the safety gate read of every link this tick, to compare with the last tick's:
+    from the record's arrays when the loop gave them (no RobotStatus is built for it)."""
+    a = rec.link_arrays
+    if a is None:
+        return tuple(tuple(getattr(s, f) for f in GATE_STATUS_FIELDS) for s in rec.link_status.values())
+    return tuple(np.ascontiguousarray(x).tobytes() for x in (a.connected, a.lost, a.battery_v, a.stalled, a.motors))
 
 
 def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> np.ndarray:

@@ -45,7 +45,8 @@ def fleet_state(record: TickRecord, info: RunInfo) -> dict:
 
 
 def json_value(obj: Any) -> Any:
-    """``json.dumps(default=...)`` for numpy values, arrays, sets and tuples."""
+    """``default`` of ``json.dumps`` and ``orjson.dumps``: numpy values, arrays, sets,
+    tuples, else the object's ``str``."""
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, np.ndarray):
@@ -59,12 +60,15 @@ def _xy(a: np.ndarray) -> dict:
     return {"x": float(a[0]), "y": float(a[1])}
 
 
-_XY = {"type": "object", "properties": {"x": {"type": "number"}, "y": {"type": "number"}}, "required": ["x", "y"]}
+#: A number of the state; null when it was not finite (e.g. the pose of a robot never seen).
+_NUM = {"type": ["number", "null"]}
+_XY = {"type": "object", "properties": {"x": _NUM, "y": _NUM}, "required": ["x", "y"]}
 
 #: JSON schema of ``/fleet/state`` messages.
 FLEET_STATE_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "fleetctl.FleetState",
+    "description": "One control tick (SI units, control frame); a number that was not finite is null",
     "type": "object",
     "required": ["t", "tick", "reference", "robots"],
     "properties": {
@@ -74,7 +78,7 @@ FLEET_STATE_SCHEMA = {
             "type": "object",
             "description": "m(t) (m) and its velocity (m/s), control frame",
             "required": ["x", "y", "vx", "vy"],
-            "properties": {k: {"type": "number"} for k in ("x", "y", "vx", "vy")},
+            "properties": {k: _NUM for k in ("x", "y", "vx", "vy")},
         },
         "robots": {
             "type": "array",
@@ -90,7 +94,7 @@ FLEET_STATE_SCHEMA = {
                     "pose": {
                         "type": "object",
                         "required": ["x", "y", "theta"],
-                        "properties": {k: {"type": "number"} for k in ("x", "y", "theta")},
+                        "properties": {k: _NUM for k in ("x", "y", "theta")},
                     },
                     "pose_valid": {"type": "boolean"},
                     "front": _XY,
@@ -98,8 +102,8 @@ FLEET_STATE_SCHEMA = {
                     "nominal": _XY,
                     "repulsive": _XY,
                     "u": _XY,
-                    "v": {"type": "number", "description": "m/s"},
-                    "w": {"type": "number", "description": "rad/s"},
+                    "v": {**_NUM, "description": "m/s"},
+                    "w": {**_NUM, "description": "rad/s"},
                     "saturated": {"type": "boolean"},
                     "stopped": {"type": "boolean"},
                 },
