@@ -60,6 +60,10 @@ FLEET_YAML = "fleet.yaml"
 FLEET_RESOLVED = "fleet.resolved.json"
 
 _COMPRESSION = {"none": None, "lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd}
+#: zstd at level 1: on a run's messages a third of the CPU of the SDK's default level, and
+#: files no larger (measured with benchmarks/bench_recorder.py's runs: 1.13 vs 1.24 kB a
+#: tick at N = 8).
+_LEVEL = {"zstd": 1}
 
 #: Kept for callers of the former name.
 RecorderStats = WorkerStats
@@ -80,7 +84,7 @@ class Recorder(QueuedSink):
     :param flush_s: wall-clock s between chunk closes and file flushes (bounds crash loss).
     :param visual_hz: rate of the Foxglove scene, transform, front-point and metrics channels, Hz.
     :param status_hz: rate of link and pose-source status, Hz.
-    :param compression: ``zstd``, ``lz4`` or ``none`` (Foxglove reads all three).
+    :param compression: ``zstd`` (level 1), ``lz4`` or ``none`` (Foxglove reads all three).
     :param when_full: see :class:`QueuedSink`.
     """
 
@@ -130,6 +134,7 @@ class _Session(Work):
         path.parent.mkdir(parents=True, exist_ok=True)
         self.context = foxglove.Context()  # this file's channels only
         options = MCAPWriteOptions(compression=_COMPRESSION[compression], chunk_size=chunk_size, profile="",
+                                   compression_level=_LEVEL.get(compression, 0),
                                    compression_threads=0)  # compress on this thread: the loop keeps its core
         self.writer = foxglove.open_mcap(path, allow_overwrite=True, context=self.context, writer_options=options)
         self.channels = FleetChannels(self.context, info, visual_hz=visual_hz, status_hz=status_hz)
