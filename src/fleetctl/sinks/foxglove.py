@@ -35,7 +35,6 @@ from foxglove.messages import (
     Vector3,
 )
 
-from fleetctl.control.geometry import hull_outline
 
 #: The fixed frame every message is expressed in.
 WORLD_FRAME = "world"
@@ -49,6 +48,8 @@ _STOPPED = (0.5, 0.5, 0.5)
 _LOG_LEVELS = {"debug": LogLevel.Debug, "info": LogLevel.Info, "warning": LogLevel.Warning, "warn": LogLevel.Warning,
                "error": LogLevel.Error, "critical": LogLevel.Fatal, "fatal": LogLevel.Fatal}
 _IDENTITY = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
+_TARGET_SIZE = Vector3(x=0.05, y=0.05, z=0.05)
+_TARGET_COLORS = {r: Color(r=c[0], g=c[1], b=c[2], a=0.8) for r, c in ROLE_COLORS.items()}
 
 
 def timestamp(t_ns: int) -> Timestamp:
@@ -61,8 +62,10 @@ def color(rgb: Sequence[float], a: float = 1.0) -> Color:
     return Color(r=rgb[0], g=rgb[1], b=rgb[2], a=a)
 
 
-def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, zw: Sequence[float] = (0.0, 1.0)) -> Pose:
-    return Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(x=0.0, y=0.0, z=zw[0], w=zw[1]))
+def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, zw: Sequence[float] | None = None) -> Pose:
+    """A pose at (x, y, z), rotated by the quaternion (0, 0, z, w) ``zw`` (None: none)."""
+    orientation = _IDENTITY if zw is None else Quaternion(x=0.0, y=0.0, z=zw[0], w=zw[1])
+    return Pose(position=Vector3(x=x, y=y, z=z), orientation=orientation)
 
 
 def _yaws(theta: np.ndarray) -> list[list[float]]:
@@ -141,9 +144,8 @@ def scene_update(t_ns: int, roles: Sequence[str], front: np.ndarray, target: np.
     """One tick: the leaders' hull (a closed line through their front points), every
     robot's target (a small sphere) and the reference point m(t)."""
     leaders = [k for k, r in enumerate(roles) if r != "follower"]
-    hull, polygon = hull_outline(front[leaders])
-    size = Vector3(x=0.05, y=0.05, z=0.05)
-    colors = {r: color(c, 0.8) for r, c in ROLE_COLORS.items()}
+    hull, polygon = convex_outline(front[leaders])
+    size, colors = _TARGET_SIZE, _TARGET_COLORS
     targets = [SpherePrimitive(pose=pose(x, y), size=size, color=colors.get(r, colors["follower"]))
                for (x, y), r in zip(np.asarray(target).tolist(), roles)]
     rx, ry = (float(v) for v in ref_p[:2])
@@ -153,6 +155,30 @@ def scene_update(t_ns: int, roles: Sequence[str], front: np.ndarray, target: np.
         entity(t_ns, "reference", spheres=[SpherePrimitive(pose=pose(rx, ry), size=Vector3(x=0.08, y=0.08, z=0.08),
                                                             color=color((0.1, 0.8, 0.2)))]),
     ])
+
+
+def convex_outline(points: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The convex hull's vertices counterclockwise, and whether it is a polygon (False: the
+    points are on a line or one point, returned as they are). The drawing's hull: Andrew's
+    monotone chain over the few leaders, a fraction of Qhull's set-up cost per tick."""
+    pts = np.asarray(points, dtype=float)
+    if len(pts) < 3 or not np.isfinite(pts).all():
+        return pts, False
+    order = sorted(set(map(tuple, pts.tolist())))
+
+    def chain(seq):
+        out: list = []
+        for p in seq:
+            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
+                out.pop()
+            out.append(p)
+        return out
+
+    hull = chain(order)[:-1] + chain(reversed(order))[:-1]
+    if len(hull) < 3:
+        return pts, False
+    return np.array(hull), True
 
 
 def reference_update(t_ns: int, path: np.ndarray, arena: np.ndarray | None = None) -> SceneUpdate:
