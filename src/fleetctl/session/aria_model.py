@@ -53,7 +53,7 @@ class AriaModelLink:
 
     def __init__(self, link, model: AriaModel, clock):
         self.link, self.model, self.clock = link, model, clock
-        self.capabilities = getattr(link, "capabilities", frozenset())
+        self.capabilities = link.capabilities
         self._setpoint = (0.0, 0.0)  # what the robot was last told, protocol-rounded
         self._wheels = (0.0, 0.0)  # what it drives now, after the ramps
         self._next_write_ns = 0

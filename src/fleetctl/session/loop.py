@@ -18,7 +18,7 @@ allow it (both are duck-typed, so an adapter needs nothing from this module):
   ``statuses() -> arrays`` per group (``status(arrays, k)`` builds one RobotStatus on
   demand, for a sink that reads ``TickRecord.link_status``); other links, one call each;
 - the all-pairs distances of ``TickRecord.distances`` (n²/2 of them) are computed only
-  when a sink needs them (a sink without ``needs_distances = False`` does).
+  when a sink needs them (``Sink.needs_distances``).
 """
 
 from __future__ import annotations
@@ -258,7 +258,7 @@ class ControlLoop:
             self._group_links()
         statuses, link_status = self._statuses()
         # all pairs only for a sink that wants them (once a tick, shared with the gate)
-        wanted = any(getattr(sink, "needs_distances", True) for sink in self.sinks)
+        wanted = any(sink.needs_distances for sink in self.sinks)
         distances = pairwise_distances(z) if wanted else None
         decision = self.safety.check(
             GateInput(t, sensed, th, v, w, fresh, statuses, self._send_failed, lateness_s, distances)
@@ -291,7 +291,7 @@ class ControlLoop:
         single = []
         for k, rid in enumerate(self.ids):
             link = self.links[rid]
-            fleet_links = link.fleet_links() if FLEET_LINKS in getattr(link, "capabilities", ()) else None
+            fleet_links = link.fleet_links() if FLEET_LINKS in link.capabilities else None
             if fleet_links is None or fleet_links.member(rid) is not link:  # e.g. a wrapper
                 single.append(k)
                 continue

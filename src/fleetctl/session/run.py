@@ -155,14 +155,14 @@ def run_fleet(
 
 
 def _frames(source) -> int | None:
-    status = source.status() if hasattr(source, "status") else {}
+    status = source.status()
     return status.get("frames_received")
 
 
 def device_lines(fleet: Fleet, source, links, clock: Clock, started: tuple[int, int | None]) -> list[str]:
     """One line per device as it answered at start: the mocap (application, version,
     transport, frame rate, bodies) and each robot's link (model, battery, command rate)."""
-    st = dict(source.status()) if hasattr(source, "status") else {}
+    st = dict(source.status())
     server = st.get("server") or {}
     head = f"mocap: {type(source).__name__}"
     if server:

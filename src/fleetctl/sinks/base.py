@@ -105,6 +105,9 @@ class Sink:
 
     #: The file a sink writes, if it writes one (a recorder).
     path: Path | None = None
+    #: Whether ``on_tick`` reads ``TickRecord.distances`` (every pair, O(N²)): a sink that
+    #: does not says so, and the loop skips them when no sink does.
+    needs_distances: bool = True
 
     def on_start(self, info: RunInfo) -> None:
         """Before the first tick (a sink that cannot start fails before a robot connects)."""
