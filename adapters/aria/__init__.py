@@ -5,7 +5,8 @@ Registered as the ``aria`` robot link. The packet API (framing, checksum, receiv
 SIP decoding) is exported too, for tools and tests.
 """
 
-from fleetctl_adapters.aria.link import AriaRobotLink, CommandRefused, LinkCounters
+from fleetctl_adapters.aria.link import AriaRobotLink
+from fleetctl_adapters.aria.refusal import CommandRefused, LinkCounters
 from fleetctl_adapters.aria.odometry import OdometryTracker
 from fleetctl_adapters.aria.packet import (
     Command,

@@ -12,19 +12,20 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Any
 
 import structlog
 
 from fleetctl import AdapterContext, LinkError, RobotLinkBase, RobotStatus
-from fleetctl_adapters.aria.odometry import OdometryTracker, wheel_velocities
+from fleetctl_adapters.aria.odometry import OdometryTracker, compose, inverse, wheel_velocities
 from fleetctl_adapters.aria.packet import RESET_TYPES, Command, command
+from fleetctl_adapters.aria.refusal import W_TOLERANCE, V_TOLERANCE, CommandRefused, LinkCounters, summary
 from fleetctl_adapters.aria.ratelimit import ByteBudget, RateMeter, command_budget_bytes_per_s
 from fleetctl_adapters.aria.session import Cancelled, Session, close_session, open_session
 from fleetctl_adapters.aria.settings import AriaSettings
 from fleetctl_adapters.aria.sip import Sip, is_sip, parse_sip
-from fleetctl_adapters.aria.units import AMIGO_SH, RobotModel, rvel_deg_s, vel_mm_s, wrap_angle
+from fleetctl_adapters.aria.units import AMIGO_SH, RobotModel, rvel_deg_s, vel_mm_s
 
 log = structlog.get_logger(__name__)
 
@@ -33,48 +34,11 @@ SETPOINT_BYTES = 18
 _STOP_FRAMES = command(Command.VEL, 0) + command(Command.RVEL, 0)
 #: Sonar readings assumed per SIP for the byte budget when the sonar is on (3 bytes each).
 _SONAR_READINGS_PER_SIP = 3
-#: How far past a limit a command may be and still be carried unchanged: half of
-#: VEL's 1 mm/s and RVEL's 1 deg/s resolution, so rounding to the wire never turns
-#: a command the core limited into a refusal.
-V_TOLERANCE = 0.0005  # m/s
-W_TOLERANCE = math.radians(0.5)  # rad/s
-
-
-class CommandRefused(LinkError):
-    """A command beyond what the robot can carry; the link stopped the robot instead.
-
-    Limits are applied once, in the core; the link never scales a command down.
-    ``v``, ``w``: the command (m/s, rad/s); ``v_max``, ``w_max``: the limits (m/s, rad/s).
-    """
-
-    def __init__(self, robot_id: str, v: float, w: float, v_max: float, w_max: float) -> None:
-        self.v, self.w, self.v_max, self.w_max = v, w, v_max, w_max
-        super().__init__(
-            f"command refused: v={v:.4f} m/s, w={w:.4f} rad/s is beyond the robot's limits "
-            f"v_max={v_max:.4f} m/s, w_max={w_max:.4f} rad/s; the robot was stopped",
-            robot_id,
-        )
-
-
-@dataclass
-class LinkCounters:
-    """What the link did, for the recording."""
-
-    sips: int = 0
-    bad_sips: int = 0
-    setpoints_written: int = 0
-    keepalives: int = 0
-    deferred_writes: int = 0  # writes postponed because the byte budget was spent
-    refused: int = 0  # commands beyond the robot's limits, refused (the robot was stopped)
-    write_errors: int = 0  # writes that failed (each also loses the link or raises)
-    reconnects: int = 0
-    lost: int = 0
-
-
 def sip_bytes_per_s(model: RobotModel, sonar: bool, sip_period_s: float = 0.1) -> float:
     """Bytes/s of the robot's SIP stream."""
     per_sip = model.sip_frame_bytes + (3 * _SONAR_READINGS_PER_SIP if sonar else 0)
     return per_sip / sip_period_s
+
 
 
 class AriaRobotLink(RobotLinkBase):
@@ -169,7 +133,7 @@ class AriaRobotLink(RobotLinkBase):
                 battery_v=self._battery_v,
                 stalled=self._stalled,
                 motors_enabled=self._motors_enabled,
-                detail=f"{self._detail}; {_summary(counters)}",
+                detail=f"{self._detail}; {summary(counters)}",
                 counters=counters,
             )
 
@@ -346,7 +310,7 @@ class AriaRobotLink(RobotLinkBase):
             # After a reconnect the odometry continues from the last pose reported
             # (motion during the outage is not counted), whatever the robot's counters did.
             last = self._odometry
-            self._odom_base = (0.0, 0.0, 0.0) if last is None else _compose(last, _inverse(first))
+            self._odom_base = (0.0, 0.0, 0.0) if last is None else compose(last, inverse(first))
             self._tracker = tracker
             self._setpoint = (0.0, 0.0)
             self._sent, self._last_write, self._next_write = (0, 0), now, now
@@ -359,7 +323,7 @@ class AriaRobotLink(RobotLinkBase):
         with self._state_lock:
             tracker = self._tracker
             model = tracker.model
-            self._odometry = _compose(self._odom_base, pose if pose is not None else tracker.update(sip))
+            self._odometry = compose(self._odom_base, pose if pose is not None else tracker.update(sip))
             self._wheels = wheel_velocities(sip, model)
             self._battery_v = sip.battery_dv / 10.0
             self._stalled = sip.left_stalled or sip.right_stalled
@@ -460,15 +424,6 @@ class AriaRobotLink(RobotLinkBase):
 
 
 CLOSE_ON_LOSS = command(Command.CLOSE, 1)
-#: The counters RobotStatus.detail carries, as in link_counters().
-_SUMMARY = ("frames", "bad_checksum", "resyncs", "rejected", "timeouts", "refused", "write_errors", "reconnects")
-
-
-def _summary(counters: dict[str, int]) -> str:
-    """``frames=1234 bad_checksum=0 resyncs=1 ...``: the link's health in one line."""
-    return " ".join(f"{key}={counters.get(key, 0)}" for key in _SUMMARY)
-
-
 def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:
     """(v_max m/s, w_max rad/s) of the robot, falling back on the fleet's limits when
     the context carries a fleet config (``fleet.limit(robot, name)``)."""
@@ -476,18 +431,3 @@ def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]
     if callable(limit):
         return limit(robot, "v_max"), limit(robot, "w_max")
     return getattr(robot, "v_max", None), getattr(robot, "w_max", None)
-
-
-def _compose(base: tuple[float, float, float], rel: tuple[float, float, float]) -> tuple[float, float, float]:
-    """``rel`` (a pose in a session's odometry frame) expressed in the frame of ``base``'s parent."""
-    bx, by, bth = base
-    x, y, th = rel
-    c, s = math.cos(bth), math.sin(bth)
-    return bx + c * x - s * y, by + s * x + c * y, wrap_angle(bth + th)
-
-
-def _inverse(pose: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The pose that composed after ``pose`` gives the identity."""
-    x, y, th = pose
-    c, s = math.cos(th), math.sin(th)
-    return -c * x - s * y, s * x - c * y, -th

@@ -9,6 +9,8 @@ its origin on the negative side starts near zero, not at +16 m.
 
 from __future__ import annotations
 
+import math
+
 from fleetctl_adapters.aria.sip import Sip
 from fleetctl_adapters.aria.units import RobotModel, wrap_angle
 
@@ -66,3 +68,18 @@ def wheel_velocities(sip: Sip, model: RobotModel) -> tuple[float, float]:
     """(left, right) wheel speeds in m/s."""
     k = model.vel_conv_mm_s / 1000.0
     return sip.left_vel * k, sip.right_vel * k
+
+
+def compose(base: tuple[float, float, float], rel: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``rel`` (a pose in a session's odometry frame) expressed in the frame of ``base``'s parent."""
+    bx, by, bth = base
+    x, y, th = rel
+    c, s = math.cos(bth), math.sin(bth)
+    return bx + c * x - s * y, by + s * x + c * y, wrap_angle(bth + th)
+
+
+def inverse(pose: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The pose that composed after ``pose`` gives the identity."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    return -c * x - s * y, s * x - c * y, -th
