@@ -243,7 +243,7 @@ def test_the_distance_rule_finds_the_same_pairs_with_a_tree_as_among_all_pairs()
 def test_close_pairs_are_every_pair_within_the_radius():
     from scipy.spatial import cKDTree
 
-    from fleetctl.session.gate import close_pairs
+    from fleetctl.control.geometry import close_pairs
 
     rng = np.random.default_rng(7)
     for trial in range(100):

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetctl.config import Fleet
-from fleetctl.control.geometry import inside_fence, pair_indices, pairwise_distances
+from fleetctl.control.geometry import close_pairs, inside_fence, pair_distances, pair_indices, pairwise_distances
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.sinks.base import Event
@@ -302,9 +302,9 @@ class SafetyGate:
                 return []
             r, s = close_pairs(inp.z[idx], max(self.hard, self.d))
             r, s = idx[r], idx[s]
-            now = _distance(inp.z, r, s)
+            now = pair_distances(inp.z, r, s)
             ahead = self._ahead(inp, self.cfg.distance_lookahead_s)
-            close = np.flatnonzero((now < self.hard) | ((now < self.d) & (_distance(ahead, r, s) < self.hard)))
+            close = np.flatnonzero((now < self.hard) | ((now < self.d) & (pair_distances(ahead, r, s) < self.hard)))
         if len(close) == 0:
             return []
         hit = np.zeros(len(self.ids), dtype=bool)
@@ -363,57 +363,6 @@ class SafetyGate:
         for h in sorted(holds_before - self.holds, key=lambda h: h.value):
             out.append(Event(t, EventKind.RELEASE, f"hold cleared: {h.value}", self.ids, cause=h))
         return out
-
-
-def _distance(z: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """‖z_r − z_s‖ for the given pairs, m."""
-    d = z[r] - z[s]
-    return np.hypot(d[:, 0], d[:, 1])
-
-
-#: The cells a cell's pairs are looked for in: itself and half its 8 neighbours, so each
-#: pair of cells is visited once.
-_CELL_OFFSETS = ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1))
-
-
-def close_pairs(z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(r, s), r < s, of every pair of points (k×2, finite) at most ``radius`` apart.
-
-    Points are sorted into square cells of side ``radius``; a pair can only lie in one
-    cell or two neighbouring ones, so the work grows with the points and their close
-    neighbours, not with all k² pairs (the same pairs as a KD-tree's ``query_pairs``, at
-    a fraction of its cost for a fleet spread over an arena).
-    """
-    n = len(z)
-    cell = np.floor(z / radius).astype(np.int64)
-    cell -= cell.min(axis=0)
-    width = int(cell[:, 1].max()) + 3  # a column of padding on each side: no wrap-around
-    key = cell[:, 0] * width + cell[:, 1] + 1
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    rows, cols = [], []
-    for dx, dy in _CELL_OFFSETS:
-        target = sorted_key + (dx * width + dy)
-        hi = np.searchsorted(sorted_key, target, "right")
-        if dx == 0 and dy == 0:
-            lo = np.arange(1, n + 1)  # within its own cell: only the points after this one
-            hi = np.maximum(hi, lo)
-        else:
-            lo = np.searchsorted(sorted_key, target, "left")
-        count = hi - lo
-        total = int(count.sum())
-        if total:
-            start = np.cumsum(count) - count
-            rows.append(order[np.repeat(np.arange(n), count)])
-            cols.append(order[np.arange(total) - np.repeat(start - lo, count)])
-    if not rows:
-        none = np.zeros(0, dtype=np.intp)
-        return none, none
-    r, s = np.concatenate(rows), np.concatenate(cols)
-    d = z[r] - z[s]
-    keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius
-    r, s = r[keep], s[keep]
-    return np.minimum(r, s), np.maximum(r, s)
 
 
 def _any_row(a: np.ndarray) -> np.ndarray:
