@@ -6,8 +6,9 @@ former all-JSON writer and against no recording, in the same run.
 1. Cost per tick on a simulated clock (as fast as the machine runs), N = 8 and N = 100,
    three ways alternated and repeated (medians): no recording, the former writer (every
    channel JSON through ``json.dumps`` of dicts, the ``mcap`` library's writer), the
-   recorder (Foxglove SDK: its MCAP writer, Foxglove types encoded natively, fleetctl
-   channels from per-run JSON templates). Figures: the writer thread's CPU per tick, the
+   recorder (Foxglove SDK: its MCAP writer with zstd level 1, Foxglove types encoded
+   natively, fleetctl channels from per-run bytes templates filled by one orjson call over
+   each message's numbers). Figures: the writer thread's CPU per tick, the
    loop's own time in ``on_tick``, the whole process's CPU per tick, bytes per tick.
 2. Real time (the wall clock, simulated robots, as ``run --dry-run --realtime``): N = 8 at
    500 Hz and N = 100 at 100 Hz, the same three ways: lateness p50 / p99 / max and ticks

@@ -206,7 +206,6 @@ CHANNELS: dict[str, str] = {t: name for t, (name, _) in JSON_CHANNELS.items()} |
 #: The RobotStatus fields the safety gate reads: a change of any is recorded at once.
 GATE_STATUS_FIELDS = ("connected", "lost", "battery_v", "stalled", "motors_enabled")
 
-_OPT = orjson.OPT_SERIALIZE_NUMPY | orjson.OPT_NON_STR_KEYS
 _BOOLS = np.array([b"false", b"true"], dtype=object)
 
 
@@ -217,8 +216,9 @@ def _every(rate_hz: float, target_hz: float) -> int:
 
 def dumps(message: Any) -> bytes:
     """JSON of a message (orjson: a float as its shortest repr, a non-finite one as null;
-    numpy values, sets and other objects through :func:`~fleetctl.sinks.state.json_value`)."""
-    return orjson.dumps(message, default=json_value, option=_OPT)
+    numpy values, sets and other objects through :func:`~fleetctl.sinks.state.json_value`,
+    so a float32 is written as the double it is, as ``json.dumps`` did)."""
+    return orjson.dumps(message, default=json_value, option=orjson.OPT_NON_STR_KEYS)
 
 
 def _quote(text: str) -> bytes:
@@ -259,18 +259,13 @@ class StateEncoder:
         self.n = n = len(info.ids)
         self.buffer = np.zeros(self._HEAD + self._WIDTH * n)  # the tick's numbers, in template order
         self.cells = self.buffer[self._HEAD:].reshape(n, self._WIDTH)
+        self._zero1, self._zero2 = np.zeros((n, 1)), np.zeros((n, 2))  # where the booleans go
 
     def __call__(self, r: TickRecord) -> bytes:
-        b, c, n = self.buffer, self.cells, self.n
+        b, n = self.buffer, self.n
         b[0], b[2:4], b[4:6] = r.t, r.ref_p[:2], r.ref_v[:2]
-        c[:, 0:3] = r.pose
-        c[:, 4:6] = r.front
-        c[:, 6:8] = r.target
-        c[:, 8:10] = r.nominal
-        c[:, 10:12] = r.repulsive
-        c[:, 12:14] = r.u
-        c[:, 14] = np.reshape(r.v, n)
-        c[:, 15] = np.reshape(r.w, n)
+        np.concatenate((r.pose, self._zero1, r.front, r.target, r.nominal, r.repulsive, r.u, np.reshape(r.v, (n, 1)),
+                        np.reshape(r.w, (n, 1)), self._zero2), axis=1, out=self.cells)
         toks = _tokens(b)
         toks[1] = b"%d" % r.tick
         h, w = self._HEAD, self._WIDTH
@@ -316,7 +311,7 @@ class PoseFrameEncoder:
                     for row in zip(toks[0::3], toks[1::3], toks[2::3], flags)]
         values = list(bodies.values())
         if all(type(b) is BodyPose for b in values):
-            parts = orjson.dumps(values, option=orjson.OPT_SERIALIZE_NUMPY)[2:-2].split(b"},{")
+            parts = orjson.dumps(values, default=json_value)[2:-2].split(b"},{")
             if len(parts) == n:
                 return parts
         return [orjson.dumps({"x": float(b.x), "y": float(b.y), "theta": float(b.theta), "valid": bool(b.valid)})[1:-1]
