@@ -32,9 +32,10 @@ DURATION_S = 20.0
 RATE_HZ = 50.0
 #: Front-point distance between the distributed and the central run at the same tick, m:
 #: its median over the run and its value at the end (measured on loopback at 50 Hz with the
-#: limits, two cores shared by ten processes: median 0.3–3 cm, final 0.3–4.3 cm). Its maximum is not bounded: the avoidance
+#: limits, two cores shared by ten processes: final 0.6–0.8 cm on a quiet machine, up to
+#: 10.6 cm with other jobs on the cores). Its maximum is not bounded: the avoidance
 #: manoeuvres of the first seconds branch on millisecond timing (measured 0.65 m).
-MEDIAN_GAP_M, FINAL_GAP_M = 0.05, 0.08
+MEDIAN_GAP_M, FINAL_GAP_M = 0.05, 0.15
 #: Largest tracking, formation or containment error after the transient, distributed, m.
 ERROR_BOUND_M = 0.08
 
@@ -149,7 +150,7 @@ def test_a_killed_agent_stops_its_robot_and_its_listeners_hold(sim8_path_module,
             s = zenoh.open(config_for(fleet.telemetry, [endpoint]))
             seen = threading.Event()
             sub = s.declare_subscriber(f"fleetctl/sim8/agent/{victim}/tick",
-                                       lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= 300 and seen.set())
+                                       lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= 3 * RATE_HZ and seen.set())
             try:
                 if seen.wait(60.0):
                     os.kill(pids[f"agent/{victim}"], signal.SIGKILL)
