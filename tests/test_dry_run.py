@@ -14,7 +14,7 @@ from fleetctl.config import parse_fleet
 from fleetctl.reasons import End
 from fleetctl.sinks.verdict import ERROR_TOLERANCE
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA
-from fleetctl.sinks.recorder import STATE_TOPIC, Recorder
+from fleetctl.sinks.recorder import STATE_TOPIC
 from fleetctl.session.run import run, run_fleet
 
 # The reference figures of control-law.md §7: final errors, max after 10 s, the latest

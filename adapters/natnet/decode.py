@@ -20,7 +20,6 @@ from fleetctl_adapters.natnet.bodies import RigidBody, read_rigid_body_2x
 from fleetctl_adapters.natnet.layout import (
     I32,
     I32X2,
-    I32X3,
     RIGID_BODY,
     Layout,
     check_bytes,
