@@ -414,7 +414,7 @@ class AriaRobotLink(RobotLinkBase):
             requested_hz=round(requested_hz, 1),
             capacity_hz=round(self.capacity_hz, 1),
             baud=self.settings.baud,
-            detail="setpoints beyond what the link carries are replaced by newer ones, not queued",
+            detail=_SATURATED_ADVICE if requested_hz == self.settings.command_rate_hz else _FAST_LOOP_ADVICE,
         )
 
     def _warn_once(self, key: str, event: str, **kw: Any) -> None:
@@ -424,6 +424,11 @@ class AriaRobotLink(RobotLinkBase):
 
 
 CLOSE_ON_LOSS = command(Command.CLOSE, 1)
+_SATURATED_ADVICE = ("robot_link.settings.command_rate_hz is above what this baud rate carries: lower it to "
+                     "the capacity (or raise baud where the robot allows)")
+_FAST_LOOP_ADVICE = ("the loop changes setpoints faster than the link carries; the newest is written at "
+                     "command_rate_hz and older ones are replaced, not queued: nothing to change unless the "
+                     "robots lag (then lower rate_hz)")
 def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:
     """(v_max m/s, w_max rad/s) of the robot, falling back on the fleet's limits when
     the context carries a fleet config (``fleet.limit(robot, name)``)."""
