@@ -101,12 +101,7 @@ def run_fleet(
     after a preflight simulation from the measured poses (refused unless ``force``).
     ``say`` receives the lines the operator reads while it starts (the preflight's verdict).
     """
-    clock: Clock = SimClock() if dry_run and not realtime else MonotonicClock()
-    if isinstance(clock, MonotonicClock):
-        # The recorder's writer and the adapters' threads share the GIL with the loop; a short
-        # switch interval hands it back to a loop whose deadline has come within 0.5 ms
-        # instead of the default 5 ms.
-        sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+    clock = _clock(dry_run, realtime)
     the_plan = fleet.plan()
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
@@ -125,15 +120,8 @@ def run_fleet(
             started = (clock.now_ns(), _frames(source))
             check = None
             if not dry_run and fleet.safety.preflight.enabled:
-                say("preflight: simulating the fleet from the poses measured now (Ctrl-C: no robot moves)")
-                check = preflight(fleet, source, clock, duration, force, lambda: loop.stop_requested is not None)
-                if check is not None:
-                    say(str(check))
-            for sink in loop.sinks:  # a recorder that cannot open fails before a robot connects
-                sink.on_start(info)
-            if check is not None:
-                kind, level = (EventKind.PREFLIGHT, "info") if check.safe else (EventKind.PREFLIGHT_FORCED, "warning")
-                loop.emit_event(Event(0.0, kind, str(check), level=level))
+                check = _preflight(fleet, loop, duration, force, say)
+            _start_sinks(loop, info, check)
             if not loop.stop_requested:
                 for link in links.values():
                     link.connect()
@@ -152,6 +140,37 @@ def run_fleet(
         raise RunAborted(ending)
     record = next((s.path for s in sinks if s.path), None)
     return RunResult(ending, metrics.verdict(), the_plan, record, loop.ticks)
+
+
+def _clock(dry_run: bool, realtime: bool) -> Clock:
+    """A simulated clock for a dry run, else the wall clock."""
+    if dry_run and not realtime:
+        return SimClock()
+    # The recorder's writer and the adapters' threads share the GIL with the loop; a short
+    # switch interval hands it back to a loop whose deadline has come within 0.5 ms instead
+    # of the default 5 ms.
+    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+    return MonotonicClock()
+
+
+def _preflight(fleet: Fleet, loop: ControlLoop, duration: float | None, force: bool,
+               say: Callable[[str], None]):
+    """The preflight from the poses measured now (cancelled by an operator stop), said."""
+    say("preflight: simulating the fleet from the poses measured now (Ctrl-C: no robot moves)")
+    check = preflight(fleet, loop.source, loop.clock, duration, force, lambda: loop.stop_requested is not None)
+    if check is not None:
+        say(str(check))
+    return check
+
+
+def _start_sinks(loop: ControlLoop, info: RunInfo, check) -> None:
+    """Every sink's start (a recorder that cannot open fails before a robot connects), then
+    the preflight's verdict as the run's first event."""
+    for sink in loop.sinks:
+        sink.on_start(info)
+    if check is not None:
+        kind, level = (EventKind.PREFLIGHT, "info") if check.safe else (EventKind.PREFLIGHT_FORCED, "warning")
+        loop.emit_event(Event(0.0, kind, str(check), level=level))
 
 
 def _frames(source) -> int | None:
