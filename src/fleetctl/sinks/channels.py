@@ -44,167 +44,35 @@ from typing import Any
 import foxglove
 import numpy as np
 import orjson
-from foxglove.channels import FrameTransformsChannel, LogChannel, PosesInFrameChannel, SceneUpdateChannel
 
 from fleetctl.control.reference import trajectory_point
 from fleetctl.sinks import foxglove as fox
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA, json_value
+from fleetctl.sinks.state import json_value
+from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
+    CHANNELS,
+    EVENTS_TOPIC,
+    EVENT_SCHEMA,
+    FOXGLOVE_CHANNELS,
+    FRONT_TOPIC,
+    GATE_STATUS_FIELDS,
+    JSON_CHANNELS,
+    LOG_TOPIC,
+    METRICS_SCHEMA,
+    METRICS_TOPIC,
+    POSES_TOPIC,
+    POSE_FRAME_SCHEMA,
+    REFERENCE_TOPIC,
+    ROBOTS_TOPIC,
+    SCENE_TOPIC,
+    STATE_TOPIC,
+    STATUS_SCHEMA,
+    STATUS_TOPIC,
+    TF_TOPIC,
+    TIMING_SCHEMA,
+    TIMING_TOPIC,
+)
 from fleetctl.types import BodyPose
-
-STATE_TOPIC = "/fleet/state"
-POSES_TOPIC = "/fleet/poses"
-TIMING_TOPIC = "/fleet/timing"
-METRICS_TOPIC = "/fleet/metrics"
-STATUS_TOPIC = "/fleet/status"
-EVENTS_TOPIC = "/fleet/events"
-LOG_TOPIC = "/fleet/log"
-TF_TOPIC = "/fleet/tf"
-SCENE_TOPIC = "/fleet/scene"
-ROBOTS_TOPIC = "/fleet/scene/robots"
-REFERENCE_TOPIC = "/fleet/scene/reference"
-FRONT_TOPIC = "/fleet/front_points"
-
-_NUM, _INT, _STR, _BOOL = {"type": "number"}, {"type": "integer"}, {"type": "string"}, {"type": "boolean"}
-_NUM_OR_NULL = {"type": ["number", "null"]}
-
-EVENT_SCHEMA = {
-    "title": "fleetctl.Event",
-    "type": "object",
-    "required": ["t", "tick", "kind", "reason", "robots", "level"],
-    "properties": {
-        "t": {"type": "number", "description": "s since the run's first tick"},
-        "tick": {"type": "integer", "description": "the tick during which it happened (ticks run: after the last)"},
-        "kind": _STR,
-        "reason": _STR,
-        "cause": {"type": ["string", "null"], "description": "the typed reason (a hold, or why the run ended)"},
-        "robots": {"type": "array", "items": _STR},
-        "level": _STR,
-        "data": {"type": "object"},
-    },
-}
-
-POSE_FRAME_SCHEMA = {
-    "title": "fleetctl.PoseFrame",
-    "description": "The pose frame a tick used, as the pose source delivered it (control frame; "
-    "times host monotonic ns; a non-finite coordinate is null)",
-    "type": "object",
-    "required": ["tick", "capture_ns", "receive_ns", "frame_number", "latency", "bodies"],
-    "properties": {
-        "tick": _INT,
-        "capture_ns": _INT,
-        "receive_ns": _INT,
-        "frame_number": _INT,
-        "latency": {"type": "object", "additionalProperties": _NUM, "description": "s"},
-        "bodies": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "required": ["name", "x", "y", "theta", "valid"],
-                "properties": {"name": _STR, "x": _NUM_OR_NULL, "y": _NUM_OR_NULL, "theta": _NUM_OR_NULL, "valid": _BOOL},
-            },
-        },
-    },
-}
-
-TIMING_SCHEMA = {
-    "title": "fleetctl.LoopTiming",
-    "type": "object",
-    "required": ["tick", "t_ns", "now_ns", "lateness_s", "compute_s", "dropped"],
-    "properties": {
-        "tick": _INT,
-        "t_ns": {"type": "integer", "description": "the tick's deadline, clock ns"},
-        "now_ns": {"type": "integer", "description": "clock ns at which the tick's work started"},
-        "lateness_s": {"type": "number", "description": "start − deadline, s"},
-        "compute_s": {"type": "number", "description": "the tick's work time, s"},
-        "dropped": {"type": "integer", "description": "records the recorder dropped so far"},
-        "send_failed": {"type": "array", "items": {"type": "string"}, "description": "robots whose send raised"},
-    },
-}
-
-METRICS_SCHEMA = {
-    "title": "fleetctl.Metrics",
-    "description": "What the plots of a session show, derived from the tick's state (m)",
-    "type": "object",
-    "required": ["t", "tick", "min_distance", "min_pair", "robots"],
-    "properties": {
-        "t": {"type": "number", "description": "s since start"},
-        "tick": _INT,
-        "min_distance": {"type": "number", "description": "smallest front-point distance of any pair, m"},
-        "min_pair": {"type": "string", "description": "the pair at that distance, 'Ri–Rj'"},
-        "robots": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "required": ["id", "error", "nearest", "speed"],
-                "properties": {
-                    "id": _STR,
-                    "error": {"type": "number", "description": "‖front − target‖, m (the main leader's: tracking)"},
-                    "nearest": {"type": "number", "description": "distance to the nearest other front point, m"},
-                    "speed": {"type": "number", "description": "‖u‖, m/s"},
-                },
-            },
-        },
-    },
-}
-
-_LINK = {
-    "type": "object",
-    "required": ["id", "connected", "lost", "link_age_s", "odometry", "wheel_velocities", "battery_v", "stalled",
-                 "motors_enabled", "detail"],
-    "properties": {
-        "id": _STR,
-        "connected": _BOOL,
-        "lost": _BOOL,
-        "link_age_s": {"type": ["number", "null"], "description": "s since the robot's last message (null: never)"},
-        "odometry": {"type": ["object", "null"], "description": "x, y (m), theta (rad), the robot's odometry frame"},
-        "wheel_velocities": {"type": ["object", "null"], "description": "left, right, m/s"},
-        "battery_v": {"type": ["number", "null"], "description": "V"},
-        "stalled": _BOOL,
-        "motors_enabled": _BOOL,
-        "detail": _STR,
-    },
-}
-
-STATUS_SCHEMA = {
-    "title": "fleetctl.Status",
-    "type": "object",
-    "required": ["t", "tick", "links", "source"],
-    "properties": {
-        "t": {"type": "number", "description": "s since start"},
-        "tick": _INT,
-        "links": {"type": "array", "items": _LINK},
-        "source": {"type": "object", "description": "the pose source's counters"},
-    },
-}
-
-#: topic → (schema name, JSON schema) of the fleetctl channels.
-JSON_CHANNELS: dict[str, tuple[str, dict]] = {
-    STATE_TOPIC: ("fleetctl.FleetState", FLEET_STATE_SCHEMA),
-    POSES_TOPIC: ("fleetctl.PoseFrame", POSE_FRAME_SCHEMA),
-    TIMING_TOPIC: ("fleetctl.LoopTiming", TIMING_SCHEMA),
-    METRICS_TOPIC: ("fleetctl.Metrics", METRICS_SCHEMA),
-    STATUS_TOPIC: ("fleetctl.Status", STATUS_SCHEMA),
-    EVENTS_TOPIC: ("fleetctl.Event", EVENT_SCHEMA),
-}
-
-#: topic → the SDK's typed channel of Foxglove's own schemas.
-FOXGLOVE_CHANNELS: dict[str, type] = {
-    LOG_TOPIC: LogChannel,
-    TF_TOPIC: FrameTransformsChannel,
-    FRONT_TOPIC: PosesInFrameChannel,
-    SCENE_TOPIC: SceneUpdateChannel,
-    ROBOTS_TOPIC: SceneUpdateChannel,
-    REFERENCE_TOPIC: SceneUpdateChannel,
-}
-
-#: topic → schema name, every channel.
-CHANNELS: dict[str, str] = {t: name for t, (name, _) in JSON_CHANNELS.items()} | {
-    t: f"foxglove.{cls.__name__.removesuffix('Channel')}" for t, cls in FOXGLOVE_CHANNELS.items()
-}
-
-#: The RobotStatus fields the safety gate reads: a change of any is recorded at once.
-GATE_STATUS_FIELDS = ("connected", "lost", "battery_v", "stalled", "motors_enabled")
 
 _BOOLS = np.array([b"false", b"true"], dtype=object)
 
