@@ -3,8 +3,6 @@ and the hand-off of ``run --dry-run --agents`` (docs/distributed.md)."""
 
 from __future__ import annotations
 
-import contextlib
-import signal
 import sys
 import threading
 from pathlib import Path
@@ -12,26 +10,13 @@ from pathlib import Path
 import click
 
 from fleetctl.cli.options import duration_option, fleet_option, load
-from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK, End, Ending
+from fleetctl.session.run import operator_stop
+from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK, Ending
 
 connect_option = click.option(
     "--connect", multiple=True, metavar="ENDPOINT",
     help="Zenoh endpoint to connect to (repeatable), e.g. tcp/127.0.0.1:7447; default: the fleet's telemetry.",
 )
-
-
-@contextlib.contextmanager
-def _signals_stop(request_stop):
-    """SIGINT and SIGTERM become an operator stop of this process's loop."""
-    def handler(signum, _frame):
-        request_stop(Ending(End.OPERATOR, signal.Signals(signum).name))
-
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 def _exit(ending: Ending) -> None:
@@ -70,7 +55,7 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcas
         source = open_pose_source(fleet, clock) if poses_from == "source" else None
         faults = Faults(broadcast_delay_ms * 1e-3, broadcast_loss, seed)
         a = Agent(fleet, robot_id, session, link=link, source=source, faults=faults, clock=clock)
-        with _signals_stop(a.request_stop):
+        with operator_stop(a.request_stop):
             a.open()
             try:
                 ending = a.run(duration if duration is not None else fleet.duration_s, wait_start_s=wait_start)
@@ -95,7 +80,7 @@ def world(fleet_path, connect, watchdog) -> None:
     session = open_session(fleet.telemetry, connect)
     try:
         w = World(fleet, session, watchdog)
-        with _signals_stop(w.request_stop):
+        with operator_stop(w.request_stop):
             w.open()
             try:
                 w.run()
@@ -125,7 +110,7 @@ def poses(fleet_path, connect) -> None:
         source = open_pose_source(fleet, clock)
         pub = PosePublisher(fleet, session, Keys(fleet_prefix(fleet.telemetry, fleet.name)))
         period = round(1e9 / fleet.rate_hz)
-        with _signals_stop(lambda e: (stop.append(e), clock.interrupt())):
+        with operator_stop(lambda e: (stop.append(e), clock.interrupt())):
             source.start()
             try:
                 last, deadline = None, clock.now_ns()
@@ -162,7 +147,7 @@ def record(fleet_path, connect, out_path, idle, dry_run) -> None:
     session = open_session(fleet.telemetry, connect)
     try:
         c = Collector(fleet, text, session, [Recorder(out_path or default_path(), when_full="wait")], dry_run=dry_run)
-        with _signals_stop(lambda _e: done.set()):
+        with operator_stop(lambda _e: done.set()):
             c.open()
             try:
                 c.run(done, idle_s=idle)

@@ -62,14 +62,14 @@ def with_limits(fleet: Fleet, v_max: float | None, w_max: float | None) -> Fleet
 
 
 @contextlib.contextmanager
-def _operator_stop(loop: ControlLoop):
-    """SIGINT and SIGTERM ask the loop to stop (it then stops every robot); a second
-    signal does not skip the stops. Only in the main thread, where signals arrive."""
+def operator_stop(request_stop: Callable[[Ending], None]):
+    """SIGINT and SIGTERM become an operator stop (the loop then stops every robot); a
+    second signal does not skip the stops. Only in the main thread, where signals arrive."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     def handler(signum: int, _frame) -> None:
-        loop.request_stop(Ending(End.OPERATOR, signal.Signals(signum).name))
+        request_stop(Ending(End.OPERATOR, signal.Signals(signum).name))
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -114,7 +114,7 @@ def run_fleet(
     info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns())
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
-    with _operator_stop(loop) if handle_signals else contextlib.nullcontext():
+    with operator_stop(loop.request_stop) if handle_signals else contextlib.nullcontext():
         try:
             source.start()
             started = (clock.now_ns(), _frames(source))
