@@ -25,7 +25,9 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import structlog
 
-from fleetctl.agents.links import Faults, WorldLink, event_payload, inf_or, listens_to, stage_of, wall_to_mono_ns
+from fleetctl.agents.links import (
+    Faults, WorldLink, event_payload, inf_or, link_row, listens_to, stage_of, wall_to_mono_ns,
+)
 from fleetctl.agents.wire import BroadcastMsg, Keys, PoseMsg, tick_payload
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point, unicycle_command
@@ -55,12 +57,6 @@ class _Hearing:
     age_s: dict[str, float] = field(default_factory=dict)
     lag_ticks: dict[str, int] = field(default_factory=dict)
     stale: list[str] = field(default_factory=list)
-
-
-def _link_row(status: RobotStatus) -> dict:
-    return {"connected": status.connected, "lost": status.lost, "motors_enabled": status.motors_enabled,
-            "link_age_s": status.link_age_s if math.isfinite(status.link_age_s) else None,
-            "battery_v": status.battery_v, "detail": status.detail}
 
 
 class _Inbox:
@@ -324,7 +320,7 @@ class Agent:
             "holds": self._holds(), "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
             "ref": [*map(float, out.reference.p), *map(float, out.reference.v)],
             "heard_age_s": hearing.age_s, "heard_lag_ticks": hearing.lag_ticks, "send_failed": failed,
-            "link": _link_row(status),
+            "link": link_row(status),
         }
         self._pub_tick.put(tick_payload(self.robot_id, row))
         self.ticks += 1
