@@ -7,9 +7,10 @@ former all-JSON writer and against no recording, in the same run.
    three ways alternated and repeated (medians): no recording, the former writer (every
    channel JSON through ``json.dumps`` of dicts, the ``mcap`` library's writer), the
    recorder (Foxglove SDK: its MCAP writer with zstd level 1, Foxglove types encoded
-   natively, fleetctl channels from per-run bytes templates filled by one orjson call over
-   each message's numbers). Figures: the writer thread's CPU per tick, the
-   loop's own time in ``on_tick``, the whole process's CPU per tick, bytes per tick.
+   natively, the per-tick channels protobuf from fixed layouts, one numpy scatter each, the
+   rarer fleetctl channels JSON by orjson; behind a real-time loop it works in batches of
+   0.1 s). Figures: the writer thread's CPU per tick, the loop's own time in ``on_tick``,
+   the whole process's CPU per tick, bytes per tick.
 2. Real time (the wall clock, simulated robots, as ``run --dry-run --realtime``): N = 8 at
    500 Hz and N = 100 at 100 Hz, the same three ways: lateness p50 / p99 / max and ticks
    dropped. A probe first measures how late this host wakes a plain wait, since a shared
@@ -38,9 +39,16 @@ from fleetctl.config.scenarios import ring_fleet
 from fleetctl.control.geometry import hull_outline
 from fleetctl.session.run import run_fleet
 from fleetctl.sinks.base import RunInfo, TickRecord
-from fleetctl.sinks.channels import JSON_CHANNELS, pose_frame_message, status_message
+from fleetctl.sinks.channels import (
+    JSON_CHANNELS,
+    POSES_TOPIC,
+    STATE_TOPIC,
+    TIMING_TOPIC,
+    pose_frame_message,
+    status_message,
+)
 from fleetctl.sinks.recorder import Recorder
-from fleetctl.sinks.state import fleet_state, json_value
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state, json_value
 from fleetctl.sinks.worker import QueuedSink, Work
 
 # ------------------------------------------------------------------ the former writer
@@ -93,6 +101,11 @@ def _former_visual(t_ns: int, info: RunInfo, rec: TickRecord) -> list[tuple[str,
     return [("/fleet/tf", tf), ("/fleet/front_points", front), ("/fleet/scene", scene)]
 
 
+#: The former writer's JSON channels and their schemas (the per-tick ones were JSON too).
+FORMER_JSON = {STATE_TOPIC: FLEET_STATE_SCHEMA, POSES_TOPIC: {}, TIMING_TOPIC: {}} | {
+    t: schema for t, (_, schema) in JSON_CHANNELS.items()}
+
+
 class _FormerWork(Work):
     def __init__(self, path: Path, info: RunInfo):
         self.info, self.idle_s = info, 0.25
@@ -100,8 +113,8 @@ class _FormerWork(Work):
         self.writer = Writer(self.file, chunk_size=512 * 1024, compression=CompressionType.ZSTD)
         self.writer.start(profile="", library="former")
         self.channels = {}
-        for topic in (*JSON_CHANNELS, "/fleet/tf", "/fleet/front_points", "/fleet/scene"):
-            schema = JSON_CHANNELS.get(topic, (topic, {}))[1]
+        for topic in (*FORMER_JSON, "/fleet/tf", "/fleet/front_points", "/fleet/scene"):
+            schema = FORMER_JSON.get(topic, {})
             sid = self.writer.register_schema(name=topic, encoding="jsonschema", data=json.dumps(schema).encode())
             self.channels[topic] = self.writer.register_channel(topic=topic, message_encoding="json", schema_id=sid)
         self.encode = json.JSONEncoder(separators=(",", ":"), default=json_value).encode

@@ -1,21 +1,20 @@
 """control-law.md §7: a dry run of the article's scenarios reproduces the claims and figures."""
 
-import json
 import math
 
-import numpy as np
-
 import jsonschema
+import numpy as np
 import pytest
 import yaml
 from mcap.reader import make_reader
+from protobuf_schema import Schema
 
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End
-from fleetctl.sinks.verdict import ERROR_TOLERANCE
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA
-from fleetctl.sinks.recorder import STATE_TOPIC
 from fleetctl.session.run import run, run_fleet
+from fleetctl.sinks.recorder import STATE_TOPIC
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from fleetctl.sinks.verdict import ERROR_TOLERANCE
 
 # The reference figures of control-law.md §7: final errors, max after 10 s, the latest
 # "inside since", the minimum distance and when, and max ‖u‖ / |v| / |w|.
@@ -123,12 +122,13 @@ def test_recording_holds_one_valid_state_message_per_tick(sim8_path, tmp_path):
         summary = reader.get_summary()
         schemas = {s.id: s for s in summary.schemas.values()}
         channel = next(c for c in summary.channels.values() if c.topic == STATE_TOPIC)
-        assert channel.message_encoding == "json"
-        assert schemas[channel.schema_id].name == "fleetctl.FleetState"
-        assert schemas[channel.schema_id].encoding == "jsonschema"
+        schema = schemas[channel.schema_id]
+        assert channel.message_encoding == "protobuf"
+        assert (schema.name, schema.encoding) == ("fleetctl.FleetState", "protobuf")
+        decoder = Schema(schema.data)  # the file's own schema, no generated code
         ticks = []
         for _, ch, message in reader.iter_messages(topics=[STATE_TOPIC]):
-            state = json.loads(message.data)
+            state = decoder.decode(schema.name, message.data)
             validator.validate(state)
             assert message.log_time == round(state["t"] * 1e9)
             ticks.append(state["tick"])
@@ -143,9 +143,10 @@ def test_recording_holds_one_valid_state_message_per_tick(sim8_path, tmp_path):
 def test_limits_are_applied_once_and_each_robot_gets_the_recorded_command(lab4_path):
     """The mapping limits (v, w) keeping u's direction; the gate and the link change nothing,
     so what is recorded is what the robot got, and it is within the limits."""
+    from fleetctl_adapters.sim import _WORLD_KEY
+
     from fleetctl.session.run import with_limits
     from fleetctl.sinks.base import Sink
-    from fleetctl_adapters.sim import _WORLD_KEY
 
     fleet = with_limits(parse_fleet(lab4_path.read_text())[0], 0.4, 0.8)
     shared: dict = {}

@@ -25,6 +25,7 @@ from protobuf_schema import Schema
 from fleetctl.cli import main
 from fleetctl.sinks.channels import CHANNELS, JSON_CHANNELS, STATE_TOPIC, TF_TOPIC
 from fleetctl.sinks.live import LiveView, parse_address
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEETCTL = str(Path(sys.executable).with_name("fleetctl"))
@@ -101,8 +102,9 @@ def test_a_client_receives_every_tick_at_the_loop_rate(live_run):
     for topic, c in advertised.items():
         expected = ("json", "jsonschema") if topic in JSON_CHANNELS else ("protobuf", "protobuf")
         assert (c["encoding"], c["schemaEncoding"]) == expected, topic
-    states = [json.loads(p) for _, _, p in got[STATE_TOPIC]]
-    validator = jsonschema.Draft202012Validator(json.loads(advertised[STATE_TOPIC]["schema"]))
+    state = advertised[STATE_TOPIC]
+    states = [Schema(base64.b64decode(state["schema"])).decode(state["schemaName"], p) for _, _, p in got[STATE_TOPIC]]
+    validator = jsonschema.Draft202012Validator(FLEET_STATE_SCHEMA)  # the documented shape
     for s in states[::10]:
         validator.validate(s)
     ticks = [s["tick"] for s in states]

@@ -16,22 +16,27 @@ import jsonschema
 import numpy as np
 import pytest
 import yaml
+from conftest import ROOT
 from mcap.reader import make_reader
 from protobuf_schema import Schema, SchemaError
 
 from fleetctl.audit.recompute import recompute
-from fleetctl.audit.recording import decode_message, read_recording
+from fleetctl.audit.recording import read_recording
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.run import run, run_fleet
+from fleetctl.sinks import protobuf
 from fleetctl.sinks import recorder as recording
 from fleetctl.sinks.base import Event, Sink
-from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, StateEncoder, pose_frame_message
+from fleetctl.sinks.channels import (
+    FOXGLOVE_CHANNELS,
+    JSON_CHANNELS,
+    PROTOBUF_CHANNELS,
+    StateEncoder,
+    pose_frame_message,
+)
 from fleetctl.sinks.recorder import CHANNELS, Recorder
-from fleetctl.sinks.state import fleet_state, json_value
-
-from conftest import ROOT
-
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state
 
 DURATION_S = 72.0
 TICKS = 7201  # 72 s at 100 Hz, ticks 0..7200
@@ -79,6 +84,9 @@ def test_the_reader_lists_every_channel_with_its_schema(recorded):
         if topic in JSON_CHANNELS:
             assert (channel.message_encoding, schema.encoding) == ("json", "jsonschema")
             assert json.loads(schema.data) == JSON_CHANNELS[topic][1]
+        elif topic in PROTOBUF_CHANNELS:
+            assert (channel.message_encoding, schema.encoding) == ("protobuf", "protobuf")
+            assert schema.data == protobuf.descriptor_set()
         else:
             assert (channel.message_encoding, schema.encoding) == ("protobuf", "protobuf")
             assert name in Schema(schema.data).types  # a FileDescriptorSet holding the type
@@ -121,6 +129,9 @@ def test_per_tick_channels_hold_every_tick_and_visual_ones_20_hz(recorded):
 
 
 def test_fleetctl_channels_validate_against_their_schemas(recorded):
+    state = jsonschema.Draft202012Validator(FLEET_STATE_SCHEMA)  # the documented shape, decoded from protobuf
+    for _, message in recorded["messages"][recording.STATE_TOPIC][::101]:
+        state.validate(message)
     for topic, (_, schema) in JSON_CHANNELS.items():
         validator = jsonschema.Draft202012Validator(schema)
         items = recorded["messages"][topic]
@@ -137,39 +148,54 @@ def _bits(node):
     return struct.pack("<d", node) if type(node) is float else node
 
 
-def test_the_state_encoder_writes_what_json_dumps_writes(short_run):
+def test_the_state_message_holds_what_fleet_state_holds(short_run):
+    """Decoded with a reader written from the protobuf encoding: the documented
+    FleetState, every double the loop had (NaN and infinities as they were)."""
     info, records = short_run
-    encode = StateEncoder(info)
+    encode, schema = StateEncoder(info), Schema(protobuf.descriptor_set())
     for rec in records[::7]:
-        assert json.loads(encode(rec)) == json.loads(json.dumps(fleet_state(rec, info), default=json_value))
+        assert _bits(schema.decode("fleetctl.FleetState", encode(rec))) == _bits(fleet_state(rec, info))
     odd = records[3]
     pose = odd.pose.copy()
     pose[1, 0], pose[2, 1] = math.nan, -math.inf
     odd = dataclasses.replace(odd, pose=pose, v=odd.v * 0 + 1e-300, w=odd.w * 0 - 5e-324)
-    data = encode(odd)
-    assert b"NaN" not in data and b"Infinity" not in data  # valid JSON: a non-finite number is null
-    message = json.loads(data)
-    assert message["robots"][1]["pose"]["x"] is None and message["robots"][2]["pose"]["y"] is None
-    expected = fleet_state(odd, info)
-    expected["robots"][2]["pose"]["y"] = math.nan  # a null reads back as NaN
-    assert _bits(decode_message(recording.STATE_TOPIC, data)) == _bits(json.loads(json.dumps(expected)))
+    message = schema.decode("fleetctl.FleetState", encode(odd))
+    assert math.isnan(message["robots"][1]["pose"]["x"]) and message["robots"][2]["pose"]["y"] == -math.inf
+    assert _bits(message) == _bits(fleet_state(odd, info))
+    jsonschema.Draft202012Validator(FLEET_STATE_SCHEMA).validate(fleet_state(records[-1], info))
 
 
 def test_the_per_tick_encoders_round_trip_every_float_bit_for_bit(short_run):
-    from fleetctl.sinks.channels import MetricsEncoder, PoseFrameEncoder, timing_json
+    from fleetctl.sinks.channels import MetricsEncoder, PoseFrameEncoder, TimingEncoder
 
     info, records = short_run
-    state, frame, metrics = StateEncoder(info), PoseFrameEncoder(), MetricsEncoder(info)
+    state, frame, timing, metrics = StateEncoder(info), PoseFrameEncoder(), TimingEncoder(), MetricsEncoder(info)
+    schema = Schema(protobuf.descriptor_set())
     rng = np.random.default_rng(7)
     for rec in records[::11]:
         scale = 10.0 ** rng.uniform(-300, 300, size=rec.pose.shape)
-        rec = dataclasses.replace(rec, pose=rng.standard_normal(rec.pose.shape) * scale, lateness_s=rng.random() * 1e-7)
-        msg = json.loads(state(rec))
+        rec = dataclasses.replace(rec, pose=rng.standard_normal(rec.pose.shape) * scale, lateness_s=rng.random() * 1e-7,
+                                  send_failed=("R2", "R7"))
+        msg = schema.decode("fleetctl.FleetState", state(rec))
         got = np.array([[r["pose"]["x"], r["pose"]["y"], r["pose"]["theta"]] for r in msg["robots"]])
         assert got.tobytes() == rec.pose.tobytes()
-        assert json.loads(timing_json(rec, 3))["lateness_s"] == rec.lateness_s
-        assert json.loads(frame(rec.tick, rec.frame)) == pose_frame_message(rec.tick, rec.frame)
+        assert schema.decode("fleetctl.LoopTiming", timing(rec, 3)) == {
+            "tick": rec.tick, "t_ns": rec.t_ns, "now_ns": rec.now_ns, "lateness_s": rec.lateness_s,
+            "compute_s": rec.compute_s, "dropped": 3, "send_failed": ["R2", "R7"]}
+        decoded = schema.decode("fleetctl.PoseFrame", frame(rec.tick, rec.frame))
+        decoded["latency"] = {e["key"]: e["value"] for e in decoded.get("latency", [])}  # a map: its entries
+        assert decoded == pose_frame_message(rec.tick, rec.frame)
         json.loads(metrics(rec))
+
+
+def test_the_library_reader_and_the_written_out_reader_agree(recorded):
+    """``fleetctl replay`` decodes with the protobuf library; the test's reader, written
+    from the encoding, reads the same messages."""
+    schema = recorded["schemas"][recording.STATE_TOPIC]
+    decode = protobuf.reader(schema.name, schema.data)
+    with recorded["path"].open("rb") as f:
+        for _, channel, message in list(make_reader(f).iter_messages(topics=[recording.STATE_TOPIC]))[::97]:
+            assert decode(message.data) == Schema(schema.data).decode(schema.name, message.data)
 
 
 def test_transforms_and_front_points_place_each_robot(recorded):

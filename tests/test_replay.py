@@ -8,18 +8,26 @@ import struct
 
 import pytest
 from click.testing import CliRunner
+from google.protobuf import (
+    descriptor_pb2,
+    descriptor_pool,
+    json_format,
+    message_factory,
+)
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from fleetctl.cli import main
-from fleetctl.errors import FleetError, LinkError
 from fleetctl.audit.plots import PLOTS
-from fleetctl.sinks.recorder import STATE_TOPIC, Recorder
 from fleetctl.audit.recompute import recompute
 from fleetctl.audit.recording import read_recording
 from fleetctl.audit.report import report, verdict
+from fleetctl.cli import main
+from fleetctl.errors import FleetError, LinkError
 from fleetctl.session.run import run, run_fleet
+from fleetctl.sinks import protobuf
 from fleetctl.sinks.base import Sink
+from fleetctl.sinks.channels import PROTOBUF_CHANNELS
+from fleetctl.sinks.recorder import STATE_TOPIC, Recorder
 
 TICKS = 1201
 
@@ -115,9 +123,20 @@ def test_recompute_reproduces_every_command_bit_for_bit(recorded):
     assert data["identical"] and data["differing"] == 0 and data["ticks"] == TICKS
 
 
+def _protobuf_editor(schema, edit, topic):
+    """bytes → bytes: a protobuf message of ``schema`` decoded, edited as a dict, encoded
+    again by the protobuf library (field names as in the schema)."""
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
+        pool.Add(file)
+    cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
+    decode = protobuf.reader(schema.name, schema.data)
+    return lambda data: json_format.ParseDict(edit(topic, decode(data)), cls()).SerializeToString()
+
+
 def _rewrite(src, dst, edit) -> None:
-    """Copy a recording, passing every JSON message through ``edit(topic, message)``
-    (Foxglove's own channels, protobuf, are copied as they are)."""
+    """Copy a recording, passing every fleetctl message through ``edit(topic, message)``
+    (Foxglove's own channels are copied as they are)."""
     with open(src, "rb") as f, open(dst, "wb") as out:
         reader = make_reader(f)
         summary = reader.get_summary()
@@ -132,10 +151,15 @@ def _rewrite(src, dst, edit) -> None:
             writer.add_attachment(a.create_time, a.log_time, a.name, a.media_type, a.data)
         for m in reader.iter_metadata():
             writer.add_metadata(m.name, m.metadata)
+        editors = {}
         for _, channel, message in reader.iter_messages(log_time_order=False):
             data = message.data
             if channel.message_encoding == "json":
                 data = json.dumps(edit(channel.topic, json.loads(data))).encode()
+            elif channel.topic in PROTOBUF_CHANNELS:
+                if channel.id not in editors:
+                    editors[channel.id] = _protobuf_editor(summary.schemas[channel.schema_id], edit, channel.topic)
+                data = editors[channel.id](data)
             writer.add_message(channel_ids[channel.id], message.log_time, data, message.publish_time)
         writer.finish()
 

@@ -12,7 +12,8 @@ from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter
 from fleetctl.cli import main
 from fleetctl.config import parse_fleet
 from fleetctl.audit.recording import read_recording
-from fleetctl.session.run import run
+from fleetctl.session.run import run, run_fleet
+from fleetctl.sinks.recorder import Recorder
 
 PERIOD_NS = 10_000_000  # 100 Hz
 
@@ -22,7 +23,9 @@ def recorded(tmp_path_factory):
     from conftest import CONFIG
 
     path = tmp_path_factory.mktemp("source") / "sim8.mcap"
-    run(CONFIG / "sim8.yaml", dry_run=True, duration_s=3.0, record=path)
+    text = (CONFIG / "sim8.yaml").read_text()
+    # small chunks: a file cut in half keeps complete ones, however fast the run went
+    run_fleet(parse_fleet(text)[0], text, dry_run=True, duration_s=3.0, sinks=[Recorder(path, chunk_size=32 * 1024)])
     return path
 
 

@@ -16,18 +16,25 @@ A recording cut short (a killed run) is read up to its last complete chunk.
 from __future__ import annotations
 
 import bisect
-import json
 import math
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
-import orjson
 from mcap.exceptions import InvalidMagic, McapError
-from mcap.records import Channel, Message
+from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from pydantic import BaseModel, ConfigDict, Field
 
-from fleetctl import EMPTY_FRAME, AdapterContext, BodyPose, PoseFrame, PoseSourceBase, PoseSourceError
+from fleetctl import (
+    EMPTY_FRAME,
+    AdapterContext,
+    BodyPose,
+    PoseFrame,
+    PoseSourceBase,
+    PoseSourceError,
+    message_decoder,
+)
 
 __all__ = ["ReplayPoseSource"]
 
@@ -108,29 +115,24 @@ class ReplayPoseSource(PoseSourceBase):
 
 def _read_frames(path: Path) -> tuple[list[tuple[int, dict]], str | None]:
     """(log time, message) of every pose frame, in order, and why reading stopped early."""
-    topics: dict[int, str] = {}
+    schemas: dict[int, Schema] = {}
+    decoders: dict[int, Callable[[bytes], dict]] = {}  # the poses channel's id → its decoder
     out: list[tuple[int, dict]] = []
     with path.open("rb") as f:
         try:
             for record in StreamReader(f, validate_crcs=True).records:
-                if isinstance(record, Channel):
-                    topics[record.id] = record.topic
-                elif isinstance(record, Message) and topics.get(record.channel_id) == POSES_TOPIC:
-                    out.append((record.log_time, _decode(record.data)))
+                if isinstance(record, Schema):
+                    schemas[record.id] = record
+                elif isinstance(record, Channel) and record.topic == POSES_TOPIC:
+                    decoders[record.id] = message_decoder(POSES_TOPIC, record.message_encoding,
+                                                         schemas.get(record.schema_id))
+                elif isinstance(record, Message) and record.channel_id in decoders:
+                    out.append((record.log_time, decoders[record.channel_id](record.data)))
         except InvalidMagic:
             raise
         except _TORN as exc:
             return sorted(out, key=lambda m: m[1]["tick"]), f"{type(exc).__name__}: {exc}"
     return sorted(out, key=lambda m: m[1]["tick"]), None
-
-
-def _decode(data: bytes) -> dict:
-    """A frame as recorded: orjson's JSON (a non-finite number null), or the stdlib's of
-    older recordings (NaN tokens)."""
-    try:
-        return orjson.loads(data)
-    except orjson.JSONDecodeError:
-        return json.loads(data)
 
 
 def _frame(msg: dict, shift_ns: int) -> PoseFrame:

@@ -1,7 +1,8 @@
 """fleetctl: run a decentralized containment law on a fleet of differential-drive robots.
 
 The public surface: what adapters may use (the two interfaces, their base classes, the
-data types, the clocks, the errors and the exact unicycle step a simulator needs). The
+data types, the clocks, the errors, the exact unicycle step a simulator needs and the
+decoder of a recorded channel). The
 scripting API is :mod:`fleetctl.session` (run, run_fleet) and :mod:`fleetctl.config`
 (load_fleet).
 
@@ -22,6 +23,7 @@ _EXPORTS = {
     "fleetctl.types": ("EMPTY_FRAME", "BodyPose", "PoseFrame", "RobotStatus"),
     "fleetctl.session.clock": ("Clock", "MonotonicClock", "SimClock"),
     "fleetctl.control.kinematics": ("integrate_arc",),
+    "fleetctl.audit.recording": ("message_decoder",),
     "fleetctl.errors": ("AdapterError", "AdapterNotFound", "ClosedError", "ConfigError", "FleetError", "LinkError",
                         "LinkTimeout", "PoseSourceError"),
 }

@@ -13,6 +13,7 @@ import struct
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import orjson
@@ -22,6 +23,7 @@ from mcap.stream_reader import StreamReader
 
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError
+from fleetctl.sinks import protobuf
 from fleetctl.sinks.base import RunInfo
 from fleetctl.sinks.recorder import (
     EVENTS_TOPIC,
@@ -137,17 +139,18 @@ def _torn(at: int, size: int, exc: Exception) -> str:
 
 
 def _read_records(records, rec: Recording) -> None:
-    schemas: dict[int, str] = {}
-    topics: dict[int, str] = {}
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, tuple[str, Any]] = {}  # id → (topic, decoder)
     data_end = False
     for record in records:
         if isinstance(record, Schema):
-            schemas[record.id] = record.name
+            schemas[record.id] = record
         elif isinstance(record, Channel):
-            topics[record.id] = record.topic
-            rec.channels[record.topic] = schemas.get(record.schema_id, "")
+            schema = schemas.get(record.schema_id)
+            channels[record.id] = (record.topic, message_decoder(record.topic, record.message_encoding, schema))
+            rec.channels[record.topic] = schema.name if schema else ""
         elif isinstance(record, Message):
-            _take(rec, topics.get(record.channel_id, ""), record.data)
+            _take(rec, *channels.get(record.channel_id, ("", None)), record.data)
         elif isinstance(record, Attachment):
             rec.attachments[record.name] = record.data
         elif isinstance(record, Metadata):
@@ -160,11 +163,11 @@ def _read_records(records, rec: Recording) -> None:
         rec.truncation = "the file ends before its summary and footer (the recorder did not close it)"
 
 
-def _take(rec: Recording, topic: str, data: bytes) -> None:
+def _take(rec: Recording, topic: str, decode: Any, data: bytes) -> None:
     rec.counts[topic] = rec.counts.get(topic, 0) + 1
     if topic not in _DECODED:
         return
-    msg = decode_message(topic, data)
+    msg = decode(data)
     if topic == STATE_TOPIC:
         rec.states[msg["tick"]] = msg
     elif topic == POSES_TOPIC:
@@ -177,8 +180,16 @@ def _take(rec: Recording, topic: str, data: bytes) -> None:
         rec.events.append(msg)
 
 
+def message_decoder(topic: str, encoding: str, schema: Schema | None):
+    """``decode(data) -> dict`` for a fleetctl channel: protobuf with the schema the file
+    declares (the per-tick channels), else JSON (:func:`decode_message`)."""
+    if encoding == "protobuf" and schema is not None:
+        return protobuf.reader(schema.name, schema.data)
+    return lambda data: decode_message(topic, data)
+
+
 def decode_message(topic: str, data: bytes) -> dict:
-    """A message of a fleetctl channel as the readers take it: JSON written by orjson (a
+    """A JSON message of a fleetctl channel as the readers take it: written by orjson (a
     non-finite number is ``null``) or by the stdlib in recordings of before (``NaN``,
     ``Infinity`` tokens), the nulls that stood for NaN read back as NaN."""
     try:

@@ -4,10 +4,11 @@
 topic                      schema (encoding)             rate
 =========================  ============================  ===========================================
 ``/fleet/state``           ``fleetctl.FleetState``       every tick (the recording contract)
-                           (JSON, ``jsonschema``)
-``/fleet/poses``           ``fleetctl.PoseFrame`` (JSON) every tick: the frame the tick used, as the
-                                                         pose source delivered it
-``/fleet/timing``          ``fleetctl.LoopTiming`` (JSON) every tick: deadline, start, lateness, compute
+                           (protobuf)
+``/fleet/poses``           ``fleetctl.PoseFrame``        every tick: the frame the tick used, as the
+                           (protobuf)                    pose source delivered it
+``/fleet/timing``          ``fleetctl.LoopTiming``       every tick: deadline, start, lateness, compute
+                           (protobuf)
 ``/fleet/metrics``         ``fleetctl.Metrics`` (JSON)   ``visual_hz``: each robot's error ‖z − target‖
                                                          and nearest neighbour, the smallest distance
 ``/fleet/status``          ``fleetctl.Status`` (JSON)    ``status_hz`` (10 Hz), and at once when a field
@@ -21,19 +22,13 @@ topic                      schema (encoding)             rate
 ``/fleet/scene/reference`` ``foxglove.SceneUpdate``      1 Hz: the planned path and the arena
 =========================  ============================  ===========================================
 
-The Foxglove channels are the SDK's typed channels (protobuf, encoded by the SDK). The
-fleetctl channels are JSON with JSON schemas: Foxglove plots any field of them
-(``/fleet/state.robots[:]{id=="R1"}.v``), any JSON reader audits them, and the JSON of a
-float is its shortest repr, so a replay reads back the very doubles the loop used. A
-number that is not finite is written ``null`` (valid JSON; recordings of before wrote
-``NaN`` / ``Infinity`` tokens, which the readers still take); where it stood for NaN, the
-recording's reader gives NaN again.
-
-Encoding cost decides the layout of the per-tick JSON: the numbers of a message go through
-one orjson call (numpy arrays natively, in Rust), and its tokens fill a bytes ``%``
-template built once per run (names, roles and keys are constant). That is what
-``json.dumps`` of the same dict holds, without building the dict or formatting a float
-in Python.
+Encoding cost decides the encodings. The per-tick channels are protobuf from fixed layouts
+(:mod:`fleetctl.sinks.protobuf`): one numpy scatter of the tick's numbers, no float
+formatted, every double carried exactly (NaN included), so a replay reads back the very
+doubles the loop used. The rarer fleetctl channels are JSON with JSON schemas (orjson; a
+number that is not finite is written ``null``). The Foxglove channels are the SDK's typed
+channels, encoded by the SDK. Foxglove decodes all of them with the schemas in the file and
+plots any field (``/fleet/state.robots[:]{id=="R1"}.v``).
 """
 
 from __future__ import annotations
@@ -48,11 +43,11 @@ import orjson
 from fleetctl.control.reference import trajectory_point
 from fleetctl.sinks import foxglove as fox
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
-from fleetctl.sinks.state import json_value
+from fleetctl.sinks.protobuf import Layout, descriptor_set, string_field
 from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     CHANNELS,
-    EVENTS_TOPIC,
     EVENT_SCHEMA,
+    EVENTS_TOPIC,
     FOXGLOVE_CHANNELS,
     FRONT_TOPIC,
     GATE_STATUS_FIELDS,
@@ -61,7 +56,7 @@ from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     METRICS_SCHEMA,
     METRICS_TOPIC,
     POSES_TOPIC,
-    POSE_FRAME_SCHEMA,
+    PROTOBUF_CHANNELS,
     REFERENCE_TOPIC,
     ROBOTS_TOPIC,
     SCENE_TOPIC,
@@ -69,12 +64,9 @@ from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     STATUS_SCHEMA,
     STATUS_TOPIC,
     TF_TOPIC,
-    TIMING_SCHEMA,
     TIMING_TOPIC,
 )
-from fleetctl.types import BodyPose
-
-_BOOLS = np.array([b"false", b"true"], dtype=object)
+from fleetctl.sinks.state import json_value
 
 
 def _every(rate_hz: float, target_hz: float) -> int:
@@ -101,95 +93,75 @@ def _tokens(values: Any) -> list[bytes]:
     return data[1:-1].split(b",") if len(data) > 2 else []
 
 
-def _bools(a: Any) -> list[bytes]:
-    return _BOOLS[np.asarray(a, dtype=bool).astype(np.intp)].tolist()
-
-
 # ------------------------------------------------------------------ per-tick JSON
 
 
 class StateEncoder:
-    """The ``fleetctl.FleetState`` JSON of a tick: what ``json.dumps(fleet_state(...))``
-    holds, a non-finite number written as ``null``. A bytes template built once per run
-    (ids, roles and keys are constant), filled with the tokens of one orjson call over
-    the tick's numbers."""
+    """The ``fleetctl.FleetState`` protobuf of a tick: a layout built once per run (ids,
+    roles and field keys are constant), filled with the tick's numbers in one scatter."""
 
-    _ROBOT = (b'"pose":{"x":%b,"y":%b,"theta":%b},"pose_valid":%b,"front":{"x":%b,"y":%b},'
-              b'"target":{"x":%b,"y":%b},"nominal":{"x":%b,"y":%b},"repulsive":{"x":%b,"y":%b},'
-              b'"u":{"x":%b,"y":%b},"v":%b,"w":%b,"saturated":%b,"stopped":%b}')
-    _HEAD = 6  # t, tick, reference x, y, vx, vy
-    _WIDTH = 18  # tokens per robot
+    _HEAD = 5  # t, reference x, y, vx, vy
+    _WIDTH = 15  # doubles per robot: pose (3), front, target, nominal, repulsive, u (2 each), v, w
 
     def __init__(self, info: RunInfo):
-        robots = b",".join(b'{"id":' + _quote(i) + b',"role":' + _quote(r) + b"," + self._ROBOT
-                           for i, r in zip(info.ids, info.roles))
-        self.template = b'{"t":%b,"tick":%b,"reference":{"x":%b,"y":%b,"vx":%b,"vy":%b},"robots":[' + robots + b"]}"
+        robots = [Layout().of("Robot", {"id": i, "role": r}) for i, r in zip(info.ids, info.roles)]
+        self.encode = Layout().of("FleetState", parts={"robots": robots}).encoder()
         self.n = n = len(info.ids)
-        self.buffer = np.zeros(self._HEAD + self._WIDTH * n)  # the tick's numbers, in template order
-        self.cells = self.buffer[self._HEAD:].reshape(n, self._WIDTH)
-        self._zero1, self._zero2 = np.zeros((n, 1)), np.zeros((n, 2))  # where the booleans go
+        self.doubles = np.zeros(self._HEAD + self._WIDTH * n)  # in the layout's order
+        self.cells = self.doubles[self._HEAD:].reshape(n, self._WIDTH)
+        self.flags = np.zeros((n, 3), dtype=bool)  # pose_valid, saturated, stopped
 
     def __call__(self, r: TickRecord) -> bytes:
-        b, n = self.buffer, self.n
-        b[0], b[2:4], b[4:6] = r.t, r.ref_p[:2], r.ref_v[:2]
-        np.concatenate((r.pose, self._zero1, r.front, r.target, r.nominal, r.repulsive, r.u, np.reshape(r.v, (n, 1)),
-                        np.reshape(r.w, (n, 1)), self._zero2), axis=1, out=self.cells)
-        toks = _tokens(b)
-        toks[1] = b"%d" % r.tick
-        h, w = self._HEAD, self._WIDTH
-        toks[h + 3::w] = _bools(r.pose_valid)
-        toks[h + 16::w] = _bools(r.saturated)
-        toks[h + 17::w] = _bools(r.stopped)
-        return self.template % tuple(toks)
+        d, n, f = self.doubles, self.n, self.flags
+        d[0], d[1:3], d[3:5] = r.t, r.ref_p[:2], r.ref_v[:2]
+        np.concatenate((r.pose, r.front, r.target, r.nominal, r.repulsive, r.u, np.reshape(r.v, (n, 1)),
+                        np.reshape(r.w, (n, 1))), axis=1, out=self.cells)
+        f[:, 0], f[:, 1], f[:, 2] = r.pose_valid, r.saturated, r.stopped
+        return self.encode(d=d, I=(r.tick,), b=f)
 
 
 class PoseFrameEncoder:
-    """The ``fleetctl.PoseFrame`` JSON of a frame (a template per set of body names; a
-    non-finite number is ``null``). Bodies given as arrays (``bodies.arrays()``, the
-    simulated source's) are encoded from them; :class:`~fleetctl.types.BodyPose` objects
-    by orjson natively (a dataclass: its fields x, y, theta, valid in order)."""
+    """The ``fleetctl.PoseFrame`` protobuf of a frame: a layout per set of body names and
+    latency keys. Bodies given as arrays (``bodies.arrays()``, the simulated source's) are
+    taken as they are; :class:`~fleetctl.types.BodyPose` objects are read field by field."""
 
     def __init__(self) -> None:
-        self._names: tuple | None = None
-        self._template = b""
-        self._valid = np.zeros(0, dtype=bool)
+        self._keys: tuple | None = None
+        self.encode: Any = None
 
     def __call__(self, tick: int, frame: Any) -> bytes:
-        bodies = frame.bodies
-        names = tuple(bodies)
-        if names != self._names:
-            self._names = names
-            self._template = (b'{"tick":%d,"capture_ns":%d,"receive_ns":%d,"frame_number":%d,"latency":%b,'
-                              b'"bodies":[' + b",".join(b'{"name":' + _quote(k) + b",%b}" for k in names) + b"]}")
-        head = (tick, int(frame.capture_ns), int(frame.receive_ns), int(frame.frame_number),
-                orjson.dumps({k: float(v) for k, v in frame.latency.items()}))
-        return self._template % (*head, *self._bodies(bodies, len(names)))
-
-    @staticmethod
-    def _bodies(bodies: Any, n: int) -> list[bytes]:
-        """Each body's ``"x":…,"y":…,"theta":…,"valid":…``, in order."""
-        if not n:
-            return []
-        arrays = getattr(bodies, "arrays", None)
-        if arrays is not None:
-            _, pose, valid = arrays()
-            toks = _tokens(np.asarray(pose, dtype=float).ravel())
-            flags = _bools(valid)
-            return [b'"x":%b,"y":%b,"theta":%b,"valid":%b' % row
-                    for row in zip(toks[0::3], toks[1::3], toks[2::3], flags)]
-        values = list(bodies.values())
-        if all(type(b) is BodyPose for b in values):
-            parts = orjson.dumps(values, default=json_value)[2:-2].split(b"},{")
-            if len(parts) == n:
-                return parts
-        return [orjson.dumps({"x": float(b.x), "y": float(b.y), "theta": float(b.theta), "valid": bool(b.valid)})[1:-1]
-                for b in values]
+        bodies, latency = frame.bodies, frame.latency
+        keys = (tuple(bodies), tuple(latency))
+        if keys != self._keys:
+            self._keys = keys
+            entries = [Layout().string(1, k).number(2, "d") for k in keys[1]]
+            parts = [Layout().of("Body", {"name": k}) for k in keys[0]]
+            self.encode = Layout().of("PoseFrame", parts={"latency": entries, "bodies": parts}).encoder()
+        pose, valid = _body_arrays(bodies)
+        doubles = np.concatenate((np.fromiter(latency.values(), float, len(latency)), pose.ravel()))
+        return self.encode(I=(tick,), q=(frame.capture_ns, frame.receive_ns, frame.frame_number), d=doubles, b=valid)
 
 
-def timing_json(rec: TickRecord, dropped: int) -> bytes:
-    """The ``fleetctl.LoopTiming`` JSON of a tick."""
-    return orjson.dumps({"tick": rec.tick, "t_ns": rec.t_ns, "now_ns": rec.now_ns, "lateness_s": float(rec.lateness_s),
-                         "compute_s": float(rec.compute_s), "dropped": dropped, "send_failed": list(rec.send_failed)})
+def _body_arrays(bodies: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(n×3 poses, n validity flags) of a frame's bodies, in their order."""
+    arrays = getattr(bodies, "arrays", None)
+    if arrays is not None:
+        _, pose, valid = arrays()
+        return np.asarray(pose, dtype=float), np.asarray(valid, dtype=bool)
+    values = list(bodies.values())
+    pose = np.array([(b.x, b.y, b.theta) for b in values], dtype=float).reshape(len(values), 3)
+    return pose, np.fromiter((b.valid for b in values), bool, len(values))
+
+
+class TimingEncoder:
+    """The ``fleetctl.LoopTiming`` protobuf of a tick (robots whose send failed appended)."""
+
+    def __init__(self) -> None:
+        self.encode = Layout().of("LoopTiming").encoder()
+
+    def __call__(self, rec: TickRecord, dropped: int) -> bytes:
+        data = self.encode(I=(rec.tick, dropped), q=(rec.t_ns, rec.now_ns), d=(rec.lateness_s, rec.compute_s))
+        return data + b"".join(string_field(7, rid) for rid in rec.send_failed)
 
 
 def _finite(x: float) -> float | None:
@@ -288,6 +260,10 @@ class FleetChannels:
         self.channels: dict[str, Any] = {}
         for topic, (name, schema) in JSON_CHANNELS.items():
             self.channels[topic] = foxglove.Channel(topic, schema=schema, context=context)
+        protobuf = descriptor_set()
+        for topic, name in PROTOBUF_CHANNELS.items():
+            self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
+                                                    schema=foxglove.Schema(name=name, encoding="protobuf", data=protobuf))
         for topic, cls in FOXGLOVE_CHANNELS.items():
             self.channels[topic] = cls(topic, context=context)
         fleet = info.fleet
@@ -296,6 +272,7 @@ class FleetChannels:
         self.arena = fox.arena_outline(fleet)
         self.state = StateEncoder(info)
         self.frame = PoseFrameEncoder()
+        self.timing = TimingEncoder()
         self.metrics = MetricsEncoder(info)
         self.written = 0
         self.link_flags: tuple | None = None
@@ -327,7 +304,7 @@ class FleetChannels:
         if rec.frame is not None and self._wants(POSES_TOPIC):
             self._log(POSES_TOPIC, t, self.frame(rec.tick, rec.frame))
         if self._wants(TIMING_TOPIC):
-            self._log(TIMING_TOPIC, t, timing_json(rec, dropped))
+            self._log(TIMING_TOPIC, t, self.timing(rec, dropped))
         self._status(rec)
         if visual and self.visual_every and rec.tick % self.visual_every == 0:
             self._visual(rec)

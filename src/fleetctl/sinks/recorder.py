@@ -128,6 +128,8 @@ def _start_reason(info: RunInfo) -> str:
 class _Session(Work):
     """The writer side: one MCAP file, written only from the recorder's thread."""
 
+    batch_s = 0.1  # at most 0.1 s of ticks gather behind a real-time loop (less than flush_s)
+
     def __init__(self, path: Path, info: RunInfo, stats: WorkerStats, *, chunk_size: int, flush_s: float,
                  visual_hz: float, status_hz: float, compression: str):
         self.info, self.stats, self.idle_s = info, stats, flush_s

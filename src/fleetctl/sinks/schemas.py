@@ -1,11 +1,14 @@
-"""The recording's channels: their topics, the JSON schemas of the fleetctl channels and
-the SDK types of Foxglove's own (the contract a recording, the live view and replay share)."""
+"""The recording's channels: their topics, the protobuf messages of the per-tick channels,
+the JSON schemas of the other fleetctl channels and the SDK types of Foxglove's own (the contract a recording, the live view and replay share)."""
 
 from __future__ import annotations
 
-from foxglove.channels import FrameTransformsChannel, LogChannel, PosesInFrameChannel, SceneUpdateChannel
-
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from foxglove.channels import (
+    FrameTransformsChannel,
+    LogChannel,
+    PosesInFrameChannel,
+    SceneUpdateChannel,
+)
 
 STATE_TOPIC = "/fleet/state"
 POSES_TOPIC = "/fleet/poses"
@@ -36,44 +39,6 @@ EVENT_SCHEMA = {
         "robots": {"type": "array", "items": _STR},
         "level": _STR,
         "data": {"type": "object"},
-    },
-}
-
-POSE_FRAME_SCHEMA = {
-    "title": "fleetctl.PoseFrame",
-    "description": "The pose frame a tick used, as the pose source delivered it (control frame; "
-    "times host monotonic ns; a non-finite coordinate is null)",
-    "type": "object",
-    "required": ["tick", "capture_ns", "receive_ns", "frame_number", "latency", "bodies"],
-    "properties": {
-        "tick": _INT,
-        "capture_ns": _INT,
-        "receive_ns": _INT,
-        "frame_number": _INT,
-        "latency": {"type": "object", "additionalProperties": _NUM, "description": "s"},
-        "bodies": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "required": ["name", "x", "y", "theta", "valid"],
-                "properties": {"name": _STR, "x": _NUM_OR_NULL, "y": _NUM_OR_NULL, "theta": _NUM_OR_NULL, "valid": _BOOL},
-            },
-        },
-    },
-}
-
-TIMING_SCHEMA = {
-    "title": "fleetctl.LoopTiming",
-    "type": "object",
-    "required": ["tick", "t_ns", "now_ns", "lateness_s", "compute_s", "dropped"],
-    "properties": {
-        "tick": _INT,
-        "t_ns": {"type": "integer", "description": "the tick's deadline, clock ns"},
-        "now_ns": {"type": "integer", "description": "clock ns at which the tick's work started"},
-        "lateness_s": {"type": "number", "description": "start − deadline, s"},
-        "compute_s": {"type": "number", "description": "the tick's work time, s"},
-        "dropped": {"type": "integer", "description": "records the recorder dropped so far"},
-        "send_failed": {"type": "array", "items": {"type": "string"}, "description": "robots whose send raised"},
     },
 }
 
@@ -133,11 +98,15 @@ STATUS_SCHEMA = {
     },
 }
 
-#: topic → (schema name, JSON schema) of the fleetctl channels.
+#: topic → protobuf message of the per-tick channels (schema: :mod:`fleetctl.sinks.protobuf`).
+PROTOBUF_CHANNELS: dict[str, str] = {
+    STATE_TOPIC: "fleetctl.FleetState",
+    POSES_TOPIC: "fleetctl.PoseFrame",
+    TIMING_TOPIC: "fleetctl.LoopTiming",
+}
+
+#: topic → (schema name, JSON schema) of the fleetctl channels in JSON.
 JSON_CHANNELS: dict[str, tuple[str, dict]] = {
-    STATE_TOPIC: ("fleetctl.FleetState", FLEET_STATE_SCHEMA),
-    POSES_TOPIC: ("fleetctl.PoseFrame", POSE_FRAME_SCHEMA),
-    TIMING_TOPIC: ("fleetctl.LoopTiming", TIMING_SCHEMA),
     METRICS_TOPIC: ("fleetctl.Metrics", METRICS_SCHEMA),
     STATUS_TOPIC: ("fleetctl.Status", STATUS_SCHEMA),
     EVENTS_TOPIC: ("fleetctl.Event", EVENT_SCHEMA),
@@ -154,7 +123,7 @@ FOXGLOVE_CHANNELS: dict[str, type] = {
 }
 
 #: topic → schema name, every channel.
-CHANNELS: dict[str, str] = {t: name for t, (name, _) in JSON_CHANNELS.items()} | {
+CHANNELS: dict[str, str] = PROTOBUF_CHANNELS | {t: name for t, (name, _) in JSON_CHANNELS.items()} | {
     t: f"foxglove.{cls.__name__.removesuffix('Channel')}" for t, cls in FOXGLOVE_CHANNELS.items()
 }
 

@@ -51,6 +51,10 @@ class Work:
 
     #: Wall-clock s between two calls of ``idle`` (also the queue's poll timeout).
     idle_s = 0.25
+    #: Behind a real-time loop, wall-clock s to let records gather before working through
+    #: them: a thread woken for every tick pays a cold start each time (on the machines
+    #: measured, 2–3× a tick's own work); a batch pays it once. 0: work at every record.
+    batch_s = 0.0
 
     def tick(self, rec: TickRecord, visual: bool = True) -> None: ...
 
@@ -180,6 +184,9 @@ class QueuedSink(Sink):
         tick_ns = idle_ns = 0  # how long the work of a tick, and of an idle call, takes (wall ns)
         last: TickRecord | None = None
         items = self._queue
+        # a batch gathers at most half the backlog that sheds the view
+        batch_s = min(work.batch_s, SHED_BACKLOG // 2 * self._period_ns * 1e-9)
+        wall_clock = False  # the loop runs on this host's monotonic clock (a real-time run)
         try:
             while True:
                 try:
@@ -194,6 +201,7 @@ class QueuedSink(Sink):
                 if kind == "tick":
                     if origin is None:
                         origin = (payload.now_ns, time.monotonic_ns())
+                        wall_clock = abs(origin[1] - origin[0]) < 10**9
                     ahead = runs_ahead(origin, payload.now_ns)
                     if not ahead:
                         self._yield_to_loop(payload, tick_ns)
@@ -203,6 +211,8 @@ class QueuedSink(Sink):
                     work.tick(payload, visual=visual)
                     tick_ns = max(int(0.9 * tick_ns + 0.1 * (time.monotonic_ns() - t)), time.monotonic_ns() - t)
                     last = payload
+                    if batch_s and wall_clock and items.empty():
+                        time.sleep(batch_s)  # the batch is done: let the next one gather
                 elif kind == "event":
                     work.event(payload, tick)
                 if time.monotonic() - last_idle >= work.idle_s:

@@ -1,0 +1,227 @@
+"""The per-tick channels in protobuf: their schema, an encoder from fixed layouts, a reader.
+
+``/fleet/state``, ``/fleet/poses`` and ``/fleet/timing`` carry a message every tick. Their
+strings (ids, roles, body names) are constant for a run and every number is fixed-width
+(``double``, ``fixed32``, ``sfixed64``, a ``bool`` as one byte), so a message's bytes are
+the same every tick but for its numbers: the layout is built once and a tick's encoding is
+one numpy scatter of its numbers into a copy. No float is formatted, NaN and infinities
+are carried as they are, and a reader gets back the very doubles the loop used.
+
+The schema is a ``FileDescriptorSet`` (package ``fleetctl``) built here from
+:data:`MESSAGES`; Foxglove and any protobuf reader decode the channels with it and nothing
+else. :func:`reader` decodes with the ``protobuf`` library into the dicts that the JSON
+channels of former recordings held, so every reader takes both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from functools import cache
+from typing import Any
+
+import numpy as np
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+PACKAGE = "fleetctl"
+
+#: message → its fields (name, type, number; a leading ``*`` repeats it). A type that is
+#: not a protobuf scalar is a message of this package; ``map`` is map<string, double>.
+MESSAGES: dict[str, tuple[tuple[str, str, int], ...]] = {
+    "Vec2": (("x", "double", 1), ("y", "double", 2)),
+    "Pose2": (("x", "double", 1), ("y", "double", 2), ("theta", "double", 3)),
+    "Reference": (("x", "double", 1), ("y", "double", 2), ("vx", "double", 3), ("vy", "double", 4)),
+    "Robot": (("id", "string", 1), ("role", "string", 2), ("pose", "Pose2", 3), ("pose_valid", "bool", 4),
+              ("front", "Vec2", 5), ("target", "Vec2", 6), ("nominal", "Vec2", 7), ("repulsive", "Vec2", 8),
+              ("u", "Vec2", 9), ("v", "double", 10), ("w", "double", 11), ("saturated", "bool", 12),
+              ("stopped", "bool", 13)),
+    "FleetState": (("t", "double", 1), ("tick", "fixed32", 2), ("reference", "Reference", 3),
+                   ("*robots", "Robot", 4)),
+    "Body": (("name", "string", 1), ("x", "double", 2), ("y", "double", 3), ("theta", "double", 4),
+             ("valid", "bool", 5)),
+    "PoseFrame": (("tick", "fixed32", 1), ("capture_ns", "sfixed64", 2), ("receive_ns", "sfixed64", 3),
+                  ("frame_number", "sfixed64", 4), ("latency", "map", 5), ("*bodies", "Body", 6)),
+    "LoopTiming": (("tick", "fixed32", 1), ("t_ns", "sfixed64", 2), ("now_ns", "sfixed64", 3),
+                   ("lateness_s", "double", 4), ("compute_s", "double", 5), ("dropped", "fixed32", 6),
+                   ("*send_failed", "string", 7)),
+}
+
+_F = descriptor_pb2.FieldDescriptorProto
+_SCALARS = {"double": _F.TYPE_DOUBLE, "fixed32": _F.TYPE_FIXED32, "sfixed64": _F.TYPE_SFIXED64,
+            "bool": _F.TYPE_BOOL, "string": _F.TYPE_STRING}
+
+
+@cache
+def descriptor_set() -> bytes:
+    """The schema of every message of :data:`MESSAGES`, a serialized FileDescriptorSet."""
+    file = descriptor_pb2.FileDescriptorProto(name="fleetctl.proto", package=PACKAGE, syntax="proto3")
+    for name, fields in MESSAGES.items():
+        message = file.message_type.add(name=name)
+        for field_name, kind, number in fields:
+            repeated = field_name.startswith("*")
+            f = message.field.add(name=field_name.lstrip("*"), number=number, json_name=field_name.lstrip("*"),
+                                  label=_F.LABEL_REPEATED if repeated else _F.LABEL_OPTIONAL)
+            if kind == "map":
+                entry = message.nested_type.add(name=f"{f.name.capitalize()}Entry")
+                entry.options.map_entry = True
+                entry.field.add(name="key", number=1, type=_F.TYPE_STRING, label=_F.LABEL_OPTIONAL)
+                entry.field.add(name="value", number=2, type=_F.TYPE_DOUBLE, label=_F.LABEL_OPTIONAL)
+                f.label, f.type, f.type_name = _F.LABEL_REPEATED, _F.TYPE_MESSAGE, f".{PACKAGE}.{name}.{entry.name}"
+            elif kind in _SCALARS:
+                f.type = _SCALARS[kind]
+            else:
+                f.type, f.type_name = _F.TYPE_MESSAGE, f".{PACKAGE}.{kind}"
+    return descriptor_pb2.FileDescriptorSet(file=[file]).SerializeToString()
+
+
+# ------------------------------------------------------------------ fixed layouts
+
+_WIDTH = {"d": 8, "I": 4, "q": 8, "?": 1}
+_WIRE = {"d": 1, "q": 1, "I": 5, "?": 0}
+_KIND = {"double": "d", "fixed32": "I", "sfixed64": "q", "bool": "?"}
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        low, n = n & 0x7F, n >> 7
+        out.append(low | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _key(number: int, wire: int) -> bytes:
+    return _varint(number << 3 | wire)
+
+
+def string_field(number: int, text: str) -> bytes:
+    """A length-delimited field holding ``text``."""
+    data = text.encode()
+    return _key(number, 2) + _varint(len(data)) + data
+
+
+class Layout:
+    """A message's bytes with a slot for each fixed-width number, in the order written."""
+
+    def __init__(self) -> None:
+        self.data = bytearray()
+        self.slots: list[tuple[str, int]] = []  # (kind, offset)
+
+    def number(self, field: int, kind: str) -> Layout:
+        """A ``d`` (double), ``I`` (fixed32), ``q`` (sfixed64) or ``?`` (bool) slot."""
+        self.data += _key(field, _WIRE[kind])
+        self.slots.append((kind, len(self.data)))
+        self.data += bytes(_WIDTH[kind])
+        return self
+
+    def string(self, field: int, text: str) -> Layout:
+        self.data += string_field(field, text)
+        return self
+
+    def message(self, field: int, inner: Layout) -> Layout:
+        self.data += _key(field, 2) + _varint(len(inner.data))
+        self.slots += [(kind, len(self.data) + at) for kind, at in inner.slots]
+        self.data += inner.data
+        return self
+
+    def of(self, message: str, strings: Mapping[str, str] = {}, parts: Mapping[str, Any] = {}) -> Layout:
+        """Every field of ``message`` in number order: its strings from ``strings``, its
+        messages built the same way (a repeated one from the list of Layouts in ``parts``)."""
+        for name, kind, number in MESSAGES[message]:
+            name = name.lstrip("*")
+            if kind in _KIND:
+                self.number(number, _KIND[kind])
+            elif kind == "string":
+                if name in strings:
+                    self.string(number, strings[name])
+            elif isinstance(parts.get(name), list):
+                for part in parts[name]:
+                    self.message(number, part)
+            elif name in parts:
+                self.message(number, parts[name])
+            else:
+                self.message(number, Layout().of(kind))
+        return self
+
+    def encoder(self) -> Encoder:
+        return Encoder(self)
+
+
+class Encoder:
+    """Fills a :class:`Layout`'s slots: ``encoder(d=doubles, I=…, q=…, b=…)`` → bytes,
+    each array the numbers of that kind in slot order."""
+
+    def __init__(self, layout: Layout):
+        self.template = np.frombuffer(bytes(layout.data), dtype=np.uint8)
+        self.index = {}
+        for kind in _WIDTH:
+            at = np.array([o for k, o in layout.slots if k == kind], dtype=np.intp)
+            self.index[kind] = (at[:, None] + np.arange(_WIDTH[kind])).ravel()
+        self.count = {kind: len(self.index[kind]) // _WIDTH[kind] for kind in _WIDTH}
+        self._dtypes = {"d": "<f8", "I": "<u4", "q": "<i8", "?": "u1"}
+
+    def __call__(self, **values: Any) -> bytes:
+        out = self.template.copy()
+        for kind, v in values.items():
+            kind = "?" if kind == "b" else kind
+            out[self.index[kind]] = np.ascontiguousarray(v, dtype=self._dtypes[kind]).reshape(-1).view(np.uint8)
+        return out.tobytes()
+
+
+# ------------------------------------------------------------------ reading
+
+
+@cache
+def _classes(schema: bytes) -> descriptor_pool.DescriptorPool:
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
+        pool.Add(file)
+    return pool
+
+
+def reader(schema_name: str, schema: bytes):
+    """``decode(data) -> dict`` for a channel of protobuf messages ``schema_name`` declared
+    with ``schema`` (its FileDescriptorSet): every field present, a map as a dict, a
+    repeated field as a list."""
+    cls = message_factory.GetMessageClass(_classes(schema).FindMessageTypeByName(schema_name))
+    convert = _converter(cls.DESCRIPTOR)
+
+    def decode(data: bytes) -> dict:
+        return convert(cls.FromString(data))
+
+    return decode
+
+
+def _converter(descriptor):
+    """A function turning a message of ``descriptor`` into a dict (built once per type)."""
+    plan = []
+    for f in descriptor.fields:
+        sub = f.message_type
+        if sub is not None and sub.GetOptions().map_entry:
+            plan.append((f.name, "map", None))
+        elif sub is not None:
+            plan.append((f.name, "list" if _repeated(f) else "msg", _converter(sub)))
+        else:
+            plan.append((f.name, "scalars" if _repeated(f) else "scalar", None))
+
+    def convert(message) -> dict:
+        out = {}
+        for name, how, sub in plan:
+            value = getattr(message, name)
+            if how == "scalar":
+                out[name] = value
+            elif how == "msg":
+                out[name] = sub(value)
+            elif how == "list":
+                out[name] = [sub(v) for v in value]
+            elif how == "map":
+                out[name] = dict(value)
+            else:
+                out[name] = list(value)
+        return out
+
+    return convert
+
+
+def _repeated(field) -> bool:
+    repeated = getattr(field, "is_repeated", None)  # protobuf ≥ 6; ``label`` before
+    return field.label == field.LABEL_REPEATED if repeated is None else repeated
