@@ -14,19 +14,18 @@
 from __future__ import annotations
 
 import argparse
+import logging
 import statistics
 import time
-
-import logging
 
 import numpy as np
 import structlog
 
+from fleetctl.config.scenarios import ring_fleet
 from fleetctl.reasons import End, Ending
 from fleetctl.session.clock import MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.session.run import open_adapters
-from fleetctl.config.scenarios import ring_fleet
 from fleetctl.sinks.base import Sink
 
 

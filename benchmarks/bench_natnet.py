@@ -28,6 +28,7 @@ sys.path.insert(0, str(ROOT))  # for tools.natnet_streamer
 
 from fleetctl_adapters.natnet import NatNetPoseSource, decode_frame  # noqa: E402
 from fleetctl_adapters.natnet.layout import layout_for  # noqa: E402
+
 from tools.natnet_streamer import BodyState, FrameContent, encode_frame  # noqa: E402
 
 #: The captures (read in place, never copied); FLEETCTL_NATNET_DATA points elsewhere.

@@ -47,7 +47,7 @@ from fleetctl.sinks.channels import (
     pose_frame_message,
     status_message,
 )
-from fleetctl.sinks.recorder import Recorder
+from fleetctl.sinks.recorder import Recorder, ThreadRecorder
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state, json_value
 from fleetctl.sinks.worker import QueuedSink, Work
 
@@ -157,7 +157,7 @@ class FormerRecorder(QueuedSink):
 
 # ------------------------------------------------------------------ measuring
 
-WRITERS = {"off": None, "former": FormerRecorder, "sdk": Recorder}
+WRITERS = {"off": None, "former": FormerRecorder, "thread": ThreadRecorder, "child": Recorder}
 
 
 class _Probe:

@@ -36,6 +36,7 @@ sys.path.insert(0, str(ROOT))  # for tools.natnet_streamer
 from fleetctl_adapters.natnet.decode import FrameOfData  # noqa: E402
 from fleetctl_adapters.natnet.dispatch import decode_packet  # noqa: E402
 from fleetctl_adapters.natnet.protocol import ERROR_KINDS, DecodeError, Version  # noqa: E402
+
 from tools.natnet_streamer import (  # noqa: E402
     BodyState,
     FrameContent,

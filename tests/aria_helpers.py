@@ -11,9 +11,9 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
+from fleetctl_adapters.aria import AriaRobotLink
 
 from fleetctl import AdapterContext, MonotonicClock
-from fleetctl_adapters.aria import AriaRobotLink
 from tools.amigobot_emulator import AmigoBotEmulator, Dynamics
 
 #: Short timeouts so fault tests finish quickly; the robot's own timing stays real.

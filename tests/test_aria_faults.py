@@ -8,9 +8,18 @@ import sys
 import time
 
 import pytest
-
 from fleetctl_adapters.aria import AriaRobotLink
-from tests.aria_helpers import QUICK, RawClient, Robot, context, emulator, link, no_thread_leak, wait_until
+
+from tests.aria_helpers import (
+    QUICK,
+    RawClient,
+    Robot,
+    context,
+    emulator,
+    link,
+    no_thread_leak,
+    wait_until,
+)
 from tools.amigobot_emulator import PROFILES, AmigoBotFleet, RobotCore
 
 __all__ = ["emulator", "link", "no_thread_leak"]  # fixtures

@@ -7,8 +7,8 @@ from __future__ import annotations
 import os
 
 import pytest
-
 from fleetctl_adapters.aria import AriaRobotLink
+
 from tests.aria_helpers import Robot, context, wait_until
 
 URL = os.environ.get("FLEETCTL_ARIA_URL")

@@ -8,12 +8,28 @@ import time
 
 import pytest
 import serial
+from fleetctl_adapters.aria import (
+    AMIGO,
+    AMIGO_SH,
+    AriaRobotLink,
+    AriaSettings,
+    CommandRefused,
+)
 from pydantic import ValidationError
 
 from fleetctl import FleetError, LinkError, LinkTimeout, RobotLink
-from fleetctl_adapters.aria import AMIGO, AMIGO_SH, AriaRobotLink, AriaSettings, CommandRefused
+from tests.aria_helpers import (
+    QUICK,
+    RawClient,
+    Robot,
+    angle_diff,
+    context,
+    emulator,
+    link,
+    no_thread_leak,
+    wait_until,
+)
 from tools.amigobot_emulator import TRACK_M
-from tests.aria_helpers import QUICK, RawClient, Robot, angle_diff, context, emulator, link, no_thread_leak, wait_until
 
 __all__ = ["emulator", "link", "no_thread_leak"]  # fixtures
 
@@ -344,8 +360,7 @@ def test_settings_accept_a_model_or_a_dict_and_forbid_unknown_keys(emulator):
 
 
 def test_registered_as_the_aria_robot_link_and_validated_by_the_core():
-    from fleetctl.registry import ROBOT_LINK_GROUP, load_adapter
-    from fleetctl.registry import validate_settings
+    from fleetctl.registry import ROBOT_LINK_GROUP, load_adapter, validate_settings
 
     cls = load_adapter(ROBOT_LINK_GROUP, "aria")
     assert cls is AriaRobotLink

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import pytest
-
 from fleetctl_adapters.aria import (
     Command,
     checksum,
@@ -11,10 +10,11 @@ from fleetctl_adapters.aria import (
     decode_command,
     decode_vel2,
     frame,
-    verify,
     vel2,
     vel2_word,
+    verify,
 )
+
 from tools.amigobot_emulator import decode_argument, wire_checksum, wire_frame
 
 H = bytes.fromhex

@@ -6,10 +6,14 @@ from __future__ import annotations
 import time
 
 import pytest
+from fleetctl_adapters.aria.link import SETPOINT_BYTES
+from fleetctl_adapters.aria.ratelimit import (
+    ByteBudget,
+    RateMeter,
+    command_budget_bytes_per_s,
+)
 from structlog.testing import capture_logs
 
-from fleetctl_adapters.aria.link import SETPOINT_BYTES
-from fleetctl_adapters.aria.ratelimit import ByteBudget, RateMeter, command_budget_bytes_per_s
 from tests.aria_helpers import emulator, link, no_thread_leak
 
 __all__ = ["emulator", "link", "no_thread_leak"]  # fixtures

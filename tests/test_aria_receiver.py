@@ -3,10 +3,14 @@
 from __future__ import annotations
 
 import pytest
+from fleetctl_adapters.aria import (
+    PacketReceiver,
+    checksum,
+    frame,
+    plausible_server_frame,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
-
-from fleetctl_adapters.aria import PacketReceiver, checksum, frame, plausible_server_frame
 
 H = bytes.fromhex
 VEL200 = H("FA FB 06 0B 3B C8 00 D3 3B")

@@ -6,7 +6,6 @@ import math
 import struct
 
 import pytest
-
 from fleetctl_adapters.aria import (
     AMIGO,
     AMIGO_SH,
@@ -17,6 +16,7 @@ from fleetctl_adapters.aria import (
     parse_sync2,
 )
 from fleetctl_adapters.aria.odometry import wheel_velocities
+
 from tools.amigobot_emulator import PROFILES, Dynamics, RobotCore
 
 H = bytes.fromhex

@@ -6,9 +6,9 @@ import pytest
 from click.testing import CliRunner
 
 from fleetctl.cli import main
-from fleetctl.reasons import EXIT_CONFIG
 from fleetctl.config import load_fleet
 from fleetctl.errors import ConfigError
+from fleetctl.reasons import EXIT_CONFIG
 
 
 def _edit(sim8_path, tmp_path, old: str, new: str):

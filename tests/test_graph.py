@@ -5,8 +5,8 @@ import pytest
 import yaml
 
 from fleetctl.config import parse_fleet
-from fleetctl.errors import ConfigError
 from fleetctl.control.graph import compile_graph
+from fleetctl.errors import ConfigError
 
 SIM8_W = np.array(
     [

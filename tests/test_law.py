@@ -7,7 +7,14 @@ import pytest
 import yaml
 
 from fleetctl.config import parse_fleet
-from fleetctl.control.law import P_FOCUS, Broadcast, ContainmentLaw, Repulsion, repulsion, rho
+from fleetctl.control.law import (
+    P_FOCUS,
+    Broadcast,
+    ContainmentLaw,
+    Repulsion,
+    repulsion,
+    rho,
+)
 from fleetctl.control.reference import trajectory_point
 
 AV = Repulsion(d=0.2, epsilon=0.5, width=0.1, rho_max=50.0)

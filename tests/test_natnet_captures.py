@@ -8,8 +8,6 @@ import re
 import struct
 
 import pytest
-from natnet_helpers import NATNET_DATA, OPTIRX, V3, V3_DEV
-
 from fleetctl_adapters.natnet import (
     DecodeError,
     decode_echo_request,
@@ -20,6 +18,7 @@ from fleetctl_adapters.natnet import (
     decode_server_info,
     split_header,
 )
+from natnet_helpers import NATNET_DATA, OPTIRX, V3, V3_DEV
 
 
 def _f32(x: float) -> float:

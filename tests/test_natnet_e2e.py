@@ -12,11 +12,17 @@ import struct
 import threading
 
 import pytest
-from natnet_helpers import V3, V3_DEV, fake_context, require_loopback_multicast, wait_for
-
-from fleetctl import EMPTY_FRAME, PoseSourceError
 from fleetctl_adapters.natnet import NatNetPoseSource
 from fleetctl_adapters.natnet.client import NatNetClient
+from natnet_helpers import (
+    V3,
+    V3_DEV,
+    fake_context,
+    require_loopback_multicast,
+    wait_for,
+)
+
+from fleetctl import EMPTY_FRAME, PoseSourceError
 from tools.natnet_streamer import BodyState, FrameContent, NatNetStreamer, encode_frame
 
 BODIES = {"amigo1": 1, "amigo2": 2, "amigo3": 3}
@@ -340,9 +346,8 @@ def test_through_the_core_registry_and_config_loader(rig):
     import yaml
 
     from fleetctl import AdapterContext, MonotonicClock
-    from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter
     from fleetctl.config import parse_fleet
-    from fleetctl.registry import validate_settings
+    from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter, validate_settings
 
     make_streamer, _ = rig
     streamer = make_streamer({f"amigo{k}": k for k in range(1, 5)}, version="4.2")

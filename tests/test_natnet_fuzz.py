@@ -7,11 +7,6 @@ from __future__ import annotations
 import struct
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
-from natnet_helpers import V3, all_real_datagrams, build_frame, build_model_definitions, real_v3_content
-from test_natnet_v4 import MARKERS, RICH
-
 from fleetctl_adapters.natnet import (
     ERROR_KINDS,
     DecodeError,
@@ -22,6 +17,16 @@ from fleetctl_adapters.natnet import (
     decode_packet,
     decode_server_info,
 )
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from natnet_helpers import (
+    V3,
+    all_real_datagrams,
+    build_frame,
+    build_model_definitions,
+    real_v3_content,
+)
+from test_natnet_v4 import MARKERS, RICH
 
 VERSIONS = [(2, 5), (2, 7), (2, 9), (2, 10), (3, 0), (4, 0), (4, 1), (4, 2)]
 DATAGRAMS = all_real_datagrams() + [

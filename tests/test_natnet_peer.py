@@ -9,10 +9,13 @@ from __future__ import annotations
 
 import natnet
 import pytest
+from fleetctl_adapters.natnet import (
+    decode_frame,
+    decode_model_definitions,
+    decode_server_info,
+)
 from natnet.packet_buffer import PacketBuffer
 from natnet_helpers import REAL_V3_FRAMES, V3, V3_DEV
-
-from fleetctl_adapters.natnet import decode_frame, decode_model_definitions, decode_server_info
 
 
 def _peer(cls, packet: bytes, msg_id: int, version: tuple[int, int, int, int]):

@@ -12,14 +12,14 @@ import sys
 from pathlib import Path
 
 import pytest
-from natnet_helpers import V3, real_v3_content, wait_for
-
 from fleetctl_adapters.natnet import (
     PlanarMapping,
     decode_frame,
     decode_model_definitions,
     decode_server_info,
 )
+from natnet_helpers import V3, real_v3_content, wait_for
+
 from tools import natnet_streamer
 from tools.natnet_streamer import (
     BodyState,

@@ -8,10 +8,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-from natnet_helpers import V3, fake_context
-from pydantic import ValidationError
-
-from fleetctl import ConfigError
 from fleetctl_adapters.natnet import (
     ClockSync,
     FrameSequence,
@@ -21,6 +17,10 @@ from fleetctl_adapters.natnet import (
     decode_frame,
     ticks_to_ns,
 )
+from natnet_helpers import V3, fake_context
+from pydantic import ValidationError
+
+from fleetctl import ConfigError
 
 
 def _about(axis: str, angle: float) -> tuple[float, float, float, float]:

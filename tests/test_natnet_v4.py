@@ -6,9 +6,8 @@ from __future__ import annotations
 import struct
 
 import pytest
-from natnet_helpers import V3, build_frame, build_model_definitions, real_v3_content
-
 from fleetctl_adapters.natnet import DecodeError, decode_frame, decode_model_definitions
+from natnet_helpers import V3, build_frame, build_model_definitions, real_v3_content
 
 # Values exactly representable in float32, so decoded values compare with ==.
 RICH = {

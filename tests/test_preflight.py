@@ -9,8 +9,8 @@ from click.testing import CliRunner
 from mcap.reader import make_reader
 
 from fleetctl.cli import main
-from fleetctl.reasons import EXIT_REFUSED
 from fleetctl.config import parse_fleet
+from fleetctl.reasons import EXIT_REFUSED
 from fleetctl.session.preflight import simulate
 
 COLLIDING = {

@@ -36,8 +36,13 @@ def test_adapters_import_only_the_public_core():
 def test_adapters_are_found_by_entry_point_and_unknown_names_list_the_known():
     import pytest
 
-    from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, available, load_adapter
     from fleetctl.errors import AdapterNotFound
+    from fleetctl.registry import (
+        POSE_SOURCE_GROUP,
+        ROBOT_LINK_GROUP,
+        available,
+        load_adapter,
+    )
 
     assert {"sim", "natnet"} <= set(available(POSE_SOURCE_GROUP))
     assert {"sim", "aria"} <= set(available(ROBOT_LINK_GROUP))

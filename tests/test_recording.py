@@ -23,6 +23,7 @@ from protobuf_schema import Schema, SchemaError
 from fleetctl.audit.recompute import recompute
 from fleetctl.audit.recording import read_recording
 from fleetctl.config import Fleet, parse_fleet
+from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.run import run, run_fleet
 from fleetctl.sinks import protobuf
@@ -35,7 +36,7 @@ from fleetctl.sinks.channels import (
     StateEncoder,
     pose_frame_message,
 )
-from fleetctl.sinks.recorder import CHANNELS, Recorder
+from fleetctl.sinks.recorder import CHANNELS, Recorder, ThreadRecorder
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state
 
 DURATION_S = 72.0
@@ -364,6 +365,34 @@ def short_run():
     return kept["info"], kept["records"]
 
 
+def test_the_writer_process_reports_a_file_it_cannot_open_before_the_run_starts(tmp_path, short_run):
+    info, _ = short_run
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("")
+    recorder = Recorder(blocker / "run.mcap")
+    with pytest.raises(FleetError, match="fleetctl-recorder: .*not-a-folder"):
+        recorder.on_start(info)
+
+
+def test_a_full_hand_over_queue_drops_and_counts_ticks_and_the_file_says_so(tmp_path, short_run):
+    """The loop hands 60 ticks over at once to a queue of 4: the writer process gets those
+    the queue held, the rest are counted as dropped, and the events all arrive."""
+    info, records = short_run
+    path = tmp_path / "child-drops.mcap"
+    recorder = Recorder(path, queue_size=4, when_full="drop")
+    recorder.on_start(info)
+    for rec in records[:60]:
+        recorder.on_tick(rec)
+    recorder.on_event(Event(0.5, Hold.ESTOP, "operator", ("R3",), "error"))
+    recorder.on_stop(Ending(End.DURATION))
+    rec = read_recording(path)
+    assert recorder.dropped > 0 and len(rec.ticks) + recorder.dropped == 60
+    assert rec.metadata["recording"]["dropped"] == str(recorder.dropped)
+    assert [e["kind"] for e in rec.events] == ["start", "estop"]
+    assert recorder.stats.finished
+    assert recorder.written == int(rec.metadata["recording"]["written"]) == sum(rec.counts.values())
+
+
 @pytest.fixture
 def blocked_writer(monkeypatch):
     """The writer thread stops at its first tick until ``release`` is set."""
@@ -384,7 +413,7 @@ def test_a_full_queue_drops_and_counts_ticks_but_keeps_events(tmp_path, short_ru
     info, records = short_run
     entered, release = blocked_writer
     path = tmp_path / "drops.mcap"
-    recorder = Recorder(path, queue_size=4, when_full="drop")
+    recorder = ThreadRecorder(path, queue_size=4, when_full="drop")
     recorder.on_start(info)
     recorder.on_tick(records[0])
     assert entered.wait(5.0)  # the writer holds tick 0; the queue is empty
@@ -404,7 +433,7 @@ def test_a_full_queue_drops_and_counts_ticks_but_keeps_events(tmp_path, short_ru
     assert again.ticks == 5 and "tick 5" in again.incomplete and again.identical
 
 
-def _put_when_room(recorder: Recorder, rec) -> None:
+def _put_when_room(recorder: ThreadRecorder, rec) -> None:
     """Hand over a record once the writer has room (bounded wait)."""
     import time
 
@@ -419,7 +448,7 @@ def _put_when_room(recorder: Recorder, rec) -> None:
 def test_a_simulated_clock_running_ahead_waits_instead_of_dropping(tmp_path, short_run, blocked_writer):
     info, records = short_run
     entered, release = blocked_writer
-    recorder = Recorder(tmp_path / "wait.mcap", queue_size=4)  # when_full="auto"
+    recorder = ThreadRecorder(tmp_path / "wait.mcap", queue_size=4)  # when_full="auto"
     recorder.on_start(info)
     recorder.on_tick(records[0])
     assert entered.wait(5.0)
@@ -439,7 +468,7 @@ def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tm
     info, records = short_run  # 0.6 s of clock: not ahead of the wall clock
     entered, release = blocked_writer
     path = tmp_path / "behind.mcap"
-    recorder = Recorder(path, queue_size=100)
+    recorder = ThreadRecorder(path, queue_size=100)
     recorder.on_start(info)
     recorder.on_tick(records[0])
     assert entered.wait(5.0)

@@ -1,5 +1,6 @@
-"""A recording survives its process: SIGKILL loses at most the last second, Ctrl-C and
-SIGTERM close the file with its summary. Real-time dry runs in a subprocess; the test and
+"""A recording survives its process: SIGKILL of the run lets its writer close the file,
+SIGKILL of both loses at most the last second, Ctrl-C and SIGTERM close the file with its
+summary. Real-time dry runs in a subprocess; the test and
 the run share the host's monotonic clock, so the loss is measured against the kill time."""
 
 from __future__ import annotations
@@ -15,9 +16,9 @@ import pytest
 from click.testing import CliRunner
 from mcap.reader import make_reader
 
+from fleetctl.audit.recording import read_recording
 from fleetctl.cli import main
 from fleetctl.errors import FleetError
-from fleetctl.audit.recording import read_recording
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEETCTL = str(Path(sys.executable).with_name("fleetctl"))
@@ -45,26 +46,49 @@ def _recorded_until(path: Path, seconds: float, proc: subprocess.Popen, timeout_
     pytest.fail(f"no {seconds} s of recording within {timeout_s} s")
 
 
-def test_sigkill_leaves_a_file_replay_reads_up_to_the_last_second(tmp_path):
-    path = tmp_path / "killed.mcap"
-    proc = _start(path)
+def _kill_at(path: Path, proc: subprocess.Popen, seconds: float, writer_too: bool) -> int:
+    """SIGKILL the run (and its writer process) once ``seconds`` are recorded: the kill time."""
     try:
-        _recorded_until(path, 3.0, proc)
+        _recorded_until(path, seconds, proc)
+        writer = int(read_recording(path).metadata["fleetctl"]["writer_pid"])
         killed_ns = time.monotonic_ns()
         proc.send_signal(signal.SIGKILL)
+        if writer_too:
+            os.kill(writer, signal.SIGKILL)
     finally:
         proc.kill()
         proc.communicate(timeout=10)
+    return killed_ns
+
+
+def _lost_s(rec, killed_ns: int) -> float:
+    assert rec.ticks == list(range(len(rec.ticks)))  # every tick up to the break, none skipped
+    return (killed_ns - rec.timing[rec.ticks[-1]]["now_ns"]) * 1e-9
+
+
+def test_sigkill_of_the_run_and_its_writer_leaves_a_file_replay_reads_up_to_the_last_second(tmp_path):
+    path = tmp_path / "killed.mcap"
+    killed_ns = _kill_at(path, _start(path), 3.0, writer_too=True)
     rec = read_recording(path)
     assert not rec.complete and rec.truncation
-    assert rec.ticks == list(range(len(rec.ticks)))  # every tick up to the break, none skipped
-    last = rec.timing[rec.ticks[-1]]
-    lost_s = (killed_ns - last["now_ns"]) * 1e-9
-    assert 0.0 <= lost_s <= 1.0, f"lost {lost_s:.3f} s of ticks"
+    assert 0.0 <= _lost_s(rec, killed_ns) <= 1.0
     assert "fleet.resolved.json" in rec.attachments and rec.events[0]["kind"] == "start"
     out = CliRunner().invoke(main, ["replay", str(path)])
     assert out.exit_code in (0, 3, 6), out.output  # 6: replay's status for a cut file
     assert "TRUNCATED" in out.output and f"ticks: {len(rec.ticks)} (0–{rec.ticks[-1]})" in out.output
+
+
+def test_sigkill_of_the_run_alone_lets_its_writer_close_the_file(tmp_path):
+    """The writer process reads what the run handed over, to the end of the pipe, and
+    closes the file with its summary."""
+    path = tmp_path / "run-killed.mcap"
+    killed_ns = _kill_at(path, _start(path), 2.0, writer_too=False)
+    deadline = time.monotonic() + 20.0
+    while not (rec := read_recording(path)).complete and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert rec.complete and rec.truncation is None
+    assert 0.0 <= _lost_s(rec, killed_ns) <= 0.5
+    assert rec.metadata["recording"]["stop_reason"] == "the run's process ended without a stop"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])

@@ -5,8 +5,20 @@ import math
 import numpy as np
 import pytest
 
-from fleetctl.config.models import Circle, CosineScale, Lemniscate, Line, PiecewiseLinearScale
-from fleetctl.control.reference import Rotation, formation_angle, formation_vectors, scale, trajectory_point
+from fleetctl.config.models import (
+    Circle,
+    CosineScale,
+    Lemniscate,
+    Line,
+    PiecewiseLinearScale,
+)
+from fleetctl.control.reference import (
+    Rotation,
+    formation_angle,
+    formation_vectors,
+    scale,
+    trajectory_point,
+)
 
 TRAJECTORIES = [
     Lemniscate(kind="lemniscate", center=(0.3, -0.2), a=2.0, b=1.5, period=72, start_time=1.0),

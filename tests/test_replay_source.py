@@ -8,11 +8,11 @@ import yaml
 from click.testing import CliRunner
 
 from fleetctl import AdapterContext, PoseSourceError, SimClock
-from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter
+from fleetctl.audit.recording import read_recording
 from fleetctl.cli import main
 from fleetctl.config import parse_fleet
-from fleetctl.audit.recording import read_recording
-from fleetctl.session.run import run, run_fleet
+from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter
+from fleetctl.session.run import run_fleet
 from fleetctl.sinks.recorder import Recorder
 
 PERIOD_NS = 10_000_000  # 100 Hz

@@ -18,11 +18,11 @@ import pytest
 import yaml
 from mcap.reader import make_reader
 
-from fleetctl.sinks.base import Sink
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End
-from fleetctl.sinks.recorder import Recorder
 from fleetctl.session.run import run_fleet
+from fleetctl.sinks.base import Sink
+from fleetctl.sinks.recorder import Recorder
 from tools.fakelab import FakeLab
 
 ROOT = Path(__file__).resolve().parents[1]

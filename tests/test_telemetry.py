@@ -12,8 +12,8 @@ import zenoh
 
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, Ending
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA
 from fleetctl.session.run import run_fleet
+from fleetctl.sinks.state import FLEET_STATE_SCHEMA
 from fleetctl.sinks.telemetry import session_config
 
 

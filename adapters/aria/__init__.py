@@ -6,7 +6,6 @@ SIP decoding) is exported too, for tools and tests.
 """
 
 from fleetctl_adapters.aria.link import AriaRobotLink
-from fleetctl_adapters.aria.refusal import CommandRefused, LinkCounters
 from fleetctl_adapters.aria.odometry import OdometryTracker
 from fleetctl_adapters.aria.packet import (
     Command,
@@ -17,13 +16,21 @@ from fleetctl_adapters.aria.packet import (
     decode_vel2,
     frame,
     plausible_server_frame,
-    verify,
     vel2,
     vel2_word,
+    verify,
 )
 from fleetctl_adapters.aria.receiver import PacketReceiver, ReceiverStats
+from fleetctl_adapters.aria.refusal import CommandRefused, LinkCounters
 from fleetctl_adapters.aria.settings import AriaSettings
-from fleetctl_adapters.aria.sip import Identity, RobotConfig, Sip, parse_config, parse_sip, parse_sync2
+from fleetctl_adapters.aria.sip import (
+    Identity,
+    RobotConfig,
+    Sip,
+    parse_config,
+    parse_sip,
+    parse_sync2,
+)
 from fleetctl_adapters.aria.units import AMIGO, AMIGO_SH, RobotModel, model_for_subclass
 
 __all__ = [

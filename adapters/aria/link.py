@@ -16,16 +16,36 @@ from dataclasses import asdict
 from typing import Any
 
 import structlog
-
-from fleetctl import AdapterContext, LinkError, RobotLinkBase, RobotStatus
-from fleetctl_adapters.aria.odometry import OdometryTracker, compose, inverse, wheel_velocities
+from fleetctl_adapters.aria.odometry import (
+    OdometryTracker,
+    compose,
+    inverse,
+    wheel_velocities,
+)
 from fleetctl_adapters.aria.packet import RESET_TYPES, Command, command
-from fleetctl_adapters.aria.refusal import W_TOLERANCE, V_TOLERANCE, CommandRefused, LinkCounters, summary
-from fleetctl_adapters.aria.ratelimit import ByteBudget, RateMeter, command_budget_bytes_per_s
-from fleetctl_adapters.aria.session import Cancelled, Session, close_session, open_session
+from fleetctl_adapters.aria.ratelimit import (
+    ByteBudget,
+    RateMeter,
+    command_budget_bytes_per_s,
+)
+from fleetctl_adapters.aria.refusal import (
+    V_TOLERANCE,
+    W_TOLERANCE,
+    CommandRefused,
+    LinkCounters,
+    summary,
+)
+from fleetctl_adapters.aria.session import (
+    Cancelled,
+    Session,
+    close_session,
+    open_session,
+)
 from fleetctl_adapters.aria.settings import AriaSettings
 from fleetctl_adapters.aria.sip import Sip, is_sip, parse_sip
 from fleetctl_adapters.aria.units import AMIGO_SH, RobotModel, rvel_deg_s, vel_mm_s
+
+from fleetctl import AdapterContext, LinkError, RobotLinkBase, RobotStatus
 
 log = structlog.get_logger(__name__)
 

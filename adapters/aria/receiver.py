@@ -26,7 +26,13 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from fleetctl_adapters.aria.packet import HEADER1, HEADER2, MAX_COUNT, MIN_COUNT, checksum
+from fleetctl_adapters.aria.packet import (
+    HEADER1,
+    HEADER2,
+    MAX_COUNT,
+    MIN_COUNT,
+    checksum,
+)
 
 #: ``check(buf, count)``: False if a frame starting like ``buf`` (from its FA, maybe
 #: partial) with count byte ``count`` cannot be real.

@@ -15,14 +15,28 @@ from collections import deque
 from dataclasses import dataclass
 
 import structlog
-
-from fleetctl import LinkError, LinkTimeout
-from fleetctl_adapters.aria.packet import SIP_TYPES, Command, PacketType, command, plausible_server_frame
+from fleetctl_adapters.aria.packet import (
+    SIP_TYPES,
+    Command,
+    PacketType,
+    command,
+    plausible_server_frame,
+)
 from fleetctl_adapters.aria.receiver import PacketReceiver
 from fleetctl_adapters.aria.settings import AriaSettings
-from fleetctl_adapters.aria.sip import Identity, RobotConfig, Sip, is_sip, parse_config, parse_sip, parse_sync2
+from fleetctl_adapters.aria.sip import (
+    Identity,
+    RobotConfig,
+    Sip,
+    is_sip,
+    parse_config,
+    parse_sip,
+    parse_sync2,
+)
 from fleetctl_adapters.aria.transport import Port
 from fleetctl_adapters.aria.units import MODELS, RobotModel, model_for_subclass
+
+from fleetctl import LinkError, LinkTimeout
 
 log = structlog.get_logger(__name__)
 

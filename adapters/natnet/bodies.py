@@ -6,7 +6,14 @@ from __future__ import annotations
 import struct
 from typing import NamedTuple
 
-from fleetctl_adapters.natnet.layout import F32, I32, RIGID_BODY_HEAD, XYZ, Layout, check_count
+from fleetctl_adapters.natnet.layout import (
+    F32,
+    I32,
+    RIGID_BODY_HEAD,
+    XYZ,
+    Layout,
+    check_count,
+)
 
 
 class RigidBodyMarker(NamedTuple):

@@ -20,7 +20,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import structlog
-
 from fleetctl_adapters.natnet.decode import FrameOfData
 from fleetctl_adapters.natnet.dispatch import PacketDecoder
 from fleetctl_adapters.natnet.messages import ServerInfo, encode_sender

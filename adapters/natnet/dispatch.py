@@ -8,7 +8,6 @@ from collections import Counter
 from typing import Union
 
 import structlog
-
 from fleetctl_adapters.natnet.decode import FrameOfData, decode_frame
 from fleetctl_adapters.natnet.layout import Layout, layout_for
 from fleetctl_adapters.natnet.messages import (

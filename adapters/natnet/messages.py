@@ -8,7 +8,12 @@ import socket
 import struct
 from typing import NamedTuple
 
-from fleetctl_adapters.natnet.protocol import DecodeError, MessageId, Version, split_header
+from fleetctl_adapters.natnet.protocol import (
+    DecodeError,
+    MessageId,
+    Version,
+    split_header,
+)
 
 _SENDER = struct.Struct("<256s4B4B")  # name, app version, NatNet version (264 bytes)
 _CONNECTION = struct.Struct("<QHB4s")  # clock Hz, data port, multicast, group (15 bytes)

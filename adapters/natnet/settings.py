@@ -5,13 +5,19 @@ from __future__ import annotations
 import ipaddress
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, field_validator, model_validator
-
 from fleetctl_adapters.natnet.planar import PlanarMapping
 from fleetctl_adapters.natnet.protocol import (
     DEFAULT_COMMAND_PORT,
     Version,
     supported,
+)
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    PositiveFloat,
+    field_validator,
+    model_validator,
 )
 
 Port = int

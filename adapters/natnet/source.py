@@ -13,8 +13,6 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 import structlog
-
-from fleetctl import EMPTY_FRAME, AdapterContext, BodyPose, PoseFrame, PoseSourceBase, PoseSourceError
 from fleetctl_adapters.natnet.bodies import RigidBody
 from fleetctl_adapters.natnet.client import Endpoints, NatNetClient
 from fleetctl_adapters.natnet.clock_sync import ClockSync, ticks_to_ns
@@ -31,6 +29,15 @@ from fleetctl_adapters.natnet.protocol import (
 )
 from fleetctl_adapters.natnet.sequence import FrameSequence
 from fleetctl_adapters.natnet.settings import NatNetSettings
+
+from fleetctl import (
+    EMPTY_FRAME,
+    AdapterContext,
+    BodyPose,
+    PoseFrame,
+    PoseSourceBase,
+    PoseSourceError,
+)
 
 log = structlog.get_logger(__name__)
 

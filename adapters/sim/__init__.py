@@ -15,7 +15,7 @@ Each link still works alone, as any robot link does.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +23,7 @@ import numpy as np
 from fleetctl import (
     INITIAL_POSES_KEY,
     AdapterContext,
-    BodyPose,
+    BodyArrays,
     PoseFrame,
     PoseSourceBase,
     PoseSourceError,
@@ -39,34 +39,6 @@ _WORLD_KEY = "sim.world"
 #: The capability of a link that belongs to a fleet-level link object (``fleet_links()``):
 #: the loop then sends and reads statuses for all its robots at once.
 FLEET_LINKS = "fleet_links"
-
-
-class BodyArrays(Mapping):
-    """A frame's bodies as arrays: ``names`` (k), ``pose`` (k×3: x, y m, θ rad, control
-    frame) and ``valid`` (k), read as a Mapping of :class:`BodyPose` on demand. A consumer
-    that knows it (the loop) takes ``arrays()`` and never builds the objects."""
-
-    __slots__ = ("names", "pose", "valid", "_index")
-
-    def __init__(self, names: tuple[str, ...], pose: np.ndarray, valid: np.ndarray, index: dict[str, int]):
-        self.names, self.pose, self.valid, self._index = names, pose, valid, index
-
-    def arrays(self) -> tuple[tuple[str, ...], np.ndarray, np.ndarray]:
-        return self.names, self.pose, self.valid
-
-    def __getitem__(self, name: str) -> BodyPose:
-        k = self._index[name]
-        x, y, th = self.pose[k]
-        return BodyPose(float(x), float(y), float(th), bool(self.valid[k]))
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self.names)
-
-    def __len__(self) -> int:
-        return len(self.names)
-
-    def __contains__(self, name: object) -> bool:
-        return name in self._index
 
 
 @dataclass

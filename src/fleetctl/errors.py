@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+
 class FleetError(Exception):
     """Base of every error fleetctl raises on purpose."""
 

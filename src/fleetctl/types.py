@@ -8,8 +8,9 @@ counter-clockwise from +x. Times are host monotonic nanoseconds
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,6 +46,35 @@ class PoseFrame:
     receive_ns: int
     frame_number: int = 0
     latency: Mapping[str, float] = field(default_factory=dict)
+
+
+class BodyArrays(Mapping):
+    """A frame's bodies as arrays: ``names`` (k), ``pose`` (k×3: x, y m, θ rad, control
+    frame) and ``valid`` (k), read as a Mapping of :class:`BodyPose` on demand. A consumer
+    that knows it (the loop) takes ``arrays()`` and never builds the objects."""
+
+    __slots__ = ("names", "pose", "valid", "_index")
+
+    def __init__(self, names: tuple[str, ...], pose: Any, valid: Any, index: dict[str, int] | None = None):
+        self.names, self.pose, self.valid = names, pose, valid
+        self._index = {name: k for k, name in enumerate(names)} if index is None else index
+
+    def arrays(self) -> tuple[tuple[str, ...], Any, Any]:
+        return self.names, self.pose, self.valid
+
+    def __getitem__(self, name: str) -> BodyPose:
+        k = self._index[name]
+        x, y, th = self.pose[k]
+        return BodyPose(float(x), float(y), float(th), bool(self.valid[k]))
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self.names)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._index
 
 
 #: A frame holding nothing, for a source that has not received anything yet.

@@ -26,7 +26,14 @@ import numpy as np
 import structlog
 
 from fleetctl.agents.links import (
-    Faults, WorldLink, event_payload, inf_or, link_row, listens_to, stage_of, wall_to_mono_ns,
+    Faults,
+    WorldLink,
+    event_payload,
+    inf_or,
+    link_row,
+    listens_to,
+    stage_of,
+    wall_to_mono_ns,
 )
 from fleetctl.agents.wire import BroadcastMsg, Keys, PoseMsg, tick_payload
 from fleetctl.config import Fleet

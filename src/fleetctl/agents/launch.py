@@ -146,11 +146,22 @@ def _supervise(procs: dict[str, subprocess.Popen], hub, keys: Keys, stop: thread
                record_path: Path) -> AgentsResult:
     """Until every agent exits (a stop from the operator is put for all of them); the result."""
     agents = {name: p for name, p in procs.items() if name.startswith("agent/")}
-    interrupted = False
+    interrupted, put_at = False, 0.0
     while any(p.poll() is None for p in agents.values()):
-        if stop.wait(0.05) and not interrupted:
-            interrupted = True
-            hub.put(keys.stop, "interrupted")  # reaches every agent and the world
+        if stop.wait(0.05):
+            if not interrupted:
+                interrupted, first_put = True, time.monotonic()
+            if time.monotonic() - put_at >= 1.0:  # again each second: a put missed under load
+                put_at = time.monotonic()
+                hub.put(keys.stop, "interrupted")  # reaches every agent and the world
+            if put_at - first_put > AGENT_GRACE_S:
+                break
+    for p in agents.values():  # an agent that heard no stop: terminated, then killed
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            if _wait(p, AGENT_GRACE_S) is None:
+                p.kill()
+                p.wait(timeout=5.0)
     status = {name.split("/", 1)[1]: p.returncode for name, p in agents.items()}
     result = AgentsResult(0, status, record_path, stopped_by_operator=interrupted,
                           children={n: p.pid for n, p in procs.items()})

@@ -10,7 +10,12 @@ from dataclasses import dataclass
 from fleetctl.agents.wire import Keys, cmd_vel, dumps
 from fleetctl.config import Fleet
 from fleetctl.control.law import ContainmentLaw
-from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter, validate_settings
+from fleetctl.registry import (
+    POSE_SOURCE_GROUP,
+    ROBOT_LINK_GROUP,
+    load_adapter,
+    validate_settings,
+)
 from fleetctl.session.adapters import AdapterContext, RobotLinkBase
 from fleetctl.sinks.base import Event
 from fleetctl.types import RobotStatus

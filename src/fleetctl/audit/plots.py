@@ -16,14 +16,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from scipy.spatial import cKDTree
 
+from fleetctl.audit.recording import Series
 from fleetctl.control.geometry import hull_outline
 from fleetctl.sinks.foxglove import ROLE_COLORS
 from fleetctl.sinks.verdict import ERROR_TOLERANCE
-from fleetctl.audit.recording import Series
 
 PLOTS = ("trajectories.png", "errors.png", "controls.png", "distances.png")
 _DPI = 120

@@ -7,10 +7,10 @@ fresh control loop with the recorded config, and compare the commands, bit for b
 from __future__ import annotations
 
 import math
-
-import numpy as np
 from dataclasses import asdict, dataclass
 from typing import Any
+
+import numpy as np
 
 from fleetctl.audit.recording import Recording, RecordingError
 from fleetctl.errors import LinkError

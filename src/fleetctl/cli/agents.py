@@ -10,8 +10,8 @@ from pathlib import Path
 import click
 
 from fleetctl.cli.options import duration_option, fleet_option, load
-from fleetctl.session.run import operator_stop
 from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK, Ending
+from fleetctl.session.run import operator_stop
 
 connect_option = click.option(
     "--connect", multiple=True, metavar="ENDPOINT",

@@ -65,8 +65,9 @@ def main(ctx: click.Context, debug: bool, verbose: bool, log_json: bool) -> None
     _configure_logging(log_json, verbose)
 
 
-from fleetctl.cli.scenario import scenario  # noqa: E402
 from fleetctl.cli.agents import COMMANDS as AGENT_COMMANDS  # noqa: E402
+from fleetctl.cli.scenario import scenario  # noqa: E402
+
 for _command in (check, run, replay, scenario):
     main.add_command(_command)
 for _command in AGENT_COMMANDS:

@@ -24,7 +24,13 @@ from fleetctl.config.models import (
 )
 from fleetctl.control.graph import graph_problems
 from fleetctl.errors import AdapterError, ConfigError, ConfigProblem
-from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter, validate_settings
+from fleetctl.registry import (
+    POSE_SOURCE_GROUP,
+    ROBOT_LINK_GROUP,
+    load_adapter,
+    validate_settings,
+)
+
 
 def _line_index(node: yaml.Node, path: tuple = ()) -> Iterator[tuple[tuple, int]]:
     """(key path, 1-based line) for every node of a composed YAML document."""

@@ -22,7 +22,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fleetctl.control.graph import Graph
-from fleetctl.control.reference import Rotation, TrajectoryPoint, formation_angle, formation_vectors, scale, trajectory_point
+from fleetctl.control.reference import (
+    Rotation,
+    TrajectoryPoint,
+    formation_angle,
+    formation_vectors,
+    scale,
+    trajectory_point,
+)
 
 #: The unstable focus P: eigenvalues 1 ± i, trajectories leave counter-clockwise.
 P_FOCUS = np.array([[1.0, -1.0], [1.0, 1.0]])

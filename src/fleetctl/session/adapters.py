@@ -19,11 +19,16 @@ from typing import Any, Protocol, runtime_checkable
 
 import structlog
 
-from fleetctl.types import PoseFrame, RobotStatus
-from fleetctl.session.clock import Clock
 from fleetctl.config import Adapter, Fleet
 from fleetctl.errors import ClosedError
-from fleetctl.registry import POSE_SOURCE_GROUP, ROBOT_LINK_GROUP, load_adapter, validate_settings
+from fleetctl.registry import (
+    POSE_SOURCE_GROUP,
+    ROBOT_LINK_GROUP,
+    load_adapter,
+    validate_settings,
+)
+from fleetctl.session.clock import Clock
+from fleetctl.types import PoseFrame, RobotStatus
 
 log = structlog.get_logger(__name__)
 

@@ -26,7 +26,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetctl.config import Fleet
-from fleetctl.control.geometry import close_pairs, inside_fence, pair_distances, pair_indices, pairwise_distances
+from fleetctl.control.geometry import (
+    close_pairs,
+    inside_fence,
+    pair_distances,
+    pair_indices,
+    pairwise_distances,
+)
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.sinks.base import Event

@@ -232,7 +232,9 @@ def run(
     limits: tuple[float, float] | None = None,
 ) -> RunResult:
     """Load a fleet file and run it (see :func:`run_fleet`); records to ``record`` if given."""
-    from fleetctl.sinks.recorder import Recorder  # the recorder's dependencies load only when asked
+    from fleetctl.sinks.recorder import (
+        Recorder,  # the recorder's dependencies load only when asked
+    )
 
     fleet, text = load_fleet_with_source(path)
     if limits is not None:

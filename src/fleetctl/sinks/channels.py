@@ -239,6 +239,21 @@ class MetricsEncoder:
 # ------------------------------------------------------------------ the channels
 
 
+class StatusSchedule:
+    """When a tick's ``/fleet/status`` is written: every ``status_hz`` of ticks, and at once
+    when a field the safety gate reads changes, so a replay can rebuild every tick's gate
+    input from the decimated channel."""
+
+    def __init__(self, rate_hz: float, status_hz: float):
+        self.every = _every(rate_hz, status_hz)
+        self.flags: tuple | None = None
+
+    def due(self, rec: TickRecord) -> bool:
+        flags = _gate_flags(rec)
+        changed, self.flags = flags != self.flags, flags
+        return changed or bool(self.every and rec.tick % self.every == 0)
+
+
 class FleetChannels:
     """Every channel of a run in one Foxglove context, and what a tick puts on each.
 
@@ -254,7 +269,8 @@ class FleetChannels:
                  status_hz: float = 10.0, only_subscribed: bool = False):
         self.info = info
         rate = 1.0 / info.period_s
-        self.visual_every, self.status_every = _every(rate, visual_hz), _every(rate, status_hz)
+        self.visual_every = _every(rate, visual_hz)
+        self.status = StatusSchedule(rate, status_hz)
         self.reference_every = _every(rate, 1.0)
         self.only_subscribed = only_subscribed
         self.channels: dict[str, Any] = {}
@@ -275,7 +291,6 @@ class FleetChannels:
         self.timing = TimingEncoder()
         self.metrics = MetricsEncoder(info)
         self.written = 0
-        self.link_flags: tuple | None = None
         self.stopped: tuple | None = None  # the robots as last drawn
         self.robots_msg: Any = None
         self.reference_msg: Any = None
@@ -291,8 +306,10 @@ class FleetChannels:
         self.channels[topic].log(message, log_time=max(0, int(t_ns)))
         self.written += 1
 
-    def tick(self, rec: TickRecord, visual: bool = True, dropped: int = 0) -> None:
-        """Log a tick's messages; ``visual`` False skips the Foxglove view (when behind)."""
+    def tick(self, rec: TickRecord, visual: bool = True, dropped: int = 0, status: bool | None = None) -> None:
+        """Log a tick's messages; ``visual`` False skips the Foxglove view (when behind);
+        ``status``: whether the tick's status is due, as the loop's side decided it (None:
+        decide here, see :class:`StatusSchedule`)."""
         if self.t0_ns is None:
             self.t0_ns = rec.t_ns  # the loop's start: tick 0's deadline
             for event, tick in self.pending:
@@ -305,22 +322,16 @@ class FleetChannels:
             self._log(POSES_TOPIC, t, self.frame(rec.tick, rec.frame))
         if self._wants(TIMING_TOPIC):
             self._log(TIMING_TOPIC, t, self.timing(rec, dropped))
-        self._status(rec)
+        self._status(rec, status)
         if visual and self.visual_every and rec.tick % self.visual_every == 0:
             self._visual(rec)
         if visual:
             self._scene_constants(rec)
         self._note_drops(t, dropped)
 
-    def _status(self, rec: TickRecord) -> None:
-        # Written on any change of what the safety gate reads, so a replay can rebuild
-        # every tick's gate input from the decimated channel.
-        flags = _gate_flags(rec)
-        due = self.status_every and rec.tick % self.status_every == 0
-        if due or flags != self.link_flags:
-            self.link_flags = flags
-            if self._wants(STATUS_TOPIC):
-                self._log(STATUS_TOPIC, rec.t_ns, dumps(status_message(rec)))
+    def _status(self, rec: TickRecord, due: bool | None) -> None:
+        if (self.status.due(rec) if due is None else due) and self._wants(STATUS_TOPIC):
+            self._log(STATUS_TOPIC, rec.t_ns, dumps(status_message(rec)))
 
     def _visual(self, rec: TickRecord) -> None:
         info, t = self.info, rec.t_ns

@@ -35,7 +35,6 @@ from foxglove.messages import (
     Vector3,
 )
 
-
 #: The fixed frame every message is expressed in.
 WORLD_FRAME = "world"
 #: AmigoBot footprint drawn in the scene: diameter and height of its cylinder, m.

@@ -7,9 +7,9 @@ validated config, limits overrides applied). Metadata ``fleetctl`` (version, hos
 adapters, rates) at the start and ``recording`` (written, dropped, stop reason, the
 writer's CPU time) at the end.
 
-Off the hot path: the loop only queues the tick's record (:class:`QueuedSink`); the
-writer thread encodes and hands the bytes to the SDK's writer, whose compression and
-file writes run in native code. Crash survival: the writer closes its chunk and flushes
+Off the loop's interpreter: the loop only packs the tick's numbers; a child process
+(:mod:`fleetctl.sinks.handover`) encodes them and hands the bytes to the SDK's writer,
+whose compression and file writes run in native code. Crash survival: the writer closes its chunk and flushes
 the file every ``flush_s`` (0.25 s) of wall time, so a SIGKILL loses at most that and what
 is queued; every complete chunk stays readable (``fleetctl replay`` reads up to the break).
 """
@@ -24,6 +24,7 @@ import sys
 import time
 from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 import foxglove
 import structlog
@@ -49,9 +50,11 @@ from fleetctl.sinks.channels import (  # noqa: F401  (the topics are the recorde
     TF_TOPIC,
     TIMING_TOPIC,
     FleetChannels,
+    StatusSchedule,
     pose_frame_message,
     status_message,
 )
+from fleetctl.sinks.handover import ChildSink
 from fleetctl.sinks.worker import SHED_BACKLOG, QueuedSink, Work, WorkerStats  # noqa: F401
 
 log = structlog.get_logger(__name__)
@@ -75,38 +78,63 @@ def default_path(directory: str | Path = "logs") -> Path:
     return Path(directory) / f"{stamp}.mcap"
 
 
-class Recorder(QueuedSink):
-    """Loop sink writing an MCAP file on a background thread.
+class _Options:
+    """The recorder's file options, checked where they are given."""
+
+    def __init__(self, path: str | Path, chunk_size: int = 512 * 1024, flush_s: float = 0.25,
+                 visual_hz: float = 20.0, status_hz: float = 10.0, compression: str = "zstd"):
+        if compression not in _COMPRESSION:
+            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
+        self.path = Path(path)
+        self.options = dict(chunk_size=chunk_size, flush_s=flush_s, visual_hz=visual_hz, status_hz=status_hz,
+                            compression=compression)
+
+
+class Recorder(ChildSink):
+    """Loop sink writing an MCAP file from a child process (see :mod:`fleetctl.sinks.handover`):
+    the loop packs each tick's numbers, the child encodes, compresses and writes.
 
     :param path: the MCAP file to write (its folder is created; an existing file is replaced).
-    :param queue_size: records the loop may hand over before the writer catches up.
+    :param queue_size: ticks the loop may hand over before the writer catches up.
     :param chunk_size: bytes of messages per chunk at most (before compression).
     :param flush_s: wall-clock s between chunk closes and file flushes (bounds crash loss).
     :param visual_hz: rate of the Foxglove scene, transform, front-point and metrics channels, Hz.
     :param status_hz: rate of link and pose-source status, Hz.
     :param compression: ``zstd`` (level 1), ``lz4`` or ``none`` (Foxglove reads all three).
-    :param when_full: see :class:`QueuedSink`.
+    :param when_full: see :class:`~fleetctl.sinks.worker.QueuedSink`.
     """
 
     thread_name = "fleetctl-recorder"
 
-    def __init__(
-        self,
-        path: str | Path,
-        queue_size: int = 4096,
-        chunk_size: int = 512 * 1024,
-        flush_s: float = 0.25,
-        visual_hz: float = 20.0,
-        status_hz: float = 10.0,
-        compression: str = "zstd",
-        when_full: str = "auto",
-    ):
+    def __init__(self, path: str | Path, queue_size: int = 4096, when_full: str = "auto", **options: Any):
         super().__init__(queue_size=queue_size, when_full=when_full)
-        if compression not in _COMPRESSION:
-            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
-        self.path = Path(path)
-        self._options = dict(chunk_size=chunk_size, flush_s=flush_s, visual_hz=visual_hz, status_hz=status_hz,
-                             compression=compression)
+        self._file = _Options(path, **options)
+        self.path = self._file.path
+
+    def on_start(self, info: RunInfo) -> None:
+        """Start the writer (the file is open when this returns) and record the start."""
+        rate = 1.0 / info.period_s
+        self._schedule = StatusSchedule(rate, self._file.options["status_hz"])
+        super().on_start(info)
+        self.on_event(Event(0.0, EventKind.START, _start_reason(info), data={"by": "recorder"}))
+
+    def _work_args(self, info: RunInfo) -> tuple:
+        return (open_session, self.path, info, self._file.options)
+
+    def _status_due(self, rec: TickRecord) -> bool:
+        return self._schedule.due(rec)
+
+
+class ThreadRecorder(QueuedSink):
+    """The same recording written by a thread of the loop's process (:class:`QueuedSink`):
+    no child to start, at the price of sharing the interpreter with the loop."""
+
+    thread_name = "fleetctl-recorder"
+
+    def __init__(self, path: str | Path, queue_size: int = 4096, when_full: str = "auto", **options: Any):
+        super().__init__(queue_size=queue_size, when_full=when_full)
+        self._file = _Options(path, **options)
+        self.path = self._file.path
 
     def on_start(self, info: RunInfo) -> None:
         """Open the file and write its config and metadata; start the writer."""
@@ -114,7 +142,12 @@ class Recorder(QueuedSink):
         self._put_event(Event(0.0, EventKind.START, _start_reason(info), data={"by": "recorder"}))
 
     def _open(self, info: RunInfo) -> Work:
-        return _Session(self.path, info, self.stats, **self._options)
+        return _Session(self.path, info, self.stats, **self._file.options)
+
+
+def open_session(path: Path, info: RunInfo, options: dict) -> tuple[Work, int]:
+    """The recorder's work in its child process: the open file and the fleet's size."""
+    return _Session(path, info, WorkerStats(), **options), len(info.ids)
 
 
 def _start_reason(info: RunInfo) -> str:
@@ -166,15 +199,15 @@ class _Session(Work):
             "host": socket.gethostname(),
             "platform": platform.platform(),
             "python": platform.python_version(),
-            "pid": str(os.getpid()),
+            "writer_pid": str(os.getpid()),
             "command": " ".join(sys.argv),
             "visual_hz": repr(visual_hz),
             "status_hz": repr(status_hz),
             "foxglove_sdk": _sdk_version(),
         })
 
-    def tick(self, rec: TickRecord, visual: bool = True) -> None:
-        self.channels.tick(rec, visual=visual, dropped=self.stats.dropped)
+    def tick(self, rec: TickRecord, visual: bool = True, status: bool | None = None) -> None:
+        self.channels.tick(rec, visual=visual, dropped=self.stats.dropped, status=status)
         self.stats.written = self.channels.written
 
     def event(self, event: Event, tick: int) -> None:

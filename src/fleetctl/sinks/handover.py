@@ -1,0 +1,316 @@
+"""A sink whose work runs in a child process: the loop only packs a tick's numbers.
+
+A writer thread in the loop's process shares its interpreter lock: measured on a 2-core
+machine, a second busy Python thread doubles the CPU that the same encoding costs, and the
+loop, woken at its deadline, waits for the lock. In a process of its own the work has an
+interpreter, a core and warm caches to itself. What crosses:
+
+- the loop (:meth:`ChildSink.on_tick`): a tick's arrays packed into one buffer of doubles
+  and one of flags, with its integers, frame and, when due, the link statuses (pickled),
+  appended to a bounded queue: a few µs, no system call;
+- a sender thread: every ``batch_s`` (50 ms), everything queued, in one pipe write (its
+  system call releases the interpreter lock);
+- the child: unpacks each tick into a :class:`TickRecord` and hands it to the
+  :class:`~fleetctl.sinks.worker.Work`, then reports its CPU time and counts at the end.
+
+A full queue drops the tick and counts it (events are never dropped); a simulated clock
+running ahead waits for room instead, as :class:`~fleetctl.sinks.worker.QueuedSink`. If the
+loop's process dies, the child reads to the end of the pipe and finishes its work (a
+recording is closed properly); a Ctrl-C reaches the child too, which ignores it and
+finishes after the loop's last tick.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from collections import deque
+from multiprocessing.connection import Connection
+from typing import Any
+
+import numpy as np
+import structlog
+
+from fleetctl.errors import FleetError
+from fleetctl.reasons import Ending
+from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.sinks.worker import Work, WorkerStats, runs_ahead
+from fleetctl.types import BodyArrays, PoseFrame
+
+log = structlog.get_logger(__name__)
+
+_LEN = struct.Struct("<I")
+_XY = ("front", "target", "nominal", "repulsive", "u")
+
+
+# ------------------------------------------------------------------ a tick, packed
+
+
+def pack(rec: TickRecord, status: bool, dropped: int) -> bytes:
+    """A tick as the child needs it (``status``: the link statuses are due and go along)."""
+    frame = rec.frame
+    names, body_pose, body_valid = (), np.zeros((0, 3)), np.zeros(0, dtype=bool)
+    if frame is not None:
+        arrays = getattr(frame.bodies, "arrays", None)
+        if arrays is not None:
+            names, body_pose, body_valid = arrays()
+        else:
+            names = tuple(frame.bodies)
+            body_pose = np.array([(b.x, b.y, b.theta) for b in frame.bodies.values()], dtype=float).reshape(-1, 3)
+            body_valid = np.fromiter((b.valid for b in frame.bodies.values()), bool, len(names))
+    doubles = np.concatenate(((rec.t, rec.lateness_s, rec.compute_s), rec.ref_p[:2], rec.ref_v[:2], rec.pose.ravel(),
+                              *(getattr(rec, k).ravel() for k in _XY), rec.v, rec.w, rec.pose_age_s,
+                              np.ravel(body_pose)))
+    flags = np.concatenate((rec.pose_valid, rec.saturated, rec.stopped, body_valid)).astype(np.uint8)
+    head = None if frame is None else (frame.capture_ns, frame.receive_ns, frame.frame_number, dict(frame.latency),
+                                       names)
+    statuses = (dict(rec.link_status), dict(rec.source_status)) if status else None
+    return pickle.dumps(("tick", (rec.tick, rec.t_ns, rec.now_ns, dropped), doubles.tobytes(), flags.tobytes(), head,
+                         rec.send_failed, statuses), protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def unpack(n: int, ints: tuple, doubles: bytes, flags: bytes, head: Any, send_failed: tuple,
+           statuses: Any) -> TickRecord:
+    """The :class:`TickRecord` of :func:`pack` for a fleet of ``n`` robots."""
+    d = np.frombuffer(doubles, dtype=float)
+    b = np.frombuffer(flags, dtype=np.uint8).astype(bool)
+    at = 7
+
+    def take(size: int, shape: tuple) -> np.ndarray:
+        nonlocal at
+        out = d[at:at + size].reshape(shape)
+        at += size
+        return out
+
+    pose = take(3 * n, (n, 3))
+    xy = {k: take(2 * n, (n, 2)) for k in _XY}
+    v, w, age = take(n, (n,)), take(n, (n,)), take(n, (n,))
+    frame = None
+    if head is not None:
+        capture_ns, receive_ns, number, latency, names = head
+        bodies = BodyArrays(names, take(3 * len(names), (len(names), 3)), b[3 * n:])
+        frame = PoseFrame(bodies, capture_ns, receive_ns, number, latency)
+    tick, t_ns, now_ns, _ = ints
+    links, source = statuses if statuses is not None else ({}, {})
+    return TickRecord(tick=tick, t=float(d[0]), t_ns=t_ns, ref_p=d[3:5], ref_v=d[5:7], pose=pose,
+                      pose_valid=b[:n], pose_age_s=age, distances=None, v=v, w=w, saturated=b[n:2 * n],
+                      stopped=b[2 * n:3 * n], lateness_s=float(d[1]), compute_s=float(d[2]), now_ns=now_ns,
+                      frame=frame, link_status=links, send_failed=send_failed, source_status=source, **xy)
+
+
+# ------------------------------------------------------------------ the loop's side
+
+
+class ChildSink(Sink):
+    """Base of a sink working in a child process: ``_work`` (a picklable module-level
+    function) returns its :class:`Work` there; ``_schedule`` says when statuses go along.
+
+    :param queue_size: ticks the loop may hand over before the child catches up.
+    :param when_full: ``drop``, ``wait`` or ``auto`` (see :class:`~fleetctl.sinks.worker.QueuedSink`).
+    """
+
+    thread_name = "fleetctl-child"
+    needs_distances = False
+    batch_s = 0.05
+    start_timeout_s = 60.0
+
+    def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
+        if when_full not in ("auto", "drop", "wait"):
+            raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
+        self.queue_size, self.when_full = queue_size, when_full
+        self.stats = WorkerStats()
+        self._items: deque[bytes] = deque()
+        self._ticks = 0
+        self._origin: tuple[int, int] | None = None
+        self._process: Any = None
+        self._sender: threading.Thread | None = None
+        self._stopping = threading.Event()
+
+    @property
+    def dropped(self) -> int:
+        return self.stats.dropped
+
+    @property
+    def written(self) -> int:
+        return self.stats.written
+
+    def _work_args(self, info: RunInfo) -> tuple:
+        """(module-level function, its arguments): called in the child, returns the Work."""
+        raise NotImplementedError
+
+    def _status_due(self, rec: TickRecord) -> bool:
+        return False
+
+    def on_start(self, info: RunInfo) -> None:
+        """Start the child and wait until its work is open (it fails here, before any robot
+        moves). The child is a fresh interpreter running this module (nothing of the
+        caller's script is imported again), in a session of its own: the loop's process
+        decides when it stops, and a Ctrl-C at the terminal reaches only that."""
+        to_child, from_child = os.pipe(), os.pipe()
+        self._process = subprocess.Popen([sys.executable, "-m", __name__, str(to_child[0]), str(from_child[1])],
+                                         pass_fds=(to_child[0], from_child[1]), start_new_session=True)
+        os.close(to_child[0])
+        os.close(from_child[1])
+        self._conn, self._replies = Connection(to_child[1], readable=False), Connection(from_child[0], writable=False)
+        try:
+            self._conn.send(self._work_args(info))
+            answer = self._replies.recv() if self._replies.poll(self.start_timeout_s) else ("failed", "no answer")
+        except (EOFError, OSError):
+            answer = ("failed", f"its process ended at start (exit {self._process.wait(5.0)})")
+        if answer[0] != "ready":
+            self._close()
+            raise FleetError(f"{self.thread_name}: {answer[1]}")
+        self._sender = threading.Thread(target=self._send, name=f"{self.thread_name}-sender", daemon=True)
+        self._sender.start()
+
+    def _close(self) -> None:
+        self._conn.close()
+        try:
+            self._process.wait(10.0)
+        except subprocess.TimeoutExpired:
+            log.error("child did not finish in 10 s", sink=self.thread_name)
+            self._process.kill()
+        self._replies.close()
+
+    def on_tick(self, record: TickRecord) -> None:
+        """Pack the tick and queue it: no system call; a full queue drops it (see ``when_full``)."""
+        if self._sender is None:
+            return
+        self._ticks += 1
+        if not self._sender.is_alive():  # the child is gone: count, never wait
+            self.stats.dropped += 1
+            return
+        if self._origin is None:
+            self._origin = (record.now_ns, time.monotonic_ns())
+        if len(self._items) >= self.queue_size and not self._wait_for_room(record.now_ns):
+            self.stats.dropped += 1
+            return
+        self._items.append(pack(record, self._status_due(record), self.stats.dropped))
+
+    def _wait_for_room(self, now_ns: int, timeout_s: float = 10.0) -> bool:
+        ahead = runs_ahead(self._origin, now_ns) if self.when_full == "auto" else self.when_full == "wait"
+        deadline = time.monotonic() + timeout_s
+        while ahead and len(self._items) >= self.queue_size and time.monotonic() < deadline:
+            time.sleep(0.001)
+        return len(self._items) < self.queue_size
+
+    def on_event(self, event: Event) -> None:
+        if self._sender is not None and self._sender.is_alive():
+            self._items.append(pickle.dumps(("event", event, self._ticks), protocol=pickle.HIGHEST_PROTOCOL))
+
+    def on_stop(self, ending: Ending) -> None:
+        """Send what is queued and the stop; wait up to 10 s for the child to finish."""
+        if self._sender is None:
+            return
+        self._items.append(pickle.dumps(("stop", str(ending), self.stats.dropped)))
+        self._stopping.set()
+        self._sender.join(10.0)
+        try:
+            if self._replies.poll(10.0):
+                report = self._replies.recv()
+                self.stats.written, self.stats.writer_cpu_s = report["written"], report["cpu_s"]
+                self.stats.finished = True
+        except (EOFError, OSError):
+            pass
+        if not self.stats.finished:
+            log.error("child ended without its report", sink=self.thread_name, exit=self._process.poll())
+        self._close()
+        self._sender = None
+
+    def _send(self) -> None:
+        """Every ``batch_s``, everything queued in one write (the pipe's back-pressure is
+        this thread's alone: the loop never waits on it)."""
+        items = self._items
+        while True:
+            stopping = self._stopping.wait(self.batch_s)
+            batch = [items.popleft() for _ in range(len(items))]
+            if batch:
+                try:
+                    self._conn.send_bytes(b"".join(_LEN.pack(len(x)) + x for x in batch))
+                except OSError as exc:  # the child is gone: nothing more can be written
+                    log.error("child process lost", sink=self.thread_name, error=str(exc))
+                    return
+            if stopping and not items:
+                return
+
+
+# ------------------------------------------------------------------ the child's side
+
+
+def _serve(conn: Connection, replies: Connection) -> None:
+    """The child: open the work, then apply every item the loop sends until the stop or
+    the end of the pipe (the loop's process died); always finishes the work."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop's process decides when to stop
+    try:
+        make, *args = conn.recv()
+        child = _Child(*make(*args))
+    except Exception as exc:  # noqa: BLE001 - reported to the loop's side, which raises it
+        replies.send(("failed", f"{type(exc).__name__}: {exc}"))
+        return
+    replies.send(("ready",))
+    work, cpu0, stop, last_idle = child.work, time.process_time(), None, time.monotonic()
+    try:
+        while stop is None:
+            if conn.poll(work.idle_s):
+                try:
+                    stop = child.apply(conn.recv_bytes())
+                except EOFError:
+                    break
+            if time.monotonic() - last_idle >= work.idle_s:
+                work.idle()
+                last_idle = time.monotonic()
+    except Exception:  # noqa: BLE001 - logged; the work is still finished below
+        log.exception("child sink failed")
+    finally:
+        work.finish(stop or "the run's process ended without a stop", time.process_time() - cpu0)
+        try:
+            replies.send({"written": work.stats.written, "cpu_s": time.process_time() - cpu0})
+        except OSError:
+            pass
+
+
+#: A real-time run's ticks older than this (wall s) are written without the Foxglove view:
+#: the child is behind and catches up.
+BEHIND_S = 0.5
+
+
+class _Child:
+    """The items of the pipe, applied to the work (which keeps its ``stats``)."""
+
+    def __init__(self, work: Work, n: int):
+        self.work, self.n = work, n
+        self.wall_clock: bool | None = None  # the loop runs on this host's monotonic clock
+
+    def apply(self, data: bytes) -> str | None:
+        """Hand a batch's items to the work; the stop's reason, if the batch holds it."""
+        at, view = 0, memoryview(data)
+        while at < len(data):
+            (size,) = _LEN.unpack_from(data, at)
+            item = pickle.loads(view[at + 4:at + 4 + size])
+            at += 4 + size
+            if item[0] == "tick":
+                self._tick(item)
+            elif item[0] == "event":
+                self.work.event(item[1], item[2])
+            else:  # the stop, with the drops counted after the last tick handed over
+                self.work.stats.dropped = item[2]
+                return item[1]
+        return None
+
+    def _tick(self, item: tuple) -> None:
+        rec = unpack(self.n, *item[1:])
+        late_s = (time.monotonic_ns() - rec.now_ns) * 1e-9
+        if self.wall_clock is None:
+            self.wall_clock = abs(late_s) < 1.0
+        self.work.stats.dropped = item[1][3]
+        self.work.tick(rec, visual=not (self.wall_clock and late_s > BEHIND_S), status=item[6] is not None)
+
+
+if __name__ == "__main__":  # the child: python -m fleetctl.sinks.handover <in fd> <out fd>
+    _serve(Connection(int(sys.argv[1]), writable=False), Connection(int(sys.argv[2]), readable=False))
