@@ -243,10 +243,17 @@ class ChildSink(Sink):
 # ------------------------------------------------------------------ the child's side
 
 
+#: The child's niceness: below the loop, so that the loop, woken at its deadline, takes the
+#: core at once (at equal priority the scheduler may first let a running writer finish its
+#: slice, about a millisecond); the queue absorbs the writer's waits.
+CHILD_NICE = 10
+
+
 def _serve(conn: Connection, replies: Connection) -> None:
     """The child: open the work, then apply every item the loop sends until the stop or
     the end of the pipe (the loop's process died); always finishes the work."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop's process decides when to stop
+    os.nice(CHILD_NICE)
     try:
         make, *args = conn.recv()
         child = _Child(*make(*args))

@@ -15,6 +15,7 @@ channels of former recordings held, so every reader takes both.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping
 from functools import cache
 from typing import Any
@@ -147,24 +148,30 @@ class Layout:
 
 
 class Encoder:
-    """Fills a :class:`Layout`'s slots: ``encoder(d=doubles, I=…, q=…, b=…)`` → bytes,
-    each array the numbers of that kind in slot order."""
+    """Fills a :class:`Layout`'s slots: ``encoder(d=doubles, I=…, q=…, b=bools)`` → bytes,
+    each the numbers of that kind in slot order (doubles and bools by one numpy scatter
+    each, the few integers one by one)."""
+
+    _INT = {"I": struct.Struct("<I"), "q": struct.Struct("<q")}
 
     def __init__(self, layout: Layout):
-        self.template = np.frombuffer(bytes(layout.data), dtype=np.uint8)
-        self.index = {}
-        for kind in _WIDTH:
-            at = np.array([o for k, o in layout.slots if k == kind], dtype=np.intp)
-            self.index[kind] = (at[:, None] + np.arange(_WIDTH[kind])).ravel()
-        self.count = {kind: len(self.index[kind]) // _WIDTH[kind] for kind in _WIDTH}
-        self._dtypes = {"d": "<f8", "I": "<u4", "q": "<i8", "?": "u1"}
+        self.template = bytes(layout.data)
+        at = {kind: np.array([o for k, o in layout.slots if k == kind], dtype=np.intp) for kind in _WIDTH}
+        self.doubles = (at["d"][:, None] + np.arange(8)).ravel()
+        self.bools = at["?"]
+        self.ints = {kind: [(self._INT[kind].pack_into, int(o)) for o in at[kind]] for kind in self._INT}
 
-    def __call__(self, **values: Any) -> bytes:
-        out = self.template.copy()
-        for kind, v in values.items():
-            kind = "?" if kind == "b" else kind
-            out[self.index[kind]] = np.ascontiguousarray(v, dtype=self._dtypes[kind]).reshape(-1).view(np.uint8)
-        return out.tobytes()
+    def __call__(self, d: Any = (), I: Any = (), q: Any = (), b: Any = ()) -> bytes:  # noqa: E741
+        out = bytearray(self.template)
+        view = np.frombuffer(out, dtype=np.uint8)
+        if len(self.doubles):
+            view[self.doubles] = np.ascontiguousarray(d, dtype="<f8").reshape(-1).view(np.uint8)
+        if len(self.bools):
+            view[self.bools] = np.asarray(b, dtype=bool).reshape(-1)
+        for kind, values in (("I", I), ("q", q)):
+            for (put, offset), value in zip(self.ints[kind], values, strict=True):
+                put(out, offset, value)
+        return bytes(out)
 
 
 # ------------------------------------------------------------------ reading
