@@ -110,6 +110,47 @@ def test_every_foxglove_message_decodes_with_its_declared_schema(recorded):
                     assert ns == log_time, topic  # stamped with the tick's time
 
 
+def _filled(node):
+    """A decoded message with the fields protobuf leaves out at zero written as 0.0."""
+    if isinstance(node, dict):
+        out = {k: _filled(v) for k, v in node.items()}
+        if {"x", "y", "z", "w"} & set(out):  # a Vector3 or Quaternion
+            out = {"x": 0.0, "y": 0.0, "z": 0.0} | out
+        return out
+    return [_filled(v) for v in node] if isinstance(node, list) else node
+
+
+@pytest.mark.parametrize("t_ns", [0, 999, 10**9, 123_456_789_012_345])
+def test_transforms_encoded_from_layouts_are_what_the_sdk_encodes(short_run, t_ns):
+    """Every timestamp length (its varints vary): the SDK's own message, field for field."""
+    from foxglove.messages import FrameTransform, FrameTransforms, Pose, PosesInFrame, Quaternion, Timestamp, Vector3
+
+    from fleetctl.sinks.foxglove import TransformLayouts
+
+    info, records = short_run
+    rec = records[-1]
+    ours = TransformLayouts(info.ids)
+    stamp = Timestamp(*divmod(t_ns, 10**9))
+    half = 0.5 * rec.pose[:, 2]
+    sdk_tf = FrameTransforms(transforms=[
+        FrameTransform(timestamp=stamp, parent_frame_id="world", child_frame_id=rid,
+                       translation=Vector3(x=p[0], y=p[1], z=0.0), rotation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h)))
+        for rid, p, h in zip(info.ids, rec.pose, half)])
+    sdk_front = PosesInFrame(timestamp=stamp, frame_id="world", poses=[
+        Pose(position=Vector3(x=f[0], y=f[1], z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h)))
+        for f, h in zip(rec.front, half)])
+    for name, mine, theirs in (("foxglove.FrameTransforms", ours.frame_transforms(t_ns, rec.pose), sdk_tf),
+                               ("foxglove.PosesInFrame", ours.poses_in_frame(t_ns, rec.front, rec.pose[:, 2]), sdk_front)):
+        schema = Schema(type(theirs).get_schema().data)
+        a, b = schema.decode(name, mine), schema.decode(name, theirs.encode())
+        for m in (a, b):  # a zero timestamp field is left out by the SDK
+            for stamped in [m, *m.get("transforms", [])]:
+                stamped.setdefault("timestamp", {})
+                stamped["timestamp"] = {"seconds": stamped["timestamp"].get("seconds", 0),
+                                        "nanos": stamped["timestamp"].get("nanos", 0)}
+        assert _filled(a) == _filled(b)
+
+
 def test_a_message_that_breaks_its_schema_is_refused(recorded):
     schema = recorded["schemas"][recording.TF_TOPIC]
     decoder = Schema(schema.data)

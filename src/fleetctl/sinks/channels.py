@@ -39,6 +39,7 @@ from typing import Any
 import foxglove
 import numpy as np
 import orjson
+from foxglove.messages import FrameTransforms, PosesInFrame
 
 from fleetctl.control.reference import trajectory_point
 from fleetctl.sinks import foxglove as fox
@@ -67,6 +68,9 @@ from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     TIMING_TOPIC,
 )
 from fleetctl.sinks.state import json_value
+
+#: Foxglove channels whose messages are encoded here, from fixed layouts, with the SDK's schema.
+ENCODED_HERE = {TF_TOPIC: FrameTransforms, FRONT_TOPIC: PosesInFrame}
 
 
 def _every(rate_hz: float, target_hz: float) -> int:
@@ -281,7 +285,11 @@ class FleetChannels:
             self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
                                                     schema=foxglove.Schema(name=name, encoding="protobuf", data=protobuf))
         for topic, cls in FOXGLOVE_CHANNELS.items():
-            self.channels[topic] = cls(topic, context=context)
+            if topic in ENCODED_HERE:  # Foxglove's schema, our bytes (fox.TransformLayouts)
+                self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
+                                                        schema=ENCODED_HERE[topic].get_schema())
+            else:
+                self.channels[topic] = cls(topic, context=context)
         fleet = info.fleet
         self.l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids])
         self.reference_path = _reference_path(fleet)
@@ -290,6 +298,7 @@ class FleetChannels:
         self.frame = PoseFrameEncoder()
         self.timing = TimingEncoder()
         self.metrics = MetricsEncoder(info)
+        self.transforms = fox.TransformLayouts(info.ids)
         self.written = 0
         self.stopped: tuple | None = None  # the robots as last drawn
         self.robots_msg: Any = None
@@ -336,9 +345,9 @@ class FleetChannels:
     def _visual(self, rec: TickRecord) -> None:
         info, t = self.info, rec.t_ns
         if self._wants(TF_TOPIC):
-            self._log(TF_TOPIC, t, fox.frame_transforms(t, info.ids, rec.pose))
+            self._log(TF_TOPIC, t, self.transforms.frame_transforms(t, rec.pose))
         if self._wants(FRONT_TOPIC):
-            self._log(FRONT_TOPIC, t, fox.poses_in_frame(t, rec.front, rec.pose[:, 2]))
+            self._log(FRONT_TOPIC, t, self.transforms.poses_in_frame(t, rec.front, rec.pose[:, 2]))
         if self._wants(SCENE_TOPIC):
             self._log(SCENE_TOPIC, t, fox.scene_update(t, info.roles, rec.front, rec.target, rec.ref_p))
         if self._wants(METRICS_TOPIC):

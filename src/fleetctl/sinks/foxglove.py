@@ -16,8 +16,6 @@ from foxglove.messages import (
     ArrowPrimitive,
     Color,
     CylinderPrimitive,
-    FrameTransform,
-    FrameTransforms,
     KeyValuePair,
     LinePrimitive,
     LinePrimitiveLineType,
@@ -25,7 +23,6 @@ from foxglove.messages import (
     LogLevel,
     Point3,
     Pose,
-    PosesInFrame,
     Quaternion,
     SceneEntity,
     SceneUpdate,
@@ -34,6 +31,8 @@ from foxglove.messages import (
     Timestamp,
     Vector3,
 )
+
+from fleetctl.sinks.protobuf import Layout, timestamp_body
 
 #: The fixed frame every message is expressed in.
 WORLD_FRAME = "world"
@@ -67,12 +66,6 @@ def pose(x: float = 0.0, y: float = 0.0, z: float = 0.0, zw: Sequence[float] | N
     return Pose(position=Vector3(x=x, y=y, z=z), orientation=orientation)
 
 
-def _yaws(theta: np.ndarray) -> list[list[float]]:
-    """Rows of (z, w): the quaternions of rotations by θ about +z."""
-    half = 0.5 * np.asarray(theta, dtype=float)
-    return np.stack([np.sin(half), np.cos(half)], axis=-1).tolist()
-
-
 def line(points: np.ndarray, rgb: Sequence[float], loop: bool = False, thickness: float = 0.02) -> LinePrimitive:
     """A line through planar ``points`` (k×2, m); ``thickness`` in m."""
     kind = LinePrimitiveLineType.LineLoop if loop else LinePrimitiveLineType.LineStrip
@@ -88,23 +81,6 @@ def entity(t_ns: int, entity_id: str, frame_id: str = WORLD_FRAME, metadata: dic
 
 
 # ------------------------------------------------------------------ messages
-
-
-def frame_transforms(t_ns: int, ids: Sequence[str], poses: np.ndarray) -> FrameTransforms:
-    """world → one frame per robot (wheel-axis point, heading)."""
-    stamp = timestamp(t_ns)
-    return FrameTransforms(transforms=[
-        FrameTransform(timestamp=stamp, parent_frame_id=WORLD_FRAME, child_frame_id=rid,
-                       translation=Vector3(x=x, y=y, z=0.0), rotation=Quaternion(x=0.0, y=0.0, z=z, w=w))
-        for rid, (x, y), (z, w) in zip(ids, poses[:, :2].tolist(), _yaws(poses[:, 2]))
-    ])
-
-
-def poses_in_frame(t_ns: int, front: np.ndarray, theta: np.ndarray) -> PosesInFrame:
-    """Every robot's front point (m) with its heading, fleet order."""
-    return PosesInFrame(timestamp=timestamp(t_ns), frame_id=WORLD_FRAME, poses=[
-        pose(x, y, 0.0, zw) for (x, y), zw in zip(np.asarray(front).tolist(), _yaws(theta))
-    ])
 
 
 def log(t_ns: int, level: str, message: str, name: str = "fleetctl") -> Log:
@@ -198,3 +174,59 @@ def arena_outline(fleet: Any) -> np.ndarray | None:
         return np.array(fence.polygon, dtype=float)
     (x0, y0), (x1, y1) = fence.min, fence.max
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
+
+
+# ------------------------------------------------------------------ the per-robot messages, encoded
+
+
+class TransformLayouts:
+    """``foxglove.FrameTransforms`` and ``foxglove.PosesInFrame`` of a fleet, encoded from
+    fixed layouts (:mod:`fleetctl.sinks.protobuf`) with the SDK's own schemas: their shape
+    is constant for a run but for the timestamp's length, so a message is one scatter of
+    its doubles, a fraction of building the SDK's objects robot by robot."""
+
+    def __init__(self, ids: Sequence[str]):
+        self.ids = tuple(ids)
+        self._tf: dict[int, Any] = {}
+        self._front: dict[int, Any] = {}
+        n = len(self.ids)
+        self._tf_values = np.zeros((n, 7))  # translation x, y, z; rotation x, y, z, w
+        self._front_values = np.zeros((n, 7))  # position x, y, z; orientation x, y, z, w
+
+    @staticmethod
+    def _vector(k: int) -> Layout:
+        out = Layout()
+        for field in range(1, k + 1):
+            out.number(field, "d")
+        return out
+
+    def _tf_encoder(self, width: int):
+        out = Layout()
+        for rid in self.ids:
+            out.message(1, Layout().message(1, Layout().raw(width)).string(2, WORLD_FRAME).string(3, rid)
+                        .message(4, self._vector(3)).message(5, self._vector(4)))
+        return out.encoder()
+
+    def _front_encoder(self, width: int):
+        out = Layout().message(1, Layout().raw(width)).string(2, WORLD_FRAME)
+        for _ in self.ids:
+            out.message(3, Layout().message(1, self._vector(3)).message(2, self._vector(4)))
+        return out.encoder()
+
+    def frame_transforms(self, t_ns: int, poses: np.ndarray) -> bytes:
+        """world → one frame per robot (wheel-axis point, heading)."""
+        stamp = timestamp_body(t_ns)
+        if len(stamp) not in self._tf:
+            self._tf[len(stamp)] = self._tf_encoder(len(stamp))
+        v = self._tf_values
+        v[:, 0:2], v[:, 5], v[:, 6] = poses[:, :2], np.sin(0.5 * poses[:, 2]), np.cos(0.5 * poses[:, 2])
+        return self._tf[len(stamp)](d=v, r=stamp)
+
+    def poses_in_frame(self, t_ns: int, front: np.ndarray, theta: np.ndarray) -> bytes:
+        """Every robot's front point (m) with its heading, fleet order."""
+        stamp = timestamp_body(t_ns)
+        if len(stamp) not in self._front:
+            self._front[len(stamp)] = self._front_encoder(len(stamp))
+        v = self._front_values
+        v[:, 0:2], v[:, 5], v[:, 6] = front, np.sin(0.5 * theta), np.cos(0.5 * theta)
+        return self._front[len(stamp)](d=v, r=stamp)

@@ -94,6 +94,12 @@ def _key(number: int, wire: int) -> bytes:
     return _varint(number << 3 | wire)
 
 
+def timestamp_body(t_ns: int) -> bytes:
+    """The fields of a ``google.protobuf.Timestamp`` at ``t_ns`` (clamped at 0)."""
+    sec, nsec = divmod(max(0, int(t_ns)), 1_000_000_000)
+    return _key(1, 0) + _varint(sec) + _key(2, 0) + _varint(nsec)
+
+
 def string_field(number: int, text: str) -> bytes:
     """A length-delimited field holding ``text``."""
     data = text.encode()
@@ -112,6 +118,12 @@ class Layout:
         self.data += _key(field, _WIRE[kind])
         self.slots.append((kind, len(self.data)))
         self.data += bytes(_WIDTH[kind])
+        return self
+
+    def raw(self, width: int) -> Layout:
+        """A slot of ``width`` bytes (every raw slot of a message gets the same bytes)."""
+        self.slots.append((f"r{width}", len(self.data)))
+        self.data += bytes(width)
         return self
 
     def string(self, field: int, text: str) -> Layout:
@@ -160,10 +172,15 @@ class Encoder:
         self.doubles = (at["d"][:, None] + np.arange(8)).ravel()
         self.bools = at["?"]
         self.ints = {kind: [(self._INT[kind].pack_into, int(o)) for o in at[kind]] for kind in self._INT}
+        raw = [(o, int(k[1:])) for k, o in layout.slots if k.startswith("r")]
+        self.raw = np.array([o + i for o, w in raw for i in range(w)], dtype=np.intp)
+        self.raw_count = len(raw)
 
-    def __call__(self, d: Any = (), I: Any = (), q: Any = (), b: Any = ()) -> bytes:  # noqa: E741
+    def __call__(self, d: Any = (), I: Any = (), q: Any = (), b: Any = (), r: bytes = b"") -> bytes:  # noqa: E741
         out = bytearray(self.template)
         view = np.frombuffer(out, dtype=np.uint8)
+        if self.raw_count:
+            view[self.raw] = np.tile(np.frombuffer(r, dtype=np.uint8), self.raw_count)
         if len(self.doubles):
             view[self.doubles] = np.ascontiguousarray(d, dtype="<f8").reshape(-1).view(np.uint8)
         if len(self.bools):
