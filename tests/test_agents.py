@@ -235,3 +235,43 @@ def test_ctrl_c_stops_every_child_and_exits_130(sim8_path_module, tmp_path):
     pattern = f"fleetctl (agent|world|record) --fleet {sim8_path_module}"
     children = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True, check=False).stdout.split()
     assert not children, "every child process ended"
+
+
+FLEETCTL = [sys.executable, "-m", "fleetctl"]
+
+
+def test_lab_agents_start_together_on_fleetctl_start_and_stop_on_fleetctl_stop(sim8_path_module, tmp_path):
+    """As in the lab: a router, agents started one by one (here with the simulated world),
+    `fleetctl start` once all are up, `fleetctl stop` from another session; the limits of
+    `--limits` reach every agent and the recording."""
+    from fleetctl.agents.launch import AgentsResult, _spawn_all, _wind_down
+    from fleetctl.agents.net import free_loopback_port, hub_config
+
+    fleet, _ = load_fleet_with_source(sim8_path_module)
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    hub = zenoh.open(hub_config(endpoint))
+    cmd = [*FLEETCTL, "start", "--fleet", str(sim8_path_module), "--connect", endpoint]
+    early = subprocess.run([*cmd, "--wait", "1"], capture_output=True, text=True, timeout=60)
+    assert early.returncode == 1 and "0 of 8 agents up; waiting for R1, R2" in early.stderr, early.stderr
+    procs = _spawn_all(str(sim8_path_module), [r.id for r in fleet.robots], endpoint, tmp_path / "lab.mcap", 60.0,
+                       0.0, 0.0, 0, (), (0.3, 1.0))
+    try:
+        started = subprocess.run([*cmd, "--wait", "90"], capture_output=True, text=True, timeout=120)
+        assert started.returncode == 0, started.stderr
+        assert "started 8 agents" in started.stdout and "fleetctl stop --fleet" in started.stdout
+        time.sleep(3.0)
+        assert all(p.poll() is None for p in procs.values()), "every agent runs"
+        stopped = subprocess.run([*FLEETCTL, "stop", "--fleet", str(sim8_path_module), "--connect", endpoint,
+                                  "--reason", "end of the session"], capture_output=True, text=True, timeout=60)
+        assert stopped.returncode == 0, stopped.stderr
+        codes = {name: p.wait(timeout=30) for name, p in procs.items() if name.startswith("agent/")}
+        assert set(codes.values()) == {EXIT_INTERRUPTED}, codes
+    finally:
+        _wind_down(procs, AgentsResult(0, {}, None))
+        hub.close()
+    rec = read_recording(tmp_path / "lab.mcap")
+    limits = json.loads(rec.attachments["fleet.resolved.json"])["limits"]
+    assert (limits["v_max"], limits["w_max"]) == (0.3, 1.0)
+    s = series(rec)
+    assert len(s.t) > 2 * RATE_HZ and np.abs(s.v).max() <= 0.3 + 1e-9 and np.abs(s.w).max() <= 1.0 + 1e-9
+    assert any(e["kind"] == "stop" and "end of the session" in e["reason"] for e in rec.events), rec.events[-3:]

@@ -181,11 +181,11 @@ def test_a_hold_is_excused_for_recovery_s_and_only_when_the_fleet_file_says_so(l
     # R1, the follower, inside the triangle of the leaders R2, R3, R4
     front = np.array([[0.3, -1.0], [-0.3, -1.2], [0.3, -0.6], [0.9, -1.2]])
 
-    def verdict(recovery_s):
+    def verdict(recovery_s, ticks=2001):
         claims = fleet.claims.model_copy(update={"recovery_s": recovery_s})
         m = Metrics(claims=claims)
         m.on_start(RunInfo.of(fleet, "", ("sim", "sim"), True, 0))
-        for k in range(2001):  # 20 s at 100 Hz; a hold from 12 to 13 s, 10 cm of error during it
+        for k in range(ticks):  # 20 s at 100 Hz; a hold from 12 to 13 s, 10 cm of error during it
             t = k * 0.01
             held = 12.0 <= t < 13.0
             err = 0.1 if 12.0 <= t < 16.0 else 0.001
@@ -204,3 +204,10 @@ def test_a_hold_is_excused_for_recovery_s_and_only_when_the_fleet_file_says_so(l
     assert abs(excused.tracking_max_after - 0.001) < 1e-9 and excused.ok, [c.detail for c in excused.claims]
     assert excused.holds == 1 and abs(excused.recovery_excused_s - 6.0) < 0.02  # 12 s to 13 + 5 s
     assert "6.0 s of recovery after 1 hold" in next(c for c in excused.claims if c.name == "tracking").detail
+    # a run that ends inside the recovery (at 14 s, the error still 10 cm): its final errors
+    # are shown and not judged; without recovery_s they are
+    ends_recovering, ends_strict = verdict(5.0, ticks=1401), verdict(None, ticks=1401)
+    assert ends_recovering.final_in_recovery and abs(ends_recovering.tracking_final - 0.1) < 1e-9
+    assert ends_recovering.ok, [c.detail for c in ends_recovering.claims]
+    assert "final (in recovery from a hold: not judged)" in ends_recovering.claims[0].detail
+    assert not ends_strict.final_in_recovery and not ends_strict.ok

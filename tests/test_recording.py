@@ -123,7 +123,15 @@ def _filled(node):
 @pytest.mark.parametrize("t_ns", [0, 999, 10**9, 123_456_789_012_345])
 def test_transforms_encoded_from_layouts_are_what_the_sdk_encodes(short_run, t_ns):
     """Every timestamp length (its varints vary): the SDK's own message, field for field."""
-    from foxglove.messages import FrameTransform, FrameTransforms, Pose, PosesInFrame, Quaternion, Timestamp, Vector3
+    from foxglove.messages import (
+        FrameTransform,
+        FrameTransforms,
+        Pose,
+        PosesInFrame,
+        Quaternion,
+        Timestamp,
+        Vector3,
+    )
 
     from fleetctl.sinks.foxglove import TransformLayouts
 
@@ -570,3 +578,27 @@ def test_metrics_are_computed_off_the_loop_when_the_loop_skips_distances(short_r
     encode = MetricsEncoder(info)
     assert Recorder.needs_distances is False and rec.distances is not None
     assert encode(dataclasses.replace(rec, distances=None)) == encode(rec)
+
+
+# ---------------------------------------------------------------- the hand-over to the writer process
+
+
+def test_a_tick_crosses_to_the_writer_process_as_the_loop_had_it(short_run):
+    import pickle
+
+    from fleetctl.sinks.handover import pack, unpack
+
+    info, records = short_run
+    for rec in records[::13]:
+        item = pickle.loads(pack(rec, status=True, dropped=2))
+        again = unpack(len(info.ids), *item[1:])
+        for name in ("pose", "pose_valid", "pose_age_s", "front", "target", "nominal", "repulsive", "u", "v", "w",
+                     "saturated", "stopped", "ref_p", "ref_v"):
+            assert np.array_equal(getattr(again, name), np.asarray(getattr(rec, name)), equal_nan=True), name
+        assert (again.tick, again.t, again.t_ns, again.now_ns) == (rec.tick, rec.t, rec.t_ns, rec.now_ns)
+        assert (again.lateness_s, again.compute_s, again.send_failed) == (rec.lateness_s, rec.compute_s, rec.send_failed)
+        assert dict(again.frame.bodies) == dict(rec.frame.bodies) and again.frame.latency == rec.frame.latency
+        assert (again.frame.capture_ns, again.frame.receive_ns) == (rec.frame.capture_ns, rec.frame.receive_ns)
+        assert again.link_status == dict(rec.link_status)  # the loop's status view, built in the child
+        assert again.source_status == rec.source_status and item[1][3] == 2
+    assert unpack(len(info.ids), *pickle.loads(pack(records[0], status=False, dropped=0))[1:]).link_status == {}

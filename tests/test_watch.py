@@ -1,5 +1,6 @@
 """``fleetctl watch``: its view rendered from a recorded state, and live from a short run."""
 
+import re
 import threading
 import time
 from pathlib import Path
@@ -100,3 +101,6 @@ def test_watch_follows_a_central_run_live(sim8_path):
     assert "sim8 — central" in seen["text"]
     assert all(r.id in seen["text"] for r in fleet.robots)
     assert seen["text"].count("moving") == 8
+    # the central run's telemetry carries each pose's age and the tick's lateness
+    assert len(re.findall(r"\b0\.0\d\d s\b", seen["text"])) == 8
+    assert len(re.findall(r"\d+\.\d\d ms", seen["text"])) == 8

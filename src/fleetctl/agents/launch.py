@@ -57,8 +57,10 @@ def _cmd(*args: str) -> list[str]:
 
 def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path: Path | None,
                delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0, faulty: tuple[str, ...] = (),
-               handle_signals: bool = True, on_ready=None, say=lambda _l: None) -> AgentsResult:
-    """Run the fleet distributed on this machine; returns every agent's exit status."""
+               handle_signals: bool = True, on_ready=None, say=lambda _l: None,
+               limits: tuple[float, float] | None = None) -> AgentsResult:
+    """Run the fleet distributed on this machine; returns every agent's exit status.
+    ``limits``: every robot's (v_max, w_max) override, given to the agents and the recorder."""
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
     ids = [r.id for r in fleet.robots]
@@ -86,7 +88,8 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
 
     token_sub = hub.liveliness().declare_subscriber(keys.alive, on_token, history=True)
     try:
-        procs.update(_spawn_all(fleet_path, ids, endpoint, record_path, duration_s, delay_ms, loss, seed, faulty))
+        procs.update(_spawn_all(fleet_path, ids, endpoint, record_path, duration_s, delay_ms, loss, seed, faulty,
+                                limits))
         wanted = {f"agent/{rid}" for rid in ids} | {f"world/{fleet.name}", f"recorder/{fleet.name}"}
         why = _wait_ready(procs, wanted, alive, alive_lock, stop)
         if why is not None:
@@ -108,11 +111,13 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
 
 
 def _spawn_all(fleet_path: str, ids: list[str], endpoint: str, record_path: Path, duration_s: float,
-               delay_ms: float, loss: float, seed: int, faulty: tuple[str, ...]) -> dict[str, subprocess.Popen]:
+               delay_ms: float, loss: float, seed: int, faulty: tuple[str, ...],
+               limits: tuple[float, float] | None) -> dict[str, subprocess.Popen]:
     """The world, the recorder and one agent per robot, faults injected where asked."""
     common = ["--fleet", fleet_path, "--connect", endpoint]
+    limited = [*common, "--limits", *map(repr, limits)] if limits else common
     procs = {"world": _spawn(_cmd("world", *common)),
-             "recorder": _spawn(_cmd("record", *common, "--dry-run", "--out", str(record_path)))}
+             "recorder": _spawn(_cmd("record", *limited, "--dry-run", "--out", str(record_path)))}
     for rid in ids:
         extra = []
         if rid in faulty or not faulty:
@@ -120,7 +125,7 @@ def _spawn_all(fleet_path: str, ids: list[str], endpoint: str, record_path: Path
                 extra += ["--broadcast-delay-ms", str(delay_ms)]
             if loss:
                 extra += ["--broadcast-loss", str(loss), "--seed", str(seed + ids.index(rid))]
-        procs[f"agent/{rid}"] = _spawn(_cmd("agent", *common, "--dry-run", "--robot", rid,
+        procs[f"agent/{rid}"] = _spawn(_cmd("agent", *limited, "--dry-run", "--robot", rid,
                                             "--duration", str(duration_s), *extra))
     return procs
 
@@ -217,3 +222,46 @@ def _wind_down(procs: dict[str, subprocess.Popen], result: AgentsResult) -> Agen
                 p.kill()
                 p.wait(timeout=5.0)
     return result
+
+
+# ------------------------------------------------------------------ the lab's start
+
+
+def start_lab_agents(session, keys: Keys, ids: list[str], *, wait_s: float | None, lead_s: float = START_LEAD_S,
+                     say=lambda _l: None, interrupted: threading.Event | None = None) -> int | None:
+    """Wait until every robot's agent is up (its liveliness token), saying who is missing
+    each second, then put the start ``lead_s`` ahead: the start instant (wall ns), or None
+    if ``wait_s`` ran out or the wait was interrupted."""
+    alive: set[str] = set()
+    lock, changed = threading.Lock(), threading.Event()
+
+    def on_token(sample):
+        name = str(sample.key_expr)[len(keys.prefix) + len("/alive/"):]
+        with lock:
+            (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(name)
+        changed.set()
+
+    wanted = [f"agent/{rid}" for rid in ids]
+    sub = session.liveliness().declare_subscriber(keys.alive, on_token, history=True)
+    try:
+        give_up = None if wait_s is None else time.monotonic() + wait_s
+        shown = None
+        while True:
+            with lock:
+                missing = [w.split("/", 1)[1] for w in wanted if w not in alive]
+                others = sorted(a for a in alive if not a.startswith("agent/"))
+            if not missing:
+                break
+            if (missing, others) != shown or changed.is_set():
+                shown = (missing, others)
+                say(f"{len(ids) - len(missing)} of {len(ids)} agents up; waiting for {', '.join(missing)}"
+                    + (f" (also up: {', '.join(others)})" if others else ""))
+                changed.clear()
+            if (give_up is not None and time.monotonic() > give_up) or (interrupted and interrupted.is_set()):
+                return None
+            changed.wait(1.0)
+        t0_ns = time.time_ns() + round(lead_s * 1e9)
+        session.put(keys.start, dumps({"t0_ns": t0_ns}))
+        return t0_ns
+    finally:
+        sub.undeclare()

@@ -72,7 +72,7 @@ def update_from_state(view: View, state: dict, now_s: float) -> None:
         rv.pose = (pose.get("x"), pose.get("y"), pose.get("theta"))
         rv.front = (front.get("x"), front.get("y"))
         rv.v, rv.w = r.get("v"), r.get("w")
-        rv.pose_age_s = r.get("pose_age_s", math.nan)  # not in FleetState: shown as —
+        rv.pose_age_s = r.get("pose_age_s", math.nan)  # the telemetry's, beside FleetState
         rv.stopped = bool(r.get("stopped"))
         rv.holds = tuple(r.get("holds") or rv.holds)  # FleetState carries none: the events tell
         rv.tick, rv.seen_s = state.get("tick", -1), now_s

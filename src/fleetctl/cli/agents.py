@@ -1,16 +1,18 @@
 """The distributed run's commands: ``agent``, ``world``, ``poses``, ``record``, ``watch``,
-and the hand-off of ``run --dry-run --agents`` (docs/distributed.md)."""
+``start`` and ``stop``, and the hand-off of ``run --dry-run --agents`` (docs/distributed.md)."""
 
 from __future__ import annotations
 
+import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 import click
 
-from fleetctl.cli.options import duration_option, fleet_option, load
-from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK, Ending
+from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
+from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, Ending
 from fleetctl.session.run import operator_stop
 
 connect_option = click.option(
@@ -38,15 +40,16 @@ def _exit(ending: Ending) -> None:
 @click.option("--seed", type=int, default=None, help="Seed of the injected loss.")
 @click.option("--wait-start", type=click.FloatRange(min=0), default=None,
               help="Give up if no <prefix>/start arrives within this many seconds (default: wait).")
+@limits_option
 def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcast_delay_ms, broadcast_loss, seed,
-          wait_start) -> None:
+          wait_start, limits) -> None:
     """One robot's law, safety gate and link; hears only its neighbours and what it senses."""
     from fleetctl.agents.agent import Agent
     from fleetctl.agents.links import Faults, open_own_link, open_pose_source
     from fleetctl.agents.net import open_session
     from fleetctl.session.clock import MonotonicClock
 
-    fleet, _ = load(fleet_path, None)
+    fleet, _ = load(fleet_path, limits)
     sys.setswitchinterval(0.0005)  # Zenoh's threads share the GIL with the tick
     clock = MonotonicClock()
     session = open_session(fleet.telemetry, connect)
@@ -136,13 +139,14 @@ def poses(fleet_path, connect) -> None:
 @click.option("--idle", type=click.FloatRange(min=0, min_open=True), default=5.0, show_default=True,
               help="End once no tick has arrived for this long, s.")
 @click.option("--dry-run", is_flag=True, help="The poses come from `fleetctl world`: record the robots' true poses.")
-def record(fleet_path, connect, out_path, idle, dry_run) -> None:
+@limits_option
+def record(fleet_path, connect, out_path, idle, dry_run, limits) -> None:
     """Record a distributed run: every agent's rows, broadcasts, delays and events, as one MCAP."""
     from fleetctl.agents.collector import Collector
     from fleetctl.agents.net import open_session
     from fleetctl.sinks.recorder import Recorder, default_path
 
-    fleet, text = load(fleet_path, None)
+    fleet, text = load(fleet_path, limits)
     done = threading.Event()
     session = open_session(fleet.telemetry, connect)
     try:
@@ -182,10 +186,64 @@ def watch(fleet_path, connect, rate, once, for_s) -> None:
         session.close()
 
 
-COMMANDS = (agent, world, poses, record, watch)
+@click.command()
+@fleet_option
+@connect_option
+@click.option("--wait", "wait_s", type=click.FloatRange(min=0), default=None,
+              help="Give up if the agents are not all up within this many seconds (default: wait).")
+@click.option("--lead", "lead_s", type=click.FloatRange(min=0.1), default=0.5, show_default=True,
+              help="The start instant this far ahead of the put, s (every agent ticks on the same grid).")
+def start(fleet_path, connect, wait_s, lead_s) -> None:
+    """Start a lab's agents together: once every robot's agent is up, put <prefix>/start."""
+    from fleetctl.agents.launch import start_lab_agents
+    from fleetctl.agents.net import open_session
+    from fleetctl.agents.wire import Keys
+    from fleetctl.sinks.telemetry import fleet_prefix
+
+    fleet, _ = load(fleet_path, None)
+    keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
+    session = open_session(fleet.telemetry, connect)
+    interrupted = threading.Event()
+    previous = signal.signal(signal.SIGINT, lambda *_: interrupted.set())
+    try:
+        t0_ns = start_lab_agents(session, keys, [r.id for r in fleet.robots], wait_s=wait_s, lead_s=lead_s,
+                                 say=lambda line: click.echo(line, err=True), interrupted=interrupted)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        session.close()
+    if t0_ns is None:
+        click.echo("not started: " + ("interrupted" if interrupted.is_set() else f"the agents were not all up in {wait_s:g} s"),
+                   err=True)
+        sys.exit(EXIT_INTERRUPTED if interrupted.is_set() else EXIT_ERROR)
+    click.echo(f"started {len(fleet.robots)} agents at {t0_ns} (wall ns, {lead_s:g} s after the put)")
+    click.echo(f"to stop every robot: fleetctl stop --fleet {fleet_path}" + "".join(f" --connect {c}" for c in connect))
 
 
-def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, record_path, as_json: bool) -> None:
+@click.command()
+@fleet_option
+@connect_option
+@click.option("--reason", default="operator", show_default=True, help="Recorded with the stop (UTF-8, ≤ 4 KB).")
+def stop(fleet_path, connect, reason) -> None:
+    """Stop every robot of a run, central or distributed: put <prefix>/cmd/stop."""
+    from fleetctl.agents.net import open_session
+    from fleetctl.agents.wire import Keys
+    from fleetctl.sinks.telemetry import fleet_prefix
+
+    fleet, _ = load(fleet_path, None)
+    session = open_session(fleet.telemetry, connect)
+    try:
+        session.put(Keys(fleet_prefix(fleet.telemetry, fleet.name)).stop, reason.encode()[:4096])
+        time.sleep(0.2)  # let the put leave before the session closes
+    finally:
+        session.close()
+    click.echo("stop put on every robot of " + fleet.name)
+
+
+COMMANDS = (agent, world, poses, record, watch, start, stop)
+
+
+def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, record_path, as_json: bool,
+                    limits: tuple[float, float] | None = None) -> None:
     """``run --dry-run --agents``: the same verdict as a central run, from the recording."""
     import json
 
@@ -198,7 +256,7 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
     if fleet.followers == "exact":
         raise click.UsageError("followers: exact couples every follower in one computation: it cannot run as agents")
     record_path = None if record_path is None else Path(record_path)
-    result = run_agents(fleet_path, fleet, duration_s=duration, record_path=record_path,
+    result = run_agents(fleet_path, fleet, duration_s=duration, record_path=record_path, limits=limits,
                         say=lambda line: click.echo(line, err=True))
     try:
         if result.record_path is None or not result.record_path.exists():

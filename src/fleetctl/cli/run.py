@@ -59,7 +59,7 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
 
         if not dry_run:
             raise click.UsageError("--agents runs a distributed dry run: it needs --dry-run (in the lab, start `fleetctl agent` per robot)")
-        return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json,
+        return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json, limits=limits,
                                record_path=None if no_record else (record_path or default_path()))
     holds, table = Holds(), EventTable()
     # keys are read only from a terminal, and only while the wall clock paces the run

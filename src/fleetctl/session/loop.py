@@ -139,6 +139,27 @@ class _StatusView(Mapping):
     def __len__(self) -> int:
         return len(self._ids)
 
+    def __reduce__(self):
+        """Pickled as its arrays and each group's status function, not as objects: a writer
+        in another process builds the statuses it reads (a group whose ``status`` is bound
+        to its links, which cannot cross, is built here)."""
+        built, groups = list(self._objects), {}
+        for k, (group, local) in self._owner.items():
+            make = group.links.status
+            if built[k] is None and getattr(make, "__self__", None) is None:
+                groups.setdefault(id(group), (make, self._arrays[group], []))[2].append((k, local))
+            elif built[k] is None:
+                built[k] = self[self._ids[k]]
+        return _statuses_from, (self._ids, built, list(groups.values()))
+
+
+def _statuses_from(ids, built, groups) -> dict[str, RobotStatus]:
+    """The robot id → status mapping of a pickled :class:`_StatusView`."""
+    for make, arrays, rows in groups:
+        for k, local in rows:
+            built[k] = make(arrays, local)
+    return dict(zip(ids, built))
+
 
 class ControlLoop:
     """Runs one fleet on one pose source and one link per robot, at ``fleet.rate_hz``."""

@@ -70,7 +70,8 @@ def pack(rec: TickRecord, status: bool, dropped: int) -> bytes:
     flags = np.concatenate((rec.pose_valid, rec.saturated, rec.stopped, body_valid)).astype(np.uint8)
     head = None if frame is None else (frame.capture_ns, frame.receive_ns, frame.frame_number, dict(frame.latency),
                                        names)
-    statuses = (dict(rec.link_status), dict(rec.source_status)) if status else None
+    # a loop's status view pickles as its arrays: the statuses are built in the child
+    statuses = (rec.link_status, dict(rec.source_status)) if status else None
     return pickle.dumps(("tick", (rec.tick, rec.t_ns, rec.now_ns, dropped), doubles.tobytes(), flags.tobytes(), head,
                          rec.send_failed, statuses), protocol=pickle.HIGHEST_PROTOCOL)
 

@@ -74,6 +74,7 @@ FLEET_STATE_SCHEMA = {
     "properties": {
         "t": {"type": "number", "description": "s since start"},
         "tick": {"type": "integer", "minimum": 0},
+        "lateness_s": {**_NUM, "description": "telemetry only: how late the tick started, s"},
         "reference": {
             "type": "object",
             "description": "m(t) (m) and its velocity (m/s), control frame",
@@ -106,6 +107,7 @@ FLEET_STATE_SCHEMA = {
                     "w": {**_NUM, "description": "rad/s"},
                     "saturated": {"type": "boolean"},
                     "stopped": {"type": "boolean"},
+                    "pose_age_s": {**_NUM, "description": "telemetry only: s since the pose was measured"},
                 },
             },
         },

@@ -19,11 +19,13 @@ authentication and access control apply as Zenoh documents them (docs/distribute
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import structlog
 import zenoh
 
@@ -33,6 +35,16 @@ from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
 from fleetctl.sinks.state import fleet_state
 
 log = structlog.get_logger(__name__)
+
+
+def telemetry_state(record: TickRecord, info: RunInfo) -> dict:
+    """The FleetState of a tick with what a live view shows beside it: the tick's lateness
+    and each robot's pose age (s; null when never seen)."""
+    msg = fleet_state(record, info)
+    msg["lateness_s"] = float(record.lateness_s)
+    for robot, age in zip(msg["robots"], np.asarray(record.pose_age_s, dtype=float).tolist()):
+        robot["pose_age_s"] = age if math.isfinite(age) else None
+    return msg
 
 #: Largest payload read from a command other than a stop (a stop acts on any size), bytes.
 MAX_COMMAND_BYTES = 4096
@@ -210,7 +222,7 @@ class ZenohTelemetry(Sink):
         if record.t_ns < self._next_state_ns:
             return
         self._next_state_ns = record.t_ns + int(1e9 / self.cfg.state_rate_hz)
-        self._state.put(json.dumps(fleet_state(record, self._info)))
+        self._state.put(json.dumps(telemetry_state(record, self._info)))
         self.published += 1
 
     def on_event(self, event: Event) -> None:

@@ -92,6 +92,7 @@ class Verdict:
     events: list[dict] = field(default_factory=list)
     holds: int = 0  # episodes with a robot stopped or the fleet held
     recovery_excused_s: float = 0.0  # s after the transient not judged: recovering from a hold
+    final_in_recovery: bool = False  # the run ended while recovering from a hold: its final errors are not judged
 
     @property
     def ok(self) -> bool:
@@ -225,6 +226,7 @@ class Metrics(Sink):
         )
         v.events = list(self._events)
         v.holds, v.recovery_excused_s = self.holds, self.excused_s
+        v.final_in_recovery = self.any_after and self.t_last < self.judge_from
         v.claims = self._claims(v, self.nu_ok)
         return v
 
@@ -238,25 +240,28 @@ class Metrics(Sink):
         since = [s for s in v.followers_inside_since.values()]
         entered = max((s for s in since if s is not None), default=0.0)
         contained = all(v.followers_inside_at_end.values()) and all(s is not None and s < tr for s in since)
+        # a run that ends while recovering from a hold: its final errors are shown, not judged
+        judged_final = 0.0 if v.final_in_recovery else 1.0
+        final = " final (in recovery from a hold: not judged)" if v.final_in_recovery else " final"
         cont_tol = c.containment_m
-        cont_err = max(v.containment_max_after, v.containment_final)
+        cont_err = max(v.containment_max_after, v.containment_final * judged_final)
         close = cont_tol is None or not v.followers_inside_since or cont_err < cont_tol
         error_note = "" if cont_tol is None or not v.followers_inside_since else (
-            f"; error {v.containment_max_after:.2e} m max for t ≥ {tr:g} s, {v.containment_final:.2e} m final"
+            f"; error {v.containment_max_after:.2e} m max for t ≥ {tr:g} s, {v.containment_final:.2e} m{final}"
             f" ({'<' if close else '≥'} {cont_tol:g} m)")
-        track_ok = v.tracking_max_after < c.tracking_m and v.tracking_final < c.tracking_m
-        form_ok = form_after < c.formation_m and form_final < c.formation_m
+        track_ok = v.tracking_max_after < c.tracking_m and v.tracking_final * judged_final < c.tracking_m
+        form_ok = form_after < c.formation_m and form_final * judged_final < c.formation_m
         out = [
             Claim(
                 "tracking",
                 track_ok,
                 f"main leader error {v.tracking_max_after:.2e} m max for t ≥ {tr:g} s{excused}, "
-                f"{v.tracking_final:.2e} m final " + _tolerance(track_ok, c.tracking_m, "tracking_m"),
+                f"{v.tracking_final:.2e} m{final} " + _tolerance(track_ok, c.tracking_m, "tracking_m"),
             ),
             Claim(
                 "formation",
                 form_ok,
-                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s{excused}, {form_final:.2e} m final "
+                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s{excused}, {form_final:.2e} m{final} "
                 + _tolerance(form_ok, c.formation_m, "formation_m"),
             ),
             Claim(
