@@ -39,8 +39,8 @@ import structlog
 
 from fleetctl.errors import FleetError
 from fleetctl.reasons import Ending
-from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
-from fleetctl.sinks.worker import Work, WorkerStats, runs_ahead
+from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.sinks.worker import HandOverSink, Work, runs_ahead
 from fleetctl.types import BodyArrays, PoseFrame
 
 log = structlog.get_logger(__name__)
@@ -108,38 +108,23 @@ def unpack(n: int, ints: tuple, doubles: bytes, flags: bytes, head: Any, send_fa
 # ------------------------------------------------------------------ the loop's side
 
 
-class ChildSink(Sink):
-    """Base of a sink working in a child process: ``_work`` (a picklable module-level
-    function) returns its :class:`Work` there; ``_schedule`` says when statuses go along.
-
-    :param queue_size: ticks the loop may hand over before the child catches up.
-    :param when_full: ``drop``, ``wait`` or ``auto`` (see :class:`~fleetctl.sinks.worker.QueuedSink`).
-    """
+class ChildSink(HandOverSink):
+    """Base of a sink working in a child process: ``_work_args`` names the module-level
+    function that opens its :class:`Work` there; ``_status_due`` says when a tick's link
+    statuses go along (queue and drops: :class:`~fleetctl.sinks.worker.HandOverSink`)."""
 
     thread_name = "fleetctl-child"
-    needs_distances = False
     batch_s = 0.05
     start_timeout_s = 60.0
 
     def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
-        if when_full not in ("auto", "drop", "wait"):
-            raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
-        self.queue_size, self.when_full = queue_size, when_full
-        self.stats = WorkerStats()
+        super().__init__(queue_size, when_full)
         self._items: deque[bytes] = deque()
         self._ticks = 0
         self._origin: tuple[int, int] | None = None
         self._process: Any = None
         self._sender: threading.Thread | None = None
         self._stopping = threading.Event()
-
-    @property
-    def dropped(self) -> int:
-        return self.stats.dropped
-
-    @property
-    def written(self) -> int:
-        return self.stats.written
 
     def _work_args(self, info: RunInfo) -> tuple:
         """(module-level function, its arguments): called in the child, returns the Work."""
@@ -163,7 +148,7 @@ class ChildSink(Sink):
             self._conn.send(self._work_args(info))
             answer = self._replies.recv() if self._replies.poll(self.start_timeout_s) else ("failed", "no answer")
         except (EOFError, OSError):
-            answer = ("failed", f"its process ended at start (exit {self._process.wait(5.0)})")
+            answer = ("failed", f"its process ended at start (exit {self._process.poll()})")
         if answer[0] != "ready":
             self._close()
             raise FleetError(f"{self.thread_name}: {answer[1]}")

@@ -66,8 +66,8 @@ class Work:
     def finish(self, reason: str, cpu_s: float) -> None: ...
 
 
-class QueuedSink(Sink):
-    """Base of the recorder and the live view: ``_open`` returns the :class:`Work`.
+class HandOverSink(Sink):
+    """A sink that hands each tick over to work done elsewhere (a thread, a process).
 
     :param queue_size: records the loop may hand over before the worker catches up.
     :param when_full: ``drop`` the record (and count it), ``wait`` for room, or ``auto``:
@@ -75,21 +75,14 @@ class QueuedSink(Sink):
         ahead of it (a simulated dry run).
     """
 
-    thread_name = "fleetctl-worker"
-    #: The loop need not compute all-pairs distances for this sink: its thread does, when it needs them.
+    #: The loop need not compute all-pairs distances for this sink: its worker does, when it needs them.
     needs_distances = False
 
     def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
         if when_full not in ("auto", "drop", "wait"):
             raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
-        self.when_full = when_full
+        self.queue_size, self.when_full = queue_size, when_full
         self.stats = WorkerStats()
-        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
-        self._overflow: deque = deque()  # events are never dropped: they wait here
-        self._thread: threading.Thread | None = None
-        self._ticks = 0  # ticks handed over so far, to stamp events with their tick
-        self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
-        self._period_ns = 0
 
     @property
     def dropped(self) -> int:
@@ -98,6 +91,22 @@ class QueuedSink(Sink):
     @property
     def written(self) -> int:
         return self.stats.written
+
+
+class QueuedSink(HandOverSink):
+    """Base of the recorder's thread form and the live view: ``_open`` returns the
+    :class:`Work`, done on a thread of this process (see :class:`HandOverSink`)."""
+
+    thread_name = "fleetctl-worker"
+
+    def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
+        super().__init__(queue_size, when_full)
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
+        self._overflow: deque = deque()  # events are never dropped: they wait here
+        self._thread: threading.Thread | None = None
+        self._ticks = 0  # ticks handed over so far, to stamp events with their tick
+        self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
+        self._period_ns = 0
 
     def _open(self, info: RunInfo) -> Work:
         raise NotImplementedError
