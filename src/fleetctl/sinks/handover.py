@@ -40,6 +40,7 @@ import structlog
 from fleetctl.errors import FleetError
 from fleetctl.reasons import Ending
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.sinks.messages import body_arrays
 from fleetctl.sinks.worker import HandOverSink, Work, runs_ahead
 from fleetctl.types import BodyArrays, PoseFrame
 
@@ -57,13 +58,8 @@ def pack(rec: TickRecord, status: bool, dropped: int) -> bytes:
     frame = rec.frame
     names, body_pose, body_valid = (), np.zeros((0, 3)), np.zeros(0, dtype=bool)
     if frame is not None:
-        arrays = getattr(frame.bodies, "arrays", None)
-        if arrays is not None:
-            names, body_pose, body_valid = arrays()
-        else:
-            names = tuple(frame.bodies)
-            body_pose = np.array([(b.x, b.y, b.theta) for b in frame.bodies.values()], dtype=float).reshape(-1, 3)
-            body_valid = np.fromiter((b.valid for b in frame.bodies.values()), bool, len(names))
+        names = tuple(frame.bodies)
+        body_pose, body_valid = body_arrays(frame.bodies)
     doubles = np.concatenate(((rec.t, rec.lateness_s, rec.compute_s), rec.ref_p[:2], rec.ref_v[:2], rec.pose.ravel(),
                               *(getattr(rec, k).ravel() for k in _XY), rec.v, rec.w, rec.pose_age_s,
                               np.ravel(body_pose)))
