@@ -8,16 +8,18 @@ interpreter, a core and warm caches to itself. What crosses:
 - the loop (:meth:`ChildSink.on_tick`): a tick's arrays packed into one buffer of doubles
   and one of flags, with its integers, frame and, when due, the link statuses (pickled),
   appended to a bounded queue: a few µs, no system call;
-- a sender thread: every ``batch_s`` (50 ms), everything queued, in one pipe write (its
-  system call releases the interpreter lock);
+- a sender thread: every ``batch_s`` (0.25 s), everything queued, in one pipe write (its
+  system call releases the interpreter lock). The child then works through a batch with
+  warm caches: measured in a 100 Hz run, a batch every 0.25 s costs the child half the
+  CPU of one every 50 ms (220 against 420 µs a tick), each wake paying a cold start;
 - the child: unpacks each tick into a :class:`TickRecord` and hands it to the
   :class:`~fleetctl.sinks.worker.Work`, then reports its CPU time and counts at the end.
 
 A full queue drops the tick and counts it (events are never dropped); a simulated clock
 running ahead waits for room instead, as :class:`~fleetctl.sinks.worker.QueuedSink`. If the
 loop's process dies, the child reads to the end of the pipe and finishes its work (a
-recording is closed properly); a Ctrl-C reaches the child too, which ignores it and
-finishes after the loop's last tick.
+recording is closed properly). The child runs in a session of its own: a Ctrl-C at the
+terminal reaches only the loop's process, whose stop ends the child after the last tick.
 """
 
 from __future__ import annotations
@@ -110,7 +112,7 @@ class ChildSink(HandOverSink):
     statuses go along (queue and drops: :class:`~fleetctl.sinks.worker.HandOverSink`)."""
 
     thread_name = "fleetctl-child"
-    batch_s = 0.05
+    batch_s = 0.25  # at most this much is lost with the run's process and its writer both killed
     start_timeout_s = 60.0
 
     def __init__(self, queue_size: int = 4096, when_full: str = "auto"):
