@@ -43,7 +43,7 @@ from fleetctl.errors import FleetError
 from fleetctl.reasons import Ending
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
 from fleetctl.sinks.messages import body_arrays
-from fleetctl.sinks.worker import HandOverSink, Work, runs_ahead
+from fleetctl.sinks.worker import HandOverSink, Work
 from fleetctl.types import BodyArrays, PoseFrame
 
 log = structlog.get_logger(__name__)
@@ -119,7 +119,6 @@ class ChildSink(HandOverSink):
         super().__init__(queue_size, when_full)
         self._items: deque[bytes] = deque()
         self._ticks = 0
-        self._origin: tuple[int, int] | None = None
         self._process: Any = None
         self._sender: threading.Thread | None = None
         self._stopping = threading.Event()
@@ -170,15 +169,14 @@ class ChildSink(HandOverSink):
         if not self._sender.is_alive():  # the child is gone: count, never wait
             self.stats.dropped += 1
             return
-        if self._origin is None:
-            self._origin = (record.now_ns, time.monotonic_ns())
+        self._note_origin(record.now_ns)
         if len(self._items) >= self.queue_size and not self._wait_for_room(record.now_ns):
             self.stats.dropped += 1
             return
         self._items.append(pack(record, self._status_due(record), self.stats.dropped))
 
     def _wait_for_room(self, now_ns: int, timeout_s: float = 10.0) -> bool:
-        ahead = runs_ahead(self._origin, now_ns) if self.when_full == "auto" else self.when_full == "wait"
+        ahead = self._may_wait(now_ns)
         deadline = time.monotonic() + timeout_s
         while ahead and len(self._items) >= self.queue_size and time.monotonic() < deadline:
             time.sleep(0.001)

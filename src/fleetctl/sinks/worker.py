@@ -83,6 +83,7 @@ class HandOverSink(Sink):
             raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
         self.queue_size, self.when_full = queue_size, when_full
         self.stats = WorkerStats()
+        self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
 
     @property
     def dropped(self) -> int:
@@ -91,6 +92,16 @@ class HandOverSink(Sink):
     @property
     def written(self) -> int:
         return self.stats.written
+
+    def _note_origin(self, now_ns: int) -> None:
+        if self._origin is None:
+            self._origin = (now_ns, time.monotonic_ns())
+
+    def _may_wait(self, now_ns: int) -> bool:
+        """Whether a full queue waits for room (``when_full``) rather than drop."""
+        if self.when_full != "auto":
+            return self.when_full == "wait"
+        return runs_ahead(self._origin, now_ns)
 
 
 class QueuedSink(HandOverSink):
@@ -105,7 +116,6 @@ class QueuedSink(HandOverSink):
         self._overflow: deque = deque()  # events are never dropped: they wait here
         self._thread: threading.Thread | None = None
         self._ticks = 0  # ticks handed over so far, to stamp events with their tick
-        self._origin: tuple[int, int] | None = None  # (clock ns, wall ns) of the first tick
         self._period_ns = 0
 
     def _open(self, info: RunInfo) -> Work:
@@ -123,18 +133,12 @@ class QueuedSink(HandOverSink):
         """Hand the record over: O(1); a full queue drops it (see ``when_full``)."""
         item = ("tick", record, self._ticks)
         self._ticks += 1
-        if self._origin is None:
-            self._origin = (record.now_ns, time.monotonic_ns())
+        self._note_origin(record.now_ns)
         try:
             self._queue.put_nowait(item)
         except queue.Full:
             if not (self._may_wait(record.now_ns) and self._wait_put(item)):
                 self.stats.dropped += 1
-
-    def _may_wait(self, now_ns: int) -> bool:
-        if self.when_full != "auto":
-            return self.when_full == "wait"
-        return runs_ahead(self._origin, now_ns)
 
     def _wait_put(self, item: tuple, timeout_s: float = 10.0) -> bool:
         try:
