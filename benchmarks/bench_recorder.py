@@ -136,6 +136,10 @@ class _FormerWork(Work):
             for topic, message in _former_visual(t, self.info, rec):
                 self._add(topic, t, message)
 
+    def ticks(self, batch, visual, status) -> None:
+        for i, view in enumerate(np.broadcast_to(visual, batch.k)):
+            self.tick(batch.record(i), bool(view))
+
     def idle(self) -> None:
         self.writer.flush()
 

@@ -36,6 +36,7 @@ from fleetctl.sinks.channels import (
     StateEncoder,
     pose_frame_message,
 )
+from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.recorder import CHANNELS, Recorder, ThreadRecorder
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state
 
@@ -147,8 +148,9 @@ def test_transforms_encoded_from_layouts_are_what_the_sdk_encodes(short_run, t_n
     sdk_front = PosesInFrame(timestamp=stamp, frame_id="world", poses=[
         Pose(position=Vector3(x=f[0], y=f[1], z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=math.sin(h), w=math.cos(h)))
         for f, h in zip(rec.front, half)])
-    for name, mine, theirs in (("foxglove.FrameTransforms", ours.frame_transforms(t_ns, rec.pose), sdk_tf),
-                               ("foxglove.PosesInFrame", ours.poses_in_frame(t_ns, rec.front, rec.pose[:, 2]), sdk_front)):
+    (tf,) = ours.frame_transforms([t_ns], rec.pose[None])
+    (front,) = ours.poses_in_frame([t_ns], rec.front[None], rec.pose[None, :, 2])
+    for name, mine, theirs in (("foxglove.FrameTransforms", tf, sdk_tf), ("foxglove.PosesInFrame", front, sdk_front)):
         schema = Schema(type(theirs).get_schema().data)
         a, b = schema.decode(name, mine), schema.decode(name, theirs.encode())
         for m in (a, b):  # a zero timestamp field is left out by the SDK
@@ -202,7 +204,11 @@ def test_the_state_message_holds_what_fleet_state_holds(short_run):
     """Decoded with a reader written from the protobuf encoding: the documented
     FleetState, every double the loop had (NaN and infinities as they were)."""
     info, records = short_run
-    encode, schema = StateEncoder(info), Schema(protobuf.descriptor_set())
+    state, schema = StateEncoder(info), Schema(protobuf.descriptor_set())
+
+    def encode(rec):
+        return state.many(TickBatch.of([rec]))[0]
+
     for rec in records[::7]:
         assert _bits(schema.decode("fleetctl.FleetState", encode(rec))) == _bits(fleet_state(rec, info))
     odd = records[3]
@@ -226,16 +232,17 @@ def test_the_per_tick_encoders_round_trip_every_float_bit_for_bit(short_run):
         scale = 10.0 ** rng.uniform(-300, 300, size=rec.pose.shape)
         rec = dataclasses.replace(rec, pose=rng.standard_normal(rec.pose.shape) * scale, lateness_s=rng.random() * 1e-7,
                                   send_failed=("R2", "R7"))
-        msg = schema.decode("fleetctl.FleetState", state(rec))
+        (state_msg,), (frame_msg,), (timing_msg,) = (e.many(TickBatch.of([rec], 3)) for e in (state, frame, timing))
+        msg = schema.decode("fleetctl.FleetState", state_msg)
         got = np.array([[r["pose"]["x"], r["pose"]["y"], r["pose"]["theta"]] for r in msg["robots"]])
         assert got.tobytes() == rec.pose.tobytes()
-        assert schema.decode("fleetctl.LoopTiming", timing(rec, 3)) == {
+        assert schema.decode("fleetctl.LoopTiming", timing_msg) == {
             "tick": rec.tick, "t_ns": rec.t_ns, "now_ns": rec.now_ns, "lateness_s": rec.lateness_s,
             "compute_s": rec.compute_s, "dropped": 3, "send_failed": ["R2", "R7"]}
-        decoded = schema.decode("fleetctl.PoseFrame", frame(rec.tick, rec.frame))
+        decoded = schema.decode("fleetctl.PoseFrame", frame_msg)
         decoded["latency"] = {e["key"]: e["value"] for e in decoded.get("latency", [])}  # a map: its entries
         assert decoded == pose_frame_message(rec.tick, rec.frame)
-        json.loads(metrics(rec))
+        json.loads(metrics.many(TickBatch.of([rec]))[0])
 
 
 def test_the_library_reader_and_the_written_out_reader_agree(recorded):
@@ -446,14 +453,14 @@ def test_a_full_hand_over_queue_drops_and_counts_ticks_and_the_file_says_so(tmp_
 def blocked_writer(monkeypatch):
     """The writer thread stops at its first tick until ``release`` is set."""
     entered, release = threading.Event(), threading.Event()
-    original = recording._Session.tick
+    original = recording._Session.ticks
 
-    def tick(self, rec, **options):
+    def ticks(self, *args):
         entered.set()
         release.wait(10.0)
-        original(self, rec, **options)
+        original(self, *args)
 
-    monkeypatch.setattr(recording._Session, "tick", tick)
+    monkeypatch.setattr(recording._Session, "ticks", ticks)
     yield entered, release
     release.set()
 
@@ -570,14 +577,84 @@ def _leaves(node):
         yield from _leaves(node["second"])
 
 
-def test_metrics_are_computed_off_the_loop_when_the_loop_skips_distances(short_run):
+def test_metrics_are_computed_off_the_loop_as_the_loop_computes_distances(short_run):
     from fleetctl.sinks.channels import MetricsEncoder
 
     info, records = short_run
+    assert Recorder.needs_distances is False
+    n, (rows, cols) = len(info.ids), np.triu_indices(len(info.ids), 1)
+    for rec, text in zip(records, MetricsEncoder(info).many(TickBatch.of(records))):
+        message = json.loads(text)
+        square = np.full((n, n), np.inf)
+        square[rows, cols] = square[cols, rows] = rec.distances  # as the loop computed them
+        assert message["min_distance"] == pytest.approx(rec.distances.min(), abs=1e-12)
+        assert [r["nearest"] for r in message["robots"]] == pytest.approx(square.min(axis=1), abs=1e-12)
+        k = int(np.argmin(rec.distances))
+        assert message["min_pair"] == f"{info.ids[rows[k]]}–{info.ids[cols[k]]}"
+
+
+def test_a_batch_encodes_each_tick_as_the_tick_alone(short_run):
+    """The writer process encodes runs of ticks at once: the same bytes as one by one."""
+    from fleetctl.sinks.channels import MetricsEncoder, PoseFrameEncoder, TimingEncoder
+
+    info, records = short_run
+    for make in (lambda: StateEncoder(info), PoseFrameEncoder, TimingEncoder, lambda: MetricsEncoder(info)):
+        together, alone = make().many(TickBatch.of(records[:40])), make()
+        assert together == [alone.many(TickBatch.of([rec]))[0] for rec in records[:40]]
+    batch = TickBatch.of(records[:40])
+    assert [r.tick for r in (batch.select([3, 17]).record(i) for i in range(2))] == [records[3].tick, records[17].tick]
+
+
+@pytest.mark.parametrize("t_ns", [0, 999, 10**9, 123_456_789_012_345])
+def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns):
+    """The hull, the targets and m(t), against the SDK's own message: every timestamp
+    length, a polygon hull, and leaders on a line (drawn as a strip through them)."""
+    from foxglove.messages import (
+        Color,
+        LinePrimitive,
+        LinePrimitiveLineType,
+        Point3,
+        Pose,
+        Quaternion,
+        SceneEntity,
+        SceneUpdate,
+        SpherePrimitive,
+        Timestamp,
+        Vector3,
+    )
+
+    from fleetctl.sinks.foxglove import ROLE_COLORS, SceneLayouts, convex_outline
+
+    info, records = short_run
     rec = records[-1]
-    encode = MetricsEncoder(info)
-    assert Recorder.needs_distances is False and rec.distances is not None
-    assert encode(dataclasses.replace(rec, distances=None)) == encode(rec)
+    leaders = [k for k, r in enumerate(info.roles) if r != "follower"]
+    on_a_line = rec.front.copy()
+    on_a_line[leaders] = [[0.1 * k, 0.2 * k] for k in range(len(leaders))]
+    stamp = Timestamp(*divmod(t_ns, 10**9))
+
+    def at(x, y):
+        return Pose(position=Vector3(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
+
+    def sdk_scene(front):
+        hull, loop = convex_outline(front[leaders])
+        kind = LinePrimitiveLineType.LineLoop if loop else LinePrimitiveLineType.LineStrip
+        line = LinePrimitive(type=kind, pose=at(0.0, 0.0), thickness=0.02, color=Color(r=0.95, g=0.55, b=0.1, a=1.0),
+                             points=[Point3(x=x, y=y, z=0.0) for x, y in hull])
+        spheres = [SpherePrimitive(pose=at(x, y), size=Vector3(x=0.05, y=0.05, z=0.05),
+                                   color=Color(r=ROLE_COLORS[r][0], g=ROLE_COLORS[r][1], b=ROLE_COLORS[r][2], a=0.8))
+                   for (x, y), r in zip(rec.target, info.roles)]
+        ref = SpherePrimitive(pose=at(*rec.ref_p[:2]), size=Vector3(x=0.08, y=0.08, z=0.08),
+                              color=Color(r=0.1, g=0.8, b=0.2, a=1.0))
+        return SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id="world", id=i, **kw) for i, kw in (
+            ("leaders_hull", {"lines": [line]}), ("targets", {"spheres": spheres}), ("reference", {"spheres": [ref]}))])
+
+    schema, ours = SceneUpdate.get_schema(), SceneLayouts(info.roles)
+    strict, decode = Schema(schema.data), protobuf.reader(schema.name, schema.data)  # decode: every field, defaults too
+    for front, kind in ((rec.front, 1), (on_a_line, 0)):
+        mine = ours.scene_update(t_ns, front, rec.target, rec.ref_p)
+        strict.decode(schema.name, mine)
+        assert decode(mine) == decode(sdk_scene(front).encode())
+        assert decode(mine)["entities"][0]["lines"][0]["type"] == kind
 
 
 # ---------------------------------------------------------------- the hand-over to the writer process
@@ -586,12 +663,13 @@ def test_metrics_are_computed_off_the_loop_when_the_loop_skips_distances(short_r
 def test_a_tick_crosses_to_the_writer_process_as_the_loop_had_it(short_run):
     import pickle
 
-    from fleetctl.sinks.handover import pack, unpack
+    from fleetctl.sinks.packed import pack
 
     info, records = short_run
+    n = len(info.ids)
     for rec in records[::13]:
         item = pickle.loads(pack(rec, status=True, dropped=2))
-        again = unpack(len(info.ids), *item[1:])
+        again = TickBatch(n, [item[1:]]).record(0)
         for name in ("pose", "pose_valid", "pose_age_s", "front", "target", "nominal", "repulsive", "u", "v", "w",
                      "saturated", "stopped", "ref_p", "ref_v"):
             assert np.array_equal(getattr(again, name), np.asarray(getattr(rec, name)), equal_nan=True), name
@@ -601,4 +679,4 @@ def test_a_tick_crosses_to_the_writer_process_as_the_loop_had_it(short_run):
         assert (again.frame.capture_ns, again.frame.receive_ns) == (rec.frame.capture_ns, rec.frame.receive_ns)
         assert again.link_status == dict(rec.link_status)  # the loop's status view, built in the child
         assert again.source_status == rec.source_status and item[1][3] == 2
-    assert unpack(len(info.ids), *pickle.loads(pack(records[0], status=False, dropped=0))[1:]).link_status == {}
+    assert TickBatch(n, [pickle.loads(pack(records[0], status=False, dropped=0))[1:]]).record(0).link_status == {}

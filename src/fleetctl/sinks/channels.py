@@ -37,7 +37,7 @@ from typing import Any
 
 import foxglove
 import numpy as np
-from foxglove.messages import FrameTransforms, PosesInFrame
+from foxglove.messages import FrameTransforms, PosesInFrame, SceneUpdate
 
 from fleetctl.control.reference import trajectory_point
 from fleetctl.sinks import foxglove as fox
@@ -51,6 +51,7 @@ from fleetctl.sinks.messages import (  # noqa: F401  (the encoders are the chann
     pose_frame_message,
     status_message,
 )
+from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import descriptor_set
 from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     CHANNELS,
@@ -76,7 +77,7 @@ from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
 )
 
 #: Foxglove channels whose messages are encoded here, from fixed layouts, with the SDK's schema.
-ENCODED_HERE = {TF_TOPIC: FrameTransforms, FRONT_TOPIC: PosesInFrame}
+ENCODED_HERE = {TF_TOPIC: FrameTransforms, FRONT_TOPIC: PosesInFrame, SCENE_TOPIC: SceneUpdate}
 
 
 def _every(rate_hz: float, target_hz: float) -> int:
@@ -143,6 +144,7 @@ class FleetChannels:
         self.timing = TimingEncoder()
         self.metrics = MetricsEncoder(info)
         self.transforms = fox.TransformLayouts(info.ids)
+        self.scene = fox.SceneLayouts(info.roles)
         self.written = 0
         self.stopped: tuple | None = None  # the robots as last drawn
         self.robots_msg: Any = None
@@ -159,50 +161,71 @@ class FleetChannels:
         self.channels[topic].log(message, log_time=max(0, int(t_ns)))
         self.written += 1
 
+    def _log_each(self, topic: str, stamps: list[int], messages: Any) -> None:
+        """One encoded message per tick, each at its tick's time (straight to the SDK's
+        channel below its Python wrapper, which only checks the type: bytes)."""
+        log = self.channels[topic].base.log
+        for t_ns, message in zip(stamps, messages, strict=True):
+            log(message, max(0, t_ns), None)
+        self.written += len(stamps)
+
     def tick(self, rec: TickRecord, visual: bool = True, dropped: int = 0, status: bool | None = None) -> None:
         """Log a tick's messages; ``visual`` False skips the Foxglove view (when behind);
         ``status``: whether the tick's status is due, as the loop's side decided it (None:
         decide here, see :class:`StatusSchedule`)."""
+        self.ticks(TickBatch.of([rec], dropped), visual, (status,))
+
+    def ticks(self, batch: TickBatch, visual: Any = True, status: Any = None) -> None:
+        """Log the messages of a batch of ticks: the per-tick channels for all of them at
+        once, the rest tick by tick. ``visual`` and ``status`` as for :meth:`tick`, one or
+        one per tick (``status`` None: each decided here)."""
+        k, ints = batch.k, batch.ints
+        visual = np.broadcast_to(visual, k)
+        status = (None,) * k if status is None else status
         if self.t0_ns is None:
-            self.t0_ns = rec.t_ns  # the loop's start: tick 0's deadline
+            self.t0_ns = int(ints[0, 1])  # the loop's start: tick 0's deadline
             for event, tick in self.pending:
                 self._event(event, tick, self.t0_ns)
             self.pending.clear()
-        t = rec.t_ns
+        stamps = ints[:, 1].tolist()
         if self._wants(STATE_TOPIC):
-            self._log(STATE_TOPIC, t, self.state(rec))
-        if rec.frame is not None and self._wants(POSES_TOPIC):
-            self._log(POSES_TOPIC, t, self.frame(rec.tick, rec.frame))
+            self._log_each(STATE_TOPIC, stamps, self.state.many(batch))
+        if batch.heads[0] is not None and self._wants(POSES_TOPIC):
+            self._log_each(POSES_TOPIC, stamps, self.frame.many(batch))
         if self._wants(TIMING_TOPIC):
-            self._log(TIMING_TOPIC, t, self.timing(rec, dropped))
-        self._status(rec, status)
-        if visual and self.visual_every and rec.tick % self.visual_every == 0:
-            self._visual(rec)
-        if visual:
-            self._scene_constants(rec)
-        self._note_drops(t, dropped)
+            self._log_each(TIMING_TOPIC, stamps, self.timing.many(batch))
+        stopped, every, views = batch.column("stopped"), self.visual_every, []
+        for i, (tick, t, dropped) in enumerate(ints[:, [0, 1, 3]].tolist()):
+            if visual[i] and every and tick % every == 0:
+                views.append(i)
+            due = self.status.due(batch.record(i)) if status[i] is None else status[i]
+            if due and self._wants(STATUS_TOPIC):
+                self._log(STATUS_TOPIC, t, dumps(status_message(batch.record(i))))
+            if visual[i]:
+                self._scene_constants(tick, t, stopped[i])
+            self._note_drops(t, dropped)
+        if views:
+            self._visual(batch.select(views))
 
-    def _status(self, rec: TickRecord, due: bool | None) -> None:
-        if (self.status.due(rec) if due is None else due) and self._wants(STATUS_TOPIC):
-            self._log(STATUS_TOPIC, rec.t_ns, dumps(status_message(rec)))
-
-    def _visual(self, rec: TickRecord) -> None:
-        info, t = self.info, rec.t_ns
+    def _visual(self, batch: TickBatch) -> None:
+        """The Foxglove view and the metrics of a batch's decimated ticks."""
+        stamps, pose, front = batch.ints[:, 1].tolist(), batch.column("pose"), batch.column("front")
         if self._wants(TF_TOPIC):
-            self._log(TF_TOPIC, t, self.transforms.frame_transforms(t, rec.pose))
+            self._log_each(TF_TOPIC, stamps, self.transforms.frame_transforms(stamps, pose))
         if self._wants(FRONT_TOPIC):
-            self._log(FRONT_TOPIC, t, self.transforms.poses_in_frame(t, rec.front, rec.pose[:, 2]))
+            self._log_each(FRONT_TOPIC, stamps, self.transforms.poses_in_frame(stamps, front, pose[..., 2]))
         if self._wants(SCENE_TOPIC):
-            self._log(SCENE_TOPIC, t, fox.scene_update(t, info.roles, rec.front, rec.target, rec.ref_p))
+            scenes = map(self.scene.scene_update, stamps, front, batch.column("target"), batch.column("ref_p"))
+            self._log_each(SCENE_TOPIC, stamps, scenes)
         if self._wants(METRICS_TOPIC):
-            self._log(METRICS_TOPIC, t, self.metrics(rec))
+            self._log_each(METRICS_TOPIC, stamps, self.metrics.many(batch))
 
-    def _scene_constants(self, rec: TickRecord) -> None:
+    def _scene_constants(self, tick: int, t: int, stopped: np.ndarray) -> None:
         """The robots (frame-locked: redrawn when one stops or resumes) and the planned
         reference path, sent again every second so that a seek or a late viewer finds them."""
-        t, info = rec.t_ns, self.info
-        stopped = tuple(np.asarray(rec.stopped, dtype=bool).tolist())
-        scheduled = self.reference_every and rec.tick % self.reference_every == 0
+        info = self.info
+        stopped = tuple(stopped.tolist())
+        scheduled = self.reference_every and tick % self.reference_every == 0
         if stopped != self.stopped:
             self.stopped = stopped
             self.robots_msg = fox.robots_update(t, info.ids, info.roles, self.l, stopped)

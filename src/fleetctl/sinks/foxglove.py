@@ -26,7 +26,6 @@ from foxglove.messages import (
     Quaternion,
     SceneEntity,
     SceneUpdate,
-    SpherePrimitive,
     TextPrimitive,
     Timestamp,
     Vector3,
@@ -46,8 +45,7 @@ _STOPPED = (0.5, 0.5, 0.5)
 _LOG_LEVELS = {"debug": LogLevel.Debug, "info": LogLevel.Info, "warning": LogLevel.Warning, "warn": LogLevel.Warning,
                "error": LogLevel.Error, "critical": LogLevel.Fatal, "fatal": LogLevel.Fatal}
 _IDENTITY = Quaternion(x=0.0, y=0.0, z=0.0, w=1.0)
-_TARGET_SIZE = Vector3(x=0.05, y=0.05, z=0.05)
-_TARGET_COLORS = {r: Color(r=c[0], g=c[1], b=c[2], a=0.8) for r, c in ROLE_COLORS.items()}
+_TARGET_SIZE_M = 0.05  # the diameter of a target's sphere
 
 
 def timestamp(t_ns: int) -> Timestamp:
@@ -114,24 +112,6 @@ def robots_update(t_ns: int, ids: Sequence[str], roles: Sequence[str], l: Sequen
                                  for i, r, lk, s in zip(ids, roles, l, stopped)])
 
 
-def scene_update(t_ns: int, roles: Sequence[str], front: np.ndarray, target: np.ndarray,
-                 ref_p: np.ndarray) -> SceneUpdate:
-    """One tick: the leaders' hull (a closed line through their front points), every
-    robot's target (a small sphere) and the reference point m(t)."""
-    leaders = [k for k, r in enumerate(roles) if r != "follower"]
-    hull, polygon = convex_outline(front[leaders])
-    size, colors = _TARGET_SIZE, _TARGET_COLORS
-    targets = [SpherePrimitive(pose=pose(x, y), size=size, color=colors.get(r, colors["follower"]))
-               for (x, y), r in zip(np.asarray(target).tolist(), roles)]
-    rx, ry = (float(v) for v in ref_p[:2])
-    return SceneUpdate(entities=[
-        entity(t_ns, "leaders_hull", lines=[line(hull, ROLE_COLORS["leader"], loop=polygon)]),
-        entity(t_ns, "targets", spheres=targets),
-        entity(t_ns, "reference", spheres=[SpherePrimitive(pose=pose(rx, ry), size=Vector3(x=0.08, y=0.08, z=0.08),
-                                                            color=color((0.1, 0.8, 0.2)))]),
-    ])
-
-
 def convex_outline(points: np.ndarray) -> tuple[np.ndarray, bool]:
     """The convex hull's vertices counterclockwise, and whether it is a polygon (False: the
     points are on a line or one point, returned as they are). The drawing's hull: Andrew's
@@ -189,16 +169,10 @@ class TransformLayouts:
         self.ids = tuple(ids)
         self._tf: dict[int, Any] = {}
         self._front: dict[int, Any] = {}
-        n = len(self.ids)
-        self._tf_values = np.zeros((n, 7))  # translation x, y, z; rotation x, y, z, w
-        self._front_values = np.zeros((n, 7))  # position x, y, z; orientation x, y, z, w
 
     @staticmethod
     def _vector(k: int) -> Layout:
-        out = Layout()
-        for field in range(1, k + 1):
-            out.number(field, "d")
-        return out
+        return Layout().doubles(*(None,) * k)
 
     def _tf_encoder(self, width: int):
         out = Layout()
@@ -213,20 +187,72 @@ class TransformLayouts:
             out.message(3, Layout().message(1, self._vector(3)).message(2, self._vector(4)))
         return out.encoder()
 
-    def frame_transforms(self, t_ns: int, poses: np.ndarray) -> bytes:
-        """world → one frame per robot (wheel-axis point, heading)."""
-        stamp = timestamp_body(t_ns)
-        if len(stamp) not in self._tf:
-            self._tf[len(stamp)] = self._tf_encoder(len(stamp))
-        v = self._tf_values
-        v[:, 0:2], v[:, 5], v[:, 6] = poses[:, :2], np.sin(0.5 * poses[:, 2]), np.cos(0.5 * poses[:, 2])
-        return self._tf[len(stamp)](d=v, r=stamp)
+    def frame_transforms(self, t_ns: Sequence[int], poses: np.ndarray) -> list[bytes]:
+        """world → one frame per robot (wheel-axis point, heading), for each tick of
+        ``t_ns`` (``poses``: k×n×3)."""
+        v = np.zeros((len(t_ns), len(self.ids), 7))  # translation x, y, z; rotation x, y, z, w
+        v[..., 0:2], v[..., 5], v[..., 6] = poses[..., :2], np.sin(0.5 * poses[..., 2]), np.cos(0.5 * poses[..., 2])
+        return self._encode(self._tf, self._tf_encoder, t_ns, v)
 
-    def poses_in_frame(self, t_ns: int, front: np.ndarray, theta: np.ndarray) -> bytes:
-        """Every robot's front point (m) with its heading, fleet order."""
+    def poses_in_frame(self, t_ns: Sequence[int], front: np.ndarray, theta: np.ndarray) -> list[bytes]:
+        """Every robot's front point (m) with its heading, fleet order, for each tick of
+        ``t_ns`` (``front``: k×n×2, ``theta``: k×n)."""
+        v = np.zeros((len(t_ns), len(self.ids), 7))  # position x, y, z; orientation x, y, z, w
+        v[..., 0:2], v[..., 5], v[..., 6] = front, np.sin(0.5 * theta), np.cos(0.5 * theta)
+        return self._encode(self._front, self._front_encoder, t_ns, v)
+
+    @staticmethod
+    def _encode(encoders: dict, make: Any, t_ns: Sequence[int], values: np.ndarray) -> list[bytes]:
+        """One message per tick: the ticks whose timestamps have one length in one scatter."""
+        stamps = [timestamp_body(t) for t in t_ns]
+        out: list[bytes] = [b""] * len(stamps)
+        for width in set(map(len, stamps)):
+            rows = [i for i, stamp in enumerate(stamps) if len(stamp) == width]
+            if width not in encoders:
+                encoders[width] = make(width)
+            raw = np.frombuffer(b"".join(stamps[i] for i in rows), dtype=np.uint8).reshape(len(rows), width)
+            for i, row in zip(rows, encoders[width].rows(len(rows), d=values[rows], r=raw)):
+                out[i] = row.tobytes()
+        return out
+
+
+class SceneLayouts:
+    """``foxglove.SceneUpdate`` of a tick, encoded from fixed layouts with the SDK's
+    schema: the leaders' hull (a closed line through their front points), every robot's
+    target (a small sphere) and the reference point m(t). A layout per timestamp length
+    and hull shape (the hull's vertex count varies with the formation)."""
+
+    def __init__(self, roles: Sequence[str]):
+        self.roles = tuple(roles)
+        self.leaders = [k for k, r in enumerate(roles) if r != "follower"]
+        self._encoders: dict[tuple, Any] = {}
+
+    def _encoder(self, width: int, vertices: int, loop: bool):
+        def entity_head(entity_id: str) -> Layout:  # timestamp, frame, id
+            return Layout().message(1, Layout().raw(width)).string(2, WORLD_FRAME).string(3, entity_id)
+
+        def sphere(size: float, rgba: Sequence[float]) -> Layout:  # at a point of the plane
+            at = Layout().message(1, Layout().doubles(None, None, 0.0)).message(2, Layout().doubles(0.0, 0.0, 0.0, 1.0))
+            return Layout().message(1, at).message(2, Layout().doubles(size, size, size)).message(3, Layout().doubles(*rgba))
+
+        origin = Layout().message(1, Layout().doubles(0.0, 0.0, 0.0)).message(2, Layout().doubles(0.0, 0.0, 0.0, 1.0))
+        hull = Layout().enum(1, int(LinePrimitiveLineType.LineLoop if loop else LinePrimitiveLineType.LineStrip))
+        hull.message(2, origin).constant(3, 0.02)
+        for _ in range(vertices):
+            hull.message(5, Layout().doubles(None, None, 0.0))
+        hull.message(6, Layout().doubles(*ROLE_COLORS["leader"], 1.0))
+        targets = entity_head("targets")
+        for role in self.roles:
+            targets.message(9, sphere(_TARGET_SIZE_M, (*ROLE_COLORS.get(role, ROLE_COLORS["follower"]), 0.8)))
+        reference = entity_head("reference").message(9, sphere(0.08, (0.1, 0.8, 0.2, 1.0)))
+        scene = Layout().message(2, entity_head("leaders_hull").message(11, hull)).message(2, targets)
+        return scene.message(2, reference).encoder()
+
+    def scene_update(self, t_ns: int, front: np.ndarray, target: np.ndarray, ref_p: np.ndarray) -> bytes:
+        """The tick's scene (front, target: n×2 m; ref_p: m(t))."""
+        hull, loop = convex_outline(front[self.leaders])
         stamp = timestamp_body(t_ns)
-        if len(stamp) not in self._front:
-            self._front[len(stamp)] = self._front_encoder(len(stamp))
-        v = self._front_values
-        v[:, 0:2], v[:, 5], v[:, 6] = front, np.sin(0.5 * theta), np.cos(0.5 * theta)
-        return self._front[len(stamp)](d=v, r=stamp)
+        key = (len(stamp), len(hull), loop)
+        if key not in self._encoders:
+            self._encoders[key] = self._encoder(*key)
+        return self._encoders[key](d=np.concatenate((np.ravel(hull), np.ravel(target), ref_p[:2])), r=stamp)

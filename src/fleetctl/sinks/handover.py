@@ -36,71 +36,17 @@ from collections import deque
 from multiprocessing.connection import Connection
 from typing import Any
 
-import numpy as np
 import structlog
 
 from fleetctl.errors import FleetError
 from fleetctl.reasons import Ending
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
-from fleetctl.sinks.messages import body_arrays
+from fleetctl.sinks.packed import TickBatch, pack, shape_key
 from fleetctl.sinks.worker import HandOverSink, Work
-from fleetctl.types import BodyArrays, PoseFrame
 
 log = structlog.get_logger(__name__)
 
 _LEN = struct.Struct("<I")
-_XY = ("front", "target", "nominal", "repulsive", "u")
-
-
-# ------------------------------------------------------------------ a tick, packed
-
-
-def pack(rec: TickRecord, status: bool, dropped: int) -> bytes:
-    """A tick as the child needs it (``status``: the link statuses are due and go along)."""
-    frame = rec.frame
-    names, body_pose, body_valid = (), np.zeros((0, 3)), np.zeros(0, dtype=bool)
-    if frame is not None:
-        names = tuple(frame.bodies)
-        body_pose, body_valid = body_arrays(frame.bodies)
-    doubles = np.concatenate(((rec.t, rec.lateness_s, rec.compute_s), rec.ref_p[:2], rec.ref_v[:2], rec.pose.ravel(),
-                              *(getattr(rec, k).ravel() for k in _XY), rec.v, rec.w, rec.pose_age_s,
-                              np.ravel(body_pose)))
-    flags = np.concatenate((rec.pose_valid, rec.saturated, rec.stopped, body_valid)).astype(np.uint8)
-    head = None if frame is None else (frame.capture_ns, frame.receive_ns, frame.frame_number, dict(frame.latency),
-                                       names)
-    # a loop's status view pickles as its arrays: the statuses are built in the child
-    statuses = (rec.link_status, dict(rec.source_status)) if status else None
-    return pickle.dumps(("tick", (rec.tick, rec.t_ns, rec.now_ns, dropped), doubles.tobytes(), flags.tobytes(), head,
-                         rec.send_failed, statuses), protocol=pickle.HIGHEST_PROTOCOL)
-
-
-def unpack(n: int, ints: tuple, doubles: bytes, flags: bytes, head: Any, send_failed: tuple,
-           statuses: Any) -> TickRecord:
-    """The :class:`TickRecord` of :func:`pack` for a fleet of ``n`` robots."""
-    d = np.frombuffer(doubles, dtype=float)
-    b = np.frombuffer(flags, dtype=np.uint8).astype(bool)
-    at = 7
-
-    def take(size: int, shape: tuple) -> np.ndarray:
-        nonlocal at
-        out = d[at:at + size].reshape(shape)
-        at += size
-        return out
-
-    pose = take(3 * n, (n, 3))
-    xy = {k: take(2 * n, (n, 2)) for k in _XY}
-    v, w, age = take(n, (n,)), take(n, (n,)), take(n, (n,))
-    frame = None
-    if head is not None:
-        capture_ns, receive_ns, number, latency, names = head
-        bodies = BodyArrays(names, take(3 * len(names), (len(names), 3)), b[3 * n:])
-        frame = PoseFrame(bodies, capture_ns, receive_ns, number, latency)
-    tick, t_ns, now_ns, _ = ints
-    links, source = statuses if statuses is not None else ({}, {})
-    return TickRecord(tick=tick, t=float(d[0]), t_ns=t_ns, ref_p=d[3:5], ref_v=d[5:7], pose=pose,
-                      pose_valid=b[:n], pose_age_s=age, distances=None, v=v, w=w, saturated=b[n:2 * n],
-                      stopped=b[2 * n:3 * n], lateness_s=float(d[1]), compute_s=float(d[2]), now_ns=now_ns,
-                      frame=frame, link_status=links, send_failed=send_failed, source_status=source, **xy)
 
 
 # ------------------------------------------------------------------ the loop's side
@@ -267,6 +213,8 @@ def _serve(conn: Connection, replies: Connection) -> None:
 #: A real-time run's ticks older than this (wall s) are written without the Foxglove view:
 #: the child is behind and catches up.
 BEHIND_S = 0.5
+#: Ticks encoded together at most: their arrays stay in the caches.
+RUN_MAX = 50
 
 
 class _Child:
@@ -277,28 +225,40 @@ class _Child:
         self.wall_clock: bool | None = None  # the loop runs on this host's monotonic clock
 
     def apply(self, data: bytes) -> str | None:
-        """Hand a batch's items to the work; the stop's reason, if the batch holds it."""
-        at, view = 0, memoryview(data)
-        while at < len(data):
-            (size,) = _LEN.unpack_from(data, at)
-            item = pickle.loads(view[at + 4:at + 4 + size])
-            at += 4 + size
-            if item[0] == "tick":
-                self._tick(item)
-            elif item[0] == "event":
-                self.work.event(item[1], item[2])
-            else:  # the stop, with the drops counted after the last tick handed over
-                self.work.stats.dropped = item[2]
-                return item[1]
+        """Hand a batch's items to the work, runs of ticks of one shape as a
+        :class:`TickBatch`; the stop's reason, if the batch holds it."""
+        at, view, run = 0, memoryview(data), []
+        try:
+            while at < len(data):
+                (size,) = _LEN.unpack_from(data, at)
+                item = pickle.loads(view[at + 4:at + 4 + size])
+                at += 4 + size
+                if item[0] == "tick":
+                    if run and (len(run) >= RUN_MAX or shape_key(item[1:]) != shape_key(run[-1])):
+                        self._ticks(run)
+                    run.append(item[1:])
+                    continue
+                self._ticks(run)
+                if item[0] == "event":
+                    self.work.event(item[1], item[2])
+                else:  # the stop, with the drops counted after the last tick handed over
+                    self.work.stats.dropped = item[2]
+                    return item[1]
+        finally:
+            self._ticks(run)
         return None
 
-    def _tick(self, item: tuple) -> None:
-        rec = unpack(self.n, *item[1:])
-        late_s = (time.monotonic_ns() - rec.now_ns) * 1e-9
+    def _ticks(self, run: list) -> None:
+        if not run:
+            return
+        batch = TickBatch(self.n, run)
+        run.clear()
+        late_s = (time.monotonic_ns() - batch.ints[:, 2]) * 1e-9
         if self.wall_clock is None:
-            self.wall_clock = abs(late_s) < 1.0
-        self.work.stats.dropped = item[1][3]
-        self.work.tick(rec, visual=not (self.wall_clock and late_s > BEHIND_S), status=item[6] is not None)
+            self.wall_clock = bool(abs(late_s[0]) < 1.0)
+        self.work.stats.dropped = int(batch.ints[-1, 3])
+        visual = ~(late_s > BEHIND_S) if self.wall_clock else True
+        self.work.ticks(batch, visual, [s is not None for s in batch.statuses])
 
 
 if __name__ == "__main__":  # the child: python -m fleetctl.sinks.handover <in fd> <out fd>

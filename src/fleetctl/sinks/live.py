@@ -15,12 +15,16 @@ another address is given: anyone who can reach it sees the session.
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
+from typing import Any
 
 import foxglove
+import numpy as np
 from foxglove.websocket import Capability
 
-from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.sinks.base import Event, RunInfo
 from fleetctl.sinks.channels import FleetChannels
+from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.worker import QueuedSink, Work, WorkerStats
 
 DEFAULT_HOST = "127.0.0.1"
@@ -76,6 +80,7 @@ class _Serve(Work):
     """The server side: channels on a context of their own, served by the SDK's server."""
 
     idle_s = 0.5
+    batch_s = 0.1  # a viewer sees the ticks at most 0.1 s late, at a fraction of the CPU of one by one
 
     def __init__(self, info: RunInfo, stats: WorkerStats, host: str, port: int, visual_hz: float,
                  status_hz: float):
@@ -87,10 +92,10 @@ class _Serve(Work):
                                       only_subscribed=True)
         self.channels.who = "live view"
 
-    def tick(self, rec: TickRecord, visual: bool = True) -> None:
-        self.channels.tick(rec, visual=visual, dropped=self.stats.dropped)
-        if visual and self.channels.visual_every and rec.tick % self.channels.visual_every == 0:
-            self.server.broadcast_time(max(0, rec.t_ns))  # the viewer's clock follows the loop's
+    def ticks(self, batch: TickBatch, visual: Any, status: Sequence[bool | None]) -> None:
+        self.channels.ticks(batch, visual, status)
+        if np.any(visual):
+            self.server.broadcast_time(max(0, int(batch.ints[-1, 1])))  # the viewer's clock follows the loop's
         self.stats.written = self.channels.written
 
     def event(self, event: Event, tick: int) -> None:

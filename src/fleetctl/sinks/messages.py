@@ -10,6 +10,7 @@ import numpy as np
 import orjson
 
 from fleetctl.sinks.base import RunInfo, TickRecord
+from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import Layout, string_field
 from fleetctl.sinks.state import json_value
 
@@ -33,75 +34,74 @@ def _tokens(values: Any) -> list[bytes]:
     return data[1:-1].split(b",") if len(data) > 2 else []
 
 
-# ------------------------------------------------------------------ per-tick JSON
+# ------------------------------------------------------------------ per-tick protobuf
+
+
+def _messages(rows: np.ndarray) -> list[bytes]:
+    return [row.tobytes() for row in rows]
 
 
 class StateEncoder:
-    """The ``fleetctl.FleetState`` protobuf of a tick: a layout built once per run (ids,
-    roles and field keys are constant), filled with the tick's numbers in one scatter."""
+    """The ``fleetctl.FleetState`` protobuf of each tick of a :class:`TickBatch`: a layout
+    built once per run (ids, roles and field keys are constant), filled for the whole batch
+    in one scatter of the batch's own doubles."""
 
-    _HEAD = 5  # t, reference x, y, vx, vy
-    _WIDTH = 15  # doubles per robot: pose (3), front, target, nominal, repulsive, u (2 each), v, w
+    _ROBOT = ("pose", "front", "target", "nominal", "repulsive", "u", "v", "w")  # the Robot message's doubles
 
     def __init__(self, info: RunInfo):
         robots = [Layout().of("Robot", {"id": i, "role": r}) for i, r in zip(info.ids, info.roles)]
         self.encode = Layout().of("FleetState", parts={"robots": robots}).encoder()
-        self.n = n = len(info.ids)
-        self.doubles = np.zeros(self._HEAD + self._WIDTH * n)  # in the layout's order
-        self.cells = self.doubles[self._HEAD:].reshape(n, self._WIDTH)
-        self.flags = np.zeros((n, 3), dtype=bool)  # pose_valid, saturated, stopped
+        self.n = len(info.ids)
+        self._take: tuple | None = None
 
-    def __call__(self, r: TickRecord) -> bytes:
-        d, n, f = self.doubles, self.n, self.flags
-        d[0], d[1:3], d[3:5] = r.t, r.ref_p[:2], r.ref_v[:2]
-        np.concatenate((r.pose, r.front, r.target, r.nominal, r.repulsive, r.u, np.reshape(r.v, (n, 1)),
-                        np.reshape(r.w, (n, 1))), axis=1, out=self.cells)
-        f[:, 0], f[:, 1], f[:, 2] = r.pose_valid, r.saturated, r.stopped
-        return self.encode(d=d, I=(r.tick,), b=f)
+    def many(self, batch: TickBatch) -> list[bytes]:
+        if self._take is None:  # where the layout's numbers are in a batch's rows
+            at = batch.index
+            cells = np.concatenate([at(k).reshape(self.n, -1) for k in self._ROBOT], axis=1)
+            doubles = np.concatenate((at("t").reshape(1), at("ref_p"), at("ref_v"), cells.ravel()))
+            flags = np.stack([at(k) for k in ("pose_valid", "saturated", "stopped")], axis=1).ravel()
+            self._take = doubles, flags
+        doubles, flags = self._take
+        return _messages(self.encode.rows(batch.k, d=batch.doubles[:, doubles], I=batch.ints[:, :1],
+                                          b=batch.flags[:, flags]))
 
 
 class PoseFrameEncoder:
-    """The ``fleetctl.PoseFrame`` protobuf of a frame: a layout per set of body names and
-    latency keys. Bodies given as arrays (``bodies.arrays()``, the simulated source's) are
-    taken as they are; :class:`~fleetctl.types.BodyPose` objects are read field by field."""
+    """The ``fleetctl.PoseFrame`` protobuf of each tick's frame: a layout per set of body
+    names and latency keys (the ticks of a batch share theirs)."""
 
     def __init__(self) -> None:
         self._keys: tuple | None = None
         self.encode: Any = None
 
-    def __call__(self, tick: int, frame: Any) -> bytes:
-        bodies, latency = frame.bodies, frame.latency
-        keys = (tuple(bodies), tuple(latency))
+    def many(self, batch: TickBatch) -> list[bytes]:
+        """The frames of a batch whose ticks have one."""
+        heads, k = batch.heads, batch.k
+        keys = (batch.names, tuple(heads[0][3]))
         if keys != self._keys:
             self._keys = keys
-            entries = [Layout().string(1, k).number(2, "d") for k in keys[1]]
-            parts = [Layout().of("Body", {"name": k}) for k in keys[0]]
+            entries = [Layout().string(1, key).number(2, "d") for key in keys[1]]
+            parts = [Layout().of("Body", {"name": name}) for name in keys[0]]
             self.encode = Layout().of("PoseFrame", parts={"latency": entries, "bodies": parts}).encoder()
-        pose, valid = body_arrays(bodies)
-        doubles = np.concatenate((np.fromiter(latency.values(), float, len(latency)), pose.ravel()))
-        return self.encode(I=(tick,), q=(frame.capture_ns, frame.receive_ns, frame.frame_number), d=doubles, b=valid)
-
-
-def body_arrays(bodies: Any) -> tuple[np.ndarray, np.ndarray]:
-    """(n×3 poses, n validity flags) of a frame's bodies, in their order."""
-    arrays = getattr(bodies, "arrays", None)
-    if arrays is not None:
-        _, pose, valid = arrays()
-        return np.asarray(pose, dtype=float), np.asarray(valid, dtype=bool)
-    values = list(bodies.values())
-    pose = np.array([(b.x, b.y, b.theta) for b in values], dtype=float).reshape(len(values), 3)
-    return pose, np.fromiter((b.valid for b in values), bool, len(values))
+        latency = np.array([list(h[3].values()) for h in heads], dtype=float).reshape(k, -1)
+        doubles = np.concatenate((latency, batch.column("bodies").reshape(k, -1)), axis=1)
+        return _messages(self.encode.rows(k, I=batch.ints[:, :1], q=[h[:3] for h in heads], d=doubles,
+                                          b=batch.column("bodies_valid")))
 
 
 class TimingEncoder:
-    """The ``fleetctl.LoopTiming`` protobuf of a tick (robots whose send failed appended)."""
+    """The ``fleetctl.LoopTiming`` protobuf of each tick (robots whose send failed appended)."""
 
     def __init__(self) -> None:
         self.encode = Layout().of("LoopTiming").encoder()
 
-    def __call__(self, rec: TickRecord, dropped: int) -> bytes:
-        data = self.encode(I=(rec.tick, dropped), q=(rec.t_ns, rec.now_ns), d=(rec.lateness_s, rec.compute_s))
-        return data + b"".join(string_field(7, rid) for rid in rec.send_failed)
+    def many(self, batch: TickBatch) -> list[bytes]:
+        ints = batch.ints
+        out = _messages(self.encode.rows(batch.k, I=ints[:, [0, 3]], q=ints[:, 1:3], d=batch.doubles[:, 1:3]))
+        for i, failed in enumerate(batch.send_failed):
+            if failed:
+                out[i] += b"".join(string_field(7, rid) for rid in failed)
+        return out
 
 
 def _finite(x: float) -> float | None:
@@ -144,33 +144,36 @@ def status_message(rec: TickRecord) -> dict:
 
 
 class MetricsEncoder:
-    """The ``fleetctl.Metrics`` JSON of a tick: per robot ‖front − target‖, nearest
-    neighbour and ‖u‖, and the closest pair (a non-finite number is ``null``)."""
+    """The ``fleetctl.Metrics`` JSON of each tick of a batch: per robot ‖front − target‖,
+    nearest neighbour and ‖u‖, and the closest pair (a non-finite number is ``null``),
+    computed for the whole batch at once."""
 
     def __init__(self, info: RunInfo):
         self.ids = info.ids
         n = len(info.ids)
         self.rows, self.cols = np.triu_indices(n, 1)
+        self.pairs = [_quote(f"{self.ids[r]}–{self.ids[c]}") for r, c in zip(self.rows, self.cols)] or [b'""']
         robots = b",".join(b'{"id":' + _quote(i) + b',"error":%b,"nearest":%b,"speed":%b}' for i in info.ids)
         self.template = b'{"t":%b,"tick":%d,"min_distance":%b,"min_pair":%b,"robots":[' + robots + b"]}"
-        self.buffer = np.zeros(2 + 3 * n)
-        self.cells = self.buffer[2:].reshape(n, 3)
 
-    def __call__(self, r: TickRecord) -> bytes:
-        n = len(self.ids)
-        d = None if r.distances is None else np.asarray(r.distances, dtype=float)
-        if d is None or d.size != self.rows.size:  # not computed for this tick: here, off the loop
-            diff = r.front[self.rows] - r.front[self.cols]
-            d = np.hypot(diff[:, 0], diff[:, 1])
-        square = np.full((n, n), math.inf)
-        square[self.rows, self.cols] = d
-        square[self.cols, self.rows] = d
-        k = int(np.argmin(d)) if d.size else -1
-        pair = _quote(f"{self.ids[self.rows[k]]}–{self.ids[self.cols[k]]}") if d.size else b'""'
-        b, c = self.buffer, self.cells
-        b[0], b[1] = r.t, d[k] if d.size else math.inf
-        c[:, 0] = np.hypot(*(r.front - r.target).T)
-        c[:, 1] = square.min(axis=1) if n > 1 else math.inf
-        c[:, 2] = np.hypot(*np.asarray(r.u, dtype=float).T)
-        toks = _tokens(b)
-        return self.template % (toks[0], r.tick, toks[1], pair, *toks[2:])
+    def many(self, batch: TickBatch) -> list[bytes]:
+        k, n = batch.k, len(self.ids)
+        front, target, u = batch.column("front"), batch.column("target"), batch.column("u")
+        diff = front[:, self.rows] - front[:, self.cols]
+        d = np.hypot(diff[..., 0], diff[..., 1])  # k × pairs
+        square = np.full((k, n, n), math.inf)
+        square[:, self.rows, self.cols] = d
+        square[:, self.cols, self.rows] = d
+        closest = np.argmin(d, axis=1) if d.shape[1] else np.zeros(k, dtype=int)
+        values = np.empty((k, 2 + 3 * n))  # t, min distance, then per robot: error, nearest, speed
+        values[:, 0] = batch.column("t")
+        values[:, 1] = d[np.arange(k), closest] if d.shape[1] else math.inf
+        cells = values[:, 2:].reshape(k, n, 3)
+        cells[..., 0] = np.hypot(*np.moveaxis(front - target, -1, 0))
+        cells[..., 1] = square.min(axis=2) if n > 1 else math.inf
+        cells[..., 2] = np.hypot(*np.moveaxis(u, -1, 0))
+        out = []
+        for row, tick, pair in zip(values, batch.ints[:, 0].tolist(), closest.tolist()):
+            toks = _tokens(row)
+            out.append(self.template % (toks[0], tick, toks[1], self.pairs[pair], *toks[2:]))
+        return out

@@ -15,7 +15,6 @@ channels of former recordings held, so every reader takes both.
 
 from __future__ import annotations
 
-import struct
 from collections.abc import Mapping
 from functools import cache
 from typing import Any
@@ -120,6 +119,23 @@ class Layout:
         self.data += bytes(_WIDTH[kind])
         return self
 
+    def constant(self, field: int, value: float) -> Layout:
+        """A double that is the same in every message."""
+        self.data += _key(field, 1) + np.float64(value).astype("<f8").tobytes()
+        return self
+
+    def enum(self, field: int, value: int) -> Layout:
+        """An enum (or other varint) that is the same in every message."""
+        self.data += _key(field, 0) + _varint(value)
+        return self
+
+    def doubles(self, *values: float | None) -> Layout:
+        """Fields 1, 2, … of a message of doubles (a Vector3, a Color): a slot for each
+        None, the others constant."""
+        for field, value in enumerate(values, 1):
+            self.number(field, "d") if value is None else self.constant(field, value)
+        return self
+
     def raw(self, width: int) -> Layout:
         """A slot of ``width`` bytes (every raw slot of a message gets the same bytes)."""
         self.slots.append((f"r{width}", len(self.data)))
@@ -160,35 +176,39 @@ class Layout:
 
 
 class Encoder:
-    """Fills a :class:`Layout`'s slots: ``encoder(d=doubles, I=…, q=…, b=bools)`` → bytes,
-    each the numbers of that kind in slot order (doubles and bools by one numpy scatter
-    each, the few integers one by one)."""
+    """Fills a :class:`Layout`'s slots for one message or a run of them: each argument the
+    numbers of that kind in slot order (``d`` doubles, ``I`` fixed32, ``q`` sfixed64, ``b``
+    bools, ``r`` the raw slots' bytes), one numpy scatter per kind."""
 
-    _INT = {"I": struct.Struct("<I"), "q": struct.Struct("<q")}
+    _DTYPE = {"d": "<f8", "I": "<u4", "q": "<i8"}
 
     def __init__(self, layout: Layout):
-        self.template = bytes(layout.data)
+        self.template = np.frombuffer(bytes(layout.data), dtype=np.uint8)
         at = {kind: np.array([o for k, o in layout.slots if k == kind], dtype=np.intp) for kind in _WIDTH}
-        self.doubles = (at["d"][:, None] + np.arange(8)).ravel()
+        self.numbers = {kind: (at[kind][:, None] + np.arange(_WIDTH[kind])).ravel()
+                        for kind in self._DTYPE if len(at[kind])}
         self.bools = at["?"]
-        self.ints = {kind: [(self._INT[kind].pack_into, int(o)) for o in at[kind]] for kind in self._INT}
         raw = [(o, int(k[1:])) for k, o in layout.slots if k.startswith("r")]
         self.raw = np.array([o + i for o, w in raw for i in range(w)], dtype=np.intp)
         self.raw_count = len(raw)
 
     def __call__(self, d: Any = (), I: Any = (), q: Any = (), b: Any = (), r: bytes = b"") -> bytes:  # noqa: E741
-        out = bytearray(self.template)
-        view = np.frombuffer(out, dtype=np.uint8)
-        if self.raw_count:
-            view[self.raw] = np.tile(np.frombuffer(r, dtype=np.uint8), self.raw_count)
-        if len(self.doubles):
-            view[self.doubles] = np.ascontiguousarray(d, dtype="<f8").reshape(-1).view(np.uint8)
+        """One message's bytes."""
+        return self.rows(1, d=d, I=I, q=q, b=b, r=np.frombuffer(r, dtype=np.uint8)).tobytes()
+
+    def rows(self, k: int, d: Any = (), I: Any = (), q: Any = (), b: Any = (), r: Any = ()) -> np.ndarray:  # noqa: E741
+        """``k`` messages, one per row of each argument (k × its slots): k × size bytes."""
+        out = np.empty((k, len(self.template)), dtype=np.uint8)
+        out[:] = self.template
+        for kind, values in (("d", d), ("I", I), ("q", q)):
+            if kind in self.numbers:
+                out[:, self.numbers[kind]] = np.ascontiguousarray(values, dtype=self._DTYPE[kind]).reshape(k, -1).view(
+                    np.uint8)
         if len(self.bools):
-            view[self.bools] = np.asarray(b, dtype=bool).reshape(-1)
-        for kind, values in (("I", I), ("q", q)):
-            for (put, offset), value in zip(self.ints[kind], values, strict=True):
-                put(out, offset, value)
-        return bytes(out)
+            out[:, self.bools] = np.asarray(b, dtype=bool).reshape(k, -1)
+        if self.raw_count:
+            out[:, self.raw] = np.tile(np.asarray(r, dtype=np.uint8).reshape(k, -1), self.raw_count)
+        return out
 
 
 # ------------------------------------------------------------------ reading

@@ -22,6 +22,7 @@ import platform
 import socket
 import sys
 import time
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -55,6 +56,7 @@ from fleetctl.sinks.channels import (  # noqa: F401  (the topics are the recorde
     status_message,
 )
 from fleetctl.sinks.handover import ChildSink
+from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.worker import SHED_BACKLOG, QueuedSink, Work, WorkerStats  # noqa: F401
 
 log = structlog.get_logger(__name__)
@@ -206,8 +208,8 @@ class _Session(Work):
             "foxglove_sdk": _sdk_version(),
         })
 
-    def tick(self, rec: TickRecord, visual: bool = True, status: bool | None = None) -> None:
-        self.channels.tick(rec, visual=visual, dropped=self.stats.dropped, status=status)
+    def ticks(self, batch: TickBatch, visual: Any, status: Sequence[bool | None]) -> None:
+        self.channels.ticks(batch, visual, status)
         self.stats.written = self.channels.written
 
     def event(self, event: Event, tick: int) -> None:

@@ -12,12 +12,16 @@ import queue
 import threading
 import time
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
 import structlog
 
 from fleetctl.reasons import Ending
 from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.sinks.packed import TickBatch, frame_shape
 
 log = structlog.get_logger(__name__)
 
@@ -56,7 +60,10 @@ class Work:
     #: measured, 2–3× a tick's own work); a batch pays it once. 0: work at every record.
     batch_s = 0.0
 
-    def tick(self, rec: TickRecord, visual: bool = True) -> None: ...
+    def ticks(self, batch: TickBatch, visual: Any, status: Sequence[bool | None]) -> None:
+        """A run of ticks handed over together: ``visual`` one flag or one per tick (False:
+        skip the Foxglove view, to catch up), ``status`` whether each tick's link statuses
+        are due (None: the work decides)."""
 
     def event(self, event: Event, tick: int) -> None: ...
 
@@ -190,24 +197,29 @@ class QueuedSink(HandOverSink):
             time.sleep(min(period, next_ns + busy - now) * 1e-9)
 
     def _drain(self, work: Work) -> None:
-        """Work through the queue until the stop item; always finishes."""
+        """Work through the queue until the stop item; always finishes. The ticks queued
+        together go to the work as one :class:`TickBatch`."""
         cpu0, reason = time.thread_time(), "worker failed"
         last_idle = time.monotonic()
         origin: tuple[int, int] | None = None
-        tick_ns = idle_ns = 0  # how long the work of a tick, and of an idle call, takes (wall ns)
+        tick_ns = idle_ns = 0  # how long the work of a batch, and of an idle call, takes (wall ns)
         last: TickRecord | None = None
         items = self._queue
         # a batch gathers at most half the backlog that sheds the view
         batch_s = min(work.batch_s, SHED_BACKLOG // 2 * self._period_ns * 1e-9)
         wall_clock = False  # the loop runs on this host's monotonic clock (a real-time run)
+        item: tuple | None = None
         try:
             while True:
-                try:
-                    kind, payload, tick = items.get(timeout=work.idle_s)
-                except queue.Empty:
-                    kind = None
+                if item is None:
+                    try:
+                        item = items.get(timeout=work.idle_s)
+                    except queue.Empty:
+                        pass
                 while self._overflow:
                     work.event(*self._overflow.popleft()[1:])
+                kind, payload, tick = item or (None, None, None)
+                item = None
                 if kind == "stop":
                     reason = payload
                     break
@@ -218,13 +230,15 @@ class QueuedSink(HandOverSink):
                     ahead = runs_ahead(origin, payload.now_ns)
                     if not ahead:
                         self._yield_to_loop(payload, tick_ns)
-                    # Behind a real-time loop: skip the view to catch up.
-                    visual = items.qsize() < SHED_BACKLOG or ahead
+                    run, item = self._run_of(payload)
+                    # Behind a real-time loop: skip the view of a tick with many records behind it.
+                    behind = items.qsize() + np.arange(len(run) - 1, -1, -1)
+                    visual = ahead | (behind < SHED_BACKLOG)
                     t = time.monotonic_ns()
-                    work.tick(payload, visual=visual)
+                    work.ticks(TickBatch.of(run, self.stats.dropped), visual, [None] * len(run))
                     tick_ns = max(int(0.9 * tick_ns + 0.1 * (time.monotonic_ns() - t)), time.monotonic_ns() - t)
-                    last = payload
-                    if batch_s and wall_clock and items.empty():
+                    last = run[-1]
+                    if batch_s and wall_clock and item is None and items.empty():
                         time.sleep(batch_s)  # the batch is done: let the next one gather
                 elif kind == "event":
                     work.event(payload, tick)
@@ -244,3 +258,19 @@ class QueuedSink(HandOverSink):
             finally:
                 self.stats.writer_cpu_s = time.thread_time() - cpu0  # closing the file included
                 self.stats.finished = True
+
+    def _run_of(self, first: TickRecord, most: int = 50) -> tuple[list[TickRecord], tuple | None]:
+        """The ticks queued behind ``first`` with its frame's shape (at most ``most``), and
+        the item that ended the run (None: the queue was empty)."""
+        run, key = [first], frame_shape(first.frame)
+        while len(run) < most:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return run, None
+            if item[0] != "tick" or frame_shape(item[1].frame) != key:
+                return run, item
+            run.append(item[1])
+        return run, None
+
+
