@@ -4,13 +4,14 @@ former all-JSON writer and against no recording, in the same run.
     .venv/bin/python benchmarks/bench_recorder.py [--quick] [--json]
 
 1. Cost per tick on a simulated clock (as fast as the machine runs), N = 8 and N = 100,
-   three ways alternated and repeated (medians): no recording, the former writer (every
-   channel JSON through ``json.dumps`` of dicts, the ``mcap`` library's writer), the
-   recorder (Foxglove SDK: its MCAP writer with zstd level 1, Foxglove types encoded
-   natively, the per-tick channels protobuf from fixed layouts, one numpy scatter each, the
-   rarer fleetctl channels JSON by orjson; behind a real-time loop it works in batches of
-   0.1 s). Figures: the writer thread's CPU per tick, the loop's own time in ``on_tick``,
-   the whole process's CPU per tick, bytes per tick.
+   four ways alternated and repeated (medians): no recording; the former writer (every
+   channel JSON through ``json.dumps`` of dicts, the ``mcap`` library's writer); the
+   recorder's thread form and the recorder (its child process), both on the Foxglove SDK's
+   MCAP writer with zstd level 1, the per-tick channels protobuf and the transforms and
+   scene Foxglove's protobuf, all from fixed layouts, each run of ticks encoded at once
+   (one numpy scatter per channel), the rarer fleetctl channels JSON by orjson. Figures:
+   the writer's CPU per tick (its thread's, or its process's), the loop's own time in
+   ``on_tick``, the whole process's CPU per tick, bytes per tick.
 2. Real time (the wall clock, simulated robots, as ``run --dry-run --realtime``): N = 8 at
    500 Hz and N = 100 at 100 Hz, the same three ways: lateness p50 / p99 / max and ticks
    dropped. A probe first measures how late this host wakes a plain wait, since a shared

@@ -23,12 +23,14 @@ topic                      schema (encoding)             rate
 =========================  ============================  ===========================================
 
 Encoding cost decides the encodings. The per-tick channels are protobuf from fixed layouts
-(:mod:`fleetctl.sinks.protobuf`): one numpy scatter of the tick's numbers, no float
-formatted, every double carried exactly (NaN included), so a replay reads back the very
-doubles the loop used. The rarer fleetctl channels are JSON with JSON schemas (orjson; a
-number that is not finite is written ``null``). The Foxglove channels are the SDK's typed
-channels, encoded by the SDK. Foxglove decodes all of them with the schemas in the file and
-plots any field (``/fleet/state.robots[:]{id=="R1"}.v``).
+(:mod:`fleetctl.sinks.protobuf`): one numpy scatter of a whole batch of ticks' numbers
+(:class:`~fleetctl.sinks.packed.TickBatch`), no float formatted, every double carried
+exactly (NaN included), so a replay reads back the very doubles the loop used. The rarer
+fleetctl channels are JSON with JSON schemas (orjson; a number that is not finite is
+written ``null``). The transforms, front points and scene are Foxglove's own schemas,
+encoded here from layouts the same way (:data:`ENCODED_HERE`); the robots, reference and
+log are the SDK's typed messages. Foxglove decodes all of them with the schemas in the
+file and plots any field (``/fleet/state.robots[:]{id=="R1"}.v``).
 """
 
 from __future__ import annotations
@@ -130,7 +132,7 @@ class FleetChannels:
             self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
                                                     schema=foxglove.Schema(name=name, encoding="protobuf", data=protobuf))
         for topic, cls in FOXGLOVE_CHANNELS.items():
-            if topic in ENCODED_HERE:  # Foxglove's schema, our bytes (fox.TransformLayouts)
+            if topic in ENCODED_HERE:  # Foxglove's schema, our bytes (fox.TransformLayouts, fox.SceneLayouts)
                 self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
                                                         schema=ENCODED_HERE[topic].get_schema())
             else:

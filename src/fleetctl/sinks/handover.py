@@ -12,7 +12,8 @@ interpreter, a core and warm caches to itself. What crosses:
   system call releases the interpreter lock). The child then works through a batch with
   warm caches: measured in a 100 Hz run, a batch every 0.25 s costs the child half the
   CPU of one every 50 ms (220 against 420 µs a tick), each wake paying a cold start;
-- the child: unpacks each tick into a :class:`TickRecord` and hands it to the
+- the child: stacks each run of ticks into a :class:`~fleetctl.sinks.packed.TickBatch`
+  (no tick is unpacked unless its work needs a record) and hands it to the
   :class:`~fleetctl.sinks.worker.Work`, then reports its CPU time and counts at the end.
 
 A full queue drops the tick and counts it (events are never dropped); a simulated clock
@@ -213,7 +214,7 @@ def _serve(conn: Connection, replies: Connection) -> None:
 #: A real-time run's ticks older than this (wall s) are written without the Foxglove view:
 #: the child is behind and catches up.
 BEHIND_S = 0.5
-#: Ticks encoded together at most: their arrays stay in the caches.
+#: Ticks encoded together at most (their arrays stay in the caches).
 RUN_MAX = 50
 
 
