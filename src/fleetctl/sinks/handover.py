@@ -25,6 +25,7 @@ terminal reaches only the loop's process, whose stop ends the child after the la
 
 from __future__ import annotations
 
+import importlib
 import os
 import pickle
 import signal
@@ -186,6 +187,10 @@ def _serve(conn: Connection, replies: Connection) -> None:
     try:
         make, *args = conn.recv()
         child = _Child(*make(*args))
+        # What a tick's link statuses unpickle into (the loop's status view, the adapters'
+        # status functions) needs the session package: imported now, before any robot
+        # moves, rather than as a second of CPU at the run's first status.
+        importlib.import_module("fleetctl.session")
     except Exception as exc:  # noqa: BLE001 - reported to the loop's side, which raises it
         replies.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
