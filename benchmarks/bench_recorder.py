@@ -270,15 +270,16 @@ def _print(costs: list[dict], rts: list[dict], probe: dict) -> None:
             print(f"  {c['n']:>4} {w:>7} {extra} {m['cpu_us']:>9.0f} µs {size}")
     print(f"\nhost wake-up lateness of a plain 2 ms wait: p50 {probe['p50_ms']:.3f}, p99 {probe['p99_ms']:.3f}, "
           f"max {probe['max_ms']:.1f} ms")
-    print("real time (medians)")
+    print("real time (medians); writer CPU includes each wake's cold start (the child wakes every 0.25 s)")
     print(f"  {'N':>4} {'rate':>7} {'writer':>7} {'lateness p50':>13} {'p99':>9} {'max':>9} {'p99 − off':>10} "
-          f"{'dropped':>8}")
+          f"{'dropped':>8} {'writer CPU':>11}")
     for r in rts:
         off = r["off"]["late_p99_ms"]
         for w in WRITERS:
             m = r[w]
+            cpu = f"{m['writer_us']:>8.0f} µs" if "writer_us" in m else ""
             print(f"  {r['n']:>4} {r['rate_hz']:>4.0f} Hz {w:>7} {m['late_p50_ms']:>10.3f} ms {m['late_p99_ms']:>6.3f} ms "
-                  f"{m['late_max_ms']:>6.2f} ms {m['late_p99_ms'] - off:>+7.3f} ms {m.get('dropped', 0):>8.0f}")
+                  f"{m['late_max_ms']:>6.2f} ms {m['late_p99_ms'] - off:>+7.3f} ms {m.get('dropped', 0):>8.0f} {cpu}")
 
 
 def main() -> None:
