@@ -605,6 +605,29 @@ def test_a_batch_encodes_each_tick_as_the_tick_alone(short_run):
     assert [r.tick for r in (batch.select([3, 17]).record(i) for i in range(2))] == [records[3].tick, records[17].tick]
 
 
+def test_foxglove_messages_of_mixed_timestamp_lengths_encode_together_as_alone(short_run):
+    from fleetctl.sinks.foxglove import SceneLayouts, TransformLayouts
+
+    info, records = short_run
+    recs = records[:5]
+    stamps = [0, 999, 10**9 + 5, 123_456_789_012_345, 999]  # varints of several lengths, one repeated
+    pose, front = np.stack([r.pose for r in recs]), np.stack([r.front for r in recs])
+    target, ref = np.stack([r.target for r in recs]), np.stack([r.ref_p for r in recs])
+    front[2, :4] = [[0.1 * k, 0.2 * k] for k in range(4)]  # leaders on a line: another hull shape
+    encode = {
+        "tf": lambda layouts, rows: layouts.frame_transforms([stamps[i] for i in rows], pose[rows]),
+        "front": lambda layouts, rows: layouts.poses_in_frame([stamps[i] for i in rows], front[rows], pose[rows, :, 2]),
+    }
+    for name, how in encode.items():
+        together = how(TransformLayouts(info.ids), list(range(5)))
+        assert together == [how(TransformLayouts(info.ids), [i])[0] for i in range(5)], name
+    scenes = SceneLayouts(info.roles)
+    together = scenes.scene_updates(stamps, front, target, ref)
+    assert together == [SceneLayouts(info.roles).scene_updates([stamps[i]], front[i:i + 1], target[i:i + 1],
+                                                               ref[i:i + 1])[0] for i in range(5)]
+    assert len(set(together)) == 5
+
+
 @pytest.mark.parametrize("t_ns", [0, 999, 10**9, 123_456_789_012_345])
 def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns):
     """The hull, the targets and m(t), against the SDK's own message: every timestamp
@@ -651,7 +674,7 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
     schema, ours = SceneUpdate.get_schema(), SceneLayouts(info.roles)
     strict, decode = Schema(schema.data), protobuf.reader(schema.name, schema.data)  # decode: every field, defaults too
     for front, kind in ((rec.front, 1), (on_a_line, 0)):
-        mine = ours.scene_update(t_ns, front, rec.target, rec.ref_p)
+        (mine,) = ours.scene_updates([t_ns], front[None], rec.target[None], rec.ref_p[None])
         strict.decode(schema.name, mine)
         assert decode(mine) == decode(sdk_scene(front).encode())
         assert decode(mine)["entities"][0]["lines"][0]["type"] == kind

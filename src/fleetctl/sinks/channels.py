@@ -217,7 +217,7 @@ class FleetChannels:
         if self._wants(FRONT_TOPIC):
             self._log_each(FRONT_TOPIC, stamps, self.transforms.poses_in_frame(stamps, front, pose[..., 2]))
         if self._wants(SCENE_TOPIC):
-            scenes = map(self.scene.scene_update, stamps, front, batch.column("target"), batch.column("ref_p"))
+            scenes = self.scene.scene_updates(stamps, front, batch.column("target"), batch.column("ref_p"))
             self._log_each(SCENE_TOPIC, stamps, scenes)
         if self._wants(METRICS_TOPIC):
             self._log_each(METRICS_TOPIC, stamps, self.metrics.many(batch))

@@ -201,19 +201,28 @@ class TransformLayouts:
         v[..., 0:2], v[..., 5], v[..., 6] = front, np.sin(0.5 * theta), np.cos(0.5 * theta)
         return self._encode(self._front, self._front_encoder, t_ns, v)
 
-    @staticmethod
-    def _encode(encoders: dict, make: Any, t_ns: Sequence[int], values: np.ndarray) -> list[bytes]:
-        """One message per tick: the ticks whose timestamps have one length in one scatter."""
+    def _encode(self, encoders: dict, make: Any, t_ns: Sequence[int], values: np.ndarray) -> list[bytes]:
         stamps = [timestamp_body(t) for t in t_ns]
-        out: list[bytes] = [b""] * len(stamps)
-        for width in set(map(len, stamps)):
-            rows = [i for i, stamp in enumerate(stamps) if len(stamp) == width]
-            if width not in encoders:
-                encoders[width] = make(width)
-            raw = np.frombuffer(b"".join(stamps[i] for i in rows), dtype=np.uint8).reshape(len(rows), width)
-            for i, row in zip(rows, encoders[width].rows(len(rows), d=values[rows], r=raw)):
-                out[i] = row.tobytes()
-        return out
+        return _grouped([(len(stamp),) for stamp in stamps], encoders, make,
+                        lambda rows: {"d": values[rows], "r": _stamp_rows(stamps, rows)})
+
+
+def _grouped(keys: list[tuple], encoders: dict, make: Any, arguments: Any) -> list[bytes]:
+    """One message per tick, the ticks of one key (timestamp length, shape) in one scatter:
+    ``make(*key)`` builds a key's encoder once, ``arguments(rows)`` gives its rows' numbers."""
+    out: list[bytes] = [b""] * len(keys)
+    for key in dict.fromkeys(keys):
+        rows = [i for i, k in enumerate(keys) if k == key]
+        if key not in encoders:
+            encoders[key] = make(*key)
+        for i, row in zip(rows, encoders[key].rows(len(rows), **arguments(rows))):
+            out[i] = row.tobytes()
+    return out
+
+
+def _stamp_rows(stamps: list[bytes], rows: list[int]) -> np.ndarray:
+    """The timestamps of these rows (all of one length), one per row."""
+    return np.frombuffer(b"".join(stamps[i] for i in rows), dtype=np.uint8).reshape(len(rows), -1)
 
 
 class SceneLayouts:
@@ -248,11 +257,15 @@ class SceneLayouts:
         scene = Layout().message(2, entity_head("leaders_hull").message(11, hull)).message(2, targets)
         return scene.message(2, reference).encoder()
 
-    def scene_update(self, t_ns: int, front: np.ndarray, target: np.ndarray, ref_p: np.ndarray) -> bytes:
-        """The tick's scene (front, target: n×2 m; ref_p: m(t))."""
-        hull, loop = convex_outline(front[self.leaders])
-        stamp = timestamp_body(t_ns)
-        key = (len(stamp), len(hull), loop)
-        if key not in self._encoders:
-            self._encoders[key] = self._encoder(*key)
-        return self._encoders[key](d=np.concatenate((np.ravel(hull), np.ravel(target), ref_p[:2])), r=stamp)
+    def scene_updates(self, t_ns: Sequence[int], front: np.ndarray, target: np.ndarray,
+                      ref_p: np.ndarray) -> list[bytes]:
+        """Each tick's scene (front, target: k×n×2 m; ref_p: k×2, m(t))."""
+        hulls = [convex_outline(f[self.leaders]) for f in front]
+        stamps = [timestamp_body(t) for t in t_ns]
+        keys = [(len(stamp), len(hull), loop) for stamp, (hull, loop) in zip(stamps, hulls)]
+
+        def arguments(rows: list[int]) -> dict:
+            numbers = [np.concatenate((np.ravel(hulls[i][0]), np.ravel(target[i]), ref_p[i][:2])) for i in rows]
+            return {"d": np.stack(numbers), "r": _stamp_rows(stamps, rows)}
+
+        return _grouped(keys, self._encoders, self._encoder, arguments)

@@ -16,7 +16,7 @@ channels of former recordings held, so every reader takes both.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from functools import cache
+from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
@@ -93,6 +93,7 @@ def _key(number: int, wire: int) -> bytes:
     return _varint(number << 3 | wire)
 
 
+@lru_cache(maxsize=256)  # a tick's stamp serves several of its messages
 def timestamp_body(t_ns: int) -> bytes:
     """The fields of a ``google.protobuf.Timestamp`` at ``t_ns`` (clamped at 0)."""
     sec, nsec = divmod(max(0, int(t_ns)), 1_000_000_000)
