@@ -171,16 +171,14 @@ class FleetChannels:
             log(message, max(0, t_ns), None)
         self.written += len(stamps)
 
-    def tick(self, rec: TickRecord, visual: bool = True, dropped: int = 0, status: bool | None = None) -> None:
-        """Log a tick's messages; ``visual`` False skips the Foxglove view (when behind);
-        ``status``: whether the tick's status is due, as the loop's side decided it (None:
-        decide here, see :class:`StatusSchedule`)."""
-        self.ticks(TickBatch.of([rec], dropped), visual, (status,))
-
     def ticks(self, batch: TickBatch, visual: Any = True, status: Any = None) -> None:
-        """Log the messages of a batch of ticks: the per-tick channels for all of them at
-        once, the rest tick by tick. ``visual`` and ``status`` as for :meth:`tick`, one or
-        one per tick (``status`` None: each decided here)."""
+        """Log the messages of a batch of ticks, each channel's for all of them at once.
+
+        :param visual: False skips the Foxglove view (a writer behind catches up): one flag,
+            or one per tick.
+        :param status: per tick, whether its status is due, as the loop's side decided it;
+            None (or a None for a tick): decided here, see :class:`StatusSchedule`.
+        """
         k, ints = batch.k, batch.ints
         visual = np.broadcast_to(visual, k)
         status = (None,) * k if status is None else status
