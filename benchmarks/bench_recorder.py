@@ -1,7 +1,7 @@
 """What recording costs the control loop: the recorder on the Foxglove SDK against the
 former all-JSON writer and against no recording, in the same run.
 
-    .venv/bin/python benchmarks/bench_recorder.py [--quick] [--json]
+    .venv/bin/python benchmarks/bench_recorder.py [--quick] [--json] [--pairs K]
 
 1. Cost per tick on a simulated clock (as fast as the machine runs), N = 8 and N = 100,
    four ways alternated and repeated (medians): no recording; the former writer (every
@@ -16,6 +16,10 @@ former all-JSON writer and against no recording, in the same run.
    500 Hz and N = 100 at 100 Hz, the same three ways: lateness p50 / p99 / max and ticks
    dropped. A probe first measures how late this host wakes a plain wait, since a shared
    or virtual machine's own stalls show in every run.
+
+3. ``--pairs K``: only the lateness, K alternated pairs of runs without and with the
+   recorder: the median of the pairs' differences, since this host's own lateness drifts
+   between runs by more than the target.
 
 Targets: writer CPU ≤ 100 µs a tick at N = 8 and ≤ 1 ms at N = 100; lateness p99 with
 recording within 0.1 ms of recording off.
@@ -282,12 +286,45 @@ def _print(costs: list[dict], rts: list[dict], probe: dict) -> None:
                   f"{m['late_max_ms']:>6.2f} ms {m['late_p99_ms'] - off:>+7.3f} ms {m.get('dropped', 0):>8.0f} {cpu}")
 
 
+def lateness_pairs(n: int, rate_hz: float, pairs: int, duration_s: float, folder: Path) -> dict:
+    """``pairs`` real-time runs without and with the recorder, alternated: each pair's
+    difference of lateness p99 (ms), so that the host's drift between runs cancels."""
+    diffs, offs = [], []
+    for _ in range(pairs):
+        off = _run(n, rate_hz, duration_s, "off", folder, True)["late_p99_ms"]
+        on = _run(n, rate_hz, duration_s, "child", folder, True)["late_p99_ms"]
+        diffs.append(on - off)
+        offs.append(off)
+    q1, median, q3 = np.percentile(diffs, [25, 50, 75])
+    return {"n": n, "rate_hz": rate_hz, "pairs": pairs, "diff_ms": diffs, "off_ms": offs,
+            "median_ms": float(median), "q1_ms": float(q1), "q3_ms": float(q3)}
+
+
+def _print_pairs(results: list[dict]) -> None:
+    print("lateness p99, recorder on − off, paired runs (median and quartiles of the pairs)")
+    for r in results:
+        print(f"  N = {r['n']:>3} at {r['rate_hz']:>3.0f} Hz, {r['pairs']} pairs: {r['median_ms']:+.3f} ms "
+              f"(quartiles {r['q1_ms']:+.3f} to {r['q3_ms']:+.3f}); off alone p99 "
+              f"{min(r['off_ms']):.2f} to {max(r['off_ms']):.2f} ms")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="shorter runs, one repeat")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
+    parser.add_argument("--pairs", type=int, metavar="K",
+                        help="only the lateness: K alternated pairs of 10 s runs, off and on, for each case")
     args = parser.parse_args()
-    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
+    if args.pairs:
+        with tempfile.TemporaryDirectory() as tmp:
+            results = [lateness_pairs(8, 500.0, args.pairs, 10.0, Path(tmp)),
+                       lateness_pairs(100, 100.0, args.pairs, 10.0, Path(tmp))]
+        if args.json:
+            print(json.dumps(results, indent=2))
+        else:
+            _print_pairs(results)
+        return
     repeats, sim_s, rt_s = (1, 5.0, 5.0) if args.quick else (3, 10.0, 10.0)
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
