@@ -4,6 +4,7 @@ Zenoh, against the central dry run of the same fleet (docs/distributed.md, "Meas
 Each run is real time; DURATION_S keeps a test under a minute on a 2-core machine (start-up
 of ten Python processes takes ~10 s there)."""
 
+import compileall
 import json
 import os
 import signal
@@ -38,6 +39,16 @@ RATE_HZ = 50.0
 MEDIAN_GAP_M, FINAL_GAP_M = 0.05, 0.15
 #: Largest tracking, formation or containment error after the transient, distributed, m.
 ERROR_BOUND_M = 0.08
+
+
+@pytest.fixture(scope="module", autouse=True)
+def compiled():
+    """Every module compiled once before ten processes start together: on a fresh clone each
+    would compile them itself, a burst of CPU on two cores as the run starts."""
+    from conftest import ROOT
+
+    for folder in ("src", "adapters", "tools"):
+        compileall.compile_dir(ROOT / folder, quiet=1)
 
 
 class _Fronts(Sink):

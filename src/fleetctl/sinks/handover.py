@@ -80,12 +80,12 @@ class ChildSink(HandOverSink):
 
     def on_start(self, info: RunInfo) -> None:
         """Start the child and wait until its work is open (it fails here, before any robot
-        moves). The child is a fresh interpreter running this module (nothing of the
-        caller's script is imported again), in a session of its own: the loop's process
-        decides when it stops, and a Ctrl-C at the terminal reaches only that."""
+        moves). The child is a fresh interpreter running :mod:`fleetctl.sinks.child` (nothing
+        of the caller's script is imported again), in a session of its own: the loop's
+        process decides when it stops, and a Ctrl-C at the terminal reaches only that."""
         to_child, from_child = os.pipe(), os.pipe()
-        self._process = subprocess.Popen([sys.executable, "-m", __name__, str(to_child[0]), str(from_child[1])],
-                                         pass_fds=(to_child[0], from_child[1]), start_new_session=True)
+        command = [sys.executable, "-m", "fleetctl.sinks.child", str(to_child[0]), str(from_child[1])]
+        self._process = subprocess.Popen(command, pass_fds=(to_child[0], from_child[1]), start_new_session=True)
         os.close(to_child[0])
         os.close(from_child[1])
         self._conn, self._replies = Connection(to_child[1], readable=False), Connection(from_child[0], writable=False)
@@ -173,17 +173,11 @@ class ChildSink(HandOverSink):
 # ------------------------------------------------------------------ the child's side
 
 
-#: The child's niceness: below the loop, so that the loop, woken at its deadline, takes the
-#: core at once (at equal priority the scheduler may first let a running writer finish its
-#: slice, about a millisecond); the queue absorbs the writer's waits.
-CHILD_NICE = 10
-
-
-def _serve(conn: Connection, replies: Connection) -> None:
-    """The child: open the work, then apply every item the loop sends until the stop or
-    the end of the pipe (the loop's process died); always finishes the work."""
+def serve(conn: Connection, replies: Connection) -> None:
+    """The child (started by :mod:`fleetctl.sinks.child`, at a lower priority): open the
+    work, then apply every item the loop sends until the stop or the end of the pipe (the
+    loop's process died); always finishes the work."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the loop's process decides when to stop
-    os.nice(CHILD_NICE)
     try:
         make, *args = conn.recv()
         child = _Child(*make(*args))
@@ -266,6 +260,3 @@ class _Child:
         visual = ~(late_s > BEHIND_S) if self.wall_clock else True
         self.work.ticks(batch, visual, [s is not None for s in batch.statuses])
 
-
-if __name__ == "__main__":  # the child: python -m fleetctl.sinks.handover <in fd> <out fd>
-    _serve(Connection(int(sys.argv[1]), writable=False), Connection(int(sys.argv[2]), readable=False))
