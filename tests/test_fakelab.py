@@ -183,9 +183,9 @@ def test_script_runs_at_start(lab, tmp_path):
     script.write_text("# occlusion, then Motive stops streaming\nhide R4\nsleep 0.05\nstream off\n")
     out: list[str] = []
     fl = lab(script=script, output=out.append)
-    wait_for(lambda: not fl.streamer.streaming, what="the script to stop the stream")
+    wait_for(lambda: not fl.streamer.streaming and len(out) == 3, what="the script to stop the stream")
     assert fl.streamer.is_hidden("amigo4") == "untracked"
-    assert out[0] == "script> hide R4\nok" and len(out) == 3
+    assert out[0] == "script> hide R4\nok" and out[2] == "script> stream off\nok"
 
 
 def test_mocap_options_reach_the_stream(lab, source):

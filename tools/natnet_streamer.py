@@ -324,6 +324,7 @@ class NatNetStreamer:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._streaming = threading.Event()
+        self._emitting = threading.Lock()  # held while a frame is made and sent
         self._threads: list[threading.Thread] = []
         self._cmd: socket.socket | None = None
         self._data: socket.socket | None = None
@@ -387,8 +388,11 @@ class NatNetStreamer:
         (self._absent.discard if present else self._absent.add)(name)
 
     def stop_stream(self) -> None:
-        """Stop sending frames (streaming off in Motive); commands are still answered."""
+        """Stop sending frames (streaming off in Motive); commands are still answered. When
+        this returns no frame is being made: ``sent`` holds the last one."""
         self._streaming.clear()
+        with self._emitting:
+            pass
 
     def resume_stream(self) -> None:
         self._streaming.set()
@@ -527,7 +531,9 @@ class NatNetStreamer:
                 return
             if time.monotonic_ns() < deadline:
                 continue  # woke for a delayed frame, not for the next one
-            self._emit(deadline, latency_s)
+            with self._emitting:
+                if self._streaming.is_set():  # not stopped while this thread waited
+                    self._emit(deadline, latency_s)
             deadline += period_ns
             if time.monotonic_ns() - deadline > 10 * period_ns:  # fell far behind: no burst
                 deadline = time.monotonic_ns()
