@@ -35,15 +35,16 @@ TOLERANT = {"overrun_s": 0.5}
 
 
 def test_lab4_over_the_fake_lab_with_noise_holds_its_lab_claims(tmp_path):
-    with FakeLab(LAB4, mocap=REALISTIC) as lab:
-        fleet_file = lab.write_fleet(tmp_path / "lab4.yaml", **TOLERANT)
-        result = CliRunner().invoke(main, ["run", "--fleet", str(fleet_file), "--duration", "40", "--json",
-                                           "--record", str(tmp_path / "lab.mcap")])
-    out = json.loads(result.stdout)
-    if out["lateness_max_ms"] > 500 and result.exit_code != 0:
-        # a host that stops the loop for half a second makes every link and pose stale;
-        # the claims judge the software, not a starved machine
-        pytest.skip(f"the host stalled the loop for {out['lateness_max_ms']:.0f} ms")
+    for _ in range(3):
+        with FakeLab(LAB4, mocap=REALISTIC) as lab:
+            fleet_file = lab.write_fleet(tmp_path / "lab4.yaml", **TOLERANT)
+            result = CliRunner().invoke(main, ["run", "--fleet", str(fleet_file), "--duration", "40", "--json",
+                                               "--record", str(tmp_path / "lab.mcap")])
+        out = json.loads(result.stdout)
+        # a host that stops the loop for half a second makes every link and pose stale; the
+        # claims judge the software, not a starved machine: such a run is run again
+        if not (out["lateness_max_ms"] > 500 and result.exit_code != 0):
+            break
     assert result.exit_code == 0, result.output
     assert out["ok"] and out["end"] == "duration" and not out["partial"]
     assert {c["name"]: c["holds"] for c in out["claims"]} == {

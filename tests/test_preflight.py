@@ -107,15 +107,16 @@ def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, after_s)
     import signal
     import time
 
-    proc = _fleetctl("run", "--fleet", str(sim8_path), "--dry-run", "--no-record")
-    try:
-        time.sleep(after_s)
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
-    if proc.returncode != 130 and "KeyboardInterrupt" in out and "fleetctl/cli" not in out:
-        pytest.skip("the signal landed while the interpreter itself was starting, before fleetctl's first line")
+    for attempt in range(5):  # a signal before fleetctl's first line is Python's, not ours: later
+        proc = _fleetctl("run", "--fleet", str(sim8_path), "--dry-run", "--no-record")
+        try:
+            time.sleep(after_s + 0.5 * attempt)
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=60)
+        finally:
+            proc.kill()
+        if not (proc.returncode != 130 and "KeyboardInterrupt" in out and "fleetctl/cli" not in out):
+            break
     assert proc.returncode == 130, out
     assert "Traceback" not in out and "Aborted" not in out
     assert "stopped by the operator" in out or "operator: SIGINT" in out
