@@ -25,16 +25,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import structlog
 
-from fleetctl.agents.links import (
-    Faults,
-    WorldLink,
-    event_payload,
-    inf_or,
-    link_row,
-    listens_to,
-    stage_of,
-    wall_to_mono_ns,
-)
+from fleetctl.agents.links import (Faults, WorldLink, delay_summary, event_payload, inf_or, link_row, listens_to,
+                                   stage_of, wall_to_mono_ns)
 from fleetctl.agents.wire import BroadcastMsg, Keys, PoseMsg, tick_payload
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point, unicycle_command
@@ -254,13 +246,10 @@ class Agent:
             except Exception as exc:  # the robot's stop is tried even if a step failed
                 log.warning(f"{what} failed", robot=self.robot_id, error=str(exc))
         level = "info" if ending.end in (End.DURATION, End.OPERATOR) else "error"
-        delays = np.array(self.delays) * 1e3
-        measured = {} if not len(delays) else {
-            "delay_ms_p50": float(np.median(delays)), "delay_ms_p99": float(np.quantile(delays, 0.99)),
-            "delay_ms_max": float(delays.max()), "heard": len(delays)}
         self._emit(Event(self._t(), EventKind.STOP, str(ending), (self.robot_id,), level, cause=ending.end,
                          data={"by": f"agent/{self.robot_id}", "ticks": self.ticks, "skipped": self.skipped,
-                               "broadcasts_sent": self.sent, "broadcasts_dropped": self.dropped, **measured}))
+                               "broadcasts_sent": self.sent, "broadcasts_dropped": self.dropped,
+                               **delay_summary(self.delays)}))
 
     def _t(self) -> float:
         return 0.0 if self._t0_mono is None else (self.clock.now_ns() - self._t0_mono) * 1e-9

@@ -7,6 +7,8 @@ import math
 import time
 from dataclasses import dataclass
 
+import numpy as np
+
 from fleetctl.agents.wire import Keys, cmd_vel, dumps
 from fleetctl.config import Fleet
 from fleetctl.control.law import ContainmentLaw
@@ -79,6 +81,15 @@ class WorldLink(RobotLinkBase):
 
 def event_payload(event: Event) -> bytes:
     return dumps({**event.to_dict(), "data": dict(event.data)})
+
+
+def delay_summary(delays_s) -> dict:
+    """What an agent's stop event says of the broadcast delays it heard (ms)."""
+    if not len(delays_s):
+        return {}
+    ms = np.asarray(delays_s, dtype=float) * 1e3
+    return {"delay_ms_p50": float(np.median(ms)), "delay_ms_p99": float(np.quantile(ms, 0.99)),
+            "delay_ms_max": float(ms.max()), "heard": len(ms)}
 
 
 def inf_or(x: float | None) -> float:

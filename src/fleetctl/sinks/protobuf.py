@@ -177,8 +177,8 @@ class Layout:
 
 
 class Encoder:
-    """Fills a :class:`Layout`'s slots for one message or a run of them: each argument the
-    numbers of that kind in slot order (``d`` doubles, ``I`` fixed32, ``q`` sfixed64, ``b``
+    """Fills a :class:`Layout`'s slots for a run of messages: each argument the numbers of
+    that kind in slot order (``d`` doubles, ``I`` fixed32, ``q`` sfixed64, ``b``
     bools, ``r`` the raw slots' bytes), one numpy scatter per kind."""
 
     _DTYPE = {"d": "<f8", "I": "<u4", "q": "<i8"}
@@ -192,10 +192,6 @@ class Encoder:
         raw = [(o, int(k[1:])) for k, o in layout.slots if k.startswith("r")]
         self.raw = np.array([o + i for o, w in raw for i in range(w)], dtype=np.intp)
         self.raw_count = len(raw)
-
-    def __call__(self, d: Any = (), I: Any = (), q: Any = (), b: Any = (), r: bytes = b"") -> bytes:  # noqa: E741
-        """One message's bytes."""
-        return self.rows(1, d=d, I=I, q=q, b=b, r=np.frombuffer(r, dtype=np.uint8)).tobytes()
 
     def rows(self, k: int, d: Any = (), I: Any = (), q: Any = (), b: Any = (), r: Any = ()) -> np.ndarray:  # noqa: E741
         """``k`` messages, one per row of each argument (k × its slots): k × size bytes."""
