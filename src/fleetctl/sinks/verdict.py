@@ -241,16 +241,18 @@ class Metrics(Sink):
         entered = max((s for s in since if s is not None), default=0.0)
         contained = all(v.followers_inside_at_end.values()) and all(s is not None and s < tr for s in since)
         # a run that ends while recovering from a hold: its final errors are shown, not judged
-        judged_final = 0.0 if v.final_in_recovery else 1.0
+        def judged(final_error: float) -> float:  # a final error not judged counts as none (even inf or NaN)
+            return 0.0 if v.final_in_recovery else final_error
+
         final = " final (in recovery from a hold: not judged)" if v.final_in_recovery else " final"
         cont_tol = c.containment_m
-        cont_err = max(v.containment_max_after, v.containment_final * judged_final)
+        cont_err = max(v.containment_max_after, judged(v.containment_final))
         close = cont_tol is None or not v.followers_inside_since or cont_err < cont_tol
         error_note = "" if cont_tol is None or not v.followers_inside_since else (
             f"; error {v.containment_max_after:.2e} m max for t ≥ {tr:g} s, {v.containment_final:.2e} m{final}"
             f" ({'<' if close else '≥'} {cont_tol:g} m)")
-        track_ok = v.tracking_max_after < c.tracking_m and v.tracking_final * judged_final < c.tracking_m
-        form_ok = form_after < c.formation_m and form_final * judged_final < c.formation_m
+        track_ok = v.tracking_max_after < c.tracking_m and judged(v.tracking_final) < c.tracking_m
+        form_ok = form_after < c.formation_m and judged(form_final) < c.formation_m
         out = [
             Claim(
                 "tracking",
