@@ -122,9 +122,13 @@ def test_a_hidden_body_and_a_dropped_link_show_on_the_progress_line_and_in_the_t
     assert sum(x.startswith("robot R") for x in said) == 4
 
 
-def test_an_operator_stop_says_so_and_labels_the_figures_partial(sim8_path):
+def test_an_operator_stop_says_so_and_labels_the_figures_partial(sim8_path, tmp_path):
+    data = yaml.safe_load(sim8_path.read_text())
+    data["safety"] = {**(data.get("safety") or {}), **TOLERANT}  # a loaded host's stall is not this test's event
+    fleet = tmp_path / "sim8-tolerant.yaml"
+    fleet.write_text(yaml.safe_dump(data, sort_keys=False))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path), "--dry-run", "--realtime",
+        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(fleet), "--dry-run", "--realtime",
          "--no-record", "--duration", "60"],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
