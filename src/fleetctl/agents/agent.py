@@ -1,16 +1,27 @@
 """One robot's agent: its row of the law, its own safety gate and its own link.
 
-Each tick (k, due at t0 + k·period + its stage's offset on the agreed time grid):
+Each tick k:
 
-    own pose (pose topic or the pose source itself) ─┐
-    neighbours' newest broadcasts (graph only) ──────┼─▶ ContainmentLaw.step(rows=[i])
-    front points sensed within d + w ────────────────┘        │
+    own pose, neighbours' positions, front points within d + w  (one pose frame) ─┐
+    neighbours' broadcasts (graph only): fed-forward velocity ν, turn rate w ─────┼─▶ ContainmentLaw.step(rows=[i])
         → (v, w) within limits → SafetyGate (own robot) → own link → broadcast + tick row
 
 The agent knows nothing else about the fleet: the other rows of the law's input are NaN.
-Stages run in the central loop's order (main leader, secondary leaders, followers), each
-``STAGE_OFFSET`` of a period after the previous one, so that on a quiet network a stage
-hears the earlier stage's broadcast of the same tick, as the central loop computes it.
+A neighbour's ν is heard by the central loop's rule: of a neighbour in an earlier stage
+(main leader, then secondary leaders, then followers) the one of this tick, of any other
+the one of the previous tick; its turn rate is the previous tick's.
+
+- **Lock-step** (``lockstep=True``, a distributed dry run): tick k runs once the world's
+  frame of tick k and every broadcast that rule names have arrived (a neighbour whose
+  agent is gone is not waited for: it is stale). Time is the tick's, so the run equals the
+  central dry run bit for bit, however slow the host.
+- **Real time**: tick k is due at t0 + k·period plus its stage's ``STAGE_OFFSET``, on the
+  grid every agent shares, with the newest broadcasts. A tick that starts later than
+  ``safety.overrun_s`` holds the robot at once (``overrun``); a pose frame older than the
+  time in which the fastest robot can move ``position_error_m`` (its speed bound from its
+  limits, else the law's a-priori bound plus the repulsion's) holds it as a stale pose; a
+  neighbour's broadcast older than ``telemetry.neighbour_timeout_s`` holds it with
+  ``stale_neighbour``. Held, the robot broadcasts ν = 0.
 """
 
 from __future__ import annotations
@@ -24,10 +35,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 import structlog
+import zenoh
 
-from fleetctl.agents.links import (Faults, WorldLink, delay_summary, event_payload, inf_or, link_row, listens_to,
-                                   stage_of, wall_to_mono_ns)
-from fleetctl.agents.wire import BroadcastMsg, Keys, PoseMsg, tick_payload
+from fleetctl.agents.links import (Faults, WorldLink, delay_summary, event_payload, front_speed_bounds, inf_or,
+                                   link_row, listens_to, position_error_m, stage_of, wall_to_mono_ns)
+from fleetctl.agents.net import publisher
+from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point, unicycle_command
 from fleetctl.control.law import Broadcast, ContainmentLaw
@@ -42,10 +55,12 @@ from fleetctl.types import RobotStatus
 
 log = structlog.get_logger(__name__)
 
-#: A stage's tick runs this fraction of a period after the previous stage's (1.5 ms at 100 Hz).
+#: A stage's tick runs this fraction of a period after the previous stage's (1.5 ms at 100 Hz), real time.
 STAGE_OFFSET = 0.15
 #: A healthy stand-in for the rows of robots this agent does not drive.
 _OTHER = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
+#: Broadcasts kept per neighbour, by tick.
+_KEEP_TICKS = 4
 
 
 @dataclass
@@ -59,30 +74,37 @@ class _Hearing:
 
 
 class _Inbox:
-    """What arrives on Zenoh's threads, newest only, stamped on arrival (monotonic ns)."""
+    """What arrives on Zenoh's threads, stamped on arrival (monotonic ns): pose frames by
+    number, each neighbour's last broadcasts by tick, the neighbours whose agent is gone."""
 
     def __init__(self) -> None:
-        self.lock = threading.Lock()
-        self.pose: PoseMsg | None = None
-        self.pose_rx_ns = 0
-        self.heard: dict[str, tuple[BroadcastMsg, int]] = {}
+        self.cv = threading.Condition()
+        self.frames: dict[int, tuple[FrameMsg, int]] = {}
+        self.newest_frame: tuple[FrameMsg, int] | None = None
+        self.heard: dict[str, dict[int, tuple[BroadcastMsg, int]]] = {}
+        self.gone: set[str] = set()
         self.start_wall_ns: int | None = None
         self.started = threading.Event()
+
+    def newest(self, rid: str, at_most: int | None = None) -> tuple[BroadcastMsg, int] | None:
+        ticks = [k for k in self.heard.get(rid, ()) if at_most is None or k <= at_most]
+        return self.heard[rid][max(ticks)] if ticks else None
 
 
 class Agent:
     """Robot ``robot_id``'s law, gate and link.
 
     session: an open Zenoh session; link: its robot's link (None: ``WorldLink``, a dry run);
-    source: a pose source that sees every body (None: the pose topic).
+    source: a pose source that sees every body (None: the world's or ``fleetctl poses``'
+    frames); lockstep: tick when the inputs of the tick are in, on the tick's own time.
     """
 
     def __init__(self, fleet: Fleet, robot_id: str, session, *, link=None, source=None,
-                 faults: Faults = Faults(), clock=None):
+                 faults: Faults = Faults(), clock=None, lockstep: bool = False):
         if fleet.followers == "exact":
             raise ConfigError([("followers: exact couples every follower in one computation; "
                                 "an agent computes one robot (use followers: decentralized)")])
-        self.fleet, self.session = fleet, session
+        self.fleet, self.session, self.lockstep = fleet, session, lockstep
         self.law = ContainmentLaw(fleet.law_spec())
         self.ids = tuple(self.law.graph.ids)
         if robot_id not in self.ids:
@@ -96,30 +118,40 @@ class Agent:
         self.bodies = [r.body_key for r in robots]
         self.radius = fleet.avoidance.d + fleet.avoidance.width
         self.period_ns = round(1e9 / fleet.rate_hz)
-        self.offset_ns = round(stage_of(self.law, self.i) * STAGE_OFFSET * self.period_ns)
+        self.stage = stage_of(self.law, self.i)
+        self.offset_ns = round(self.stage * STAGE_OFFSET * self.period_ns)
         self.neighbours = listens_to(self.law, self.i)
+        self._earlier = {self.ids[j] for j in self.neighbours if stage_of(self.law, j) < self.stage}
+        # real time: the oldest frame whose positions are still within position_error_m of
+        # the truth (in lock-step a frame is its tick's, as in the central loop)
+        self.max_frame_age_s = fleet.safety.pose_timeout_s
+        if not lockstep:
+            fastest = float(front_speed_bounds(fleet, self.ids).max())
+            self.max_frame_age_s = min(self.max_frame_age_s, position_error_m(fleet) / fastest)
         self.keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
         self.clock = clock or MonotonicClock()
-        self.gate = SafetyGate(fleet, self.ids, self.l)
+        # an agent holds its robot at the first late tick, not after overrun_ticks of them
+        once = fleet.model_copy(update={"safety": fleet.safety.model_copy(update={"overrun_ticks": 1})})
+        self.gate = SafetyGate(once, self.ids, self.l)
         self.faults = faults
         self._rng = random.Random(faults.seed)
         self._outbox: deque[tuple[int, bytes]] = deque()
         self.delays: deque[float] = deque(maxlen=100_000)  # neighbours' broadcasts: publish to arrival, s
         self.inbox = _Inbox()
-        self.link = link or WorldLink(robot_id, session, self.keys)
+        self.link = link or WorldLink(robot_id, session, self.keys, lossless=lockstep)
         self.source = source
         self._stop: Ending | None = None
         self.ticks = 0
         self.sent = self.dropped = self.skipped = 0
         self._n = n
-        self._w = 0.0
         self._token = None
         self._subs: list = []
         self._plane: CommandPlane | None = None
         self._t0_mono: int | None = None
-        self._pub_bc = session.declare_publisher(self.keys.broadcast(robot_id))
-        self._pub_tick = session.declare_publisher(self.keys.tick(robot_id))
-        self._pub_events = session.declare_publisher(self.keys.events)
+        self._tick_t = 0.0  # the law time of the current tick (lock-step time)
+        self._pub_bc = publisher(session, self.keys.broadcast(robot_id), lossless=lockstep)
+        self._pub_tick = publisher(session, self.keys.tick(robot_id), lossless=True)  # the record
+        self._pub_events = publisher(session, self.keys.events, lossless=True)
 
     # ------------------------------------------------------------------ wiring
 
@@ -127,11 +159,12 @@ class Agent:
         """Subscribe, connect the link, then announce readiness (``<prefix>/alive/agent/<id>``)."""
         s, k = self.session, self.keys
         if self.source is None:
-            self._subs.append(s.declare_subscriber(k.pose(self.robot_id), self._on_pose))
+            self._subs.append(s.declare_subscriber(k.poses, self._on_frame))
         else:
             self.source.start()
         for j in self.neighbours:
             self._subs.append(s.declare_subscriber(k.broadcast(self.ids[j]), self._on_broadcast))
+        self._subs.append(s.liveliness().declare_subscriber(k.alive_agents, self._on_agent, history=True))
         self._subs.append(s.declare_subscriber(k.start, self._on_start))
         self._plane = CommandPlane(s, k.prefix, self.ids, self._t, self.request_stop,
                                    self.gate.confirm_resume, self._emit)
@@ -152,24 +185,39 @@ class Agent:
         if self.source is not None:
             self.source.close()
 
-    def _on_pose(self, sample) -> None:
-        msg = PoseMsg.decode(sample.payload.to_bytes())
+    def _on_frame(self, sample) -> None:
+        msg = FrameMsg.decode(sample.payload.to_bytes())
         if msg is not None:
-            with self.inbox.lock:
-                self.inbox.pose, self.inbox.pose_rx_ns = msg, self.clock.now_ns()
+            with self.inbox.cv:
+                entry = (msg, self.clock.now_ns())
+                self.inbox.newest_frame = entry
+                if self.lockstep and msg.frame >= 0:
+                    self.inbox.frames[msg.frame] = entry
+                    for old in [f for f in self.inbox.frames if f < msg.frame - _KEEP_TICKS]:
+                        del self.inbox.frames[old]
+                self.inbox.cv.notify_all()
 
     def _on_broadcast(self, sample) -> None:
         msg = BroadcastMsg.decode(sample.payload.to_bytes())
         if msg is not None:
             self.delays.append((time.time_ns() - msg.stamp_ns) * 1e-9)  # publish to arrival (wall clocks)
-            with self.inbox.lock:
-                old = self.inbox.heard.get(msg.robot)
-                if old is None or msg.tick >= old[0].tick:
-                    self.inbox.heard[msg.robot] = (msg, self.clock.now_ns())
+            with self.inbox.cv:
+                mine = self.inbox.heard.setdefault(msg.robot, {})
+                mine[msg.tick] = (msg, self.clock.now_ns())
+                for old in [t for t in mine if t < msg.tick - _KEEP_TICKS]:
+                    del mine[old]
+                self.inbox.cv.notify_all()
+
+    def _on_agent(self, sample) -> None:
+        rid = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self.inbox.cv:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.inbox.gone.add(rid)
+            else:
+                self.inbox.gone.discard(rid)
+            self.inbox.cv.notify_all()
 
     def _on_start(self, sample) -> None:
-        from fleetctl.agents.wire import loads
-
         o = loads(sample.payload.to_bytes()) or {}
         if isinstance(o.get("t0_ns"), int) and self.inbox.start_wall_ns is None:
             self.inbox.start_wall_ns = o["t0_ns"]
@@ -181,6 +229,8 @@ class Agent:
         if self._stop is None:
             self._stop = ending
         self.inbox.started.set()
+        with self.inbox.cv:
+            self.inbox.cv.notify_all()
         self.clock.interrupt()
 
     # ------------------------------------------------------------------ running
@@ -203,25 +253,7 @@ class Agent:
                 return self._stop
             self._t0_mono = wall_to_mono_ns(start_wall_ns)
             last = None if duration_s is None else round(duration_s * self.fleet.rate_hz)
-            k = max(0, math.ceil((self.clock.now_ns() - self._t0_mono - self.offset_ns) / self.period_ns))
-            while last is None or k <= last:
-                deadline = self._t0_mono + k * self.period_ns + self.offset_ns
-                self.clock.sleep_until(deadline)
-                if self._stop is not None:
-                    ending = self._stop
-                    break
-                now = self.clock.now_ns()
-                if now < deadline:
-                    continue  # woken early by a start or a stop that was not for us
-                behind = (now - deadline) // self.period_ns
-                if behind:  # a starved process skips to the newest due tick: the grid is shared
-                    self.skipped += behind
-                    k += behind
-                    deadline += behind * self.period_ns
-                    if last is not None and k > last:
-                        break
-                self._tick(k, deadline)
-                k += 1
+            ending = (self._run_lockstep if self.lockstep else self._run_grid)(last) or ending
         except KeyboardInterrupt:
             ending = Ending(End.OPERATOR, "interrupted")
         except BaseException as exc:
@@ -231,13 +263,71 @@ class Agent:
             self._finish(ending)
         return ending
 
+    def _run_lockstep(self, last: int | None) -> Ending | None:
+        """Tick k once its frame and the broadcasts it hears are in; its time is k periods."""
+        k = 0
+        while last is None or k <= last:
+            with self.inbox.cv:
+                self.inbox.cv.wait_for(lambda: self._stop is not None or self._ready(k))
+            if self._stop is not None:
+                return self._stop
+            now = self._t0_mono + k * self.period_ns
+            self._tick(k, now, now)
+            k += 1
+        # Leave once the world has every robot's last command, so every last broadcast was
+        # put before it: a listener never takes this agent for gone while it waits for one.
+        with self.inbox.cv:
+            self.inbox.cv.wait_for(lambda: self._stop is not None or k in self.inbox.frames)
+        return None
+
+    def _ready(self, k: int) -> bool:
+        """Tick k's frame is in, and every broadcast the rule names (or its agent is gone)."""
+        inbox = self.inbox
+        if k not in inbox.frames:
+            return False
+        for rid, ticks in self._needed(k).items():
+            if rid not in inbox.gone and not all(t in inbox.heard.get(rid, ()) for t in ticks):
+                return False
+        return True
+
+    def _needed(self, k: int) -> dict[str, tuple[int, ...]]:
+        """The broadcasts tick k hears: an earlier stage's of this tick (its ν) and of the
+        previous one (its turn rate); any other neighbour's of the previous tick. Before
+        tick 0 nothing is fed forward and nothing turns, as in the central loop."""
+        before = (k - 1,) if k >= 1 else ()
+        return {self.ids[j]: ((k, *before) if self.ids[j] in self._earlier else before) for j in self.neighbours}
+
+    def _run_grid(self, last: int | None) -> Ending | None:
+        """Tick k at t0 + k·period + the stage's offset; a starved process skips to the
+        newest due tick (the grid is shared) rather than run ticks back to back."""
+        k = max(0, math.ceil((self.clock.now_ns() - self._t0_mono - self.offset_ns) / self.period_ns))
+        while last is None or k <= last:
+            deadline = self._t0_mono + k * self.period_ns + self.offset_ns
+            self.clock.sleep_until(deadline)
+            if self._stop is not None:
+                return self._stop
+            now = self.clock.now_ns()
+            if now < deadline:
+                continue  # woken early by a start or a stop that was not for us
+            behind = (now - deadline) // self.period_ns
+            if behind:
+                self.skipped += behind
+                k += behind
+                deadline += behind * self.period_ns
+                if last is not None and k > last:
+                    break
+            self._tick(k, deadline, now)
+            k += 1
+        return None
+
     def _announce(self) -> None:
         """Before the start: the robot's front point and heading, nothing fed forward (tick −1)."""
-        pose, valid, _, _ = self._own_pose(self.clock.now_ns())
-        if valid:
-            z = front_point(pose[0], pose[1], pose[2], self.l[self.i])
+        pose, ok, _ = self._frame(self.clock.now_ns(), None)
+        if ok[self.i]:
+            x, y, th = pose[self.i]
+            z = front_point(x, y, th, self.l[self.i])
             self._pub_bc.put(BroadcastMsg(self.robot_id, -1, 0.0, time.time_ns(), tuple(map(float, z)), (0.0, 0.0),
-                                          float(pose[2]), 0.0, True).encode())
+                                          float(th), 0.0, True).encode())
 
     def _finish(self, ending: Ending) -> None:
         for what, action in (("stop", self.link.stop), ("close", self.link.close)):
@@ -252,65 +342,65 @@ class Agent:
                                **delay_summary(self.delays)}))
 
     def _t(self) -> float:
-        return 0.0 if self._t0_mono is None else (self.clock.now_ns() - self._t0_mono) * 1e-9
+        if self.lockstep or self._t0_mono is None:
+            return self._tick_t
+        return (self.clock.now_ns() - self._t0_mono) * 1e-9
 
     def _emit(self, event: Event) -> None:
         self._pub_events.put(event_payload(event))
 
     # ------------------------------------------------------------------ one tick
 
-    def _own_pose(self, now_ns: int) -> tuple[np.ndarray, bool, float, np.ndarray]:
-        """(x, y, θ), fresh, age s, sensed front points (n×2, NaN: not sensed)."""
-        i, n = self.i, self._n
-        sensed = np.full((n, 2), np.nan)
+    def _frame(self, now_ns: int, k: int | None) -> tuple[np.ndarray, np.ndarray, float]:
+        """The fleet's poses (n×3, wheel axis), which are tracked, and the frame's age (s):
+        tick k's frame in lock-step, else the newest (from the pose source itself, if any)."""
+        n = self._n
         if self.source is not None:
             frame = self.source.latest()
             bodies = [frame.bodies.get(b) for b in self.bodies]
             ok = np.array([b is not None and b.valid for b in bodies])
             pose = np.array([(b.x, b.y, b.theta) if b is not None else (np.nan,) * 3 for b in bodies])
-            z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.l)
-            near = ok & (np.hypot(*(z - z[i]).T) < self.radius)
-            sensed[near] = z[near]
-            age = (now_ns - frame.capture_ns) * 1e-9
-            return pose[i], bool(ok[i]), age, sensed
-        with self.inbox.lock:
-            msg, rx = self.inbox.pose, self.inbox.pose_rx_ns
-        if msg is None:
-            return np.zeros(3), False, math.inf, sensed
-        age = msg.age_s + (now_ns - rx) * 1e-9
-        for rid, zz in msg.sensed.items():
-            if rid in self.ids:
-                sensed[self.ids.index(rid)] = zz
-        return np.array([msg.x, msg.y, msg.theta]), msg.valid, age, sensed
+            return pose, ok, (now_ns - frame.capture_ns) * 1e-9
+        with self.inbox.cv:
+            entry = self.inbox.frames.get(k) if k is not None else self.inbox.newest_frame
+        if entry is None:
+            return np.full((n, 3), np.nan), np.zeros(n, dtype=bool), math.inf
+        msg, rx = entry
+        got = [msg.poses.get(rid, (np.nan, np.nan, np.nan, False)) for rid in self.ids]
+        pose = np.array([g[:3] for g in got], dtype=float)
+        ok = np.array([g[3] for g in got], dtype=bool) & np.isfinite(pose).all(axis=1)
+        age = msg.age_s if self.lockstep else msg.age_s + (now_ns - rx) * 1e-9
+        return pose, ok, age
 
-    def _tick(self, k: int, deadline_ns: int) -> None:
-        start = self.clock.now_ns()
+    def _tick(self, k: int, deadline_ns: int, start: int) -> None:
         work = time.perf_counter_ns()
         i = self.i
-        t = k * self.period_ns * 1e-9
+        t = self._tick_t = k * self.period_ns * 1e-9
         lateness = (start - deadline_ns) * 1e-9
-        pose, valid, age, sensed = self._own_pose(start)
-        fresh = valid and age <= self.fleet.safety.pose_timeout_s
-        zi = front_point(pose[0], pose[1], pose[2], self.l[i])
-        sensed[i] = zi
-        heard, hearing = self._hear(k, start, zi, pose[2])
+        pose, ok, age = self._frame(start, k if self.lockstep else None)
+        fresh = bool(ok[i]) and age <= self.max_frame_age_s
+        z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.l)
+        near = ok & (np.hypot(*(z - z[i]).T) < self.radius)
+        near[i] = True
+        sensed = np.where(near[:, None], z, np.nan)
+        heard, hearing = self._hear(k, start, z, pose[:, 2], ok)
         out, sent = self.law.step(t, heard, sensed, rows=[i])
         u = out.u[[i]]
         if not np.isfinite(u).all():
             u = np.zeros_like(u)  # a neighbour never heard: held below, and no NaN reaches the link
-        v, w, _, saturated = unicycle_command(u, pose[[2]], self.l[[i]], self.v_max[[i]], self.w_max[[i]])
+        v, w, u, saturated = unicycle_command(u, pose[[i], 2], self.l[[i]], self.v_max[[i]], self.w_max[[i]])
         status = self.link.status()
-        decision = self._decide(t, sensed, pose[2], (v[0], w[0]), fresh, status, lateness, not hearing.stale)
+        decision = self._decide(t, sensed, pose[i, 2], (v[0], w[0]), fresh, status, lateness, not hearing.stale)
         stopped = bool(decision.stopped[i])
         command = (0.0, 0.0) if stopped else (float(v[0]), float(w[0]))
-        failed = self._send(k, decision, command)
-        self._report(decision, hearing.stale)
         nu = (0.0, 0.0) if stopped else tuple(map(float, sent.nu[i]))
-        self._publish(k, BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, zi)), nu,
-                                      float(pose[2]), command[1], stopped).encode(), start)
+        self._publish(k, BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, z[i])), nu,
+                                      float(pose[i, 2]), command[1], stopped).encode(), start)
+        failed = self._send(k, decision, command)  # after the broadcast: the world moves on once it has every command
+        self._report(decision, hearing.stale)
         row = {
-            "tick": k, "t": t, "stamp_ns": time.time_ns(), "pose": pose.tolist(), "pose_valid": bool(fresh),
-            "pose_age_s": float(age), "front": zi.tolist(), "target": out.target[i].tolist(),
+            "tick": k, "t": t, "stamp_ns": time.time_ns(), "pose": pose[i].tolist(), "pose_valid": fresh,
+            "pose_age_s": float(age), "front": z[i].tolist(), "target": out.target[i].tolist(),
             "nominal": out.nominal[i].tolist(), "repulsive": out.repulsive[i].tolist(), "u": u[0].tolist(),
             "v": command[0], "w": command[1], "saturated": bool(saturated[0]) and not stopped, "stopped": stopped,
             "holds": self._holds(), "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
@@ -321,27 +411,46 @@ class Agent:
         self._pub_tick.put(tick_payload(self.robot_id, row))
         self.ticks += 1
 
-    def _hear(self, k: int, now_ns: int, zi: np.ndarray, theta_i: float) -> tuple[Broadcast, _Hearing]:
-        """The law's input: this robot's own row, its neighbours' newest broadcasts (NaN for
-        the rest of the fleet), and how old and how many ticks behind each one is."""
+    def _hear(self, k: int, now_ns: int, z: np.ndarray, theta: np.ndarray,
+              ok: np.ndarray) -> tuple[Broadcast, _Hearing]:
+        """The law's input: positions and headings of this robot and its neighbours from the
+        frame, the neighbours' ν and turn rates from their broadcasts (NaN for the rest of
+        the fleet), and how old and how many ticks behind each broadcast is."""
         i, n = self.i, self._n
         heard = Broadcast(np.full((n, 2), np.nan), np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n))
-        heard.z[i], heard.theta[i] = zi, theta_i
+        mine = [i, *self.neighbours]
+        heard.z[mine], heard.theta[mine] = z[mine], theta[mine]
         hearing = _Hearing()
-        with self.inbox.lock:
-            got = {j: self.inbox.heard.get(self.ids[j]) for j in self.neighbours}
-        for j, entry in got.items():
+        with self.inbox.cv:
+            got = {j: self._heard(k, self.ids[j]) for j in self.neighbours}
+        for j, (nu_entry, w_entry) in got.items():
             rid = self.ids[j]
+            if nu_entry is not None:
+                heard.nu[j] = nu_entry[0].nu
+            if w_entry is not None:
+                heard.w[j] = w_entry[0].w
+            if not ok[j]:
+                hearing.stale.append(rid)  # its position is unknown
+            entry = nu_entry or w_entry
             if entry is None:
-                hearing.stale.append(rid)
+                if k > 0 or not self.lockstep:
+                    hearing.stale.append(rid)
                 continue
             msg, rx = entry
-            heard.z[j], heard.nu[j], heard.theta[j], heard.w[j] = msg.z, msg.nu, msg.theta, msg.w
-            hearing.age_s[rid] = (now_ns - rx) * 1e-9
+            hearing.age_s[rid] = (k - msg.tick) * self.period_ns * 1e-9 if self.lockstep else (now_ns - rx) * 1e-9
             hearing.lag_ticks[rid] = k - msg.tick
-            if hearing.age_s[rid] > self.fleet.telemetry.neighbour_timeout_s or not np.isfinite(msg.z).all():
+            if hearing.age_s[rid] > self.fleet.telemetry.neighbour_timeout_s or rid in self.inbox.gone:
                 hearing.stale.append(rid)
         return heard, hearing
+
+    def _heard(self, k: int, rid: str) -> tuple[tuple | None, tuple | None]:
+        """The broadcasts whose ν and whose turn rate tick k hears of neighbour rid."""
+        if not self.lockstep:
+            newest = self.inbox.newest(rid)
+            return newest, newest
+        ticks = self._needed(k)[rid]
+        mine = self.inbox.heard.get(rid, {})
+        return mine.get(ticks[0]) if ticks else None, mine.get(k - 1)
 
     def _decide(self, t: float, sensed: np.ndarray, theta_i: float, command: tuple[float, float], fresh: bool,
                 status: RobotStatus, lateness: float, heard_fresh: bool):
@@ -372,7 +481,7 @@ class Agent:
     def _report(self, decision, stale: list[str]) -> None:
         """This robot's events (a stale neighbour named), and a policy's end of the run."""
         for event in decision.events:
-            if self.robot_id in event.robots:
+            if self.robot_id in event.robots or not event.robots:
                 if event.kind is Hold.STALE_NEIGHBOUR:
                     event = replace(event, reason=f"{event.reason}: {', '.join(stale)}")
                 self._emit(replace(event, robots=(self.robot_id,)))

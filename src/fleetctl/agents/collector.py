@@ -1,9 +1,11 @@
 """Reassembles a distributed run into the central loop's ticks, for any sink (the recorder).
 
 Every agent publishes its row of tick k on ``<prefix>/agent/<id>/tick``. A tick is handed
-to the sinks once every robot's row has arrived, or ``LATE_TICKS`` ticks later with the
-missing rows filled from the robot's newest pose (marked stopped: its agent is silent).
-In a dry run (poses from ``fleetctl world``, numbered by tick) the recorded poses and front
+to the sinks once every robot's row has arrived, or once a row ``LATE_TICKS`` ticks newer
+has. A row that never came is recorded as missing: its command unknown (NaN), its agent
+``{"missing": true}``, and its pose the world's of that very tick in a dry run, unknown
+(NaN) in the lab; never another tick's or another source's position.
+In a dry run (frames from ``fleetctl world``, numbered by tick) the recorded poses and front
 points are the robots' true ones at each tick, so the verdict judges where the robots were;
 how far each agent's own view was from them is kept as ``seen_front_error_m``. The rows keep what each agent broadcast (front point, fed-forward velocity, heading, turn
 rate) and the delays it measured (pose age; every neighbour's broadcast age and tick lag,
@@ -20,10 +22,11 @@ import time
 import numpy as np
 import structlog
 
-from fleetctl.agents.wire import Keys, PoseMsg, loads, num
+from fleetctl.agents.wire import FrameMsg, Keys, loads, num
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
+from fleetctl.control.reference import trajectory_point
 from fleetctl.reasons import End, Ending, cause_of, event_kind
 from fleetctl.sinks.base import Event, RunInfo, TickRecord
 from fleetctl.sinks.telemetry import fleet_prefix
@@ -33,6 +36,8 @@ log = structlog.get_logger(__name__)
 
 #: A tick is completed with the rows that arrived once a row this many ticks newer arrives.
 LATE_TICKS = 25
+#: The world's frames kept for ticks not yet recorded (a recorder this far behind drops the oldest).
+KEEP_FRAMES = 100_000
 
 
 def _vec(row: dict, key: str, size: int = 2) -> list[float]:
@@ -53,10 +58,10 @@ class Collector:
         self.fleet_text, self.dry_run = fleet_text, dry_run
         graph = fleet.compiled_graph()
         self._w, self._followers, self._leaders = graph.containment_matrix(), graph.followers, graph.leaders
+        self._trajectory = fleet.law_spec().trajectory
         self._rows: dict[int, dict[str, dict]] = {}
-        self._poses: dict[str, PoseMsg] = {}
-        self.truth = dry_run  # poses come from `fleetctl world`, numbered by tick
-        self._truth: dict[int, dict[str, PoseMsg]] = {}
+        self.truth = dry_run  # frames come from `fleetctl world`, numbered by tick
+        self._truth: dict[int, FrameMsg] = {}
         self._lock = threading.Lock()
         self._items: queue.Queue = queue.Queue()
         self._newest = -1
@@ -64,9 +69,8 @@ class Collector:
         self.t0_mono: int | None = None
         self.stopped_agents: set[str] = set()
         self.ticks = 0
-        self.filled = 0  # rows of silent agents
-        self.skipped = 0  # rows of ticks an agent skipped, carried from its previous row
-        self._last: dict[str, dict] = {}
+        self.missing = 0  # rows an agent did not send
+        self._row_rx = time.monotonic()  # when the newest row arrived
         self._started = False
 
     def open(self) -> None:
@@ -74,7 +78,7 @@ class Collector:
         self._subs = [
             s.declare_subscriber(k.all_ticks, self._on_tick),
             s.declare_subscriber(k.events, self._on_event),
-            s.declare_subscriber(k.all_poses, self._on_pose),
+            s.declare_subscriber(k.poses, self._on_frame),
             s.declare_subscriber(k.start, self._on_start),
         ]
         self._token = s.liveliness().declare_token(k.alive_token("recorder", self.fleet.name))
@@ -92,20 +96,22 @@ class Collector:
 
             self._items.put(("start", wall_to_mono_ns(o["t0_ns"])))
 
-    def _on_pose(self, sample) -> None:
-        msg = PoseMsg.decode(sample.payload.to_bytes())
-        if msg is not None and msg.robot in self.index:
-            with self._lock:
-                self._poses[msg.robot] = msg
-                if self.truth:  # the world's pose of grid tick msg.frame
-                    self._truth.setdefault(msg.frame, {})[msg.robot] = msg
-                    while len(self._truth) > 4 * LATE_TICKS:
-                        del self._truth[min(self._truth)]
+    def _on_frame(self, sample) -> None:
+        if not self.truth:
+            return
+        msg = FrameMsg.decode(sample.payload.to_bytes())
+        if msg is not None and msg.frame >= 0:
+            with self._lock:  # the world's poses of tick msg.frame, until that tick is recorded
+                if msg.frame > self._emitted:
+                    self._truth[msg.frame] = msg
+                while len(self._truth) > KEEP_FRAMES:
+                    del self._truth[min(self._truth)]
 
     def _on_tick(self, sample) -> None:
         row = loads(sample.payload.to_bytes())
         if row is None or row.get("id") not in self.index or not isinstance(row.get("tick"), int):
             return
+        self._row_rx = time.monotonic()
         self._items.put(("row", row))
 
     def _on_event(self, sample) -> None:
@@ -116,25 +122,22 @@ class Collector:
     # The collector's thread.
     def run(self, done: threading.Event, idle_s: float | None = None) -> Ending:
         """Feed the sinks until ``done`` is set or every agent has stopped, then finish the
-        pending ticks; ``idle_s``: also end after that long without a row."""
-        last_row = time.monotonic()
+        pending ticks; ``idle_s``: also end after that long without a row arriving (however
+        long the sinks take with the ones that did)."""
         while True:
             try:
-                item = self._items.get(timeout=0.05)
+                kind, value = self._items.get(timeout=0.05)
             except queue.Empty:
-                item = None
-            if item is not None:
-                kind, value = item
-                if kind == "start" and self.t0_mono is None:
-                    self.t0_mono = value
-                    self._start()
-                elif kind == "row":
-                    last_row = time.monotonic()
-                    self._row(value)
-                elif kind == "event":
-                    self._event(value)
-            if done.is_set() or len(self.stopped_agents) == len(self.ids) or (
-                    idle_s is not None and self._started and time.monotonic() - last_row > idle_s):
+                kind = None
+            if kind == "start" and self.t0_mono is None:
+                self.t0_mono = value
+                self._start()
+            elif kind == "row":
+                self._row(value)
+            elif kind == "event":
+                self._event(value)
+            idle = idle_s is not None and self._started and time.monotonic() - self._row_rx > idle_s
+            if done.is_set() or len(self.stopped_agents) == len(self.ids) or (idle and self._items.empty()):
                 break
         while not self._items.empty():  # what arrived before the end
             kind, value = self._items.get_nowait()
@@ -177,7 +180,7 @@ class Collector:
             if not (len(rows) == len(self.ids) or everything or self._newest - k >= LATE_TICKS):
                 return
             del self._rows[k]
-            # a tick every agent skipped: each robot kept its last command (rows carried)
+            # a tick no agent sent a row of: every row missing
             gap = range(self._emitted + 1, k) if self._emitted >= 0 else range(0)
             self._emitted = k
             for record in [*(self._record(g, {}) for g in gap), self._record(k, rows)]:
@@ -187,19 +190,30 @@ class Collector:
 
     def _record(self, k: int, rows: dict[str, dict]) -> TickRecord:
         c = _Columns(len(self.ids))
-        for j, rid in enumerate(self.ids):
-            c.take(j, rid, self._row_of(k, j, rid, rows), own_tick=rid in rows)
         with self._lock:
-            truth = self._truth.get(k, {})
+            truth = self._truth.pop(k, None)
+            for old in [f for f in self._truth if f < k]:
+                del self._truth[old]
+        for j, rid in enumerate(self.ids):
+            if rid in rows:
+                c.take(j, rid, rows[rid])
+            else:
+                self.missing += 1
+                c.missing(j, rid)
         seen_front = c.front.copy()
-        for rid, msg in truth.items():  # where the robots were, not where their agents saw them
-            j = self.index[rid]
-            c.pose[j] = (msg.x, msg.y, msg.theta)
-            c.front[j] = front_point(msg.x, msg.y, msg.theta, self.l[j])
-            c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j]))) if rid in rows else None
+        if truth is not None:  # where the robots were, not where their agents saw them
+            for j, rid in enumerate(self.ids):
+                x, y, th, _ = truth.poses.get(rid, (math.nan,) * 3 + (False,))
+                c.pose[j] = (x, y, th)
+                c.front[j] = front_point(x, y, th, self.l[j])
+                if rid in rows:
+                    c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j])))
         # A follower's agent knows only its neighbours' positions; its containment point
         # W z_L (all leaders) is computed here, from the recorded leaders.
         c.target[self._followers] = self._w @ c.front[self._leaders]
+        if not math.isfinite(c.ref[0]):  # no row: m(t) is the fleet's, whoever computes it
+            ref = trajectory_point(self._trajectory, k * self.period_ns * 1e-9)
+            c.ref = [*map(float, ref.p), *map(float, ref.v)]
         t_ns = (self.t0_mono or 0) + k * self.period_ns
         bodies = {self.fleet.robot(rid).body_key: BodyPose(*map(float, c.pose[j]), bool(np.isfinite(c.pose[j]).all()))
                   for j, rid in enumerate(self.ids)}
@@ -211,29 +225,6 @@ class Collector:
             frame=PoseFrame(bodies, t_ns, t_ns, k), link_status=c.statuses, send_failed=tuple(c.failed),
             source_status={"agents": c.agents, "rows": len(rows)},
         )
-
-    def _row_of(self, k: int, j: int, rid: str, rows: dict[str, dict]) -> dict | None:
-        """Robot rid's row at tick k: its own; its last one if its agent skipped this tick
-        (a starved agent's robot keeps its last command, as a real one does); a silent row
-        if its agent is silent (the robot is recorded where it is, stopped)."""
-        row = rows.get(rid)
-        if row is not None:
-            self._last[rid] = row
-            return row
-        with self._lock:
-            msg = self._poses.get(rid)
-        if rid in self._last and k - self._last[rid]["tick"] <= LATE_TICKS:
-            row = dict(self._last[rid])
-            if msg is not None:
-                row["pose"] = [msg.x, msg.y, msg.theta]
-                row["front"] = front_point(msg.x, msg.y, msg.theta, self.l[j]).tolist()
-            row["lateness_s"] = row["compute_s"] = 0.0
-            self.skipped += 1
-            return row
-        self.filled += 1
-        if msg is None:
-            return {"silent_pose": (math.nan,) * 3, "silent_front": (math.nan,) * 2}
-        return {"silent_pose": (msg.x, msg.y, msg.theta), "silent_front": front_point(msg.x, msg.y, msg.theta, self.l[j])}
 
     def _event(self, o: dict) -> None:
         try:
@@ -252,13 +243,13 @@ class Collector:
 
 class _Columns:
     """One tick of the fleet assembled from the agents' rows (a robot without a row is
-    stopped, its pose unknown)."""
+    missing: its pose and command unknown)."""
 
     def __init__(self, n: int):
         self.pose, self.front = np.full((n, 3), np.nan), np.full((n, 2), np.nan)
         self.target, self.nominal, self.repulsive, self.u = (np.zeros((n, 2)) for _ in range(4))
         self.v, self.w = np.zeros(n), np.zeros(n)
-        self.valid, self.saturated, self.stopped = np.zeros(n, bool), np.zeros(n, bool), np.ones(n, bool)
+        self.valid, self.saturated, self.stopped = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
         self.age = np.full(n, math.nan)
         self.ref = [math.nan] * 4
         self.lateness = self.compute = 0.0
@@ -266,12 +257,14 @@ class _Columns:
         self.agents: dict[str, dict] = {}
         self.failed: list[str] = []
 
-    def take(self, j: int, rid: str, row: dict, own_tick: bool) -> None:
-        if "silent_pose" in row:  # its agent is silent: where the robot is, stopped
-            self.pose[j], self.front[j] = row["silent_pose"], row["silent_front"]
-            self.statuses[rid] = RobotStatus(connected=False, lost=True, detail="agent silent")
-            self.agents[rid] = {"silent": True}
-            return
+    def missing(self, j: int, rid: str) -> None:
+        """A row its agent did not send: nothing about this tick is known from the agent."""
+        self.nominal[j] = self.repulsive[j] = self.u[j] = self.target[j] = math.nan
+        self.v[j] = self.w[j] = math.nan
+        self.statuses[rid] = RobotStatus(detail="no row from its agent")
+        self.agents[rid] = {"missing": True}
+
+    def take(self, j: int, rid: str, row: dict) -> None:
         self.pose[j] = _vec(row, "pose", 3)
         self.front[j], self.target[j] = _vec(row, "front"), _vec(row, "target")
         self.nominal[j], self.repulsive[j], self.u[j] = _vec(row, "nominal"), _vec(row, "repulsive"), _vec(row, "u")
@@ -279,7 +272,7 @@ class _Columns:
         self.valid[j], self.saturated[j] = bool(row.get("pose_valid")), bool(row.get("saturated"))
         self.stopped[j] = bool(row.get("stopped"))
         self.age[j] = num(row.get("pose_age_s"))
-        if not math.isfinite(self.ref[0]) and own_tick:  # a carried row's reference is its own tick's
+        if not math.isfinite(self.ref[0]):
             self.ref = _vec(row, "ref", 4)
         self.lateness = max(self.lateness, num(row.get("lateness_s")) or 0.0)
         self.compute = max(self.compute, num(row.get("compute_s")) or 0.0)

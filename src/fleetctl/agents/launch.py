@@ -58,9 +58,13 @@ def _cmd(*args: str) -> list[str]:
 def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path: Path | None,
                delay_ms: float = 0.0, loss: float = 0.0, seed: int = 0, faulty: tuple[str, ...] = (),
                handle_signals: bool = True, on_ready=None, say=lambda _l: None,
-               limits: tuple[float, float] | None = None) -> AgentsResult:
+               limits: tuple[float, float] | None = None, realtime: bool = False) -> AgentsResult:
     """Run the fleet distributed on this machine; returns every agent's exit status.
-    ``limits``: every robot's (v_max, w_max) override, given to the agents and the recorder."""
+    ``limits``: every robot's (v_max, w_max) override, given to the agents and the recorder;
+    ``realtime``: the world and the agents on the wall clock (else in lock-step). Broadcast
+    faults (``delay_ms``, ``loss``) are the wall clock's: they need ``realtime``."""
+    if (delay_ms or loss) and not realtime:
+        raise ValueError("broadcast delay and loss need real time: a lock-step run has none")
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
     ids = [r.id for r in fleet.robots]
@@ -89,7 +93,7 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
     token_sub = hub.liveliness().declare_subscriber(keys.alive, on_token, history=True)
     try:
         procs.update(_spawn_all(fleet_path, ids, endpoint, record_path, duration_s, delay_ms, loss, seed, faulty,
-                                limits))
+                                limits, realtime))
         wanted = {f"agent/{rid}" for rid in ids} | {f"world/{fleet.name}", f"recorder/{fleet.name}"}
         why = _wait_ready(procs, wanted, alive, alive_lock, stop)
         if why is not None:
@@ -112,11 +116,12 @@ def run_agents(fleet_path: str, fleet: Fleet, *, duration_s: float, record_path:
 
 def _spawn_all(fleet_path: str, ids: list[str], endpoint: str, record_path: Path, duration_s: float,
                delay_ms: float, loss: float, seed: int, faulty: tuple[str, ...],
-               limits: tuple[float, float] | None) -> dict[str, subprocess.Popen]:
+               limits: tuple[float, float] | None, realtime: bool) -> dict[str, subprocess.Popen]:
     """The world, the recorder and one agent per robot, faults injected where asked."""
     common = ["--fleet", fleet_path, "--connect", endpoint]
     limited = [*common, "--limits", *map(repr, limits)] if limits else common
-    procs = {"world": _spawn(_cmd("world", *common)),
+    pace = [] if realtime else ["--lockstep"]
+    procs = {"world": _spawn(_cmd("world", *common, *pace)),
              "recorder": _spawn(_cmd("record", *limited, "--dry-run", "--out", str(record_path)))}
     for rid in ids:
         extra = []
@@ -125,7 +130,7 @@ def _spawn_all(fleet_path: str, ids: list[str], endpoint: str, record_path: Path
                 extra += ["--broadcast-delay-ms", str(delay_ms)]
             if loss:
                 extra += ["--broadcast-loss", str(loss), "--seed", str(seed + ids.index(rid))]
-        procs[f"agent/{rid}"] = _spawn(_cmd("agent", *limited, "--dry-run", "--robot", rid,
+        procs[f"agent/{rid}"] = _spawn(_cmd("agent", *limited, "--dry-run", *pace, "--robot", rid,
                                             "--duration", str(duration_s), *extra))
     return procs
 

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import Keys, cmd_vel, dumps
 from fleetctl.config import Fleet
 from fleetctl.control.law import ContainmentLaw
@@ -41,6 +42,26 @@ def wall_to_mono_ns(wall_ns: int) -> int:
     return wall_ns - (time.time_ns() - time.monotonic_ns())
 
 
+def position_error_m(fleet: Fleet) -> float:
+    """How far a position an agent acts on may be from the truth: half the margin between
+    d and the hard distance limit, m."""
+    d = fleet.avoidance.d
+    return 0.5 * (d - (fleet.safety.hard_distance_m or 0.75 * d))
+
+
+def front_speed_bounds(fleet: Fleet, ids) -> np.ndarray:
+    """Each robot's largest front-point speed, m/s: ‖u‖ ≤ √(v_max² + (l·w_max)²) within its
+    limits, else the law's a-priori bound on ν plus the repulsion's largest push (ε ρ_max)."""
+    bounds = fleet.plan().bounds
+    field = fleet.avoidance.epsilon * fleet.avoidance.rho_max
+    out = []
+    for rid in ids:
+        r = fleet.robot(rid)
+        v, w, l = fleet.limit(r, "v_max"), fleet.limit(r, "w_max"), fleet.limit(r, "l")
+        out.append(math.hypot(v, l * w) if v is not None and w is not None else bounds[rid] + field)
+    return np.array(out)
+
+
 def stage_of(law: ContainmentLaw, i: int) -> int:
     g = law.graph
     return 0 if i == g.main else 1 if i in set(g.secondary.tolist()) else 2
@@ -59,9 +80,9 @@ def listens_to(law: ContainmentLaw, i: int) -> list[int]:
 class WorldLink(RobotLinkBase):
     """A robot link to ``fleetctl world``: commands go out on ``<prefix>/cmd_vel/<id>``."""
 
-    def __init__(self, robot_id: str, session, keys: Keys):
+    def __init__(self, robot_id: str, session, keys: Keys, lossless: bool = False):
         super().__init__(robot_id)
-        self._pub = session.declare_publisher(keys.cmd_vel(robot_id))
+        self._pub = publisher(session, keys.cmd_vel(robot_id), lossless)
         self._connected = False
         self.tick = -1
 

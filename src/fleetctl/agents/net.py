@@ -30,6 +30,15 @@ def open_session(cfg: Telemetry, connect: Sequence[str] = (), mode: str | None =
     return zenoh.open(config_for(cfg, connect, mode))
 
 
+def publisher(session, key: str, lossless: bool):
+    """A publisher on ``key``. Lossless: a put waits for room rather than be dropped when a
+    receiver is behind (what the record and a lock-step run are made of); otherwise the
+    newest message matters and an old one may be dropped."""
+    if lossless:
+        return session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+    return session.declare_publisher(key)
+
+
 def free_loopback_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -24,14 +24,12 @@ class Keys:
         self.stop = f"{prefix}/cmd/stop"
         self.events = f"{prefix}/events"
         self.state = f"{prefix}/state"
-        self.all_poses = f"{prefix}/pose/*"
+        self.poses = f"{prefix}/poses"
         self.all_broadcasts = f"{prefix}/agent/*/broadcast"
         self.all_ticks = f"{prefix}/agent/*/tick"
         self.all_cmd_vel = f"{prefix}/cmd_vel/*"
         self.alive = f"{prefix}/alive/**"
-
-    def pose(self, robot: str) -> str:
-        return f"{self.prefix}/pose/{robot}"
+        self.alive_agents = f"{prefix}/alive/agent/*"
 
     def broadcast(self, robot: str) -> str:
         return f"{self.prefix}/agent/{robot}/broadcast"
@@ -46,7 +44,7 @@ class Keys:
         return f"{self.prefix}/alive/{role}/{name}"
 
     def robot_of(self, key: str) -> str:
-        """The robot id in ``…/pose/<id>``, ``…/cmd_vel/<id>`` or ``…/agent/<id>/<what>``."""
+        """The robot id in ``…/cmd_vel/<id>`` or ``…/agent/<id>/<what>``."""
         return str(key)[len(self.prefix) + 1:].split("/")[1]
 
 
@@ -78,37 +76,31 @@ def loads(data: bytes) -> dict | None:
 
 
 @dataclass(frozen=True)
-class PoseMsg:
-    """``<prefix>/pose/<id>``: one robot's pose and what its sensor sees.
+class FrameMsg:
+    """``<prefix>/poses``: one pose frame of the whole fleet, published once per frame.
 
-    x, y, theta: wheel-axis pose, m and rad, control frame; valid: tracked; age_s: age of
-    the capture when published, s; stamp_ns: publish time (sender's wall ns); frame:
-    the source's frame number; sensed: {other id: [x, y]} front points of the robots
-    within d + w of this robot's front point.
+    frame: the grid tick in a dry run (−1 before the start), the source's frame number in
+    the lab; age_s: age of the capture when published, s; stamp_ns: publish time (sender's
+    wall ns); poses: {robot id: (x, y, theta, valid)}, wheel-axis pose, m and rad, control
+    frame. Every agent takes its own pose, its neighbours' positions and what it senses
+    within d + w from it, as it would from the mocap itself.
     """
 
-    robot: str
-    x: float
-    y: float
-    theta: float
-    valid: bool
+    frame: int
     age_s: float
     stamp_ns: int
-    frame: int
-    sensed: dict[str, tuple[float, float]]
+    poses: dict[str, tuple[float, float, float, bool]]
 
     def encode(self) -> bytes:
-        return dumps({"id": self.robot, "x": jnum(self.x), "y": jnum(self.y), "theta": jnum(self.theta),
-                      "valid": self.valid, "age_s": self.age_s, "stamp_ns": self.stamp_ns, "frame": self.frame,
-                      "sensed": {k: jvec(v) for k, v in self.sensed.items()}})
+        return dumps({"frame": self.frame, "age_s": self.age_s, "stamp_ns": self.stamp_ns,
+                      "poses": {k: [jnum(x), jnum(y), jnum(th), bool(ok)] for k, (x, y, th, ok) in self.poses.items()}})
 
     @classmethod
-    def decode(cls, data: bytes) -> PoseMsg | None:
+    def decode(cls, data: bytes) -> FrameMsg | None:
         o = loads(data)
         try:
-            return cls(str(o["id"]), num(o["x"]), num(o["y"]), num(o["theta"]), bool(o["valid"]),
-                       float(o["age_s"]), int(o["stamp_ns"]), int(o["frame"]),
-                       {str(k): (num(v[0]), num(v[1])) for k, v in o["sensed"].items()})
+            poses = {str(k): (num(v[0]), num(v[1]), num(v[2]), bool(v[3])) for k, v in o["poses"].items()}
+            return cls(int(o["frame"]), float(o["age_s"]), int(o["stamp_ns"]), poses)
         except (TypeError, KeyError, ValueError, IndexError, AttributeError):
             return None
 

@@ -2,12 +2,22 @@
 
 ``World`` runs the fleet's simulated adapters (the ``sim`` pose source and links, found
 through the registry like any adapter) behind Zenoh: commands in on
-``<prefix>/cmd_vel/<id>``, poses out on ``<prefix>/pose/<id>``. Like an AmigoBot's
-watchdog, a robot whose commands stop for ``telemetry.watchdog_s`` is stopped.
+``<prefix>/cmd_vel/<id>``, one pose frame of the whole fleet out on ``<prefix>/poses``.
 
-``PosePublisher`` turns one pose frame into the per-robot pose messages (own pose and the
-front points within d + w, the robot's simulated sensor); ``fleetctl poses`` uses it on
-the lab's NatNet source.
+Two ways to keep time:
+
+- **lock-step** (``run --dry-run --agents``): the world publishes the frame of tick k,
+  waits until every live agent has answered tick k, then moves the robots one period on
+  its simulated clock. Nothing depends on the host's speed, so the run equals the central
+  dry run.
+- **real time** (``--realtime``, rehearsals): the world steps on the agents' wall-clock
+  grid with each robot's newest command. A command older than ``COMMAND_TIMEOUT_TICKS``
+  periods is not used: the robot stops, as a real robot's driver stops it, and resumes
+  with the next fresh command. Like an AmigoBot's own watchdog, a robot whose commands
+  stop for ``telemetry.watchdog_s`` is stopped for good (``link_lost``, ``by: world``).
+
+``PosePublisher`` turns one pose frame into the fleet's frame message; ``fleetctl poses``
+uses it on the lab's NatNet source.
 """
 
 from __future__ import annotations
@@ -15,14 +25,14 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import replace
 
-import numpy as np
 import structlog
+import zenoh
 
-from fleetctl.agents.wire import Keys, PoseMsg, loads
+from fleetctl.agents.links import event_payload, wall_to_mono_ns
+from fleetctl.agents.net import publisher
+from fleetctl.agents.wire import FrameMsg, Keys, loads
 from fleetctl.config import Fleet
-from fleetctl.control.kinematics import front_point
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import MonotonicClock, SimClock
@@ -32,61 +42,59 @@ from fleetctl.types import PoseFrame
 
 log = structlog.get_logger(__name__)
 
-#: The world publishes poses this long before each tick of the grid, so agents use a fresh one, s.
+#: The real-time world publishes poses this long before each tick of the grid, so agents use a fresh one, s.
 POSE_LEAD_S = 0.003
+#: A command older than this many periods stops its robot (a real-time world).
+COMMAND_TIMEOUT_TICKS = 3
 
 
 class PosePublisher:
-    """Publishes a frame as ``<prefix>/pose/<id>`` messages, one per robot."""
+    """Publishes a frame as one ``<prefix>/poses`` message, robots by id."""
 
-    def __init__(self, fleet: Fleet, session, keys: Keys):
+    def __init__(self, fleet: Fleet, session, keys: Keys, lossless: bool = False):
         self.ids = [r.id for r in fleet.robots]
         self.bodies = [r.body_key for r in fleet.robots]
-        self.l = np.array([fleet.limit(r, "l") for r in fleet.robots])
-        self.radius = fleet.avoidance.d + fleet.avoidance.width
-        self._pubs = [session.declare_publisher(keys.pose(rid)) for rid in self.ids]
+        self._pub = publisher(session, keys.poses, lossless)
         self.published = 0
 
-    def publish(self, frame: PoseFrame, now_ns: int) -> None:
-        bodies = [frame.bodies.get(b) for b in self.bodies]
-        ok = np.array([b is not None and b.valid for b in bodies])
-        pose = np.array([(b.x, b.y, b.theta) if b is not None else (math.nan,) * 3 for b in bodies])
-        z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.l)
-        dist = np.hypot(z[:, None, 0] - z[None, :, 0], z[:, None, 1] - z[None, :, 1])
-        age, stamp = (now_ns - frame.capture_ns) * 1e-9, time.time_ns()
-        for k, rid in enumerate(self.ids):
-            near = ok & (dist[k] < self.radius)
-            near[k] = False
-            sensed = {self.ids[j]: (float(z[j, 0]), float(z[j, 1])) for j in np.flatnonzero(near)}
-            x, y, th = pose[k]
-            msg = PoseMsg(rid, float(x), float(y), float(th), bool(ok[k]), age, stamp, frame.frame_number, sensed)
-            self._pubs[k].put(msg.encode())
+    def publish(self, frame: PoseFrame, now_ns: int, number: int | None = None) -> None:
+        """``number``: the frame's number on the wire (default: the source's)."""
+        poses = {}
+        for rid, body in zip(self.ids, self.bodies):
+            b = frame.bodies.get(body)
+            poses[rid] = (math.nan, math.nan, math.nan, False) if b is None else (b.x, b.y, b.theta, b.valid)
+        number = frame.frame_number if number is None else number
+        self._pub.put(FrameMsg(number, (now_ns - frame.capture_ns) * 1e-9, time.time_ns(), poses).encode())
         self.published += 1
 
     def close(self) -> None:
-        for pub in self._pubs:
-            pub.undeclare()
+        self._pub.undeclare()
 
 
 class World:
-    """Simulated robots over Zenoh at ``fleet.rate_hz``; ``run`` until ``stop``."""
+    """Simulated robots over Zenoh at ``fleet.rate_hz``; ``run`` until ``stop``.
 
-    def __init__(self, fleet: Fleet, session, watchdog_s: float | None = None):
-        self.fleet, self.session = fleet, session
+    lockstep: step when every live agent has answered (simulated time), else on the
+    wall-clock grid."""
+
+    def __init__(self, fleet: Fleet, session, watchdog_s: float | None = None, lockstep: bool = False):
+        self.fleet, self.session, self.lockstep = fleet, session, lockstep
         self.keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
         self.wall = MonotonicClock()
-        self.sim = SimClock()  # the robots' time, stepped one period at a time on the agents' grid
+        self.sim = SimClock()  # the robots' time, stepped one period at a time
         self.source, self.links, _, _ = open_adapters(fleet, self.sim, dry_run=True)
         self.watchdog_ns = round((watchdog_s or fleet.telemetry.watchdog_s) * 1e9)
         self.period_ns = round(1e9 / fleet.rate_hz)
-        self._lock = threading.Lock()
+        self._cv = threading.Condition()
         self._cmd = {rid: (0.0, 0.0, -1) for rid in self.links}  # newest (v, w, tick) received
         self._last_cmd = {rid: None for rid in self.links}  # wall ns of its arrival
         self._watchdog_tripped = {rid: False for rid in self.links}
+        self._timed_out = {rid: False for rid in self.links}
+        self._agents: set[str] = set()  # robots whose agent is up (liveliness)
         self._stopped = False
         self._t0_mono: int | None = None
         self._stop: Ending | None = None
-        self.step = 0  # the grid tick whose pose was published last
+        self.step = 0  # the tick whose poses were published last
         self.watchdog_stops: list[str] = []
         self.commands = 0
         self.late_commands = 0
@@ -95,12 +103,13 @@ class World:
         self.source.start()
         for link in self.links.values():
             link.connect()
-        self.poses = PosePublisher(self.fleet, self.session, self.keys)
-        self._events = self.session.declare_publisher(self.keys.events)
+        self.poses = PosePublisher(self.fleet, self.session, self.keys, lossless=self.lockstep)
+        self._events = publisher(self.session, self.keys.events, lossless=True)
         self._subs = [
             self.session.declare_subscriber(self.keys.all_cmd_vel, self._on_cmd),
             self.session.declare_subscriber(self.keys.start, self._on_start),
             self.session.declare_subscriber(self.keys.stop, self._on_stop),
+            self.session.liveliness().declare_subscriber(self.keys.alive_agents, self._on_agent, history=True),
         ]
         self._token = self.session.liveliness().declare_token(self.keys.alive_token("world", self.fleet.name))
 
@@ -108,7 +117,7 @@ class World:
         for sub in self._subs:
             sub.undeclare()
         self._token.undeclare()
-        with self._lock:
+        with self._cv:
             for link in self.links.values():
                 link.close()
             self.source.close()
@@ -116,10 +125,13 @@ class World:
         self._events.undeclare()
 
     def request_stop(self, ending: Ending) -> None:
-        if self._stop is None:
-            self._stop = ending
+        with self._cv:
+            if self._stop is None:
+                self._stop = ending
+            self._cv.notify_all()
         self.wall.interrupt()
 
+    # Zenoh's threads.
     def _on_cmd(self, sample) -> None:
         rid = self.keys.robot_of(sample.key_expr)
         o = loads(sample.payload.to_bytes())
@@ -131,82 +143,124 @@ class World:
             return
         if not (math.isfinite(v) and math.isfinite(w)):
             v = w = 0.0
-        with self._lock:
-            self._cmd[rid] = (v, w, tick)
+        with self._cv:
+            if tick >= self._cmd[rid][2]:
+                self._cmd[rid] = (v, w, tick)
             self._last_cmd[rid] = self.wall.now_ns()
             self._watchdog_tripped[rid] = False
             self.commands += 1
+            self._cv.notify_all()
+
+    def _on_agent(self, sample) -> None:
+        rid = str(sample.key_expr).rsplit("/", 1)[-1]
+        with self._cv:
+            (self._agents.add if sample.kind == zenoh.SampleKind.PUT else self._agents.discard)(rid)
+            self._cv.notify_all()
 
     def _on_start(self, sample) -> None:
         o = loads(sample.payload.to_bytes()) or {}
         if isinstance(o.get("t0_ns"), int) and self._t0_mono is None:
-            from fleetctl.agents.links import wall_to_mono_ns
-
-            self._t0_mono = wall_to_mono_ns(o["t0_ns"])
+            with self._cv:
+                self._t0_mono = wall_to_mono_ns(o["t0_ns"])
+                self._cv.notify_all()
             self.wall.interrupt()
 
     def _on_stop(self, _sample) -> None:
         # The robots' own stop, whatever the agents do: from the next step on, no robot moves.
-        with self._lock:
+        with self._cv:
             self._stopped = True
+            if self.lockstep:  # nobody answers a stopped run: the world ends too
+                self._stop = self._stop or Ending(End.OPERATOR, "stop")
+            self._cv.notify_all()
 
+    # Running.
     def run(self) -> Ending:
-        """Publish the start poses each period until the start, then step on the grid: at
-        t0 + k·period − POSE_LEAD_S the robots move from t_{k−1} to t_k with the commands
-        of tick k − 1 (the newest received) and the poses of t_k go out."""
-        lead = round(POSE_LEAD_S * 1e9)
-        deadline = self.wall.now_ns()
+        """Publish the start poses each period until the start, then step (lock-step or on
+        the grid) until stopped."""
         try:
-            while self._stop is None:
-                now = self.wall.now_ns()
-                if self._t0_mono is None or now < self._t0_mono - lead:
-                    self._publish()  # the start poses, until the grid begins
-                    deadline = now + self.period_ns
-                    if self._t0_mono is not None:
-                        deadline = min(deadline, self._t0_mono - lead)
-                else:
-                    k = max(0, (self.wall.now_ns() - self._t0_mono + lead) // self.period_ns)
-                    while self.step < k:  # a starved world catches up, step by step
-                        self._step()
-                    if k == 0 and self.step == 0:
-                        self._publish()
-                    deadline = self._t0_mono + (k + 1) * self.period_ns - lead
-                self.wall.sleep_until(deadline)
+            self._until_start()
+            if self._stop is None:
+                (self._run_lockstep if self.lockstep else self._run_grid)()
         except KeyboardInterrupt:
             self.request_stop(Ending(End.OPERATOR, "interrupted"))
         return self._stop
 
+    def _until_start(self) -> None:
+        """The start poses (frame −1) each period, so every agent announces where it is."""
+        lead = 0 if self.lockstep else round(POSE_LEAD_S * 1e9)
+        while self._stop is None:
+            now = self.wall.now_ns()
+            if self._t0_mono is not None and (self.lockstep or now >= self._t0_mono - lead):
+                return
+            self._publish(-1)
+            deadline = now + self.period_ns
+            if self._t0_mono is not None:
+                deadline = min(deadline, self._t0_mono - lead)
+            self.wall.sleep_until(deadline)
+
+    def _run_lockstep(self) -> None:
+        """Tick k's poses out; once every live agent's command of tick k is in, move one period."""
+        self._publish(0)
+        while True:
+            with self._cv:
+                self._cv.wait_for(self._answered)
+                if self._stop is None and not self._agents:  # every agent has ended
+                    self._stop = Ending(End.DURATION)
+                if self._stop is not None:
+                    return
+            self._step()
+
+    def _answered(self) -> bool:
+        return self._stop is not None or all(self._cmd[rid][2] >= self.step for rid in self._agents
+                                             if rid in self._cmd)
+
+    def _run_grid(self) -> None:
+        """At t0 + k·period − POSE_LEAD_S the robots move from t_{k−1} to t_k with the
+        commands of tick k − 1 (the newest received) and the poses of t_k go out."""
+        lead = round(POSE_LEAD_S * 1e9)
+        self._publish(0)
+        while self._stop is None:
+            if not self._agents and self.step > 0:  # every agent has ended
+                self._stop = Ending(End.DURATION)
+                return
+            k = max(0, (self.wall.now_ns() - self._t0_mono + lead) // self.period_ns)
+            while self.step < k and self._stop is None:  # a starved world catches up, step by step
+                self._step()
+            self.wall.sleep_until(self._t0_mono + (k + 1) * self.period_ns - lead)
+
     def _step(self) -> None:
+        """Move every robot one period with its command for the tick just published, then
+        publish the next tick's poses."""
         now = self.wall.now_ns()
         events = []
-        with self._lock:
+        with self._cv:
             for rid, link in self.links.items():
                 v, w, tick = self._cmd[rid]
                 last = self._last_cmd[rid]
                 if last is not None and now - last > self.watchdog_ns and not self._watchdog_tripped[rid]:
                     self._watchdog_tripped[rid] = True
                     self.watchdog_stops.append(rid)
-                    events.append(rid)
-                if self._stopped or self._watchdog_tripped[rid]:
+                    events.append((rid, f"world watchdog: no command for {self.watchdog_ns * 1e-9:g} s, robot stopped"))
+                timed_out = tick < self.step - COMMAND_TIMEOUT_TICKS
+                if timed_out and not self._timed_out[rid] and tick >= 0:
+                    events.append((rid, f"command timeout: newest command {self.step - tick} periods old, robot stopped"))
+                self._timed_out[rid] = timed_out
+                if self._stopped or self._watchdog_tripped[rid] or timed_out:
                     v = w = 0.0
                 elif 0 <= tick < self.step:
-                    self.late_commands += 1  # the command for this period came too late: the older one holds
+                    self.late_commands += 1  # the command for this period came late: the older one holds
                 link.send(v, w)
             self.sim.advance(self.period_ns)
             self.step += 1
-        for rid in events:
-            log.warning("watchdog", robot=rid)
-            reason = f"world watchdog: no command for {self.watchdog_ns * 1e-9:g} s, robot stopped"
-            from fleetctl.agents.links import event_payload as _event_payload
+        for rid, reason in events:
+            log.warning("robot stopped by the world", robot=rid, reason=reason)
+            self._events.put(event_payload(Event(self.step * self.period_ns * 1e-9, Hold.LINK_LOST, reason, (rid,),
+                                                 "error", cause=Hold.LINK_LOST, data={"by": "world"})))
+        self._publish(self.step)
 
-            self._events.put(_event_payload(Event(self.step * self.period_ns * 1e-9, Hold.LINK_LOST, reason, (rid,),
-                                                  "error", cause=Hold.LINK_LOST, data={"by": "world"})))
-        self._publish()
-
-    def _publish(self) -> None:
-        with self._lock:
+    def _publish(self, number: int) -> None:
+        """The frame of tick ``number`` (−1 before the start): the recorder takes the robots'
+        true poses of tick k from it."""
+        with self._cv:
             frame = self.source.latest()
-        # The frame number is the grid tick (−1 before the start): the recorder takes the
-        # robots' true poses of tick k from it.
-        step = self.step if self._t0_mono is not None else -1
-        self.poses.publish(replace(frame, frame_number=step), self.sim.now_ns())
+        self.poses.publish(frame, self.sim.now_ns(), number)

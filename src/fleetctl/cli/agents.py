@@ -35,20 +35,27 @@ def _exit(ending: Ending) -> None:
               help="topic: <prefix>/pose/<id> (from `fleetctl poses` or `fleetctl world`); "
                    "source: the fleet's pose source itself (Motive's multicast).")
 @click.option("--dry-run", is_flag=True, help="Drive the robot of `fleetctl world` instead of the fleet's link.")
+@click.option("--lockstep", is_flag=True,
+              help="With --dry-run: tick when the tick's frame and broadcasts are in, on the tick's own time "
+                   "(`fleetctl world --lockstep`).")
 @click.option("--broadcast-delay-ms", type=click.FloatRange(min=0), default=0.0, help="Inject a delay into every broadcast, ms.")
 @click.option("--broadcast-loss", type=click.FloatRange(0, 1), default=0.0, help="Drop this fraction of the broadcasts.")
 @click.option("--seed", type=int, default=None, help="Seed of the injected loss.")
 @click.option("--wait-start", type=click.FloatRange(min=0), default=None,
               help="Give up if no <prefix>/start arrives within this many seconds (default: wait).")
 @limits_option
-def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcast_delay_ms, broadcast_loss, seed,
-          wait_start, limits) -> None:
+def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, lockstep, broadcast_delay_ms, broadcast_loss,
+          seed, wait_start, limits) -> None:
     """One robot's law, safety gate and link; hears only its neighbours and what it senses."""
     from fleetctl.agents.agent import Agent
     from fleetctl.agents.links import Faults, open_own_link, open_pose_source
     from fleetctl.agents.net import open_session
     from fleetctl.session.clock import MonotonicClock
 
+    if lockstep and not dry_run:
+        raise click.UsageError("--lockstep paces a simulated world: it needs --dry-run")
+    if lockstep and (broadcast_delay_ms or broadcast_loss):
+        raise click.UsageError("broadcast delay and loss are faults of the wall clock: a lock-step agent has none")
     fleet, _ = load(fleet_path, limits)
     sys.setswitchinterval(0.0005)  # Zenoh's threads share the GIL with the tick
     clock = MonotonicClock()
@@ -57,7 +64,7 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcas
         link = None if dry_run else open_own_link(fleet, robot_id, clock)  # None: the world's robot
         source = open_pose_source(fleet, clock) if poses_from == "source" else None
         faults = Faults(broadcast_delay_ms * 1e-3, broadcast_loss, seed)
-        a = Agent(fleet, robot_id, session, link=link, source=source, faults=faults, clock=clock)
+        a = Agent(fleet, robot_id, session, link=link, source=source, faults=faults, clock=clock, lockstep=lockstep)
         with operator_stop(a.request_stop):
             a.open()
             try:
@@ -74,7 +81,9 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, broadcas
 @connect_option
 @click.option("--watchdog", type=click.FloatRange(min=0, min_open=True), default=None,
               help="Stop a robot whose commands stop for this long, s (default: telemetry.watchdog_s).")
-def world(fleet_path, connect, watchdog) -> None:
+@click.option("--lockstep", is_flag=True,
+              help="Move the robots once every agent has answered the tick, on a simulated clock (not the wall clock).")
+def world(fleet_path, connect, watchdog, lockstep) -> None:
     """Simulated robots for a distributed dry run: commands in, poses out, over Zenoh."""
     from fleetctl.agents.net import open_session
     from fleetctl.agents.world import World
@@ -82,7 +91,7 @@ def world(fleet_path, connect, watchdog) -> None:
     fleet, _ = load(fleet_path, None)
     session = open_session(fleet.telemetry, connect)
     try:
-        w = World(fleet, session, watchdog)
+        w = World(fleet, session, watchdog, lockstep=lockstep)
         with operator_stop(w.request_stop):
             w.open()
             try:
@@ -243,8 +252,9 @@ COMMANDS = (agent, world, poses, record, watch, start, stop)
 
 
 def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, record_path, as_json: bool,
-                    limits: tuple[float, float] | None = None) -> None:
-    """``run --dry-run --agents``: the same verdict as a central run, from the recording."""
+                    limits: tuple[float, float] | None = None, realtime: bool = False) -> None:
+    """``run --dry-run --agents``: the same verdict as a central run, from the recording
+    (lock-step; ``realtime``: the agents on the wall clock)."""
     import json
 
     from fleetctl.agents.launch import cleanup, run_agents
@@ -257,7 +267,7 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
         raise click.UsageError("followers: exact couples every follower in one computation: it cannot run as agents")
     record_path = None if record_path is None else Path(record_path)
     result = run_agents(fleet_path, fleet, duration_s=duration, record_path=record_path, limits=limits,
-                        say=lambda line: click.echo(line, err=True))
+                        realtime=realtime, say=lambda line: click.echo(line, err=True))
     try:
         if result.record_path is None or not result.record_path.exists():
             why = result.detail or ("stopped by the operator before the first tick" if result.exit_status == 130
@@ -275,7 +285,8 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
                                  "record": str(record_path) if record_path else None}
             click.echo(json.dumps(out, indent=2, default=json_value))
         else:
-            click.echo(format_verdict(fleet, v, f"{reason}; {len(result.agent_status)} agents"))
+            pace = "real time" if realtime else "lock-step"
+            click.echo(format_verdict(fleet, v, f"{reason}; {len(result.agent_status)} agents, {pace}"))
             if record_path:
                 click.echo(f"recorded to {record_path}")
     finally:

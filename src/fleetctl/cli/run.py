@@ -35,7 +35,8 @@ def _live_address(text: str) -> tuple[str, int]:
               help="Take the poses from a recording (open loop), through the replay pose source.")
 @limits_option
 @click.option("--force", is_flag=True, help="Run even if the preflight refuses (recorded as a warning).")
-@click.option("--agents", is_flag=True, help="With --dry-run: one agent process per robot, a world and a recorder over Zenoh.")
+@click.option("--agents", is_flag=True, help="With --dry-run: one agent process per robot, a world and a recorder over Zenoh, in lock-step "
+                   "(with --realtime: on the wall clock).")
 @click.option("--live", metavar="[HOST:]PORT", type=_live_address, is_flag=False, flag_value="127.0.0.1:8765",
               expose_value=False, callback=lambda ctx, _, value: ctx.meta.update(live=value),
               help="Serve the run to Foxglove (WebSocket; default 127.0.0.1:8765, loopback only).")
@@ -60,7 +61,7 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
         if not dry_run:
             raise click.UsageError("--agents runs a distributed dry run: it needs --dry-run (in the lab, start `fleetctl agent` per robot)")
         return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json, limits=limits,
-                               record_path=None if no_record else (record_path or default_path()))
+                               record_path=None if no_record else (record_path or default_path()), realtime=realtime)
     holds, table = Holds(), EventTable()
     # keys are read only from a terminal, and only while the wall clock paces the run
     console = Console(holds, enabled=realtime or not dry_run)

@@ -241,7 +241,8 @@ class ControlLoop:
             GateInput(t, sensed, th, v, w, fresh, statuses, self._send_failed, lateness_s, distances)
         )
         v, w = np.where(decision.stopped, 0.0, v), np.where(decision.stopped, 0.0, w)
-        self.broadcast = Broadcast(sent.z, sent.nu, sent.theta, w)
+        # a held robot feeds nothing forward: it does not move (the agents' rule too)
+        self.broadcast = Broadcast(sent.z, np.where(decision.stopped[:, None], 0.0, sent.nu), sent.theta, w)
         self._send(v, w, decision.estop)
         for event in decision.events:
             self.emit_event(event)

@@ -134,7 +134,7 @@ class Metrics(Sink):
         n, nf = len(info.ids), len(self.followers)
         self.ticks = 0
         self.t_last = math.nan
-        self.err_last = np.zeros(n)
+        self.err_last = np.full(n, math.nan)
         self.err_max_after = np.full(n, -math.inf)  # over ticks with t ≥ transient
         self.any_after = False
         self.recovery_s = self.claims.recovery_s
@@ -152,11 +152,13 @@ class Metrics(Sink):
         self.nu_ok = True
 
     def on_tick(self, rec: TickRecord) -> None:
+        # A robot whose row is missing (NaN: a distributed run's agent sent none) is not
+        # judged at that tick: its last known figures stand.
         z, err = rec.front, np.hypot(*(rec.front - rec.target).T)
         dist = rec.distances if len(z) > 1 else np.array([math.inf])
         self.ticks += 1
         self.t_last = rec.t
-        self.err_last = err
+        self.err_last = np.where(np.isnan(err), self.err_last, err)
         stopped = bool(np.any(rec.stopped))
         if stopped and not self._was_stopped:
             self.holds += 1
@@ -165,10 +167,10 @@ class Metrics(Sink):
             self.judge_from = max(self.judge_from, rec.t + self.recovery_s)
         if rec.t >= self.judge_from:
             self.any_after = True
-            np.maximum(self.err_max_after, err, out=self.err_max_after)
+            np.fmax(self.err_max_after, err, out=self.err_max_after)
         elif rec.t >= self.transient_s:
             self.excused_s += self.info.period_s
-        if self.followers:
+        if self.followers and np.isfinite(z).all():
             inside = inside_hull(z[self.followers], z[self.leaders])
             for j, now_inside in enumerate(inside):
                 if not now_inside:
@@ -176,7 +178,7 @@ class Metrics(Sink):
                 elif self.inside_since[j] is None:
                     self.inside_since[j] = float(rec.t)
             self.inside_last = inside
-        k = int(np.argmin(dist))
+        k = int(np.argmin(np.where(np.isnan(dist), np.inf, dist)))
         if dist[k] < self.dmin:  # strict: the first tick of the closest approach, as argmin
             self.dmin, self.dmin_t, self.dmin_pair = float(dist[k]), float(rec.t), k
         self.max_u = max(self.max_u, float(np.hypot(*rec.u.T).max()))
@@ -189,7 +191,7 @@ class Metrics(Sink):
         self.late.add(rec.lateness_s * 1e3)
         self.compute.add(rec.compute_s * 1e3)
         if self.U is not None and self.nu_ok:
-            self.nu_ok = bool(np.all(np.hypot(*rec.nominal.T) <= self.U + 1e-9))
+            self.nu_ok = not np.any(np.hypot(*rec.nominal.T) > self.U + 1e-9)
 
     def verdict(self) -> Verdict:
         if not self.ticks:
