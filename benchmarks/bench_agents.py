@@ -66,7 +66,7 @@ def run_size(size: int, duration: float, folder: Path) -> dict:
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.monotonic()
     result = run_agents(str(path), fleet, duration_s=duration, record_path=folder / f"bench{size}.mcap",
-                        handle_signals=False)
+                        handle_signals=False, realtime=True)
     wall = time.monotonic() - start
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     rec = read_recording(folder / f"bench{size}.mcap")

@@ -1,8 +1,9 @@
 """The decentralized law as processes: 8 agents, the world and the recorder on loopback
-Zenoh, against the central dry run of the same fleet (docs/distributed.md, "Measured").
+Zenoh (docs/distributed.md).
 
-Each run is real time; DURATION_S keeps a test under a minute on a 2-core machine (start-up
-of ten Python processes takes ~10 s there)."""
+Lock-step runs (the default of `run --dry-run --agents`) equal the central dry run bit for
+bit, whatever the host's speed. Real-time runs depend on the host: they are judged by what
+holds on any host (safety, the record, every hold said), never by a timing window."""
 
 import compileall
 import json
@@ -11,271 +12,311 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import numpy as np
 import pytest
+import yaml
 import zenoh
 
-from fleetctl.agents.launch import run_agents
-from fleetctl.agents.net import config_for
+from conftest import CONFIG, ROOT
+from fleetctl.agents.launch import AgentsResult, _spawn_all, _wind_down, run_agents
+from fleetctl.agents.net import config_for, free_loopback_port, hub_config
+from fleetctl.agents.world import COMMAND_TIMEOUT_TICKS
 from fleetctl.audit.recording import read_recording, series
 from fleetctl.audit.report import verdict
 from fleetctl.config import load_fleet_with_source
 from fleetctl.errors import ConfigError
 from fleetctl.reasons import EXIT_INTERRUPTED
-from fleetctl.session.run import run_fleet
-from fleetctl.sinks.base import Sink
 
-DURATION_S = 20.0
-#: Ten Python processes exchange about 60 Zenoh messages a tick (0.2 ms of CPU each): at
-#: 100 Hz that is more than this 2-core machine has; at 50 Hz the agents keep their deadlines.
+FLEETCTL = [sys.executable, "-m", "fleetctl"]
+#: Lock-step: as long as a central test run; real time: long enough for holds and avoidance.
+LOCKSTEP_S, REALTIME_S = 10.0, 10.0
+#: Real-time runs at 50 Hz: ten Python processes on two shared cores keep up better.
 RATE_HZ = 50.0
-#: Front-point distance between the distributed and the central run at the same tick, m:
-#: its median over the run and its value at the end (measured on loopback at 50 Hz with the
-#: limits, two cores shared by ten processes: final 0.6–0.8 cm on a quiet machine, up to
-#: 10.6 cm with other jobs on the cores). Its maximum is not bounded: the avoidance
-#: manoeuvres of the first seconds branch on millisecond timing (measured 0.65 m).
-MEDIAN_GAP_M, FINAL_GAP_M = 0.05, 0.15
-#: Largest tracking, formation or containment error after the transient, distributed, m.
-ERROR_BOUND_M = 0.08
+#: How long anything here may take to come up or end (ten Python processes on two cores), s.
+CEILING_S = 300.0
+EXACT = ("front", "pose", "v", "w", "u", "nominal", "repulsive", "target", "stopped", "saturated")
 
 
 @pytest.fixture(scope="module", autouse=True)
 def compiled():
     """Every module compiled once before ten processes start together: on a fresh clone each
     would compile them itself, a burst of CPU on two cores as the run starts."""
-    from conftest import ROOT
-
     for folder in ("src", "adapters", "tools"):
         compileall.compile_dir(ROOT / folder, quiet=1)
 
 
-class _Fronts(Sink):
-    def __init__(self):
-        self.front = []
-
-    def on_tick(self, record):
-        self.front.append(record.front.copy())
-
-
 @pytest.fixture(scope="module")
-def central(sim8_path_module):
-    fleet, text = load_fleet_with_source(sim8_path_module)
-    fronts = _Fronts()
-    result = run_fleet(fleet, text, dry_run=True, duration_s=DURATION_S, sinks=[fronts])
-    return result.verdict, np.array(fronts.front)
-
-
-@pytest.fixture(scope="module")
-def sim8_path_module(tmp_path_factory):
-    """The article's simulation with its speed limits (control-law.md §7, 0.5 m/s and 2 rad/s):
-    unlimited, its first second asks for 9 rad/s, and on two loaded cores an agent a few
-    milliseconds late then steers a pair below d; limited, the robots can follow."""
-    import yaml
-
-    from tests.conftest import CONFIG
-
+def sim8_limited(tmp_path_factory):
+    """The article's simulation with its speed limits (control-law.md §7, 0.5 m/s and 2 rad/s)
+    at RATE_HZ: a fleet a real-time run may drive."""
     data = yaml.safe_load((CONFIG / "sim8.yaml").read_text())
     data["limits"] = {**data.get("limits", {}), "v_max": 0.5, "w_max": 2.0}
     data["rate_hz"] = RATE_HZ
-    # Distributed, every robot acts on broadcasts a tick or more old and on a loaded machine
-    # some arrive late: the errors settle at millimetres, not the simulation's 1e-5 m
-    # (measured 4–23 mm after 10 s): judged by lab4's tolerances (the lab's). The distance claim stays d.
-    data["claims"] = {"transient_s": 10.0, "tracking_m": 0.02, "formation_m": 0.05, "containment_m": 0.02,
-                      "recovery_s": 5.0}
-    # a starved agent may skip a few ticks: hold a robot only on a neighbour silent for 0.25 s
-    data["telemetry"] = {**data.get("telemetry", {}), "neighbour_timeout_s": 0.25}
     path = tmp_path_factory.mktemp("sim8") / "sim8-limited.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
 
-def _claims(v) -> dict[str, bool]:
-    return {c.name: c.holds for c in v.claims}
+def _run(*args, timeout=CEILING_S):
+    return subprocess.run([*FLEETCTL, *args], capture_output=True, text=True, timeout=timeout, check=False)
 
 
-def test_sim8_as_eight_agent_processes_gets_the_central_verdict(central, sim8_path_module, tmp_path):
-    out = tmp_path / "agents.mcap"
-    proc = subprocess.run(
-        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path_module), "--dry-run", "--agents",
-         "--duration", str(DURATION_S), "--record", str(out), "--json"],
-        capture_output=True, text=True, timeout=150, check=False,
-    )
-    assert proc.returncode in (0, 3), proc.stderr[-2000:]  # 3: a convergence claim failed, judged below
-    printed = json.loads(proc.stdout)
+def _differences(a, b) -> dict[str, int]:
+    """Per field, how many numbers of two recordings differ (NaN equals NaN)."""
+    out = {}
+    for key in EXACT:
+        x, y = getattr(a, key), getattr(b, key)
+        same = (x == y) | (np.isnan(x) & np.isnan(y)) if x.dtype.kind == "f" else x == y
+        out[key] = int((~same).sum())
+    return out
+
+
+def _lockstep_equals_central(fleet_path, duration_s, tmp_path):
+    central, agents = tmp_path / "central.mcap", tmp_path / "agents.mcap"
+    done = _run("run", "--fleet", str(fleet_path), "--dry-run", "--duration", str(duration_s), "--record", str(central))
+    assert done.returncode in (0, 3), done.stderr[-2000:]
+    dist = _run("run", "--fleet", str(fleet_path), "--dry-run", "--agents", "--duration", str(duration_s),
+                "--record", str(agents), "--json")
+    assert dist.returncode == done.returncode, dist.stderr[-2000:]
+    printed = json.loads(dist.stdout)
     assert set(printed["agents"].values()) == {0}
-    central_verdict, central_front = central
-    rec = read_recording(out)
-    v = verdict(rec)  # what `fleetctl replay` prints
-    assert printed["min_distance"] == v.min_distance and printed["ok"] == v.ok
-    # the central verdict's safety and containment hold as they do centrally...
-    assert all(_claims(central_verdict).values())
-    held = _claims(v)
-    assert held["safety"] and v.min_distance >= 0.2
-    # (‖ν_i‖ ≤ U_i is reported, not asserted: the a-priori bound assumes the neighbours'
-    # velocities of the same tick, and a late broadcast fed forward has exceeded it once here)
-    assert all(v.followers_inside_at_end.values()), v.followers_inside_since
-    # ...and the errors stay within what distribution costs here (measured 4–23 mm, a starved
-    # tick now and then on two cores); the claims at the lab's tolerances are reported
-    worst = max(v.tracking_max_after, *v.formation_max_after.values(), v.containment_max_after)
-    print(f"distributed: claims {held}, worst error after 10 s {worst:.4f} m, min distance {v.min_distance:.4f} m")
-    assert worst < ERROR_BOUND_M
-    s = series(rec)
-    # every tick recorded (the last one may end the run before its rows reach the recorder)
-    assert len(s.t) >= round(DURATION_S * RATE_HZ) and np.all(np.diff(s.tick) == 1)
-    gap = np.linalg.norm(s.front - central_front[: len(s.t)], axis=-1)
-    print(f"front-point gap to the central run: max {gap.max():.4f} m, p99 {np.quantile(gap, 0.99):.4f} m, "
-          f"final {gap[-1].max():.5f} m")
-    assert np.median(gap) < MEDIAN_GAP_M
-    assert gap[-1].max() < FINAL_GAP_M
+    a, b = series(read_recording(central)), series(read_recording(agents))
+    assert len(b.tick) == len(a.tick) == round(duration_s * 100) + 1 and np.all(np.diff(b.tick) == 1)
+    assert _differences(a, b) == {key: 0 for key in EXACT}
+    va, vb = verdict(read_recording(central)), verdict(read_recording(agents))
+    assert (vb.min_distance, vb.ok, vb.max_u) == (va.min_distance, va.ok, va.max_u)
+    again = _run("replay", str(agents), "--recompute")
+    assert "identical to the recorded ones, bit for bit" in again.stdout, again.stdout[-2000:]
+    return a
+
+
+def test_lockstep_agents_equal_the_central_dry_run_bit_for_bit(tmp_path):
+    """sim8 as it is (no limits, 100 Hz): every number of every tick, and recompute agrees."""
+    s = _lockstep_equals_central(CONFIG / "sim8.yaml", LOCKSTEP_S, tmp_path)
+    assert np.isfinite(s.front).all()
+
+
+@pytest.mark.soak
+def test_lockstep_sim8_for_its_72_s_equals_the_central_dry_run(tmp_path):
+    _lockstep_equals_central(CONFIG / "sim8.yaml", 72.0, tmp_path)
+
+
+def _speed_jumps(s, fleet) -> dict[str, float]:
+    """Per robot, the largest wheel-axis displacement between consecutive recorded poses
+    beyond what v_max allows over the time between the ticks that read them, m (0: none)."""
+    out = {}
+    for j, rid in enumerate(s.ids):
+        ok = np.isfinite(s.pose[:, j, :2]).all(axis=1)
+        p, t = s.pose[ok, j, :2], s.now_ns[ok] * 1e-9
+        step = np.hypot(*np.diff(p, axis=0).T)
+        allowed = fleet.limit(fleet.robot(rid), "v_max") * np.diff(t) + 1e-9
+        out[rid] = float(np.max(step - allowed, initial=0.0))
+    return out
+
+
+def _holds_said(rec, s) -> list[str]:
+    """Robots held at some tick without a hold event naming them at or before it."""
+    said = {}
+    for e in rec.events:
+        if e["kind"] not in ("start", "stop", "resume", "command_ignored"):
+            for r in e.get("robots") or s.ids:
+                said.setdefault(r, e["t"])
+    return [rid for j, rid in enumerate(s.ids)
+            if s.stopped[:, j].any() and said.get(rid, np.inf) > s.t[np.argmax(s.stopped[:, j])] + 1e-9]
+
+
+def _check_realtime(fleet_path, record):
+    fleet, _ = load_fleet_with_source(fleet_path)
+    rec = read_recording(record)
+    s, v = series(rec), verdict(rec)
+    assert v.min_distance >= fleet.avoidance.d, v.min_distance
+    assert max(_speed_jumps(s, fleet).values()) == 0.0, _speed_jumps(s, fleet)
+    assert not _holds_said(rec, s), "a robot was held without saying why"
+    return rec, s, v
+
+
+def test_realtime_agents_keep_the_fleet_apart_and_record_only_what_happened(sim8_limited, tmp_path):
+    out = tmp_path / "rt.mcap"
+    proc = _run("run", "--fleet", str(sim8_limited), "--dry-run", "--agents", "--realtime", "--duration",
+                str(REALTIME_S), "--record", str(out), "--json")
+    assert proc.returncode in (0, 3), proc.stderr[-2000:]  # 3: a convergence claim, not safety (below)
+    assert set(json.loads(proc.stdout)["agents"].values()) == {0}
+    rec, s, _ = _check_realtime(sim8_limited, out)
+    assert np.all(np.diff(s.tick) == 1)
     delays = [a["heard_age_s"] for st in rec.status for a in st["source"]["agents"].values() if "heard_age_s" in a]
     assert delays and any(d for d in delays)  # every agent's measured delays are in the recording
 
 
-def test_delayed_and_lossy_broadcasts_keep_the_fleet_apart(sim8_path_module, tmp_path):
-    fleet, _ = load_fleet_with_source(sim8_path_module)
-    result = run_agents(str(sim8_path_module), fleet, duration_s=DURATION_S, record_path=tmp_path / "faults.mcap",
-                        delay_ms=20.0, loss=0.05, seed=3, handle_signals=False)
+def _busy_cores():
+    """One bounded busy loop per core; each ends by itself after CEILING_S at the latest."""
+    code = f"import time\nend = time.monotonic() + {CEILING_S}\nwhile time.monotonic() < end: pass"
+    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(os.cpu_count() or 2)]
+
+
+@pytest.mark.soak
+def test_on_a_loaded_machine_realtime_runs_stay_safe_and_say_who_is_held(sim8_limited, tmp_path):
+    """Every core busy: the distributed and the central real-time sim8 with the article's
+    limits keep d, record no robot in two places, and say why every held robot is held."""
+    busy = _busy_cores()
+    try:
+        out = tmp_path / "agents.mcap"
+        proc = _run("run", "--fleet", str(sim8_limited), "--dry-run", "--agents", "--realtime", "--duration",
+                    str(REALTIME_S), "--record", str(out))
+        assert proc.returncode in (0, 3), proc.stderr[-2000:]
+        _check_realtime(sim8_limited, out)
+        central = tmp_path / "central.mcap"
+        proc = _run("run", "--fleet", str(sim8_limited), "--dry-run", "--realtime", "--duration", str(REALTIME_S),
+                    "--record", str(central))
+        assert proc.returncode in (0, 3), proc.stderr[-2000:]
+        _check_realtime(sim8_limited, central)
+    finally:
+        for p in busy:
+            p.kill()
+            p.wait()
+
+
+def test_delayed_and_lossy_broadcasts_keep_the_fleet_apart(sim8_limited, tmp_path):
+    fleet, _ = load_fleet_with_source(sim8_limited)
+    result = run_agents(str(sim8_limited), fleet, duration_s=REALTIME_S, record_path=tmp_path / "faults.mcap",
+                        delay_ms=20.0, loss=0.05, seed=3, handle_signals=False, realtime=True)
     assert result.exit_status == 0, result
-    rec = read_recording(tmp_path / "faults.mcap")
-    v = verdict(rec)
+    rec, _, v = _check_realtime(sim8_limited, tmp_path / "faults.mcap")
     lags = [lag for st in rec.status for a in st["source"]["agents"].values()
             for lag in (a.get("heard_lag_ticks") or {}).values()]
     stops = [e for e in rec.events if e["kind"] == "stop" and e.get("data", {}).get("by", "").startswith("agent/")]
     dropped = sum(e["data"]["broadcasts_dropped"] for e in stops)
     sent = sum(e["data"]["broadcasts_sent"] for e in stops)
-    print(f"20 ms + 5 % loss: min distance {v.min_distance:.4f} m, tracking max after transient "
-          f"{v.tracking_max_after:.2e} m, formation {max(v.formation_max_after.values()):.2e} m, "
-          f"containment {v.containment_max_after:.2e} m, lag p50 {np.median(lags):.0f} ticks, "
+    print(f"20 ms + 5 % loss: min distance {v.min_distance:.4f} m, lag p50 {np.median(lags):.0f} ticks, "
           f"dropped {dropped} of {sent + dropped}")
-    assert v.min_distance >= 0.2
     assert np.median(lags) >= 0.020 * RATE_HZ  # the delay was there: 20 ms is a tick at 50 Hz
     assert 0.02 < dropped / (sent + dropped) < 0.09
 
 
-def test_a_killed_agent_stops_its_robot_and_its_listeners_hold(sim8_path_module, tmp_path):
-    fleet, _ = load_fleet_with_source(sim8_path_module)
+def test_broadcast_faults_are_refused_in_lockstep(sim8_limited):
+    fleet, _ = load_fleet_with_source(sim8_limited)
+    with pytest.raises(ValueError, match="real time"):
+        run_agents(str(sim8_limited), fleet, duration_s=1.0, record_path=None, delay_ms=20.0, handle_signals=False)
+
+
+def _when_ticking(fleet, endpoint, robot: str, tick: int, then) -> threading.Thread:
+    """A thread that calls ``then()`` once ``robot``'s agent has sent its row of ``tick``."""
+    def watch():
+        s = zenoh.open(config_for(fleet.telemetry, [endpoint]))
+        seen = threading.Event()
+        sub = s.declare_subscriber(f"fleetctl/sim8/agent/{robot}/tick",
+                                   lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= tick and seen.set())
+        try:
+            if seen.wait(CEILING_S):
+                then()
+        finally:
+            sub.undeclare()
+            s.close()
+
+    thread = threading.Thread(target=watch, name="test-watch")
+    thread.start()
+    return thread
+
+
+def test_a_killed_agent_stops_its_robot_and_its_listeners_hold(sim8_limited, tmp_path):
+    """Lock-step: the world no longer waits for a dead agent, its robot stops after the
+    command timeout, the robot listening to it holds and says why, the others go on."""
+    fleet, _ = load_fleet_with_source(sim8_limited)
     victim = "R2"  # a follower; R1 listens to it
-    killed = {}
+    watchers = []
 
     def on_ready(endpoint, pids):
-        def kill_when_running():
-            s = zenoh.open(config_for(fleet.telemetry, [endpoint]))
-            seen = threading.Event()
-            sub = s.declare_subscriber(f"fleetctl/sim8/agent/{victim}/tick",
-                                       lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= 3 * RATE_HZ and seen.set())
-            try:
-                if seen.wait(60.0):
-                    os.kill(pids[f"agent/{victim}"], signal.SIGKILL)
-                    killed["t"] = time.monotonic()
-            finally:
-                sub.undeclare()
-                s.close()
+        watchers.append(_when_ticking(fleet, endpoint, victim, 150,
+                                      lambda: os.kill(pids[f"agent/{victim}"], signal.SIGKILL)))
 
-        killer = threading.Thread(target=kill_when_running, name="test-killer")
-        killer.start()
-        killed["thread"] = killer
-
-    result = run_agents(str(sim8_path_module), fleet, duration_s=10.0, record_path=tmp_path / "kill.mcap",
+    result = run_agents(str(sim8_limited), fleet, duration_s=10.0, record_path=tmp_path / "kill.mcap",
                         handle_signals=False, on_ready=on_ready)
-    killed["thread"].join(timeout=10.0)
-    assert "t" in killed
+    watchers[0].join(timeout=CEILING_S)
     assert result.agent_status[victim] == -signal.SIGKILL
     assert {k: c for k, c in result.agent_status.items() if k != victim} == {k: 0 for k in result.agent_status if k != victim}
     rec = read_recording(tmp_path / "kill.mcap")
-    ev = rec.events
-    watchdog = [e for e in ev if e["kind"] == "link_lost" and e["robots"] == [victim]]
-    assert watchdog and watchdog[0]["data"]["by"] == "world"
-    assert 4.5 <= watchdog[0]["t"] <= 6.0  # killed at ~3 s, the world's 2 s watchdog
-    held = [e for e in ev if e["kind"] == "stale_neighbour" and e["robots"] == ["R1"] and victim in e["reason"] and e["t"] > 3.0]
-    assert held, "R1, which listens to R2, holds with the reason"
     s = series(rec)
     k = s.ids.index(victim)
-    late = s.t > watchdog[0]["t"] + 0.1
-    moved = np.linalg.norm(np.diff(s.pose[late, k, :2], axis=0), axis=-1).sum()
-    assert moved < 1e-9, "the victim's robot stopped"
-    waiting = {r for e in ev if e["kind"] == "stale_neighbour" and victim in e["reason"] and e["t"] > 3.0 for r in e["robots"]}
-    assert waiting == {"R1"}, "only R2's listener holds for it; the others go on by the policy"
+    sent = np.flatnonzero(np.isfinite(s.v[:, k]))  # the ticks whose row the victim sent
+    last = int(sent[-1])
+    assert last >= 150 and np.array_equal(sent, np.arange(last + 1)), "its rows end where it died"
+    assert np.isnan(s.v[last + 1:, k]).all() and np.isfinite(s.pose[last + 1:, k]).all(), \
+        "the rows it did not send are missing, its poses the world's"
+    still = s.pose[last + 1 + COMMAND_TIMEOUT_TICKS + 1:, k]
+    assert len(still) and np.ptp(still, axis=0).max() == 0.0, "its robot stopped after the command timeout"
+    timeout = [e for e in rec.events if e["kind"] == "link_lost" and e["robots"] == [victim]]
+    assert timeout and timeout[0]["data"]["by"] == "world"
+    assert timeout[0]["t"] <= s.t[last] + (COMMAND_TIMEOUT_TICKS + 2) / RATE_HZ + 1e-9
+    waiting = {r for e in rec.events if e["kind"] == "stale_neighbour" and victim in e["reason"] for r in e["robots"]}
+    assert waiting == {"R1"}, "only R2's listener holds for it, and says so; the others go on"
+    assert not _holds_said(rec, s)
 
 
-def test_exact_followers_are_refused_for_agents(sim8_path_module):
-    import yaml
-
+def test_exact_followers_are_refused_for_agents(sim8_limited):
     from fleetctl.agents.agent import Agent
     from fleetctl.config import parse_fleet
 
-    data = yaml.safe_load(sim8_path_module.read_text())
+    data = yaml.safe_load(sim8_limited.read_text())
     data["followers"] = "exact"
     fleet = parse_fleet(yaml.safe_dump(data))[0]
     with pytest.raises(ConfigError, match="exact"):
         Agent(fleet, "R1", session=None)
 
 
-def test_ctrl_c_stops_every_child_and_exits_130(sim8_path_module, tmp_path):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "fleetctl", "run", "--fleet", str(sim8_path_module), "--dry-run", "--agents",
-         "--duration", "60", "--record", str(tmp_path / "int.mcap")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )
+def _line(stream, needle: str) -> str:
+    """The first line of a child's stream that holds ``needle`` (the stream's end: '')."""
+    for line in stream:
+        if needle in line:
+            return line
+    return ""
+
+
+def test_ctrl_c_stops_every_child_and_exits_130(sim8_limited, tmp_path):
+    proc = subprocess.Popen([*FLEETCTL, "run", "--fleet", str(sim8_limited), "--dry-run", "--agents",
+                             "--duration", "600", "--record", str(tmp_path / "int.mcap")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 90.0
-        line = ""
-        while "agents, world and recorder ready on" not in line and time.monotonic() < deadline:
-            line = proc.stderr.readline()
-        assert "ready on" in line
-        endpoint = line.split("ready on ")[1].strip()
-        fleet, _ = load_fleet_with_source(sim8_path_module)
-        watcher = zenoh.open(config_for(fleet.telemetry, [endpoint]))
+        line = _line(proc.stderr, "agents, world and recorder ready on")
+        assert line, "the run came up"
+        fleet, _ = load_fleet_with_source(sim8_limited)
         running = threading.Event()
-        sub = watcher.declare_subscriber("fleetctl/sim8/agent/R1/tick",
-                                         lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= 100 and running.set())
-        try:
-            assert running.wait(60.0), "the agents run"
-        finally:
-            sub.undeclare()
-            watcher.close()
+        _when_ticking(fleet, line.split("ready on ")[1].strip(), "R1", 100, running.set).join(CEILING_S)
+        assert running.is_set(), "the agents run"
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=90)
+        out, err = proc.communicate(timeout=CEILING_S)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
     assert proc.returncode == EXIT_INTERRUPTED, err[-2000:]
     assert "operator" in out, err[-2000:]
-    pattern = f"fleetctl (agent|world|record) --fleet {sim8_path_module}"
+    pattern = f"fleetctl (agent|world|record) --fleet {sim8_limited}"
     children = subprocess.run(["pgrep", "-f", pattern], capture_output=True, text=True, check=False).stdout.split()
     assert not children, "every child process ended"
 
 
-FLEETCTL = [sys.executable, "-m", "fleetctl"]
-
-
-def test_lab_agents_start_together_on_fleetctl_start_and_stop_on_fleetctl_stop(sim8_path_module, tmp_path):
-    """As in the lab: a router, agents started one by one (here with the simulated world),
-    `fleetctl start` once all are up, `fleetctl stop` from another session; the limits of
-    `--limits` reach every agent and the recording."""
-    from fleetctl.agents.launch import AgentsResult, _spawn_all, _wind_down
-    from fleetctl.agents.net import free_loopback_port, hub_config
-
-    fleet, _ = load_fleet_with_source(sim8_path_module)
+def test_lab_agents_start_together_on_fleetctl_start_and_stop_on_fleetctl_stop(sim8_limited, tmp_path):
+    """As in the lab: a router, agents started one by one (here with the simulated world, on
+    the wall clock), `fleetctl start` once all are up, `fleetctl stop` from another session;
+    the limits of `--limits` reach every agent and the recording."""
+    fleet, _ = load_fleet_with_source(sim8_limited)
     endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
     hub = zenoh.open(hub_config(endpoint))
-    cmd = [*FLEETCTL, "start", "--fleet", str(sim8_path_module), "--connect", endpoint]
-    early = subprocess.run([*cmd, "--wait", "1"], capture_output=True, text=True, timeout=60)
+    cmd = ["start", "--fleet", str(sim8_limited), "--connect", endpoint]
+    early = _run(*cmd, "--wait", "1")
     assert early.returncode == 1 and "0 of 8 agents up; waiting for R1, R2" in early.stderr, early.stderr
-    procs = _spawn_all(str(sim8_path_module), [r.id for r in fleet.robots], endpoint, tmp_path / "lab.mcap", 60.0,
-                       0.0, 0.0, 0, (), (0.3, 1.0))
+    procs = _spawn_all(str(sim8_limited), [r.id for r in fleet.robots], endpoint, tmp_path / "lab.mcap", 600.0,
+                       0.0, 0.0, 0, (), (0.3, 1.0), realtime=True)
     try:
-        started = subprocess.run([*cmd, "--wait", "90"], capture_output=True, text=True, timeout=120)
+        started = _run(*cmd, "--wait", str(CEILING_S))
         assert started.returncode == 0, started.stderr
         assert "started 8 agents" in started.stdout and "fleetctl stop --fleet" in started.stdout
-        time.sleep(3.0)
-        assert all(p.poll() is None for p in procs.values()), "every agent runs"
-        stopped = subprocess.run([*FLEETCTL, "stop", "--fleet", str(sim8_path_module), "--connect", endpoint,
-                                  "--reason", "end of the session"], capture_output=True, text=True, timeout=60)
+        running = threading.Event()
+        _when_ticking(fleet, endpoint, "R1", 2 * RATE_HZ, running.set).join(CEILING_S)
+        assert running.is_set() and all(p.poll() is None for p in procs.values()), "every agent runs"
+        stopped = _run("stop", "--fleet", str(sim8_limited), "--connect", endpoint, "--reason", "end of the session")
         assert stopped.returncode == 0, stopped.stderr
-        codes = {name: p.wait(timeout=30) for name, p in procs.items() if name.startswith("agent/")}
+        codes = {name: p.wait(timeout=CEILING_S) for name, p in procs.items() if name.startswith("agent/")}
         assert set(codes.values()) == {EXIT_INTERRUPTED}, codes
     finally:
         _wind_down(procs, AgentsResult(0, {}, None))
@@ -284,5 +325,5 @@ def test_lab_agents_start_together_on_fleetctl_start_and_stop_on_fleetctl_stop(s
     limits = json.loads(rec.attachments["fleet.resolved.json"])["limits"]
     assert (limits["v_max"], limits["w_max"]) == (0.3, 1.0)
     s = series(rec)
-    assert len(s.t) > 2 * RATE_HZ and np.abs(s.v).max() <= 0.3 + 1e-9 and np.abs(s.w).max() <= 1.0 + 1e-9
+    assert len(s.t) > 2 * RATE_HZ and np.nanmax(np.abs(s.v)) <= 0.3 + 1e-9 and np.nanmax(np.abs(s.w)) <= 1.0 + 1e-9
     assert any(e["kind"] == "stop" and "end of the session" in e["reason"] for e in rec.events), rec.events[-3:]

@@ -322,7 +322,7 @@ class Agent:
 
     def _announce(self) -> None:
         """Before the start: the robot's front point and heading, nothing fed forward (tick −1)."""
-        pose, ok, _ = self._frame(self.clock.now_ns(), None)
+        pose, ok, _, _ = self._frame(self.clock.now_ns(), None)
         if ok[self.i]:
             x, y, th = pose[self.i]
             z = front_point(x, y, th, self.l[self.i])
@@ -351,33 +351,34 @@ class Agent:
 
     # ------------------------------------------------------------------ one tick
 
-    def _frame(self, now_ns: int, k: int | None) -> tuple[np.ndarray, np.ndarray, float]:
-        """The fleet's poses (n×3, wheel axis), which are tracked, and the frame's age (s):
-        tick k's frame in lock-step, else the newest (from the pose source itself, if any)."""
+    def _frame(self, now_ns: int, k: int | None) -> tuple[np.ndarray, np.ndarray, float, int]:
+        """The fleet's poses (n×3, wheel axis), which are tracked, the frame's age (s) and
+        number: tick k's frame in lock-step, else the newest (from the pose source itself,
+        if any)."""
         n = self._n
         if self.source is not None:
             frame = self.source.latest()
             bodies = [frame.bodies.get(b) for b in self.bodies]
             ok = np.array([b is not None and b.valid for b in bodies])
             pose = np.array([(b.x, b.y, b.theta) if b is not None else (np.nan,) * 3 for b in bodies])
-            return pose, ok, (now_ns - frame.capture_ns) * 1e-9
+            return pose, ok, (now_ns - frame.capture_ns) * 1e-9, frame.frame_number
         with self.inbox.cv:
             entry = self.inbox.frames.get(k) if k is not None else self.inbox.newest_frame
         if entry is None:
-            return np.full((n, 3), np.nan), np.zeros(n, dtype=bool), math.inf
+            return np.full((n, 3), np.nan), np.zeros(n, dtype=bool), math.inf, -1
         msg, rx = entry
         got = [msg.poses.get(rid, (np.nan, np.nan, np.nan, False)) for rid in self.ids]
         pose = np.array([g[:3] for g in got], dtype=float)
         ok = np.array([g[3] for g in got], dtype=bool) & np.isfinite(pose).all(axis=1)
         age = msg.age_s if self.lockstep else msg.age_s + (now_ns - rx) * 1e-9
-        return pose, ok, age
+        return pose, ok, age, msg.frame
 
     def _tick(self, k: int, deadline_ns: int, start: int) -> None:
         work = time.perf_counter_ns()
         i = self.i
         t = self._tick_t = k * self.period_ns * 1e-9
         lateness = (start - deadline_ns) * 1e-9
-        pose, ok, age = self._frame(start, k if self.lockstep else None)
+        pose, ok, age, frame = self._frame(start, k if self.lockstep else None)
         fresh = bool(ok[i]) and age <= self.max_frame_age_s
         z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.l)
         near = ok & (np.hypot(*(z - z[i]).T) < self.radius)
@@ -399,7 +400,7 @@ class Agent:
         failed = self._send(k, decision, command)  # after the broadcast: the world moves on once it has every command
         self._report(decision, hearing.stale)
         row = {
-            "tick": k, "t": t, "stamp_ns": time.time_ns(), "pose": pose[i].tolist(), "pose_valid": fresh,
+            "tick": k, "t": t, "stamp_ns": time.time_ns(), "frame": frame, "pose": pose[i].tolist(), "pose_valid": fresh,
             "pose_age_s": float(age), "front": z[i].tolist(), "target": out.target[i].tolist(),
             "nominal": out.nominal[i].tolist(), "repulsive": out.repulsive[i].tolist(), "u": u[0].tolist(),
             "v": command[0], "w": command[1], "saturated": bool(saturated[0]) and not stopped, "stopped": stopped,
@@ -484,6 +485,8 @@ class Agent:
             if self.robot_id in event.robots or not event.robots:
                 if event.kind is Hold.STALE_NEIGHBOUR:
                     event = replace(event, reason=f"{event.reason}: {', '.join(stale)}")
+                elif event.kind is EventKind.HOLD_ALL:  # this agent's gate holds only its own robot
+                    event = replace(event, reason=f"held: {event.cause.value} ({event.cause.why})")
                 self._emit(replace(event, robots=(self.robot_id,)))
         if decision.ending:
             self.request_stop(decision.ending)

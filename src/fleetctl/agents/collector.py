@@ -208,6 +208,10 @@ class Collector:
                 c.front[j] = front_point(x, y, th, self.l[j])
                 if rid in rows:
                     c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j])))
+        elif self.truth:  # the world's frame of this tick never came: only a row that saw it knows
+            for j, rid in enumerate(self.ids):
+                if rows.get(rid, {}).get("frame") != k:
+                    c.pose[j], c.front[j] = math.nan, math.nan
         # A follower's agent knows only its neighbours' positions; its containment point
         # W z_L (all leaders) is computed here, from the recorded leaders.
         c.target[self._followers] = self._w @ c.front[self._leaders]

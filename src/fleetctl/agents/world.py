@@ -103,7 +103,7 @@ class World:
         self.source.start()
         for link in self.links.values():
             link.connect()
-        self.poses = PosePublisher(self.fleet, self.session, self.keys, lossless=self.lockstep)
+        self.poses = PosePublisher(self.fleet, self.session, self.keys, lossless=True)  # the record's truth
         self._events = publisher(self.session, self.keys.events, lossless=True)
         self._subs = [
             self.session.declare_subscriber(self.keys.all_cmd_vel, self._on_cmd),
