@@ -102,13 +102,14 @@ def test_lockstep_sim8_for_its_72_s_equals_the_central_dry_run(tmp_path):
     _lockstep_equals_central(CONFIG / "sim8.yaml", 72.0, tmp_path)
 
 
-def _speed_jumps(s, fleet) -> dict[str, float]:
+def _speed_jumps(rec, s, fleet) -> dict[str, float]:
     """Per robot, the largest wheel-axis displacement between consecutive recorded poses
-    beyond what v_max allows over the time between the ticks that read them, m (0: none)."""
+    beyond what v_max allows over the time between their captures, m (0: none)."""
+    captured = np.array([rec.frames[k]["capture_ns"] for k in s.tick]) * 1e-9
     out = {}
     for j, rid in enumerate(s.ids):
         ok = np.isfinite(s.pose[:, j, :2]).all(axis=1)
-        p, t = s.pose[ok, j, :2], s.now_ns[ok] * 1e-9
+        p, t = s.pose[ok, j, :2], captured[ok]
         step = np.hypot(*np.diff(p, axis=0).T)
         allowed = fleet.limit(fleet.robot(rid), "v_max") * np.diff(t) + 1e-9
         out[rid] = float(np.max(step - allowed, initial=0.0))
@@ -131,7 +132,8 @@ def _check_realtime(fleet_path, record):
     rec = read_recording(record)
     s, v = series(rec), verdict(rec)
     assert v.min_distance >= fleet.avoidance.d, v.min_distance
-    assert max(_speed_jumps(s, fleet).values()) == 0.0, _speed_jumps(s, fleet)
+    jumps = _speed_jumps(rec, s, fleet)
+    assert max(jumps.values()) == 0.0, jumps
     assert not _holds_said(rec, s), "a robot was held without saying why"
     return rec, s, v
 

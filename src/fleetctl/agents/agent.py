@@ -27,8 +27,6 @@ the one of the previous tick; its turn rate is the previous tick's.
 from __future__ import annotations
 
 import math
-import random
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field, replace
@@ -37,7 +35,8 @@ import numpy as np
 import structlog
 import zenoh
 
-from fleetctl.agents.links import (Faults, WorldLink, delay_summary, event_payload, front_speed_bounds, inf_or,
+from fleetctl.agents.inbox import Inbox
+from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, front_speed_bounds, inf_or,
                                    link_row, listens_to, position_error_m, stage_of, wall_to_mono_ns)
 from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
@@ -59,10 +58,6 @@ log = structlog.get_logger(__name__)
 STAGE_OFFSET = 0.15
 #: A healthy stand-in for the rows of robots this agent does not drive.
 _OTHER = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
-#: Broadcasts kept per neighbour, by tick.
-_KEEP_TICKS = 4
-
-
 @dataclass
 class _Hearing:
     """How this tick's broadcasts were heard: age (s) and lag (ticks) per neighbour, and the
@@ -71,24 +66,6 @@ class _Hearing:
     age_s: dict[str, float] = field(default_factory=dict)
     lag_ticks: dict[str, int] = field(default_factory=dict)
     stale: list[str] = field(default_factory=list)
-
-
-class _Inbox:
-    """What arrives on Zenoh's threads, stamped on arrival (monotonic ns): pose frames by
-    number, each neighbour's last broadcasts by tick, the neighbours whose agent is gone."""
-
-    def __init__(self) -> None:
-        self.cv = threading.Condition()
-        self.frames: dict[int, tuple[FrameMsg, int]] = {}
-        self.newest_frame: tuple[FrameMsg, int] | None = None
-        self.heard: dict[str, dict[int, tuple[BroadcastMsg, int]]] = {}
-        self.gone: set[str] = set()
-        self.start_wall_ns: int | None = None
-        self.started = threading.Event()
-
-    def newest(self, rid: str, at_most: int | None = None) -> tuple[BroadcastMsg, int] | None:
-        ticks = [k for k in self.heard.get(rid, ()) if at_most is None or k <= at_most]
-        return self.heard[rid][max(ticks)] if ticks else None
 
 
 class Agent:
@@ -133,23 +110,21 @@ class Agent:
         # an agent holds its robot at the first late tick, not after overrun_ticks of them
         once = fleet.model_copy(update={"safety": fleet.safety.model_copy(update={"overrun_ticks": 1})})
         self.gate = SafetyGate(once, self.ids, self.l)
-        self.faults = faults
-        self._rng = random.Random(faults.seed)
-        self._outbox: deque[tuple[int, bytes]] = deque()
         self.delays: deque[float] = deque(maxlen=100_000)  # neighbours' broadcasts: publish to arrival, s
-        self.inbox = _Inbox()
+        self.inbox = Inbox(keep_frames=lockstep)
         self.link = link or WorldLink(robot_id, session, self.keys, lossless=lockstep)
         self.source = source
         self._stop: Ending | None = None
         self.ticks = 0
-        self.sent = self.dropped = self.skipped = 0
+        self.skipped = 0
         self._n = n
         self._token = None
         self._subs: list = []
         self._plane: CommandPlane | None = None
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
-        self._pub_bc = publisher(session, self.keys.broadcast(robot_id), lossless=lockstep)
+        self._pub_bc = FaultyPublisher(publisher(session, self.keys.broadcast(robot_id), lossless=lockstep),
+                                       faults, self.period_ns)
         self._pub_tick = publisher(session, self.keys.tick(robot_id), lossless=True)  # the record
         self._pub_events = publisher(session, self.keys.events, lossless=True)
 
@@ -188,49 +163,28 @@ class Agent:
     def _on_frame(self, sample) -> None:
         msg = FrameMsg.decode(sample.payload.to_bytes())
         if msg is not None:
-            with self.inbox.cv:
-                entry = (msg, self.clock.now_ns())
-                self.inbox.newest_frame = entry
-                if self.lockstep and msg.frame >= 0:
-                    self.inbox.frames[msg.frame] = entry
-                    for old in [f for f in self.inbox.frames if f < msg.frame - _KEEP_TICKS]:
-                        del self.inbox.frames[old]
-                self.inbox.cv.notify_all()
+            self.inbox.frame(msg, self.clock.now_ns())
 
     def _on_broadcast(self, sample) -> None:
         msg = BroadcastMsg.decode(sample.payload.to_bytes())
         if msg is not None:
             self.delays.append((time.time_ns() - msg.stamp_ns) * 1e-9)  # publish to arrival (wall clocks)
-            with self.inbox.cv:
-                mine = self.inbox.heard.setdefault(msg.robot, {})
-                mine[msg.tick] = (msg, self.clock.now_ns())
-                for old in [t for t in mine if t < msg.tick - _KEEP_TICKS]:
-                    del mine[old]
-                self.inbox.cv.notify_all()
+            self.inbox.broadcast(msg, self.clock.now_ns())
 
     def _on_agent(self, sample) -> None:
-        rid = str(sample.key_expr).rsplit("/", 1)[-1]
-        with self.inbox.cv:
-            if sample.kind == zenoh.SampleKind.DELETE:
-                self.inbox.gone.add(rid)
-            else:
-                self.inbox.gone.discard(rid)
-            self.inbox.cv.notify_all()
+        self.inbox.agent(str(sample.key_expr).rsplit("/", 1)[-1], sample.kind == zenoh.SampleKind.PUT)
 
     def _on_start(self, sample) -> None:
         o = loads(sample.payload.to_bytes()) or {}
-        if isinstance(o.get("t0_ns"), int) and self.inbox.start_wall_ns is None:
-            self.inbox.start_wall_ns = o["t0_ns"]
-            self.inbox.started.set()
+        if isinstance(o.get("t0_ns"), int):
+            self.inbox.start(o["t0_ns"])
             self.clock.interrupt()
 
     def request_stop(self, ending: Ending) -> None:
         """Stop at the next tick (any thread, a signal handler)."""
         if self._stop is None:
             self._stop = ending
-        self.inbox.started.set()
-        with self.inbox.cv:
-            self.inbox.cv.notify_all()
+        self.inbox.wake()
         self.clock.interrupt()
 
     # ------------------------------------------------------------------ running
@@ -327,7 +281,7 @@ class Agent:
             x, y, th = pose[self.i]
             z = front_point(x, y, th, self.l[self.i])
             self._pub_bc.put(BroadcastMsg(self.robot_id, -1, 0.0, time.time_ns(), tuple(map(float, z)), (0.0, 0.0),
-                                          float(th), 0.0, True).encode())
+                                          float(th), 0.0, True).encode(), self.clock.now_ns())
 
     def _finish(self, ending: Ending) -> None:
         for what, action in (("stop", self.link.stop), ("close", self.link.close)):
@@ -338,7 +292,7 @@ class Agent:
         level = "info" if ending.end in (End.DURATION, End.OPERATOR) else "error"
         self._emit(Event(self._t(), EventKind.STOP, str(ending), (self.robot_id,), level, cause=ending.end,
                          data={"by": f"agent/{self.robot_id}", "ticks": self.ticks, "skipped": self.skipped,
-                               "broadcasts_sent": self.sent, "broadcasts_dropped": self.dropped,
+                               "broadcasts_sent": self._pub_bc.sent, "broadcasts_dropped": self._pub_bc.dropped,
                                **delay_summary(self.delays)}))
 
     def _t(self) -> float:
@@ -395,7 +349,7 @@ class Agent:
         stopped = bool(decision.stopped[i])
         command = (0.0, 0.0) if stopped else (float(v[0]), float(w[0]))
         nu = (0.0, 0.0) if stopped else tuple(map(float, sent.nu[i]))
-        self._publish(k, BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, z[i])), nu,
+        self._pub_bc.put(BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, z[i])), nu,
                                       float(pose[i, 2]), command[1], stopped).encode(), start)
         failed = self._send(k, decision, command)  # after the broadcast: the world moves on once it has every command
         self._report(decision, hearing.stale)
@@ -484,7 +438,7 @@ class Agent:
         for event in decision.events:
             if self.robot_id in event.robots or not event.robots:
                 if event.kind is Hold.STALE_NEIGHBOUR:
-                    event = replace(event, reason=f"{event.reason}: {', '.join(stale)}")
+                    event = replace(event, reason=f"{event.reason}: {', '.join(dict.fromkeys(stale))}")
                 elif event.kind is EventKind.HOLD_ALL:  # this agent's gate holds only its own robot
                     event = replace(event, reason=f"held: {event.cause.value} ({event.cause.why})")
                 self._emit(replace(event, robots=(self.robot_id,)))
@@ -493,14 +447,3 @@ class Agent:
 
     def _holds(self) -> list[str]:
         return sorted(h.value for h in self.gate.reasons(self.robot_id)) + sorted(h.value for h in self.gate.holds)
-
-    def _publish(self, k: int, payload: bytes, now_ns: int) -> None:
-        """Publish this tick's broadcast, through the injected delay and loss."""
-        f = self.faults
-        if f.loss and self._rng.random() < f.loss:
-            self.dropped += 1
-        else:
-            self._outbox.append((now_ns + round(f.delay_s * 1e9), payload))
-        while self._outbox and self._outbox[0][0] <= now_ns + self.period_ns // 2:
-            self._pub_bc.put(self._outbox.popleft()[1])
-            self.sent += 1

@@ -4,7 +4,9 @@ the world's link for a dry run, the faults a rehearsal injects, and the fleet's 
 from __future__ import annotations
 
 import math
+import random
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -35,6 +37,31 @@ class Faults:
     delay_s: float = 0.0
     loss: float = 0.0
     seed: int | None = None
+
+
+class FaultyPublisher:
+    """Puts payloads through a publisher with the injected delay and loss: a payload is put
+    at the first ``put`` at least ``delay_s`` after it was given (so rounded up to the
+    caller's next tick), or dropped with probability ``loss``."""
+
+    def __init__(self, publisher, faults: Faults, period_ns: int):
+        self._pub, self.faults, self._half = publisher, faults, period_ns // 2
+        self._rng = random.Random(faults.seed)
+        self._outbox: deque[tuple[int, bytes]] = deque()
+        self.sent = self.dropped = 0
+
+    def put(self, payload: bytes, now_ns: int) -> None:
+        f = self.faults
+        if f.loss and self._rng.random() < f.loss:
+            self.dropped += 1
+        else:
+            self._outbox.append((now_ns + round(f.delay_s * 1e9), payload))
+        while self._outbox and self._outbox[0][0] <= now_ns + self._half:
+            self._pub.put(self._outbox.popleft()[1])
+            self.sent += 1
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
 
 
 def wall_to_mono_ns(wall_ns: int) -> int:
