@@ -1,5 +1,7 @@
 """The audit of a recording: the same verdict as the run's, from the same
 :class:`~fleetctl.sinks.verdict.Metrics` sink, and the figures ``fleetctl replay`` prints.
+The recording itself is checked too (:mod:`~fleetctl.audit.jumps`): one that shows a robot
+in two places adds a failed claim to the verdict, so a clean one replays to the run's own.
 
     report(read_recording(path))["verdict"]     # the figures of control-law.md §7
 """
@@ -10,6 +12,7 @@ import math
 
 import numpy as np
 
+from fleetctl.audit.jumps import JumpCheck, Jumps
 from fleetctl.audit.recording import Recording, Series, run_info, series
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.reasons import cause_of, event_kind
@@ -18,16 +21,30 @@ from fleetctl.sinks.verdict import Metrics, Verdict
 
 
 def verdict(rec: Recording, s: Series | None = None) -> Verdict:
-    """The run's verdict, computed by the same :class:`Metrics` sink as the run's."""
+    """The run's verdict, computed by the same :class:`Metrics` sink as the run's; a
+    recording with a robot in two places fails the claim of :mod:`~fleetctl.audit.jumps`."""
+    return audit(rec, s)[0]
+
+
+def audit(rec: Recording, s: Series | None = None) -> tuple[Verdict, Jumps]:
+    """The verdict and the recording's pose jumps, in one pass over its ticks."""
     s = s or series(rec)
-    metrics = Metrics(bounds=rec.fleet.plan().bounds)
-    metrics.on_start(run_info(rec))
+    bounds = rec.fleet.plan().bounds
+    metrics, jumps = Metrics(bounds=bounds), JumpCheck(bounds)
+    info = run_info(rec)
+    metrics.on_start(info)
+    jumps.on_start(info)
     for k in range(len(s.t)):
-        metrics.on_tick(_tick_record(s, k))
+        tick = _tick_record(s, k)
+        metrics.on_tick(tick)
+        jumps.on_tick(tick)
     for e in rec.events:
         if e.get("data", {}).get("by") != "recorder":  # the run's sinks never saw the recorder's own
             metrics.on_event(_event(e))
-    return metrics.verdict()
+    v, found = metrics.verdict(), jumps.result()
+    if not found.ok:
+        v.claims.append(found.claim())
+    return v, found
 
 
 def _tick_record(s: Series, k: int) -> TickRecord:
@@ -49,10 +66,13 @@ def _event(e: dict) -> Event:
 # ------------------------------------------------------------------ the report
 
 
-def report(rec: Recording, s: Series | None = None, v: Verdict | None = None) -> dict:
-    """What a lab audits, as plain data: the file, the session, timing, the verdict, events."""
+def report(rec: Recording, s: Series | None = None, v: Verdict | None = None, jumps: Jumps | None = None) -> dict:
+    """What a lab audits, as plain data: the file, the session, timing, the verdict, pose
+    jumps, events. ``v`` and ``jumps`` as :func:`audit` gives them (computed if not)."""
     s = s or series(rec)
-    v = v or verdict(rec, s)
+    if v is None or jumps is None:
+        judged, jumps = audit(rec, s)
+        v = v or judged
     meta = rec.run_metadata
     first, last = int(s.tick[0]), int(s.tick[-1])
     missing = (last - first + 1) - len(s.tick)
@@ -84,6 +104,7 @@ def report(rec: Recording, s: Series | None = None, v: Verdict | None = None) ->
         "compute_ms": _percentiles(comp_ms),
         "stop_reason": _stop_reason(rec),
         "verdict": v.to_dict(),
+        "jumps": jumps.to_dict(),
         "events": [
             {k: e.get(k) for k in ("t", "tick", "kind", "level", "reason", "robots")} for e in rec.events
         ],

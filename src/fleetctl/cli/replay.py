@@ -1,9 +1,9 @@
 """``fleetctl replay LOG.mcap``: audit a recorded session.
 
 Exit status as ``fleetctl run``: 0 every claim holds (and, with ``--recompute``, the law
-reproduces every recorded command), 1 an unreadable file, 3 a claim failed or a command
-differs, 6 the file is cut (a crash, a full disk: no summary or footer), whatever the
-verdict of the part that was read. With ``--json`` an error is JSON too:
+reproduces every recorded command), 1 an unreadable file, 3 a claim failed (a robot
+recorded in two places fails one) or a command differs, 6 the file is cut (a crash, a
+full disk: no summary or footer), whatever the verdict of the part that was read. With ``--json`` an error is JSON too:
 ``{"error": {"type": ..., "message": ...}}``.
 """
 
@@ -57,12 +57,12 @@ def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool
             compare_sim: bool = False) -> None:
     from fleetctl.audit.recompute import recompute as recompute_recording
     from fleetctl.audit.recording import read_recording, series
-    from fleetctl.audit.report import report, verdict
+    from fleetctl.audit.report import audit, report
 
     rec = read_recording(log_path)
     s = series(rec)
-    v = verdict(rec, s)
-    out = report(rec, s, v)
+    v, jumps = audit(rec, s)
+    out = report(rec, s, v, jumps)
     again = recompute_recording(rec, listed=max(listed, 0)) if recompute else None
     if again is not None:
         out["recompute"] = again.to_dict()
@@ -84,7 +84,7 @@ def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool
     if as_json:
         click.echo(json.dumps(out, indent=2, default=json_value))
     else:
-        click.echo(format_report(rec, out, v, again))
+        click.echo(format_report(rec, out, v, again, jumps))
         if comparison is not None:
             click.echo(comparison.format())
     failed = not v.ok or (again is not None and not again.identical)
@@ -96,11 +96,11 @@ def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool
     sys.exit(EXIT_CLAIM if failed else EXIT_OK)
 
 
-def format_report(rec, out: dict, v, again) -> str:
-    """The report as text: file, session, timing, the verdict, recompute, events, plots."""
+def format_report(rec, out: dict, v, again, jumps) -> str:
+    """The report as text: file, session, timing, pose jumps, the verdict, recompute, events, plots."""
     from fleetctl.cli.verdict import format_verdict
 
-    lines = _header(out)
+    lines = _header(out, jumps)
     lines.append(format_verdict(rec.fleet, v, out["stop_reason"] or "no stop recorded"))
     if again is not None:
         lines += _recompute_lines(again)
@@ -110,7 +110,7 @@ def format_report(rec, out: dict, v, again) -> str:
     return "\n".join(lines)
 
 
-def _header(out: dict) -> list[str]:
+def _header(out: dict, jumps) -> list[str]:
     ses, ticks = out["session"], out["ticks"]
     state = "complete" if out["complete"] else f"TRUNCATED: {out['truncation']}; every whole chunk was read"
     mode = "dry run" if ses["dry_run"] else "lab run"
@@ -130,8 +130,16 @@ def _header(out: dict) -> list[str]:
         f"lateness p50/p90/p99/max {late['p50']:.3f} / {late['p90']:.3f} / {late['p99']:.3f} / {late['max']:.3f} ms; "
         f"compute p50/p99/max {comp['p50']:.3f} / {comp['p99']:.3f} / {comp['max']:.3f} ms",
         _saturation(out["verdict"]),
+        *_jump_lines(jumps),
         "",
     ]
+
+
+def _jump_lines(jumps) -> list[str]:
+    if jumps.ok:
+        return [f"pose jumps: {jumps.none_found()}"]
+    return ["pose jumps (a robot recorded farther from its previous pose than its speed allows):",
+            *(f"  {rid:<6} {j}" for rid, j in jumps.robots.items())]
 
 
 def _saturation(v: dict) -> str:
