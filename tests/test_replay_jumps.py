@@ -33,6 +33,7 @@ DURATION_S = 2.0
 TICKS = 201
 ROBOT, ROW = "R3", 2
 OFFSET = np.array([2.0, 0.0])  # m: the second place, 2 m from the first
+LATE_NS = 9_500_000
 
 
 @pytest.fixture(scope="module")
@@ -137,6 +138,29 @@ def test_a_robot_in_two_places_is_flagged_and_fails_the_replay(fleet_file, tmp_p
     data = json.loads(_replay(path, "--json").output)
     assert data["jumps"]["ok"] is False and list(data["jumps"]["robots"]) == [ROBOT]
     assert data["jumps"]["robots"][ROBOT]["largest_m"] == j.largest_m and data["verdict"]["ok"] is False
+
+
+class Bunched(Recorder):
+    """The project's Recorder, fed tick starts as a starved host's: every odd tick starts
+    9.5 ms late, 0.5 ms before the next one; the poses were captured every 10 ms as ever."""
+
+    def on_tick(self, record):
+        super().on_tick(dataclasses.replace(record, now_ns=record.now_ns + LATE_NS * (record.tick % 2)))
+
+
+def test_bunched_ticks_are_judged_by_the_poses_capture_times(fleet_file, tmp_path):
+    path = tmp_path / "bunched.mcap"
+    fleet, text = load_fleet_with_source(fleet_file)
+    run_fleet(fleet, text, duration_s=DURATION_S, sinks=[Bunched(path)])
+    rec = read_recording(path)
+    s = series(rec)
+    assert np.diff(s.now_ns).min() == 10_000_000 - LATE_NS  # ticks 0.5 ms apart
+    # from an odd tick to the next, a front point moved farther than 0.5 ms allows
+    step = np.hypot(*np.moveaxis(np.diff(s.front, axis=0), -1, 0))[1::2]  # tick 2k+1 to 2k+2
+    in_half_a_ms = COMMAND_MARGIN * np.hypot(*np.moveaxis(s.u, -1, 0)).max(axis=0) * 0.0005 + FLOOR_M
+    assert (step > in_half_a_ms).any()
+    _, jumps = audit(rec)
+    assert jumps.ok, jumps.robots
 
 
 def _missing(tick, pose, front):

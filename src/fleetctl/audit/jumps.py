@@ -10,8 +10,10 @@ previous usable one and flags a displacement larger than
 
 It streams over the ticks as the verdict does: a few numbers per robot, whatever the run's length.
 
-- Elapsed time: between the tick starts (``now_ns``: a late tick reads a newer pose) at
-  which the two values were first recorded. A value recorded again unchanged is the same
+- Elapsed time: the longer of the time between the two poses' captures (``now_ns`` less
+  ``pose_age_s``: a starved host reads frames unevenly) and between the ticks that first
+  recorded them (``now_ns``: a late tick reads a newer pose), so that a wrong stamp on
+  either side cannot make a robot leap. A value recorded again unchanged is the same
   measurement held (a lost frame), so the next one is compared over the whole time.
 - Rows recorded as missing (a NaN pose, or ``pose_valid`` false) are skipped: the next
   usable pose is compared over the whole time since the last one.
@@ -120,7 +122,8 @@ class JumpCheck(Sink):
             sigma[0], sigma[1] = sim.noise_m, np.hypot(sim.noise_m, l * sim.noise_rad)
         self.tol = FLOOR_M + NOISE_SIGMAS * sigma  # m, 2×n: axis, front
         self.last = np.full((2, n, 2), math.nan)  # previous usable value of each point
-        self.since_ns = np.zeros((2, n), dtype=np.int64)  # tick start at which it was first recorded
+        self.read_ns = np.zeros((2, n), dtype=np.int64)  # start of the tick that first recorded it
+        self.captured_ns = np.zeros((2, n), dtype=np.int64)  # its capture (the tick's start if unknown)
         self.ticks = np.zeros(n, dtype=np.int64)
         self.largest = np.full(n, -math.inf)
         self.at = [None] * n  # (t, point, bound, speed, elapsed, tolerance) of each robot's largest jump
@@ -132,11 +135,13 @@ class JumpCheck(Sink):
         usable = np.asarray(rec.pose_valid, dtype=bool) & np.isfinite(points).all(axis=-1)
         new = usable & (points != self.last).any(axis=-1)  # unchanged: the same measurement held
         dist = np.hypot(*np.moveaxis(points - self.last, -1, 0))
-        elapsed = (rec.now_ns - self.since_ns) * 1e-9
+        age = np.nan_to_num(np.asarray(rec.pose_age_s, dtype=float), nan=0.0)  # unknown: read as captured
+        captured = np.broadcast_to(rec.now_ns - np.round(age * 1e9).astype(np.int64), new.shape)
+        elapsed = np.maximum(captured - self.captured_ns, rec.now_ns - self.read_ns) * 1e-9
         with np.errstate(invalid="ignore"):  # an unbounded speed over no time: nothing to judge
             bound = speed * elapsed + self.tol
         jump = new & (dist > bound)  # a first value has no previous one: its distance is NaN
-        self.last[new], self.since_ns[new] = points[new], rec.now_ns
+        self.last[new], self.read_ns[new], self.captured_ns[new] = points[new], rec.now_ns, captured[new]
         if jump.any():
             self._count(rec.t, jump, dist, bound, speed, elapsed)
 

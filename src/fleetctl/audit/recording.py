@@ -276,6 +276,7 @@ class Series:
     now_ns: np.ndarray  # T, tick starts
     lateness_s: np.ndarray
     compute_s: np.ndarray
+    frame_age_s: np.ndarray  # T: the age of the pose frame each tick used (NaN: none recorded)
 
 
 def series(rec: Recording) -> Series:
@@ -301,7 +302,15 @@ def series(rec: Recording) -> Series:
         now_ns=np.array([m["now_ns"] for m in timing], dtype=np.int64),
         lateness_s=np.array([m["lateness_s"] for m in timing], dtype=float),
         compute_s=np.array([m["compute_s"] for m in timing], dtype=float),
+        frame_age_s=np.array([_frame_age(rec.frames.get(k), m["now_ns"]) for k, m in zip(rec.ticks, timing)]),
     )
+
+
+def _frame_age(frame: dict | None, now_ns: int) -> float:
+    """s from the capture of a tick's frame to the tick's start (NaN if none recorded)."""
+    if frame is None or frame.get("capture_ns") is None:
+        return math.nan
+    return (now_ns - int(frame["capture_ns"])) * 1e-9
 
 
 def run_info(rec: Recording) -> RunInfo:

@@ -8,8 +8,6 @@ in two places adds a failed claim to the verdict, so a clean one replays to the 
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from fleetctl.audit.jumps import JumpCheck, Jumps
@@ -48,10 +46,11 @@ def audit(rec: Recording, s: Series | None = None) -> tuple[Verdict, Jumps]:
 
 
 def _tick_record(s: Series, k: int) -> TickRecord:
+    """Tick ``k`` as the run's sinks saw it; a fresh pose's age is its frame's (the tick's)."""
     n = len(s.ids)
     return TickRecord(
         tick=int(s.tick[k]), t=float(s.t[k]), t_ns=int(s.t_ns[k]), ref_p=s.ref[k, :2], ref_v=s.ref[k, 2:],
-        pose=s.pose[k], pose_valid=s.pose_valid[k], pose_age_s=np.full(n, math.nan), front=s.front[k],
+        pose=s.pose[k], pose_valid=s.pose_valid[k], pose_age_s=np.full(n, s.frame_age_s[k]), front=s.front[k],
         distances=pairwise_distances(s.front[k]), target=s.target[k], nominal=s.nominal[k], repulsive=s.repulsive[k], u=s.u[k], v=s.v[k], w=s.w[k],
         saturated=s.saturated[k], stopped=s.stopped[k], lateness_s=float(s.lateness_s[k]),
         compute_s=float(s.compute_s[k]), now_ns=int(s.now_ns[k]),
