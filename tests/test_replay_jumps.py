@@ -25,7 +25,7 @@ from fleetctl.audit.jumps import CLAIM, COMMAND_MARGIN, FLOOR_M
 from fleetctl.audit.recording import read_recording, series
 from fleetctl.audit.report import audit, verdict
 from fleetctl.cli import main
-from fleetctl.config import load_fleet_with_source
+from fleetctl.config import load_fleet_with_source, parse_fleet
 from fleetctl.session.run import run, run_fleet, with_limits
 from fleetctl.sinks.recorder import Recorder
 
@@ -191,22 +191,32 @@ def test_rows_recorded_as_missing_are_skipped_not_flagged(fleet_file, tmp_path):
     assert out.exit_code == 0 and "pose jumps: none found" in out.output, out.output
 
 
+class Frameless(Recorder):
+    """The project's Recorder, fed ticks without their pose frame: a recording that does not
+    say when its poses were captured."""
+
+    def on_tick(self, record):
+        super().on_tick(dataclasses.replace(record, frame=None))
+
+
 def test_lost_frames_and_mocap_noise_are_not_jumps(tmp_path):
     """Frames lost (a pose held for ticks, then a fresh one) and 5 mm of noise: the held
-    pose is one measurement, compared over the whole time; the noise is in the tolerance."""
+    pose is one measurement, compared over the whole time, whether or not the recording
+    says when it was captured; the noise is in the tolerance."""
     data = yaml.safe_load((CONFIG / "sim8.yaml").read_text())
     data["sim"].update(loss=0.6, noise_m=0.005, noise_rad=0.005, seed=3)
-    fleet_file = tmp_path / "lossy.yaml"
-    fleet_file.write_text(yaml.safe_dump(data))
-    path = tmp_path / "lossy.mcap"
-    run(fleet_file, dry_run=True, duration_s=DURATION_S, record=path)
-    rec = read_recording(path)
-    s = series(rec)
-    held = (s.pose[1:, :, :2] == s.pose[:-1, :, :2]).all(axis=-1)
-    assert held.mean() > 0.5  # frames were lost
-    step = np.hypot(*np.moveaxis(np.diff(s.pose[:, :, :2], axis=0), -1, 0))
-    one_tick = COMMAND_MARGIN * np.hypot(*np.moveaxis(s.u, -1, 0)).max(axis=0) / rec.fleet.rate_hz + FLOOR_M
-    assert (step > one_tick).any()  # a fresh pose after lost frames moved more than one tick allows
-    _, jumps = audit(rec)
-    assert jumps.ok, jumps.robots
-    assert jumps.tolerance_m["axis"] == pytest.approx(FLOOR_M + 10 * 0.005)
+    fleet = parse_fleet(yaml.safe_dump(data))[0]
+    paths = tmp_path / "lossy.mcap", tmp_path / "frameless.mcap"
+    run_fleet(fleet, duration_s=DURATION_S, sinks=[Recorder(paths[0]), Frameless(paths[1])])
+    for path, ages_known in zip(paths, (True, False)):
+        rec = read_recording(path)
+        s = series(rec)
+        assert np.isfinite(s.frame_age_s).all() == ages_known and np.isnan(s.frame_age_s).all() != ages_known
+        held = (s.pose[1:, :, :2] == s.pose[:-1, :, :2]).all(axis=-1)
+        assert held.mean() > 0.5  # frames were lost
+        step = np.hypot(*np.moveaxis(np.diff(s.pose[:, :, :2], axis=0), -1, 0))
+        one_tick = COMMAND_MARGIN * np.hypot(*np.moveaxis(s.u, -1, 0)).max(axis=0) / rec.fleet.rate_hz + FLOOR_M
+        assert (step > one_tick).any()  # a fresh pose after lost frames moved more than one tick allows
+        _, jumps = audit(rec)
+        assert jumps.ok, (path.name, jumps.robots)
+        assert jumps.tolerance_m["axis"] == pytest.approx(FLOOR_M + 10 * 0.005)

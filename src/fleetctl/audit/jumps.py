@@ -135,7 +135,8 @@ class JumpCheck(Sink):
         usable = np.asarray(rec.pose_valid, dtype=bool) & np.isfinite(points).all(axis=-1)
         new = usable & (points != self.last).any(axis=-1)  # unchanged: the same measurement held
         dist = np.hypot(*np.moveaxis(points - self.last, -1, 0))
-        age = np.nan_to_num(np.asarray(rec.pose_age_s, dtype=float), nan=0.0)  # unknown: read as captured
+        age = np.asarray(rec.pose_age_s, dtype=float)
+        age = np.where(np.isfinite(age), age, 0.0)  # unknown: captured as it was read
         captured = np.broadcast_to(rec.now_ns - np.round(age * 1e9).astype(np.int64), new.shape)
         elapsed = np.maximum(captured - self.captured_ns, rec.now_ns - self.read_ns) * 1e-9
         with np.errstate(invalid="ignore"):  # an unbounded speed over no time: nothing to judge
