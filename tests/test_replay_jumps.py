@@ -30,7 +30,7 @@ from fleetctl.session.run import run, run_fleet, with_limits
 from fleetctl.sinks.recorder import Recorder
 
 DURATION_S = 2.0
-TICKS = 201
+TICKS = 201  # 2 s at 100 Hz: ticks 0 to 200
 ROBOT, ROW = "R3", 2
 OFFSET = np.array([2.0, 0.0])  # m: the second place, 2 m from the first
 LATE_NS = 9_500_000
@@ -102,7 +102,8 @@ def test_a_robot_in_two_places_is_flagged_and_fails_the_replay(fleet_file, tmp_p
     path = tmp_path / "two-places.mcap"
     result, sink = _run_altered(fleet_file, path, _alternating, limits)
     run_failed = [c.name for c in result.verdict.claims if not c.holds]
-    assert run_failed == [] or limits  # unlimited, the run holds its claims: only its recording has R3 in two places
+    if limits is None:  # the run holds its claims: only its recording has R3 in two places
+        assert run_failed == []
     # every recorded step of R3, from its true rows: the jumps expected
     shift = np.array([OFFSET if k % 2 else np.zeros(2) for k in range(TICKS)])
     steps = {p: np.hypot(*np.diff(np.array(true) + shift, axis=0).T) for p, true in
@@ -185,7 +186,7 @@ def test_rows_recorded_as_missing_are_skipped_not_flagged(fleet_file, tmp_path):
     one_tick = COMMAND_MARGIN * np.hypot(*s.u[:, ROW].T).max() / rec.fleet.rate_hz + FLOOR_M
     axis = np.array(sink.axis)
     assert all(np.hypot(*(axis[b] - axis[a - 1])) > one_tick for a, b in ((50, 80), (160, 170)))
-    v, jumps = audit(rec)
+    _, jumps = audit(rec)
     assert jumps.ok, jumps.robots
     out = _replay(path)
     assert out.exit_code == 0 and "pose jumps: none found" in out.output, out.output
