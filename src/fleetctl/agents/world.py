@@ -46,6 +46,8 @@ log = structlog.get_logger(__name__)
 POSE_LEAD_S = 0.003
 #: A command older than this many periods stops its robot (a real-time world).
 COMMAND_TIMEOUT_TICKS = 3
+#: A robot's stops are logged at most this often (each is an event in the record), ns.
+LOG_EVERY_NS = 1_000_000_000
 
 
 class PosePublisher:
@@ -91,6 +93,7 @@ class World:
         self._watchdog_tripped = {rid: False for rid in self.links}
         self._timed_out = {rid: False for rid in self.links}
         self._agents: set[str] = set()  # robots whose agent is up (liveliness)
+        self._logged_ns: dict[str, int] = {}
         self._stopped = False
         self._t0_mono: int | None = None
         self._stop: Ending | None = None
@@ -253,7 +256,9 @@ class World:
             self.sim.advance(self.period_ns)
             self.step += 1
         for rid, reason in events:
-            log.warning("robot stopped by the world", robot=rid, reason=reason)
+            if now - self._logged_ns.get(rid, -LOG_EVERY_NS) >= LOG_EVERY_NS:  # every stop is recorded, a few said
+                self._logged_ns[rid] = now
+                log.warning("robot stopped by the world", robot=rid, reason=reason)
             self._events.put(event_payload(Event(self.step * self.period_ns * 1e-9, Hold.LINK_LOST, reason, (rid,),
                                                  "error", cause=Hold.LINK_LOST, data={"by": "world"})))
         self._publish(self.step)
