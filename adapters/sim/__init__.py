@@ -10,6 +10,11 @@ world's arrays (:class:`BodyArrays`, built into ``BodyPose`` objects only when r
 by one), and the links declare the ``fleet_links`` capability, through which the loop
 sends every command and reads every status as arrays in one call (:class:`SimFleetLinks`).
 Each link still works alone, as any robot link does.
+
+Like a real robot's driver, a simulated robot whose last command is older than its
+command timeout (``robot_link.settings.command_timeout_s``; by default three periods of
+the fleet's rate, at least 30 ms) stops by itself: the world integrates the last command
+only up to its time plus the timeout. A loop that commands every period never meets it.
 """
 
 from __future__ import annotations
@@ -19,6 +24,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from fleetctl import (
     INITIAL_POSES_KEY,
@@ -32,13 +38,36 @@ from fleetctl import (
     integrate_arc,
 )
 
-__all__ = ["BodyArrays", "SimFleetLinks", "SimPoseSource", "SimRobotLink", "SimWorld"]
+__all__ = ["BodyArrays", "SimFleetLinks", "SimLinkSettings", "SimPoseSource", "SimRobotLink", "SimWorld"]
 
 _WORLD_KEY = "sim.world"
 
 #: The capability of a link that belongs to a fleet-level link object (``fleet_links()``):
 #: the loop then sends and reads statuses for all its robots at once.
 FLEET_LINKS = "fleet_links"
+
+#: The default command timeout: this many periods of the fleet's rate, and at least
+#: MIN_COMMAND_TIMEOUT_S (s), so one late tick never stops a robot.
+COMMAND_TIMEOUT_PERIODS = 3
+MIN_COMMAND_TIMEOUT_S = 0.03
+
+
+class SimLinkSettings(BaseModel):
+    """Settings of the simulated robots (the fleet file's ``robot_link.settings``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    command_timeout_s: float | None = Field(
+        None, gt=0,
+        description="A robot whose last command is older than this, s, stops by itself, as a real "
+        "robot's driver stops it; None: three periods of the fleet's rate_hz, at least 0.03 s.",
+    )
+
+    def timeout_s(self, rate_hz: float) -> float:
+        """The command timeout, s, for a loop at ``rate_hz``."""
+        if self.command_timeout_s is not None:
+            return self.command_timeout_s
+        return max(COMMAND_TIMEOUT_PERIODS / rate_hz, MIN_COMMAND_TIMEOUT_S)
 
 
 @dataclass
@@ -58,6 +87,9 @@ class SimWorld:
         self.pose = self._initial(context)
         self.cmd = np.zeros((len(self.ids), 2))
         self.t_ns = self.clock.now_ns()
+        self.timeout_ns = round(SimLinkSettings().timeout_s(fleet.rate_hz) * 1e9)
+        self.cmd_until_ns = np.full(len(self.ids), self.t_ns)  # each command holds until then
+        self.timeouts = np.zeros(len(self.ids), dtype=np.int64)  # commands that ran out
         keep = int(fleet.sim.latency_s * fleet.rate_hz) + 4
         self.history: deque[_Snapshot] = deque([_Snapshot(self.t_ns, self.pose.copy())], maxlen=max(keep, 4))
 
@@ -84,20 +116,28 @@ class SimWorld:
         if now <= self.t_ns:
             return
         dt = (now - self.t_ns) * 1e-9
+        expired = (self.cmd_until_ns < now) & self.cmd.any(axis=1)
+        if expired.any():  # those moved only until their command ran out
+            dt = np.where(expired, np.maximum(self.cmd_until_ns - self.t_ns, 0) * 1e-9, dt)
         x, y, th = integrate_arc(self.pose[:, 0], self.pose[:, 1], self.pose[:, 2], self.cmd[:, 0], self.cmd[:, 1], dt)
         self.pose = np.stack([x, y, th], axis=-1)
+        self.cmd[expired] = 0.0
+        self.timeouts += expired
         self.t_ns = now
         self.history.append(_Snapshot(now, self.pose.copy()))
 
     def command(self, robot_id: str, v: float, w: float) -> None:
         self.advance()
-        self.cmd[self.index[robot_id]] = (v, w)
+        k = self.index[robot_id]
+        self.cmd[k] = (v, w)
+        self.cmd_until_ns[k] = self.t_ns + self.timeout_ns
 
     def command_many(self, rows: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
         """Commands for the robots ``rows`` (world order), all at one instant."""
         self.advance()
         self.cmd[rows, 0] = v
         self.cmd[rows, 1] = w
+        self.cmd_until_ns[rows] = self.t_ns + self.timeout_ns
 
     def snapshot_at(self, t_ns: int) -> _Snapshot:
         """The newest snapshot taken at or before t_ns (the oldest kept, if none)."""
@@ -190,6 +230,7 @@ class SimFleetLinks:
             "connected": up, "lost": np.zeros(n, dtype=bool), "link_age_s": np.where(self.opened, 0.0, np.inf),
             "battery_v": np.full(n, np.nan), "stalled": np.zeros(n, dtype=bool), "motors_enabled": up,
             "odometry": self.world.pose.copy(), "known": self.opened.copy(),
+            "command_timeouts": self.world.timeouts.copy(),
         }
 
     @staticmethod
@@ -200,22 +241,31 @@ class SimFleetLinks:
         x, y, th = arrays["odometry"][k]
         up = bool(arrays["connected"][k])
         return RobotStatus(connected=up, link_age_s=0.0, odometry=(float(x), float(y), float(th)),
-                           motors_enabled=up, detail="simulated")
+                           motors_enabled=up, detail=_detail(int(arrays["command_timeouts"][k])))
+
+
+def _detail(timeouts: int) -> str:
+    return f"simulated; command_timeouts={timeouts}" if timeouts else "simulated"
 
 
 class SimRobotLink(RobotLinkBase):
-    """A loopback robot: commands move the simulated world's robot exactly."""
+    """A loopback robot: commands move the simulated world's robot exactly, each for at
+    most the command timeout (:class:`SimLinkSettings`)."""
 
+    Settings = SimLinkSettings
     capabilities = frozenset({FLEET_LINKS})
 
-    def __init__(self, robot, settings, context: AdapterContext):
+    def __init__(self, robot, settings: SimLinkSettings | dict | None, context: AdapterContext):
         super().__init__(robot.id)
+        self.settings = settings if isinstance(settings, SimLinkSettings) else SimLinkSettings.model_validate(settings or {})
         self._context = context
         self._world: SimWorld | None = None
         self._fleet: SimFleetLinks | None = None
 
     def _connect(self) -> None:
         self._world = SimWorld.of(self._context)
+        # one setting for the fleet's links, so whichever connects sets the world's timeout
+        self._world.timeout_ns = round(self.settings.timeout_s(self._context.fleet.rate_hz) * 1e9)
         self._fleet = SimFleetLinks.of(self._world)
         self._fleet.opened[self._world.index[self.robot_id]] = True
         self._fleet._members[self.robot_id] = self
@@ -245,5 +295,5 @@ class SimRobotLink(RobotLinkBase):
             link_age_s=0.0,
             odometry=(float(x), float(y), float(th)),
             motors_enabled=not self.closed,
-            detail="simulated",
+            detail=_detail(int(self._world.timeouts[k])),
         )

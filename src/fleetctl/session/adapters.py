@@ -210,7 +210,9 @@ def open_adapters(
     context = AdapterContext(fleet=fleet, clock=clock, shared={} if shared is None else shared)
     src_cfg = fleet.pose_source if not dry_run else fleet.pose_source.model_copy(update={"kind": "sim", "settings": {}})
     src_cfg = poses or src_cfg
-    link_cfg = fleet.robot_link if not dry_run else fleet.robot_link.model_copy(update={"kind": "sim", "settings": {}})
+    # a dry run keeps the settings of a fleet that names the sim link itself
+    keep_link = not dry_run or fleet.robot_link.kind == "sim"
+    link_cfg = fleet.robot_link if keep_link else fleet.robot_link.model_copy(update={"kind": "sim", "settings": {}})
     src_cls = load_adapter(POSE_SOURCE_GROUP, src_cfg.kind)
     link_cls = load_adapter(ROBOT_LINK_GROUP, link_cfg.kind)
     source = src_cls(validate_settings(src_cls, src_cfg.settings), context)
