@@ -54,6 +54,12 @@ def wait_until(predicate: Callable[[], bool], timeout: float, step: float = 0.01
     return True
 
 
+def drive(lk: AriaRobotLink, v: float, w: float, until: Callable[[], bool], timeout: float) -> bool:
+    """Send (v, w) every 10 ms, as the loop does every tick (a link stops a robot whose
+    sends stop), until ``until()`` holds (True) or ``timeout`` s pass (False)."""
+    return wait_until(lambda: lk.send(v, w) or until(), timeout)
+
+
 def angle_diff(a: float, b: float) -> float:
     return (a - b + math.pi) % (2 * math.pi) - math.pi
 

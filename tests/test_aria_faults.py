@@ -15,6 +15,7 @@ from tests.aria_helpers import (
     RawClient,
     Robot,
     context,
+    drive,
     emulator,
     link,
     no_thread_leak,
@@ -121,9 +122,8 @@ def test_keepalives_hold_the_robot_past_its_watchdog(emulator, link):
     emu = emulator("amigo-sh", "Alive", watchdog_s=0.5)  # CONFIGpac WATCHDOG 500 ms
     lk = link(emu)  # keepalive_s 0.5 by default: the driver tightens it for this robot
     lk.connect()
-    lk.send(0.1, 0.0)  # once; the driver re-sends it as keep-alive
     t0 = time.monotonic()
-    time.sleep(1.3)
+    drive(lk, 0.1, 0.0, lambda: time.monotonic() - t0 >= 1.3, 5.0)  # unchanged: only keep-alives write it
     assert not emu.watchdog_tripped and emu.velocity()[0] == pytest.approx(0.1)
     assert sum(c.name == "VEL" for c in emu.commands(since=t0)) >= 6
 

@@ -24,6 +24,7 @@ from tests.aria_helpers import (
     Robot,
     angle_diff,
     context,
+    drive,
     emulator,
     link,
     no_thread_leak,
@@ -183,8 +184,7 @@ def test_stop_commands_zero_at_once_and_estop_sends_e_stop(emulator, link):
     lk.stop()
     assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), 0.1)
     assert [(c.name, c.arg) for c in emu.commands(since=t0)][:2] == [("VEL", 0), ("RVEL", 0)]
-    lk.send(0.3, 0.0)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.1, 2.0)
+    assert drive(lk, 0.3, 0.0, lambda: emu.velocity()[0] > 0.1, 2.0)
     t1 = time.monotonic()
     lk.estop()
     assert emu.wait_for(lambda e: any(c.name == "E_STOP" for c in e.commands(since=t1)), 0.1)
@@ -330,7 +330,7 @@ def test_corrupted_sips_are_dropped_and_counted_and_the_link_stays_up(emulator, 
     detail = dict(kv.split("=") for kv in lk.status().detail.split("; ")[-1].split())
     assert int(detail["bad_checksum"]) >= 4 and int(detail["resyncs"]) >= 1
     assert set(detail) == {"frames", "bad_checksum", "resyncs", "rejected", "timeouts", "refused",
-                           "write_errors", "reconnects"}
+                           "write_errors", "reconnects", "command_timeouts"}
 
 
 def test_junk_that_forms_a_frame_of_impossible_type_is_rejected_and_counted(emulator, link):

@@ -3,8 +3,8 @@
 Threads: the caller's (``send``/``stop``/``status``, none of which waits on the
 link except ``stop``, which writes at once) and one I/O thread per link that reads
 SIPs, writes setpoints at the command rate or on change within the byte budget,
-re-sends them as keep-alive, declares the link lost when SIPs stop and reconnects
-with backoff.
+re-sends them as keep-alive, stops a robot whose sends stopped (the command timeout),
+declares the link lost when SIPs stop and reconnects with backoff.
 """
 
 from __future__ import annotations
@@ -93,6 +93,8 @@ class AriaRobotLink(RobotLinkBase):
         self._next_write = -math.inf
         self._setpoint_rate = RateMeter(1.0)
         self._keepalive_s = self.settings.keepalive_s
+        self._last_send = -math.inf  # monotonic s of the newest send()
+        self._command_timeout_s = self.settings.command_timeout(getattr(getattr(context, "fleet", None), "rate_hz", None))
         self._warned: set[str] = set()
         self._rx_totals: dict[str, int] = {}
         self._reset_status()
@@ -122,8 +124,9 @@ class AriaRobotLink(RobotLinkBase):
             raise CommandRefused(self.robot_id, v, w, v_max, w_max)
         now = time.monotonic()
         with self._state_lock:
-            changed = (vel_mm_s(v), rvel_deg_s(w)) != (vel_mm_s(self._setpoint[0]), rvel_deg_s(self._setpoint[1]))
+            changed = _wire((v, w)) != _wire(self._setpoint)
             self._setpoint = (v, w)
+            self._last_send = now
         if changed:
             rate = self._setpoint_rate.mark(now)
             if rate > self.capacity_hz * 1.1 + 1:
@@ -173,6 +176,11 @@ class AriaRobotLink(RobotLinkBase):
         self._log.info("aria.closed", **self.link_counters())
 
     # -- public extras ------------------------------------------------------------
+
+    @property
+    def command_timeout_s(self) -> float:
+        """s without a send after which the I/O thread stops the robot."""
+        return self._command_timeout_s
 
     @property
     def capacity_hz(self) -> float:
@@ -246,6 +254,7 @@ class AriaRobotLink(RobotLinkBase):
             last = self._last_sip_t
         if last is not None and now - last > self.settings.sip_timeout_s:
             raise LinkError(f"no SIP for {now - last:.2f} s", self.robot_id)
+        self._expire(session, now)
         self._write_due(session, now)
 
     def _handle(self, payload: bytes, now: float) -> None:
@@ -259,11 +268,24 @@ class AriaRobotLink(RobotLinkBase):
         elif payload[0] in RESET_TYPES:
             raise LinkError(f"robot reset (packet type 0x{payload[0]:02X})", self.robot_id)
 
+    def _expire(self, session: Session, now: float) -> None:
+        """Late means held: a moving setpoint whose send is older than the command timeout
+        becomes zero, written at once (the keep-alives would otherwise drive it on)."""
+        with self._cmd_lock:
+            with self._state_lock:
+                idle = now - self._last_send
+                if idle <= self._command_timeout_s or _wire(self._setpoint) == (0, 0):
+                    return
+                self._setpoint = (0.0, 0.0)
+            self.counters.command_timeouts += 1
+            self._log.warning("aria.command_timeout", idle_s=round(idle, 3), timeout_s=self._command_timeout_s)
+            self._force_write(session, _STOP_FRAMES, (0, 0), now)
+
     def _write_due(self, session: Session, now: float) -> None:
         """Write the setpoint if it changed (at most command_rate_hz) or a keep-alive is due."""
         with self._cmd_lock:
             with self._state_lock:
-                want = (vel_mm_s(self._setpoint[0]), rvel_deg_s(self._setpoint[1]))
+                want = _wire(self._setpoint)
             keepalive = now - self._last_write >= self._keepalive_s
             changed = want != self._sent and now >= self._next_write
             if not (keepalive or changed):
@@ -306,17 +328,23 @@ class AriaRobotLink(RobotLinkBase):
             if session is None:
                 self._log.info("aria.stop_unsent", reason="not connected")
                 return
-            now = time.monotonic()
             try:
-                session.port.write(frames)
+                self._force_write(session, frames, sent, time.monotonic())
             except LinkError as exc:
-                self.counters.write_errors += 1
                 if self.closed:
                     self._log.warning("aria.stop_unsent", error=str(exc))
                     return
                 raise
-            self._budget.force_take(len(frames), now)
-            self._sent, self._last_write = sent, now
+
+    def _force_write(self, session: Session, frames: bytes, sent: tuple[int, int] | None, now: float) -> None:
+        """Write ``frames`` ahead of the budget (the caller holds the command lock)."""
+        try:
+            session.port.write(frames)
+        except LinkError:
+            self.counters.write_errors += 1
+            raise
+        self._budget.force_take(len(frames), now)
+        self._sent, self._last_write = sent, now
 
     # -- sessions -----------------------------------------------------------------
 
@@ -449,6 +477,11 @@ _SATURATED_ADVICE = ("robot_link.settings.command_rate_hz is above what this bau
 _FAST_LOOP_ADVICE = ("the loop changes setpoints faster than the link carries; the newest is written at "
                      "command_rate_hz and older ones are replaced, not queued: nothing to change unless the "
                      "robots lag (then lower rate_hz)")
+def _wire(setpoint: tuple[float, float]) -> tuple[int, int]:
+    """(VEL mm/s, RVEL deg/s) that carry ``setpoint``."""
+    return vel_mm_s(setpoint[0]), rvel_deg_s(setpoint[1])
+
+
 def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:
     """(v_max m/s, w_max rad/s) of the robot, falling back on the fleet's limits when
     the context carries a fleet config (``fleet.limit(robot, name)``)."""

@@ -43,10 +43,12 @@ class LinkCounters:
     write_errors: int = 0  # writes that failed (each also loses the link or raises)
     reconnects: int = 0
     lost: int = 0
+    command_timeouts: int = 0  # robots stopped because no send came within the command timeout
 
 
 #: The counters RobotStatus.detail carries, as in link_counters().
-_SUMMARY = ("frames", "bad_checksum", "resyncs", "rejected", "timeouts", "refused", "write_errors", "reconnects")
+_SUMMARY = ("frames", "bad_checksum", "resyncs", "rejected", "timeouts", "refused", "write_errors", "reconnects",
+            "command_timeouts")
 
 
 def summary(counters: dict[str, int]) -> str:

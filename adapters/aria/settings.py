@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import math
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+#: The default command timeout in periods of the slower of the loop and the link: a robot
+#: never sees setpoints faster than the link writes them, so fewer would stop it on noise.
+COMMAND_TIMEOUT_PERIODS = 3
 
 
 class AriaSettings(BaseModel):
@@ -34,6 +40,15 @@ class AriaSettings(BaseModel):
         le=1,
         description="Fraction of the raw byte rate (baud/10 bytes/s) the driver plans for, "
         "shared with the SIPs; the rest is margin.",
+    )
+    command_timeout_s: float | None = Field(
+        None,
+        gt=0,
+        lt=2.0,
+        description="A robot whose last send is older than this, s, is stopped (VEL 0, RVEL 0) "
+        "and counted in command_timeouts, so a stalled loop never leaves it driving on its last "
+        "setpoint under the keep-alives; None: three periods of the slower of the fleet's rate_hz "
+        "and command_rate_hz. Below the robot's 2 s watchdog, which stays the last resort.",
     )
     sip_timeout_s: float = Field(
         1.0, gt=0, description="A link with no SIP for this long, s, is reported lost."
@@ -86,6 +101,13 @@ class AriaSettings(BaseModel):
     rot_decel: float | None = Field(
         None, gt=0, description="Rotational deceleration, rad/s² (SETRA -); None keeps the robot's."
     )
+
+    def command_timeout(self, rate_hz: float | None) -> float:
+        """The command timeout, s, for a loop at ``rate_hz`` (None: not known)."""
+        if self.command_timeout_s is not None:
+            return self.command_timeout_s
+        slowest = min(self.command_rate_hz, rate_hz or math.inf)
+        return COMMAND_TIMEOUT_PERIODS / slowest
 
     @model_validator(mode="after")
     def _check(self) -> AriaSettings:
