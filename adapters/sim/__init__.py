@@ -116,15 +116,24 @@ class SimWorld:
         if now <= self.t_ns:
             return
         dt = (now - self.t_ns) * 1e-9
-        expired = (self.cmd_until_ns < now) & self.cmd.any(axis=1)
-        if expired.any():  # those moved only until their command ran out
+        expired = self._expiring(now)
+        if expired is not None:  # those move only until their command runs out
             dt = np.where(expired, np.maximum(self.cmd_until_ns - self.t_ns, 0) * 1e-9, dt)
         x, y, th = integrate_arc(self.pose[:, 0], self.pose[:, 1], self.pose[:, 2], self.cmd[:, 0], self.cmd[:, 1], dt)
         self.pose = np.stack([x, y, th], axis=-1)
-        self.cmd[expired] = 0.0
-        self.timeouts += expired
+        if expired is not None:
+            self.cmd[expired] = 0.0
+            self.timeouts += expired
         self.t_ns = now
         self.history.append(_Snapshot(now, self.pose.copy()))
+
+    def _expiring(self, now: int) -> np.ndarray | None:
+        """Which moving robots' commands run out before ``now`` (None: none, the usual case)."""
+        late = self.cmd_until_ns < now
+        if not late.any():
+            return None
+        late &= self.cmd.any(axis=1)
+        return late if late.any() else None
 
     def command(self, robot_id: str, v: float, w: float) -> None:
         self.advance()
