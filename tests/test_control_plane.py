@@ -42,6 +42,7 @@ class _Events(Sink):
 def _fleet(sim8_path, port):
     data = yaml.safe_load(sim8_path.read_text())
     data["telemetry"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]}
+    data["limits"].update(v_max=0.5, w_max=2.0)  # a real-time run needs limits
     return parse_fleet(yaml.safe_dump(data))[0]
 
 

@@ -129,7 +129,7 @@ def test_an_operator_stop_says_so_and_labels_the_figures_partial(sim8_path, tmp_
     fleet.write_text(yaml.safe_dump(data, sort_keys=False))
     proc = subprocess.Popen(
         [sys.executable, "-m", "fleetctl", "run", "--fleet", str(fleet), "--dry-run", "--realtime",
-         "--no-record", "--duration", "60"],
+         "--no-record", "--duration", "60", "--limits", "0.5", "2.0"],
         stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         deadline = time.monotonic() + 60.0
@@ -165,7 +165,7 @@ def test_the_console_stop_key_ends_the_run_as_an_operator_stop(keys, sim8_path):
 
     with console:
         result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=20.0, on_loop=console.attach,
-                           sinks=[holds, console, Cues(step)], handle_signals=False)
+                           sinks=[holds, console, Cues(step)], handle_signals=False, force=True)
     os.close(read_fd)
     os.close(write_fd)
     assert result.ending.end is End.OPERATOR

@@ -80,7 +80,7 @@ async def _watch(url: str, topics: tuple[str, ...], span_s: float) -> tuple[dict
 
 @pytest.fixture
 def live_run():
-    cmd = [FLEETCTL, "run", "--dry-run", "--realtime", "--duration", "30", "--no-record", "--live", "127.0.0.1:0"]
+    cmd = [FLEETCTL, "run", "--dry-run", "--realtime", "--limits", "0.5", "2.0", "--duration", "30", "--no-record", "--live", "127.0.0.1:0"]
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         yield proc

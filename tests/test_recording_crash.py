@@ -25,7 +25,7 @@ FLEETCTL = str(Path(sys.executable).with_name("fleetctl"))
 
 
 def _start(path: Path) -> subprocess.Popen:
-    cmd = [FLEETCTL, "run", "--dry-run", "--realtime", "--duration", "30", "--record", str(path)]
+    cmd = [FLEETCTL, "run", "--dry-run", "--realtime", "--limits", "0.5", "2.0", "--duration", "30", "--record", str(path)]
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 

@@ -27,6 +27,7 @@ def test_state_and_events_are_published_and_a_zenoh_stop_ends_the_run(sim8_path)
     port = _free_port()
     data = yaml.safe_load(sim8_path.read_text())
     data["telemetry"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"], "state_rate_hz": 20}
+    data["limits"].update(v_max=0.5, w_max=2.0)  # a real-time run needs limits
     fleet = parse_fleet(yaml.safe_dump(data))[0]
     operator = zenoh.open(session_config(fleet.telemetry.model_copy(update={"listen": [], "connect": [f"tcp/127.0.0.1:{port}"]})))
     states, events, sent = [], [], {}

@@ -70,6 +70,7 @@ def test_watch_follows_a_central_run_live(sim8_path):
     port = free_loopback_port()
     data = yaml.safe_load(sim8_path.read_text())
     data["telemetry"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"], "state_rate_hz": 20}
+    data["limits"].update(v_max=0.5, w_max=2.0)  # a real-time run needs limits
     fleet = parse_fleet(yaml.safe_dump(data))[0]
     session = zenoh.open(session_config(fleet.telemetry.model_copy(update={"listen": [], "connect": [f"tcp/127.0.0.1:{port}"]})))
     w = Watcher(fleet, session)

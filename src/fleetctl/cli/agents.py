@@ -243,7 +243,7 @@ COMMANDS = (agent, world, poses, record, watch, start, stop)
 
 
 def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, record_path, as_json: bool,
-                    limits: tuple[float, float] | None = None) -> None:
+                    limits: tuple[float, float] | None = None, realtime: bool = False) -> None:
     """``run --dry-run --agents``: the same verdict as a central run, from the recording."""
     import json
 

@@ -2,19 +2,25 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import shlex
 import signal
 import sys
 
 import click
+import structlog
 
 from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
 from fleetctl.cli.verdict import format_verdict
 from fleetctl.config import Adapter, Fleet
 from fleetctl.reasons import EXIT_CLAIM, EXIT_OK, End
+from fleetctl.session.preflight import PreflightRefused, check_limits
 from fleetctl.sinks.console import Console
 from fleetctl.sinks.progress import EventTable, Holds, Progress
 from fleetctl.sinks.state import json_value
+
+log = structlog.get_logger(__name__)
 
 
 def _live_address(text: str) -> tuple[str, int]:
@@ -27,7 +33,7 @@ def _live_address(text: str) -> tuple[str, int]:
 @fleet_option
 @click.option("--dry-run", is_flag=True, help="Simulated poses and robots (no hardware).")
 @duration_option
-@click.option("--realtime", is_flag=True, help="Pace a dry run against the wall clock.")
+@click.option("--realtime", is_flag=True, help="Pace a dry run against the wall clock (its robots need limits).")
 @click.option("--record", "record_path", type=click.Path(dir_okay=False), default=None,
               help="MCAP file (default: logs/<UTC time>.mcap).")
 @click.option("--no-record", is_flag=True, help="Do not record.")
@@ -59,14 +65,20 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
 
         if not dry_run:
             raise click.UsageError("--agents runs a distributed dry run: it needs --dry-run (in the lab, start `fleetctl agent` per robot)")
+        if realtime:
+            with _naming_the_fix(fleet_path, ["--dry-run", "--realtime", "--agents"], simulated=True):
+                forced = check_limits(fleet, force)
+            if forced is not None:  # the agents' recorder takes no event from here: said and logged
+                click.echo(str(forced), err=True)
+                log.warning("preflight_forced", findings=forced.findings)
         return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json, limits=limits,
-                               record_path=None if no_record else (record_path or default_path()))
+                               record_path=None if no_record else (record_path or default_path()), realtime=realtime)
     holds, table = Holds(), EventTable()
     # keys are read only from a terminal, and only while the wall clock paces the run
     console = Console(holds, enabled=realtime or not dry_run)
     sinks += [holds, table, console, Progress(duration, holds, keys=console.keys)]
     poses = Adapter(kind="replay", settings={"path": poses_from}) if poses_from else None
-    with console:
+    with console, _naming_the_fix(fleet_path, ["--dry-run", "--realtime"], simulated=dry_run and realtime):
         result = run_fleet(
             fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses,
             force=force, say=lambda line: click.echo(line, err=True), on_loop=console.attach,
@@ -78,6 +90,23 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
         signal.signal(signal.SIGINT, previous)
     status = result.ending.end.exit_status
     sys.exit(status if status is not None else EXIT_OK if result.verdict.ok else EXIT_CLAIM)
+
+
+#: Limits that the fix of a refused real-time dry run names (m/s, rad/s): sim8 holds every
+#: claim at them. Simulated robots take any; a lab's are what its robots can do.
+EXAMPLE_LIMITS = ("0.5", "2.0")
+
+
+@contextlib.contextmanager
+def _naming_the_fix(fleet_path: str, flags: list[str], *, simulated: bool):
+    """A refusal of simulated robots for want of limits ends with the command that sets them."""
+    try:
+        yield
+    except PreflightRefused as exc:
+        if simulated and exc.verdict.unlimited:
+            command = shlex.join(["fleetctl", "run", "--fleet", fleet_path, *flags, "--limits", *EXAMPLE_LIMITS])
+            exc.verdict.notes.append(f"fix: {command} (m/s, rad/s; or set limits: in {fleet_path})")
+        raise
 
 
 def _report(fleet: Fleet, result, table: EventTable, as_json: bool) -> None:

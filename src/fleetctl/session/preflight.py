@@ -3,6 +3,8 @@
 Like the Robotarium's simulator, a real run first simulates the same fleet and config
 (same law, same safety gate) from the poses measured at start, and refuses to start if the
 simulation predicts a collision (distance < d), a geofence exit or sustained saturation.
+A real-time dry run rehearses the lab: its preflight checks only that every robot has
+limits (:func:`check_limits`), since the run itself is the simulation.
 """
 
 from __future__ import annotations
@@ -31,17 +33,18 @@ class PreflightVerdict:
 
     safe: bool
     findings: list[str]
-    verdict: Verdict
+    verdict: Verdict | None  # None: nothing was simulated (check_limits)
     duration_s: float
     start: str = "fleet file's sim.initial"
     notes: list[str] = field(default_factory=list)
+    unlimited: list[str] = field(default_factory=list)  # robots without v_max or w_max
 
     def __str__(self) -> str:
-        head = (
-            f"preflight ({self.duration_s:g} s simulated from the {self.start}): "
-            + ("SAFE for the lab" if self.safe else "REFUSED")
-        )
+        what = f"{self.duration_s:g} s simulated from the {self.start}" if self.verdict else self.start
+        head = f"preflight ({what}): " + ("SAFE for the lab" if self.safe else "REFUSED")
         v = self.verdict
+        if v is None:
+            return "\n".join([head] + [f"  - {f}" for f in self.findings] + [f"  note: {n}" for n in self.notes])
         longest = max(v.saturated_longest_s.items(), key=lambda kv: kv[1], default=("—", 0.0))
         form = max(v.formation_max_after.values(), default=0.0)
         lines = [head, f"  closest approach {v.min_distance:.4f} m at t = {v.min_distance_t:.2f} s "
@@ -113,12 +116,9 @@ def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None
     if v is None:
         return None
     d = fleet.avoidance.d
-    findings = []
-    if for_lab:
-        unlimited = [r.id for r in fleet.robots if fleet.limit(r, "v_max") is None or fleet.limit(r, "w_max") is None]
-        if unlimited:
-            findings.append(f"no speed or turn-rate limit for {', '.join(unlimited)}: set limits.v_max and "
-                            "limits.w_max to what the robots can do (or --limits V W)")
+    findings, unlimited = [], unlimited_robots(fleet) if for_lab else []
+    if unlimited:
+        findings.append(_no_limits(unlimited))
     if v.min_distance < d:
         findings.append(
             f"collision predicted: {v.min_distance_pair[0]}–{v.min_distance_pair[1]} at "
@@ -134,7 +134,32 @@ def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None
     for e in estops[:5]:
         findings.append(f"distance e-stop predicted: {', '.join(e['robots'])} at t = {e['t']:.2f} s")
     start = "poses measured at start" if initial else "fleet file's sim.initial"
-    return PreflightVerdict(not findings, findings, v, duration, start)
+    return PreflightVerdict(not findings, findings, v, duration, start, unlimited=unlimited)
+
+
+def unlimited_robots(fleet: Fleet) -> list[str]:
+    """The robots without a speed or a turn-rate limit (their own or the fleet's)."""
+    return [r.id for r in fleet.robots if fleet.limit(r, "v_max") is None or fleet.limit(r, "w_max") is None]
+
+
+def _no_limits(robots: list[str]) -> str:
+    return (f"no speed or turn-rate limit for {', '.join(robots)}: set limits.v_max and "
+            "limits.w_max to what the robots can do (or --limits V W)")
+
+
+def check_limits(fleet: Fleet, force: bool) -> PreflightVerdict | None:
+    """The preflight of a real-time dry run: a robot without limits is driven on the wall
+    clock at whatever the law asks, as no lab robot can be. Refused
+    (:class:`PreflightRefused`) unless ``force``; None when every robot has limits."""
+    unlimited = unlimited_robots(fleet)
+    if not unlimited:
+        return None
+    verdict = PreflightVerdict(False, [_no_limits(unlimited)], None, 0.0, "real-time dry run: limits only",
+                               unlimited=unlimited)
+    log.info("preflight", safe=False, findings=verdict.findings)
+    if not force:
+        raise PreflightRefused(verdict)
+    return verdict
 
 
 def measured_poses(fleet: Fleet, source: PoseSource, clock: Clock, timeout_s: float = 5.0) -> dict:

@@ -24,7 +24,7 @@ from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import Clock, MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
-from fleetctl.session.preflight import preflight
+from fleetctl.session.preflight import check_limits, preflight
 from fleetctl.sinks.base import Event, RunInfo, Sink
 from fleetctl.sinks.progress import EventLog
 from fleetctl.sinks.verdict import Metrics, Verdict
@@ -98,7 +98,8 @@ def run_fleet(
 
     A dry run uses the simulated adapters and, unless ``realtime``, a simulated clock that
     runs as fast as the machine allows; otherwise the fleet's adapters on the wall clock,
-    after a preflight simulation from the measured poses (refused unless ``force``).
+    after a preflight simulation from the measured poses (refused unless ``force``). A
+    real-time dry run of robots without limits is refused too, unless ``force``.
     ``say`` receives the lines the operator reads while it starts (the preflight's verdict).
     """
     clock = _clock(dry_run, realtime)
@@ -121,6 +122,8 @@ def run_fleet(
             check = None
             if not dry_run and fleet.safety.preflight.enabled:
                 check = _preflight(fleet, loop, duration, force, say)
+            elif dry_run and realtime:
+                check = _check_limits(fleet, force, say)
             _start_sinks(loop, info, check)
             if not loop.stop_requested:
                 for link in links.values():
@@ -158,6 +161,14 @@ def _preflight(fleet: Fleet, loop: ControlLoop, duration: float | None, force: b
     """The preflight from the poses measured now (cancelled by an operator stop), said."""
     say("preflight: simulating the fleet from the poses measured now (Ctrl-C: no robot moves)")
     check = preflight(fleet, loop.source, loop.clock, duration, force, lambda: loop.stop_requested is not None)
+    if check is not None:
+        say(str(check))
+    return check
+
+
+def _check_limits(fleet: Fleet, force: bool, say: Callable[[str], None]):
+    """A real-time dry run's preflight (every robot has limits); said when forced."""
+    check = check_limits(fleet, force)
     if check is not None:
         say(str(check))
     return check
