@@ -86,6 +86,7 @@ def test_the_default_is_three_periods_of_the_slower_of_the_loop_and_the_link(lab
     assert AriaSettings().command_timeout(None) == pytest.approx(0.3)  # 10 Hz link, loop unknown
     assert AriaSettings().command_timeout(100.0) == pytest.approx(0.3)
     assert AriaSettings().command_timeout(5.0) == pytest.approx(0.6)
+    assert AriaSettings().command_timeout(1.0) == 1.0  # well inside the robot's 2 s watchdog
     assert AriaSettings(command_rate_hz=20).command_timeout(100.0) == pytest.approx(0.15)
     assert AriaSettings(command_timeout_s=0.5).command_timeout(100.0) == 0.5
     fleet = load_fleet(lab4_path)  # 100 Hz loop, 20 Hz link

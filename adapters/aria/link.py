@@ -477,6 +477,8 @@ _SATURATED_ADVICE = ("robot_link.settings.command_rate_hz is above what this bau
 _FAST_LOOP_ADVICE = ("the loop changes setpoints faster than the link carries; the newest is written at "
                      "command_rate_hz and older ones are replaced, not queued: nothing to change unless the "
                      "robots lag (then lower rate_hz)")
+
+
 def _wire(setpoint: tuple[float, float]) -> tuple[int, int]:
     """(VEL mm/s, RVEL deg/s) that carry ``setpoint``."""
     return vel_mm_s(setpoint[0]), rvel_deg_s(setpoint[1])

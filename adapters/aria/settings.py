@@ -11,6 +11,8 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 #: The default command timeout in periods of the slower of the loop and the link: a robot
 #: never sees setpoints faster than the link writes them, so fewer would stop it on noise.
 COMMAND_TIMEOUT_PERIODS = 3
+#: ... and at most this, s, whatever the rates: well inside the robot's 2 s watchdog.
+COMMAND_TIMEOUT_MAX_S = 1.0
 
 
 class AriaSettings(BaseModel):
@@ -48,7 +50,7 @@ class AriaSettings(BaseModel):
         description="A robot whose last send is older than this, s, is stopped (VEL 0, RVEL 0) "
         "and counted in command_timeouts, so a stalled loop never leaves it driving on its last "
         "setpoint under the keep-alives; None: three periods of the slower of the fleet's rate_hz "
-        "and command_rate_hz. Below the robot's 2 s watchdog, which stays the last resort.",
+        "and command_rate_hz, at most 1 s. Below the robot's 2 s watchdog, the last resort.",
     )
     sip_timeout_s: float = Field(
         1.0, gt=0, description="A link with no SIP for this long, s, is reported lost."
@@ -107,7 +109,7 @@ class AriaSettings(BaseModel):
         if self.command_timeout_s is not None:
             return self.command_timeout_s
         slowest = min(self.command_rate_hz, rate_hz or math.inf)
-        return COMMAND_TIMEOUT_PERIODS / slowest
+        return min(COMMAND_TIMEOUT_PERIODS / slowest, COMMAND_TIMEOUT_MAX_S)
 
     @model_validator(mode="after")
     def _check(self) -> AriaSettings:
