@@ -2,10 +2,14 @@
 predicted collision; --force runs it anyway, with a recorded warning."""
 
 import json
+import signal
+from pathlib import Path
 
 import pytest
 import yaml
+from aria_helpers import wait_until
 from click.testing import CliRunner
+from conftest import STARTUP_S
 from mcap.reader import make_reader
 
 from fleetctl.cli import main
@@ -69,55 +73,40 @@ def test_run_refuses_then_force_runs_with_a_recorded_warning(colliding, tmp_path
     assert "collision predicted" in forced_events[0]["reason"]
 
 
-def _fleetctl(*args):
-    import signal
-    import subprocess
-    import sys
-
+def _fleetctl(fleetctl, *args):
     # the child starts with Ctrl-C's default action, as from a shell, whatever this process does with it
-    return subprocess.Popen([sys.executable, "-m", "fleetctl", *args], stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    return fleetctl(*args, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
 
 
-def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path):
-    import signal
-
-    proc = _fleetctl("run", "--fleet", str(sim8_path), "--limits", "0.5", "2", "--duration", "72", "--no-record")
-    try:
-        lines = []
-        for line in proc.stdout:  # wait for the preflight to start, not for a fixed time
-            lines.append(line)
-            if line.startswith("preflight: simulating"):
-                break
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
-    out = "".join(lines) + out
-    assert proc.returncode == 130, out
+def test_ctrl_c_during_the_preflight_means_no_robot_moves(sim8_path, fleetctl):
+    run = _fleetctl(fleetctl, "run", "--fleet", sim8_path, "--limits", "0.5", "2", "--duration", "72", "--no-record")
+    run.wait_line("^preflight: simulating")  # the preflight started
+    run.proc.send_signal(signal.SIGINT)
+    code, out = run.finish()
+    assert code == 130, out
     assert "stopped before the first tick: operator: SIGINT" in out
     assert "verdict" not in out and "SAFE" not in out  # the preflight was cut: no tick ran
 
 
-@pytest.mark.parametrize("after_s", [0.3, 0.6, 1.0])
-def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, after_s):
-    """From the first line of the command on, Ctrl-C ends it with 130 and one line, whatever
-    is loading (no 'Aborted!', no traceback)."""
-    import signal
-    import time
+def _catches(pid: int, sig: signal.Signals) -> bool:
+    """Whether a process has a handler of its own for ``sig`` (its SigCgt mask in /proc)."""
+    status = Path(f"/proc/{pid}/status").read_text()
+    mask = next(line.split()[1] for line in status.splitlines() if line.startswith("SigCgt:"))
+    return bool(int(mask, 16) >> (sig - 1) & 1)
 
-    for attempt in range(5):  # a signal before fleetctl's first line is Python's, not ours: later
-        proc = _fleetctl("run", "--fleet", str(sim8_path), "--dry-run", "--no-record")
-        try:
-            time.sleep(after_s + 0.5 * attempt)
-            proc.send_signal(signal.SIGINT)
-            out, _ = proc.communicate(timeout=60)
-        finally:
-            proc.kill()
-        if not (proc.returncode != 130 and "KeyboardInterrupt" in out and "fleetctl/cli" not in out):
-            break
-    assert proc.returncode == 130, out
+
+@pytest.mark.parametrize("when", ["importing", "running"])
+def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, fleetctl, when):
+    """From the first line of the command on, Ctrl-C ends it with 130 and one line, whatever
+    is loading (no 'Aborted!', no traceback): at once, and once the run goes."""
+    run = _fleetctl(fleetctl, "run", "--fleet", sim8_path, "--dry-run", "--no-record", "--duration", 600)
+    # its first line takes SIGINT, then SIGTERM; before it, Ctrl-C is Python's own
+    assert wait_until(lambda: _catches(run.proc.pid, signal.SIGTERM), STARTUP_S), run.output
+    if when == "running":
+        run.wait_line("^t = ")
+    run.proc.send_signal(signal.SIGINT)
+    code, out = run.finish()
+    assert code == 130, out
     assert "Traceback" not in out and "Aborted" not in out
     assert "stopped by the operator" in out or "operator: SIGINT" in out
 
