@@ -111,8 +111,8 @@ def test_the_watchdog_stops_a_robot_whose_driver_goes_silent(emulator):
         assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), 1.0)
         x = emu.true_pose()[0]
         sips = emu.sips_sent
-        time.sleep(0.25)
-        assert emu.true_pose()[0] == x and emu.is_open and emu.sips_sent > sips  # stopped, still OPEN
+        assert emu.wait_for(lambda e: e.sips_sent >= sips + 2, 60.0)  # time passes on the robot's own cycle
+        assert emu.true_pose()[0] == x and emu.is_open  # stopped, still OPEN
     finally:
         raw.close()
 
@@ -123,9 +123,10 @@ def test_keepalives_hold_the_robot_past_its_watchdog(emulator, link):
     lk.connect()
     lk.send(0.1, 0.0)  # once; the driver re-sends it as keep-alive
     t0 = time.monotonic()
-    time.sleep(1.3)
+    # six keep-alives span more than twice the watchdog, which none of them let trip
+    assert emu.wait_for(lambda e: e.watchdog_tripped or sum(c.name == "VEL" for c in e.commands(since=t0)) >= 6,
+                        60.0)
     assert not emu.watchdog_tripped and emu.velocity()[0] == pytest.approx(0.1)
-    assert sum(c.name == "VEL" for c in emu.commands(since=t0)) >= 6
 
 
 # --- the driver under faults ------------------------------------------------------------
@@ -144,12 +145,13 @@ def test_link_lost_when_the_emulator_drops_it_and_back_when_it_returns(emulator,
     before = st.odometry
     lk.send(0.1, 0.0)  # neither raises while the link is down: the status says lost
     lk.stop()
-    time.sleep(0.3)  # a few reconnect attempts get refused
+    assert not wait_until(lambda: lk.status().connected, 0.3)  # a few reconnect attempts get refused
     emu.restore_link()
     assert wait_until(lambda: lk.status().connected, 3.0)
     assert not lk.status().lost and lk.counters.reconnects == 1
     assert lk.status().odometry == pytest.approx(before, abs=1e-9)  # continues, not reset to 0
-    time.sleep(0.2)
+    reconnected = time.monotonic()  # a keep-alive comes, and it is no setpoint of before the loss
+    assert emu.wait_for(lambda e: any(c.name == "VEL" for c in e.commands(since=reconnected)), 60.0)
     assert emu.commanded() == (0.0, 0.0)  # a reconnect does not resume the old setpoint
     lk.send(0.1, 0.0)
     assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 1.0)
@@ -192,7 +194,7 @@ def test_close_is_bounded_while_a_reconnect_is_in_progress(emulator, link):
     lk.connect()
     emu.set_silent(True)  # lost, then reconnect attempts that get no answer
     assert wait_until(lambda: lk.status().lost, 1.5)
-    time.sleep(0.3)  # inside a SYNC wait
+    assert emu.wait_for(lambda e: e.connections >= 2, 60.0)  # a reconnect's TCP is up: inside its SYNC wait
     t0 = time.monotonic()
     lk.close()
     assert time.monotonic() - t0 < 1.0 + 0.5 + 0.5  # close_timeout_s, write_timeout_s, socket close
@@ -218,7 +220,8 @@ def test_no_reconnect_when_disabled(emulator, link):
     emu.drop_link()
     assert wait_until(lambda: lk.status().lost, 1.0)
     emu.restore_link()
-    time.sleep(0.4)
+    # a reconnecting link would be back within its backoff (0.1 s, then at most 0.4 s)
+    assert not emu.wait_for(lambda e: e.connections > 1, 1.0)
     assert lk.status().lost and lk.counters.reconnects == 0 and "reconnecting" not in lk.status().detail
 
 
