@@ -2,11 +2,11 @@
 payload, a resume only in its documented form, anything else is ignored and recorded."""
 
 import threading
-import time
 
 import pytest
 import yaml
 import zenoh
+from conftest import STARTUP_S
 
 from fleetctl.agents.net import free_loopback_port
 from fleetctl.audit.recording import read_recording
@@ -29,14 +29,15 @@ class _Events(Sink):
     def __init__(self):
         self.events = []
         self.ticks = 0
+        self.ignored = threading.Event()  # the junk commands were heard and set aside
 
     def on_tick(self, record):
         self.ticks += 1
 
     def on_event(self, event):
         self.events.append(event)
-        if event.kind is EventKind.STOP:
-            self.stopped_at = time.monotonic()  # every link has been told to stop
+        if sum(e.kind is EventKind.COMMAND_IGNORED for e in self.events) == 2:
+            self.ignored.set()
 
 
 def _fleet(sim8_path, port):
@@ -75,51 +76,66 @@ def test_commands_other_than_stop_are_taken_only_in_their_documented_form(key, p
 
 @pytest.mark.parametrize("payload", [b"\xff\xfe\xfd not utf-8", b"", b"\x00\xff" * (512 * 1024)],
                          ids=["binary", "empty", "1MB"])
-def test_a_stop_with_any_payload_ends_a_realtime_run_within_200_ms(sim8_path, payload, tmp_path):
+def test_a_stop_with_any_payload_ends_a_realtime_run(sim8_path, payload, tmp_path):
     port = free_loopback_port()
     fleet = _fleet(sim8_path, port)
     sink = _Events()
     operator = _operator(fleet, port)
     sent = {}
-    states = []
-    state_sub = operator.declare_subscriber(f"fleetctl/{fleet.name}/state", lambda sample: states.append(1))
+    running = threading.Event()
+    state_sub = operator.declare_subscriber(f"fleetctl/{fleet.name}/state", lambda sample: running.set())
     try:
-        def when_running(loop):
-            pass
-
         def put_stop_once_running():
-            deadline = time.monotonic() + 20.0
-            while not states and time.monotonic() < deadline:  # connected: the run's state reaches us
-                time.sleep(0.005)
+            if not running.wait(STARTUP_S):  # connected: the run's state reaches us
+                return
             # junk first: it must neither stop the run nor break the subscriber
             operator.put(f"fleetctl/{fleet.name}/cmd/reboot", b"\xff" * 64)
             operator.put(f"fleetctl/{fleet.name}/cmd/resume/R99", b"")
-            while sum(e.kind is EventKind.COMMAND_IGNORED for e in sink.events) < 2 and time.monotonic() < deadline:
-                time.sleep(0.005)
-            sent["ticks_before"] = sink.ticks
-            sent["t"] = time.monotonic()
-            operator.put(f"fleetctl/{fleet.name}/cmd/stop", payload)
+            if sink.ignored.wait(STARTUP_S):
+                sent["ticks_before"] = sink.ticks
+                operator.put(f"fleetctl/{fleet.name}/cmd/stop", payload)
 
         putter = threading.Thread(target=put_stop_once_running, name="test-operator")
         putter.start()
         try:
-            result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=20.0,
-                               sinks=[sink, Recorder(tmp_path / "run.mcap")], on_loop=when_running)
-            ended = time.monotonic()
+            result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=600.0,
+                               sinks=[sink, Recorder(tmp_path / "run.mcap")])
         finally:
-            putter.join(timeout=25.0)
+            putter.join(timeout=STARTUP_S)
     finally:
         state_sub.undeclare()
         operator.close()
-    assert "t" in sent, "the run ended before the stop was sent"
+    assert "ticks_before" in sent, "the run ended before the stop was sent"
     assert result.ending.end is End.OPERATOR and result.ending.end.exit_status == EXIT_INTERRUPTED
     assert result.ending.detail.startswith("zenoh cmd/stop")
-    assert sink.stopped_at - sent["t"] < 0.2, f"robots stopped {sink.stopped_at - sent['t']:.3f} s after the stop was put"
-    assert ended - sent["t"] < 1.0  # and the recording closed
-    assert sink.ticks > sent["ticks_before"] - 1  # junk did not stop it
+    assert not any(e.kind is EventKind.STOP for e in sink.events[:-1])  # junk did not stop it
     kinds = [e.kind for e in sink.events]
     assert kinds.count(EventKind.COMMAND_IGNORED) == 2
     assert any(e.kind is EventKind.STOP and "zenoh cmd/stop" in e.reason for e in sink.events)
     recorded = read_recording(tmp_path / "run.mcap").events
     assert any(e["kind"] == "stop" and "zenoh cmd/stop" in e["reason"] for e in recorded)
     assert sum(e["kind"] == "command_ignored" for e in recorded) == 2
+
+
+def test_a_stop_request_ends_the_run_before_its_next_tick(sim8_path, tmp_path):
+    """On a simulated clock, where 'at once' is exact: a stop asked for during tick 100 is
+    taken before tick 101, and the stop event (every link stopped and closed) is its last."""
+    from fleetctl.config import load_fleet
+    from fleetctl.reasons import Ending
+
+    loops = []
+
+    class StopAt(Sink):
+        def on_tick(self, record):
+            if record.tick == 100:
+                loops[0].request_stop(Ending(End.OPERATOR, "test"))
+
+    record = tmp_path / "run.mcap"
+    result = run_fleet(load_fleet(sim8_path), dry_run=True, duration_s=60.0, sinks=[StopAt(), Recorder(record)],
+                       on_loop=loops.append, handle_signals=False)
+    assert result.ending == Ending(End.OPERATOR, "test") and result.ticks == 101
+    rec = read_recording(record)
+    assert rec.ticks == list(range(101))
+    stop = rec.events[-1]
+    assert stop["kind"] == "stop" and stop["tick"] == 101
+    assert stop["t"] == pytest.approx(101 / 100.0)  # at tick 101's deadline, and no tick ran at it
