@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
+from conftest import wait_until
 from fleetctl_adapters.aria import AriaRobotLink
 
 from fleetctl import AdapterContext, MonotonicClock
@@ -42,16 +43,6 @@ class Robot:
 
 def context() -> AdapterContext:
     return AdapterContext(fleet=None, clock=MonotonicClock())
-
-
-def wait_until(predicate: Callable[[], bool], timeout: float, step: float = 0.01) -> bool:
-    """Poll ``predicate`` until it holds (True) or ``timeout`` s pass (False)."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(step)
-    return True
 
 
 def angle_diff(a: float, b: float) -> float:

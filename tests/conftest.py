@@ -46,6 +46,15 @@ def no_thread_left_running():
 STARTUP_S = 300.0
 
 
+def wait_until(predicate, timeout: float = STARTUP_S, step: float = 0.01):
+    """Poll ``predicate`` until it holds or ``timeout`` s pass; its last value. For what
+    nothing signals (a file growing, a socket's state): where an event exists, wait on it."""
+    deadline = time.monotonic() + timeout
+    while not (value := predicate()) and time.monotonic() < deadline:
+        time.sleep(step)
+    return value
+
+
 class Fleetctl:
     """``python -m fleetctl ARGS`` in its own process, stdout and stderr merged; a thread
     reads its lines so a test can wait for what it says instead of for a fixed time."""

@@ -244,8 +244,8 @@ def test_a_robot_left_open_by_a_crashed_client_is_closed_and_resynced(emulator, 
     raw.send(raw.SYNC0, raw.SYNC1, raw.SYNC2, raw.OPEN, raw.ENABLE1, raw.VEL200)
     assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 2.0)
     raw.close()  # the client dies without CLOSE
-    time.sleep(0.15)
-    assert emu.is_open
+    assert emu.wait_for(lambda e: not e.client_connected, 60.0)  # the robot saw it go...
+    assert emu.is_open  # ...and stays OPEN
     t0 = time.monotonic()
     lk = link(emu)
     lk.connect()

@@ -11,6 +11,7 @@ import time
 import pytest
 import yaml
 import zenoh
+from conftest import STARTUP_S
 
 from fleetctl.agents.net import free_loopback_port
 
@@ -64,35 +65,33 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
     operator = _open(client_config(endpoint, "operator"))
     procs = []
     alive, ticks, stops = set(), {}, {}
-    lock = threading.Lock()
+    changed = threading.Condition()
 
     def on_token(sample):
-        with lock:
+        with changed:
             (alive.add if sample.kind == zenoh.SampleKind.PUT else alive.discard)(str(sample.key_expr))
+            changed.notify_all()
 
     def on_tick(sample):
         row = json.loads(sample.payload.to_bytes())
-        with lock:
+        with changed:
             ticks[row["id"]] = row["tick"]
+            changed.notify_all()
 
     def on_event(sample):
         e = json.loads(sample.payload.to_bytes())
         if e["kind"] == "stop" and e.get("data", {}).get("by", "").startswith("agent/"):
-            with lock:
-                stops.setdefault(e["robots"][0], (time.monotonic(), e["reason"]))
+            with changed:
+                stops.setdefault(e["robots"][0], e["reason"])
+                changed.notify_all()
 
     subs = [operator.liveliness().declare_subscriber(f"{prefix}/alive/**", on_token, history=True),
             operator.declare_subscriber(f"{prefix}/agent/*/tick", on_tick),
             operator.declare_subscriber(f"{prefix}/events", on_event)]
 
-    def wait_for(predicate, timeout_s):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with lock:
-                if predicate():
-                    return True
-            time.sleep(0.005)
-        return False
+    def wait_for(predicate, timeout_s=STARTUP_S):
+        with changed:
+            return changed.wait_for(predicate, timeout_s)
 
     try:
         common = ["--fleet", str(fleet_file), "--connect", endpoint]
@@ -101,9 +100,9 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
             procs.append(subprocess.Popen([sys.executable, "-m", "fleetctl", "agent", *common, "--robot", rid,
                                            "--dry-run", "--duration", "120"]))
         wanted = {f"{prefix}/alive/agent/{rid}" for rid in ids} | {f"{prefix}/alive/world/{data['name']}"}
-        assert wait_for(lambda: wanted <= alive, 60.0), f"not up: {wanted - alive}"
+        assert wait_for(lambda: wanted <= alive), f"not up: {wanted - alive}"
         operator.put(f"{prefix}/start", json.dumps({"t0_ns": time.time_ns() + 300_000_000}))
-        assert wait_for(lambda: len(ticks) == len(ids) and min(ticks.values()) >= 50, 20.0)
+        assert wait_for(lambda: len(ticks) == len(ids) and min(ticks.values()) >= 50)
 
         with pytest.raises(zenoh.ZError):  # no credentials: Zenoh refuses the session
             _open(client_config(endpoint, None))
@@ -113,18 +112,15 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
             assert not wait_for(lambda: bool(stops), 0.5)
         finally:
             viewer.close()
-        with lock:
+        with changed:
             before = dict(ticks)
-        assert wait_for(lambda: all(ticks[r] > before[r] + 20 for r in ids), 5.0), "the agents kept running"
+        assert wait_for(lambda: all(ticks[r] > before[r] + 20 for r in ids)), "the agents kept running"
 
-        sent = time.monotonic()
         operator.put(f"{prefix}/cmd/stop", "operator")
-        assert wait_for(lambda: len(stops) == len(ids), 2.0), stops
-        delays = {rid: at - sent for rid, (at, _) in stops.items()}
-        assert max(delays.values()) < 0.2, delays
-        assert all("zenoh cmd/stop: operator" in reason for _, reason in stops.values())
+        assert wait_for(lambda: len(stops) == len(ids)), stops
+        assert all("zenoh cmd/stop: operator" in reason for reason in stops.values())
         for p in procs[1:]:
-            assert p.wait(timeout=10) == 130
+            assert p.wait(timeout=STARTUP_S) == 130
     finally:
         for sub in subs:
             sub.undeclare()

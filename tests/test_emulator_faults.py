@@ -15,6 +15,8 @@ import struct
 import time
 
 import pytest
+from conftest import STARTUP_S
+from conftest import wait_until as poll
 from fleetctl_adapters.aria.receiver import PacketReceiver
 
 from tools.amigobot_emulator import AmigoBotEmulator
@@ -47,15 +49,11 @@ def command(number: int, value: int) -> bytes:
     return bytes([0xFA, 0xFB, len(payload) + 2]) + payload + bytes([c >> 8, c & 0xFF])
 
 
-def wait_until(predicate, timeout: float = 3.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
+def wait_until(predicate, timeout: float = STARTUP_S, what: str = "condition"):
+    value = poll(predicate, timeout, step=0.005)
+    if not value:
+        raise AssertionError(f"timed out waiting for {what}")
+    return value
 
 
 class RawClient:

@@ -7,9 +7,8 @@ from pathlib import Path
 
 import pytest
 import yaml
-from aria_helpers import wait_until
+from conftest import STARTUP_S, wait_until
 from click.testing import CliRunner
-from conftest import STARTUP_S
 from mcap.reader import make_reader
 
 from fleetctl.cli import main

@@ -491,11 +491,9 @@ def test_a_full_queue_drops_and_counts_ticks_but_keeps_events(tmp_path, short_ru
 
 def _put_when_room(recorder: ThreadRecorder, rec) -> None:
     """Hand over a record once the writer has room (bounded wait)."""
-    import time
+    from conftest import wait_until
 
-    deadline = time.monotonic() + 5.0
-    while recorder._queue.full() and time.monotonic() < deadline:
-        time.sleep(0.005)
+    assert wait_until(lambda: not recorder._queue.full(), step=0.005), "the writer never made room"
     dropped = recorder.dropped
     recorder.on_tick(rec)
     assert recorder.dropped == dropped

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from conftest import STARTUP_S, wait_until
 from mcap.reader import make_reader
 
 from fleetctl.audit.recording import read_recording
@@ -29,21 +30,21 @@ def _start(path: Path) -> subprocess.Popen:
     return subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
 
 
-def _recorded_until(path: Path, seconds: float, proc: subprocess.Popen, timeout_s: float = 30.0) -> None:
+def _recorded_until(path: Path, seconds: float, proc: subprocess.Popen) -> None:
     """Wait until the file holds ``seconds`` of ticks in complete chunks (bounded)."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
+
+    def recorded() -> bool:
         assert proc.poll() is None, proc.communicate(timeout=5)
         try:
             rec = read_recording(path)
-            if rec.states[rec.ticks[-1]]["t"] >= seconds:
-                return
         except (FileNotFoundError, FleetError):
-            pass  # not started, or no whole chunk yet
-        time.sleep(0.1)
-    proc.kill()
-    proc.communicate(timeout=10)
-    pytest.fail(f"no {seconds} s of recording within {timeout_s} s")
+            return False  # not started, or no whole chunk yet
+        return rec.states[rec.ticks[-1]]["t"] >= seconds
+
+    if not wait_until(recorded, step=0.1):
+        proc.kill()
+        proc.communicate(timeout=10)
+        pytest.fail(f"no {seconds} s of recording within {STARTUP_S:g} s")
 
 
 def _kill_at(path: Path, proc: subprocess.Popen, seconds: float, writer_too: bool) -> int:
@@ -83,9 +84,8 @@ def test_sigkill_of_the_run_alone_lets_its_writer_close_the_file(tmp_path):
     closes the file with its summary."""
     path = tmp_path / "run-killed.mcap"
     killed_ns = _kill_at(path, _start(path), 2.0, writer_too=False)
-    deadline = time.monotonic() + 20.0
-    while not (rec := read_recording(path)).complete and time.monotonic() < deadline:
-        time.sleep(0.1)
+    assert wait_until(lambda: read_recording(path).complete, step=0.1), "the writer never closed the file"
+    rec = read_recording(path)
     assert rec.complete and rec.truncation is None
     assert 0.0 <= _lost_s(rec, killed_ns) <= 0.5
     assert rec.metadata["recording"]["stop_reason"] == "the run's process ended without a stop"

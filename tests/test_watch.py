@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 
 import yaml
+from conftest import wait_until
 import zenoh
 from rich.console import Console
 
@@ -77,14 +78,14 @@ def test_watch_follows_a_central_run_live(sim8_path):
     seen = {}
 
     def stop_once_watched(loop):
+        def watched() -> bool:
+            with w.lock:
+                if all(rv.tick >= 20 for rv in w.view.robots.values()):
+                    seen["text"] = _text(w.view, time.monotonic())
+            return "text" in seen
+
         def watch_then_stop():
-            deadline = time.monotonic() + 20.0
-            while time.monotonic() < deadline:
-                with w.lock:
-                    if all(rv.tick >= 20 for rv in w.view.robots.values()):
-                        seen["text"] = _text(w.view, time.monotonic())
-                        break
-                time.sleep(0.01)
+            wait_until(watched)
             loop.request_stop(Ending(End.OPERATOR, "watched"))
 
         t = threading.Thread(target=watch_then_stop, name="test-watch")
@@ -92,8 +93,8 @@ def test_watch_follows_a_central_run_live(sim8_path):
         seen["thread"] = t
 
     try:
-        run_fleet(fleet, dry_run=True, realtime=True, duration_s=20.0, on_loop=stop_once_watched)
-        seen["thread"].join(timeout=5.0)
+        run_fleet(fleet, dry_run=True, realtime=True, duration_s=600.0, on_loop=stop_once_watched)
+        seen["thread"].join()
     finally:
         w.close()
         session.close()
