@@ -11,6 +11,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 import yaml
 from mcap.reader import make_reader
 
@@ -20,6 +21,8 @@ from fleetctl.session.run import run_fleet
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.recorder import Recorder
 from tools.fakelab import FakeLab
+
+pytestmark = pytest.mark.soak  # two minutes of real time: `pytest -m soak`, as .ci/run does
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
@@ -70,8 +73,8 @@ def test_a_long_run_through_every_kind_of_fault(tmp_path):
     record = tmp_path / "soak.mcap"
     with FakeLab(data) as lab:
         # lost links come back on their own, so one drop does not hold the fleet for the rest
-        # of the run; a loaded test machine may stall a tick (overruns have their own tests)
-        fleet_data = lab.fleet_data(link_resume="auto", link_resume_s=1.0, overrun_s=0.5)
+        # of the run; a loaded host's stalls hold it too, as overruns (they are not faults here)
+        fleet_data = lab.fleet_data(link_resume="auto", link_resume_s=1.0)
         fleet = parse_fleet(yaml.safe_dump(fleet_data), "<soak>")[0]
         cues = Cues(lab)
         result = run_fleet(fleet, dry_run=False, duration_s=SOAK_S, sinks=[cues, Recorder(record)])
