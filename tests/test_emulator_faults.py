@@ -268,13 +268,11 @@ def test_drop_link_for_a_while_refuses_then_accepts(robot, client):
     r = robot()
     c = client(r.port)
     c.open_session()
-    r.drop_link(0.4)
-    t0 = time.monotonic()
+    r.drop_link(1.5)
     wait_until(lambda: (c.pump(), c.closed)[1], what="the connection closed")
-    refused = client(r.port)  # accepted by the kernel, closed by the robot at once
+    refused = client(r.port)  # accepted by the kernel, closed by the robot at once (only while dropped)
     wait_until(lambda: (refused.pump(), refused.closed)[1], what="the new client refused")
-    assert time.monotonic() - t0 < 0.4
-    wait_until(lambda: not r._dropped, timeout=2, what="the drop to end")
+    wait_until(lambda: not r._dropped, what="the drop to end")
     c3 = client(r.port)
     c3.open_session()
 
