@@ -30,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
 #: OptiTrack-like imperfections: 0.5 mm and 3 mrad of noise, 10 ms more network latency.
 REALISTIC = {"position_noise_m": 0.0005, "heading_noise_rad": 0.003, "network_delay_s": 0.01}
+@pytest.mark.soak  # 40 s in real time after a 40 s preflight: `pytest -m soak`, as .ci/run does
 def test_lab4_over_the_fake_lab_with_noise_holds_its_lab_claims(tmp_path):
     record = tmp_path / "lab.mcap"
     with FakeLab(LAB4, mocap=REALISTIC) as lab:
