@@ -105,6 +105,7 @@ class Fleetctl:
         if self.proc.poll() is None:
             self.proc.kill()
         self.finish()
+        self.proc.stdout.close()
 
 
 @pytest.fixture

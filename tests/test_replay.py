@@ -268,6 +268,7 @@ def test_a_file_that_is_not_a_recording_fails_in_one_line(tmp_path):
         assert error["type"] in ("RecordingError", "FileNotFoundError") and error["message"]
 
 
+@pytest.mark.soak  # the whole article through the command line, plots included: `pytest -m soak`
 def test_the_articles_simulation_recorded_and_audited(tmp_path, sim8_path):
     """The whole 72 s of sim8: run, record, replay with recompute and plots, as a user would."""
     from click.testing import CliRunner

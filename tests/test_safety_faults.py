@@ -2,9 +2,9 @@
 TCP) from a Motive-like NatNet streamer on loopback; each test asserts what the robots
 were commanded (as the emulators received it) and what the run recorded.
 
-The runs are real-time: a loaded host may stall the loop, and an overrun hold is then the
-loop's correct answer. The tests judge on the run's own timeline (tick times, events,
-each tick's pose validity) and excuse exactly the ticks the run says it held for overrun."""
+The runs are real-time: a loaded host may stall the loop, and an overrun or stale-pose hold
+is then the loop's correct answer. The tests judge on the run's own timeline (tick times,
+events, each tick's pose validity) and excuse exactly the holds the run recorded for it."""
 
 from __future__ import annotations
 
@@ -30,8 +30,8 @@ from tools.fakelab import FakeLab
 
 ROOT = Path(__file__).resolve().parents[1]
 LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
-#: A preflight as short as the runs below need (the default simulates the whole run).
-SHORT_PREFLIGHT = {"preflight": {"duration_s": 5.0}}
+#: For the runs that test what ends them: their preflight is tested elsewhere.
+NO_PREFLIGHT = {"preflight": {"enabled": False}}
 
 
 class Watch(Sink):
@@ -56,20 +56,25 @@ class Watch(Sink):
     def arrays(self):
         return np.array(self.t), np.array(self.stopped), np.array(self.commanded)
 
-    def overrun_held(self) -> np.ndarray:
-        """Per tick: was every robot held because the loop overran (a stalled host)?"""
-        t, held = np.array(self.t), np.zeros(len(self.t), dtype=bool)
-        since = None
+    def held(self, hold: Hold, robot: str | None = None) -> np.ndarray:
+        """Per tick: was ``robot`` (None: the fleet) held for ``hold``, as the run's events say?"""
+        start, end = (EventKind.HOLD_ALL, EventKind.RELEASE) if robot is None else (hold, EventKind.RESUME)
+        t, mask, since = np.array(self.t), np.zeros(len(self.t), dtype=bool), None
         for e in self.events:
-            if e.cause is Hold.OVERRUN and e.kind in (EventKind.HOLD_ALL, EventKind.RELEASE):
-                if e.kind is EventKind.HOLD_ALL:
-                    since = e.t
-                else:
-                    held |= (t >= since) & (t < e.t)
-                    since = None
-        if since is not None:
-            held |= t >= since
-        return held
+            if robot is not None and robot not in e.robots:
+                continue
+            if e.kind is start and (robot is not None or e.cause is hold):
+                since = e.t if since is None else since
+            elif e.kind is end and e.cause is hold and since is not None:
+                mask |= (t >= since) & (t < e.t)
+                since = None
+        return mask | (t >= since) if since is not None else mask
+
+    def stalled(self) -> np.ndarray:
+        """Per tick and robot: held for what a stalled host causes (the loop overran, the
+        poses came late), as the run recorded it: the only stops a test may excuse."""
+        fleet = self.held(Hold.OVERRUN) | self.held(Hold.NO_POSES)
+        return np.stack([fleet | self.held(Hold.STALE_POSE, rid) for rid in self.lab.robots], axis=1)
 
 
 def _run(lab: FakeLab, duration: float, watch: Watch, record: Path | None = None, **safety):
@@ -98,16 +103,16 @@ def test_untracked_body_stops_only_its_robot_then_it_resumes(tmp_path):
         watch = Watch(lab, cues)
         result = _run(lab, 3.0, watch, tmp_path / "untracked.mcap", pose_resume_s=0.3)
     t, stopped, cmd = watch.arrays()
-    valid, overran = np.array(watch.valid), watch.overrun_held()
+    valid, stalled = np.array(watch.valid), watch.stalled()
     r2, others = 1, [0, 2, 3]
     untracked = ~valid[:, r2] & (t >= 1.0)
     assert untracked.any(), "R2's untracked frames never reached the loop"
     assert stopped[~valid[:, r2], r2].all(), f"R2 must be stopped at every tick without its pose: {watch.events}"
-    # while R2 is out (and until it is back), the others keep going, unless the loop overran
+    # while R2 is out (and until it is back), the others keep going, unless the host stalled
     resume = next(e for e in watch.events if e.kind is EventKind.RESUME and e.cause is Hold.STALE_POSE
                   and e.robots == ("R2",))
     window = (t > 0.3) & (t < resume.t)
-    assert not (stopped[window][:, others] & ~overran[window, None]).any(), f"the others keep going: {watch.events}"
+    assert not (stopped & ~stalled)[window][:, others].any(), f"the others keep going: {watch.events}"
     # the emulated R2 was commanded to stand still while it was held
     assert np.any(np.all(cmd[stopped[:, r2], r2] == 0.0, axis=1)), cmd[stopped[:, r2], r2]
     # it resumes after 0.3 s of fresh poses, counted on the run's own tick times
@@ -124,14 +129,14 @@ def test_stream_stops_and_every_robot_stops(tmp_path):
         watch = Watch(lab, [(1.0, lab.streamer.stop_stream)])
         _run(lab, 2.0, watch, tmp_path / "silent.mcap")
     t, stopped, cmd = watch.arrays()
-    valid, overran = np.array(watch.valid), watch.overrun_held()
+    valid = np.array(watch.valid)
     silent = ~valid.any(axis=1)
     assert silent[-1], "every pose must be stale once the stream stopped"
     first = np.argmax(silent & (t >= 1.0))
     assert stopped[first:].all(), "from the first tick without a fresh pose, every robot stopped"
     assert np.allclose(cmd[-1], 0.0), cmd[-1]  # and each emulator's setpoint is zero
     before = (t > 0.2) & (t < 1.0)
-    assert not (stopped[before] & ~overran[before, None]).any(), watch.events
+    assert not (stopped & ~watch.stalled())[before].any(), watch.events
     assert any(e.kind == "hold_all" and "no_poses" in e.reason for e in watch.events)
     kinds = recorded_events(tmp_path / "silent.mcap")
     assert {("stale_pose", (rid,)) for rid in ("R1", "R2", "R3", "R4")} <= set(kinds)
@@ -212,7 +217,7 @@ def test_operator_stop_stops_and_closes_every_robot(tmp_path, fleetctl, how):
 
     port = _free_port()
     with FakeLab(_moving(LAB4)) as lab:
-        data = lab.fleet_data(**SHORT_PREFLIGHT)
+        data = lab.fleet_data(**NO_PREFLIGHT)
         data["telemetry"] = {"enabled": True, "listen": [f"tcp/127.0.0.1:{port}"]}
         fleet = tmp_path / "fake.yaml"
         fleet.write_text(yaml.safe_dump(data))
@@ -256,7 +261,7 @@ def test_operator_stop_stops_and_closes_every_robot(tmp_path, fleetctl, how):
 def test_sigkill_leaves_robots_to_their_watchdogs(tmp_path, fleetctl):
     # like a serial link or a wireless bridge: the robot does not see the client die
     with FakeLab(_moving(LAB4), close_on_disconnect=False) as lab:
-        fleet = lab.write_fleet(tmp_path / "fake.yaml", **SHORT_PREFLIGHT)
+        fleet = lab.write_fleet(tmp_path / "fake.yaml", **NO_PREFLIGHT)
         run = fleetctl("run", "--fleet", fleet, "--duration", 600, "--no-record")
         _wait_driving(lab, run)
         run.proc.send_signal(signal.SIGKILL)
