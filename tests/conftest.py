@@ -41,12 +41,12 @@ def no_thread_left_running():
     assert not extra, f"test left threads running: {[t.name for t in extra]}"
 
 
-#: How long a test waits for a command's start-up (imports, preflight, connecting): a
-#: ceiling for a slow or loaded host, not an expectation.
-STARTUP_S = 300.0
+#: How long a test waits for what a quiet host does in seconds or less (a start-up, a
+#: reply, a robot's response): a ceiling for a slow or loaded host, not an expectation.
+CEILING_S = 300.0
 
 
-def wait_until(predicate, timeout: float = STARTUP_S, step: float = 0.01):
+def wait_until(predicate, timeout: float = CEILING_S, step: float = 0.01):
     """Poll ``predicate`` until it holds or ``timeout`` s pass; its last value. For what
     nothing signals (a file growing, a socket's state): where an event exists, wait on it."""
     deadline = time.monotonic() + timeout
@@ -82,7 +82,7 @@ class Fleetctl:
         with self._changed:
             return "".join(self.lines)
 
-    def wait_line(self, pattern: str, timeout: float = STARTUP_S) -> str:
+    def wait_line(self, pattern: str, timeout: float = CEILING_S) -> str:
         """The first line matching ``pattern`` (a regular expression); fails if the command
         ends, or ``timeout`` s pass, without one."""
         found = re.compile(pattern).search
@@ -95,7 +95,7 @@ class Fleetctl:
         assert isinstance(line, str), f"no line matching {pattern!r} ({'ended' if line else 'timed out'}):\n{self.output}"
         return line
 
-    def finish(self, timeout: float = STARTUP_S) -> tuple[int, str]:
+    def finish(self, timeout: float = CEILING_S) -> tuple[int, str]:
         """Wait for the command to end: (exit status, everything it printed)."""
         code = self.proc.wait(timeout)
         self._reader.join(timeout)

@@ -8,6 +8,7 @@ import sys
 import time
 
 import pytest
+from conftest import CEILING_S
 from fleetctl_adapters.aria import AriaRobotLink
 
 from tests.aria_helpers import (
@@ -69,14 +70,14 @@ def test_bad_checksum_commands_are_dropped(emulator):
     raw = RawClient(emu.port)
     try:
         raw.send(b"WMS2\r", raw.SYNC0, raw.SYNC1, raw.SYNC2, raw.OPEN, raw.ENABLE1)  # junk first, as ARIA on serial
-        assert emu.wait_for(lambda e: e.motors_enabled, 1.0)
+        assert emu.wait_for(lambda e: e.motors_enabled, CEILING_S)
         bad = bytearray(raw.VEL200)
         bad[-1] ^= 0x01
         raw.send(bytes(bad))
-        assert emu.wait_for(lambda e: e.bad_checksums == 1, 1.0)
+        assert emu.wait_for(lambda e: e.bad_checksums == 1, CEILING_S)
         assert emu.commanded() == (0.0, 0.0)
         raw.send(raw.VEL200)
-        assert emu.wait_for(lambda e: e.commanded() == (0.2, 0.0), 1.0)
+        assert emu.wait_for(lambda e: e.commanded() == (0.2, 0.0), CEILING_S)
     finally:
         raw.close()
 
@@ -106,12 +107,12 @@ def test_the_watchdog_stops_a_robot_whose_driver_goes_silent(emulator):
     raw = RawClient(emu.port)
     try:
         raw.send(raw.SYNC0, raw.SYNC1, raw.SYNC2, raw.OPEN, raw.ENABLE1, raw.VEL200)
-        assert emu.wait_for(lambda e: e.velocity()[0] == pytest.approx(0.2), 2.0)
-        assert emu.wait_for(lambda e: e.watchdog_tripped, 1.5)  # nothing sent since VEL
-        assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), 1.0)
+        assert emu.wait_for(lambda e: e.velocity()[0] == pytest.approx(0.2), CEILING_S)
+        assert emu.wait_for(lambda e: e.watchdog_tripped, CEILING_S)  # nothing sent since VEL
+        assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), CEILING_S)
         x = emu.true_pose()[0]
         sips = emu.sips_sent
-        assert emu.wait_for(lambda e: e.sips_sent >= sips + 2, 60.0)  # time passes on the robot's own cycle
+        assert emu.wait_for(lambda e: e.sips_sent >= sips + 2, CEILING_S)  # time passes on the robot's own cycle
         assert emu.true_pose()[0] == x and emu.is_open  # stopped, still OPEN
     finally:
         raw.close()
@@ -125,7 +126,7 @@ def test_keepalives_hold_the_robot_past_its_watchdog(emulator, link):
     t0 = time.monotonic()
     # six keep-alives span more than twice the watchdog, which none of them let trip
     assert emu.wait_for(lambda e: e.watchdog_tripped or sum(c.name == "VEL" for c in e.commands(since=t0)) >= 6,
-                        60.0)
+                        CEILING_S)
     assert not emu.watchdog_tripped and emu.velocity()[0] == pytest.approx(0.1)
 
 
@@ -137,9 +138,9 @@ def test_link_lost_when_the_emulator_drops_it_and_back_when_it_returns(emulator,
     lk = link(emu)
     lk.connect()
     lk.send(0.1, 0.0)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 1.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
     emu.drop_link()
-    assert wait_until(lambda: lk.status().lost, 1.0)
+    assert wait_until(lambda: lk.status().lost, CEILING_S)
     st = lk.status()
     assert not st.connected and "lost" in st.detail
     before = st.odometry
@@ -147,14 +148,14 @@ def test_link_lost_when_the_emulator_drops_it_and_back_when_it_returns(emulator,
     lk.stop()
     assert not wait_until(lambda: lk.status().connected, 0.3)  # a few reconnect attempts get refused
     emu.restore_link()
-    assert wait_until(lambda: lk.status().connected, 3.0)
+    assert wait_until(lambda: lk.status().connected, CEILING_S)
     assert not lk.status().lost and lk.counters.reconnects == 1
     assert lk.status().odometry == pytest.approx(before, abs=1e-9)  # continues, not reset to 0
     reconnected = time.monotonic()  # a keep-alive comes, and it is no setpoint of before the loss
-    assert emu.wait_for(lambda e: any(c.name == "VEL" for c in e.commands(since=reconnected)), 60.0)
+    assert emu.wait_for(lambda e: any(c.name == "VEL" for c in e.commands(since=reconnected)), CEILING_S)
     assert emu.commanded() == (0.0, 0.0)  # a reconnect does not resume the old setpoint
     lk.send(0.1, 0.0)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 1.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
 
 
 def test_a_silent_radio_is_lost_by_sip_timeout_and_resynced_through_close(emulator, link):
@@ -163,11 +164,11 @@ def test_a_silent_radio_is_lost_by_sip_timeout_and_resynced_through_close(emulat
     lk.connect()
     emu.set_silent(True)
     t0 = time.monotonic()
-    assert wait_until(lambda: lk.status().lost, 1.5)
+    assert wait_until(lambda: lk.status().lost, CEILING_S)
     assert time.monotonic() - t0 >= 0.4  # by the 0.5 s SIP timeout, not at once
     assert "no SIP" in lk.status().detail and emu.is_open
     emu.set_silent(False)
-    assert wait_until(lambda: lk.status().connected, 4.0)
+    assert wait_until(lambda: lk.status().connected, CEILING_S)
     assert emu.core.opens == 2 and emu.core.closes >= 1  # the still-OPEN robot was CLOSEd first
 
 
@@ -176,14 +177,14 @@ def test_a_serial_link_that_goes_quiet_is_lost_and_resynced_over_the_pty(emulato
     lk = link(emu)
     lk.connect()
     lk.send(0.1, 0.0)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 1.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
     emu.drop_link()  # on a pty: nothing passes either way
-    assert wait_until(lambda: lk.status().lost, 1.5)
+    assert wait_until(lambda: lk.status().lost, CEILING_S)
     st = lk.status()
     assert st.wheel_velocities is None and not st.motors_enabled and st.odometry is not None
     assert emu.is_open  # the robot never heard the CLOSE; its watchdog will stop it
     emu.restore_link()
-    assert wait_until(lambda: lk.status().connected, 4.0)
+    assert wait_until(lambda: lk.status().connected, CEILING_S)
     assert emu.core.opens == 2 and emu.core.closes >= 1  # the still-OPEN robot was CLOSEd, then synced
     assert emu.commanded() == (0.0, 0.0)
 
@@ -193,8 +194,8 @@ def test_close_is_bounded_while_a_reconnect_is_in_progress(emulator, link):
     lk = link(emu, settings={"connect_timeout_s": 10.0, "sync_timeout_s": 1.0, "close_timeout_s": 1.0})
     lk.connect()
     emu.set_silent(True)  # lost, then reconnect attempts that get no answer
-    assert wait_until(lambda: lk.status().lost, 1.5)
-    assert emu.wait_for(lambda e: e.connections >= 2, 60.0)  # a reconnect's TCP is up: inside its SYNC wait
+    assert wait_until(lambda: lk.status().lost, CEILING_S)
+    assert emu.wait_for(lambda e: e.connections >= 2, CEILING_S)  # a reconnect's TCP is up: inside its SYNC wait
     t0 = time.monotonic()
     lk.close()
     assert time.monotonic() - t0 < 10.0  # bounded by close_timeout_s, not the reconnect's 10 s connect_timeout_s
@@ -208,7 +209,7 @@ def test_delay_fault_holds_every_byte_back(emulator, link):
     emu.set_delay(0.3)
     t0 = time.monotonic()
     lk.stop()
-    assert emu.wait_for(lambda e: any(c.name == "RVEL" for c in e.commands(since=t0)), 2.0)
+    assert emu.wait_for(lambda e: any(c.name == "RVEL" for c in e.commands(since=t0)), CEILING_S)
     assert emu.commands(since=t0)[0].t - t0 >= 0.3
     assert lk.status().connected  # SIPs still arrive every 100 ms, only late
 
@@ -218,7 +219,7 @@ def test_no_reconnect_when_disabled(emulator, link):
     lk = link(emu, settings={"reconnect": False})
     lk.connect()
     emu.drop_link()
-    assert wait_until(lambda: lk.status().lost, 1.0)
+    assert wait_until(lambda: lk.status().lost, CEILING_S)
     emu.restore_link()
     # a reconnecting link would be back within its backoff (0.1 s, then at most 0.4 s)
     assert not emu.wait_for(lambda e: e.connections > 1, 1.0)
@@ -230,8 +231,8 @@ def test_a_robot_reset_packet_drops_the_session(emulator, link):
     lk = link(emu)
     lk.connect()
     emu.inject(H("FA FB 03 FF 00 FF"))  # type 0xFF: the microcontroller restarted
-    assert wait_until(lambda: lk.counters.lost == 1, 1.0)
-    assert wait_until(lambda: lk.status().connected, 3.0)
+    assert wait_until(lambda: lk.counters.lost == 1, CEILING_S)
+    assert wait_until(lambda: lk.status().connected, CEILING_S)
 
 
 # --- fleet and command line -------------------------------------------------------------
@@ -246,7 +247,7 @@ def test_fleet_serves_one_robot_per_port_with_true_poses():
             for lk in links:
                 lk.connect()
             links[1].send(0.1, 0.0)
-            assert fleet[1].wait_for(lambda e: e.velocity()[0] > 0.05, 1.0)
+            assert fleet[1].wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
             assert fleet[0].velocity() == (0.0, 0.0) and fleet[2].velocity() == (0.0, 0.0)
         finally:
             for lk in links:

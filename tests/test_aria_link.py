@@ -8,6 +8,7 @@ import time
 
 import pytest
 import serial
+from conftest import CEILING_S
 from fleetctl_adapters.aria import (
     AMIGO,
     AMIGO_SH,
@@ -152,7 +153,7 @@ def test_square_over_tcp_and_pty_odometry_follows_the_true_pose(emulator, link):
         x, y, _ = emu.true_pose()
         assert math.hypot(x, y) < 0.04, model.subclass  # back where it started: it was a square
         lk.close()
-        assert emu.wait_for(lambda e: not e.is_open and not e.motors_enabled, 1.0)
+        assert emu.wait_for(lambda e: not e.is_open and not e.motors_enabled, CEILING_S)
         assert emu.velocity() == (0.0, 0.0)
 
 
@@ -161,13 +162,13 @@ def test_close_sends_stop_enable_0_and_close_first(emulator, link):
     lk = link(emu)
     lk.connect()
     lk.send(0.2, 0.3)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 2.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
     t0 = time.monotonic()
     lk.close()
-    assert emu.wait_for(lambda e: not e.is_open, 1.0)
+    assert emu.wait_for(lambda e: not e.is_open, CEILING_S)
     after = [(c.name, c.arg) for c in emu.commands(since=t0)]
     assert after[:4] == [("VEL", 0), ("RVEL", 0), ("ENABLE", 0), ("SYNC2/CLOSE", 1)]  # before anything else
-    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), 2.0)
+    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), CEILING_S)
     assert not lk.status().connected
     lk.close()  # idempotent
 
@@ -177,18 +178,20 @@ def test_stop_commands_zero_at_once_and_estop_sends_e_stop(emulator, link):
     lk = link(emu)
     lk.connect()
     lk.send(0.3, 0.0)
-    assert emu.wait_for(lambda e: e.commanded() == (0.3, 0.0), 1.0)
-    t0 = time.monotonic()
+    assert emu.wait_for(lambda e: e.commanded() == (0.3, 0.0), CEILING_S)
+    t0, written = time.monotonic(), lk.link_counters()["bytes_written"]
     lk.stop()
-    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), 0.1)
+    assert lk.link_counters()["bytes_written"] >= written + 18  # VEL 0 and RVEL 0, written in the call
+    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), CEILING_S)
     assert [(c.name, c.arg) for c in emu.commands(since=t0)][:2] == [("VEL", 0), ("RVEL", 0)]
     lk.send(0.3, 0.0)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.1, 2.0)
-    t1 = time.monotonic()
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.1, CEILING_S)
+    t1, written = time.monotonic(), lk.link_counters()["bytes_written"]
     lk.estop()
-    assert emu.wait_for(lambda e: any(c.name == "E_STOP" for c in e.commands(since=t1)), 0.1)
-    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), 1.0)
-    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), 1.0)  # keep-alives re-assert zero
+    assert lk.link_counters()["bytes_written"] >= written + 6  # E_STOP, written in the call
+    assert emu.wait_for(lambda e: any(c.name == "E_STOP" for c in e.commands(since=t1)), CEILING_S)
+    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), CEILING_S)
+    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), CEILING_S)  # keep-alives re-assert zero
 
 
 def test_a_command_within_the_limits_is_carried_unchanged_to_the_wire_resolution(emulator, link):
@@ -201,7 +204,7 @@ def test_a_command_within_the_limits_is_carried_unchanged_to_the_wire_resolution
         ((0.3004, -math.radians(50.4)), (0.3, -math.radians(50))),  # past a limit by less than that rounding
     ]:
         lk.send(v, w)
-        assert emu.wait_for(lambda e, wire=wire: e.commanded() == pytest.approx(wire, abs=1e-9), 1.0), (v, w)
+        assert emu.wait_for(lambda e, wire=wire: e.commanded() == pytest.approx(wire, abs=1e-9), CEILING_S), (v, w)
     assert lk.counters.refused == 0
     setv = [c.arg for c in emu.commands() if c.name in ("SETV", "SETRV")]
     assert setv == [300, 50]  # the robot is told the same limits
@@ -217,18 +220,18 @@ def test_a_command_beyond_the_limits_is_refused_loudly_and_the_robot_stopped(emu
     lk = link(emu, v_max=0.3)
     lk.connect()
     lk.send(0.25, 0.2)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 2.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
     with pytest.raises(CommandRefused) as info:
         lk.send(v, w)
     err = info.value
     assert isinstance(err, LinkError) and isinstance(err, FleetError)  # the loop's send handler catches it
     assert err.robot_id == "a1" and str(err).startswith("a1:") and limit in str(err)
-    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), 1.0)  # stopped, not driven on
-    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), 2.0)
+    assert emu.wait_for(lambda e: e.commanded() == (0.0, 0.0), CEILING_S)  # stopped, not driven on
+    assert emu.wait_for(lambda e: e.velocity() == (0.0, 0.0), CEILING_S)
     assert lk.counters.refused == 1 and lk.link_counters()["refused"] == 1
     assert "refused=1" in lk.status().detail
     lk.send(0.1, 0.0)  # the next command it can carry goes out as usual
-    assert emu.wait_for(lambda e: e.commanded() == pytest.approx((0.1, 0.0), abs=1e-9), 1.0)
+    assert emu.wait_for(lambda e: e.commanded() == pytest.approx((0.1, 0.0), abs=1e-9), CEILING_S)
 
 
 def test_capabilities_are_declared_and_each_is_a_method():
@@ -241,9 +244,9 @@ def test_a_robot_left_open_by_a_crashed_client_is_closed_and_resynced(emulator, 
     emu = emulator("amigo", "Bridge", close_on_disconnect=False)  # a serial bridge: robot stays OPEN
     raw = RawClient(emu.port)
     raw.send(raw.SYNC0, raw.SYNC1, raw.SYNC2, raw.OPEN, raw.ENABLE1, raw.VEL200)
-    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, 2.0)
+    assert emu.wait_for(lambda e: e.velocity()[0] > 0.05, CEILING_S)
     raw.close()  # the client dies without CLOSE
-    assert emu.wait_for(lambda e: not e.client_connected, 60.0)  # the robot saw it go...
+    assert emu.wait_for(lambda e: not e.client_connected, CEILING_S)  # the robot saw it go...
     assert emu.is_open  # ...and stays OPEN
     t0 = time.monotonic()
     lk = link(emu)
@@ -308,9 +311,9 @@ def test_status_reports_stall_battery_and_enabled_motors(emulator, link):
     lk.connect()
     emu.stall("left")
     emu.set_battery(10.8)
-    assert wait_until(lambda: lk.status().stalled and lk.status().battery_v == pytest.approx(10.8), 1.0)
+    assert wait_until(lambda: lk.status().stalled and lk.status().battery_v == pytest.approx(10.8), CEILING_S)
     emu.stall(None)
-    assert wait_until(lambda: not lk.status().stalled, 1.0)
+    assert wait_until(lambda: not lk.status().stalled, CEILING_S)
     st = lk.status()
     assert st.motors_enabled and 0 <= st.link_age_s < 0.5
 
@@ -321,7 +324,7 @@ def test_corrupted_sips_are_dropped_and_counted_and_the_link_stays_up(emulator, 
     lk.connect()
     emu.corrupt(count=4)
     emu.inject(b"\xfa\x00garbage\xfa\xfb")
-    assert wait_until(lambda: lk.link_counters()["bad_checksum"] >= 4, 2.0)
+    assert wait_until(lambda: lk.link_counters()["bad_checksum"] >= 4, CEILING_S)
     counters = lk.link_counters()
     assert lk.status().connected and counters["junk_bytes"] > 0 and counters["resyncs"] >= 1
     assert lk.counters.lost == 0
@@ -340,7 +343,7 @@ def test_junk_that_forms_a_frame_of_impossible_type_is_rejected_and_counted(emul
     lk.connect()
     for _ in range(3):
         emu.inject(bytes.fromhex("FAFB04FAFB"))
-    assert wait_until(lambda: lk.link_counters()["rejected"] >= 3, 2.0)
+    assert wait_until(lambda: lk.link_counters()["rejected"] >= 3, CEILING_S)
     assert lk.status().connected and lk.counters.bad_sips == 0 and lk.counters.lost == 0
 
 

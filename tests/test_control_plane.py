@@ -6,7 +6,7 @@ import threading
 import pytest
 import yaml
 import zenoh
-from conftest import STARTUP_S
+from conftest import CEILING_S
 
 from fleetctl.agents.net import free_loopback_port
 from fleetctl.audit.recording import read_recording
@@ -86,12 +86,12 @@ def test_a_stop_with_any_payload_ends_a_realtime_run(sim8_path, payload, tmp_pat
     state_sub = operator.declare_subscriber(f"fleetctl/{fleet.name}/state", lambda sample: running.set())
     try:
         def put_stop_once_running():
-            if not running.wait(STARTUP_S):  # connected: the run's state reaches us
+            if not running.wait(CEILING_S):  # connected: the run's state reaches us
                 return
             # junk first: it must neither stop the run nor break the subscriber
             operator.put(f"fleetctl/{fleet.name}/cmd/reboot", b"\xff" * 64)
             operator.put(f"fleetctl/{fleet.name}/cmd/resume/R99", b"")
-            if sink.ignored.wait(STARTUP_S):
+            if sink.ignored.wait(CEILING_S):
                 sent["ticks_before"] = sink.ticks
                 operator.put(f"fleetctl/{fleet.name}/cmd/stop", payload)
 
@@ -101,7 +101,7 @@ def test_a_stop_with_any_payload_ends_a_realtime_run(sim8_path, payload, tmp_pat
             result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=600.0,
                                sinks=[sink, Recorder(tmp_path / "run.mcap")])
         finally:
-            putter.join(timeout=STARTUP_S)
+            putter.join(timeout=CEILING_S)
     finally:
         state_sub.undeclare()
         operator.close()

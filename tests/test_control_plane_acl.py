@@ -11,7 +11,7 @@ import time
 import pytest
 import yaml
 import zenoh
-from conftest import STARTUP_S
+from conftest import CEILING_S
 
 from fleetctl.agents.net import free_loopback_port
 
@@ -89,7 +89,7 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
             operator.declare_subscriber(f"{prefix}/agent/*/tick", on_tick),
             operator.declare_subscriber(f"{prefix}/events", on_event)]
 
-    def wait_for(predicate, timeout_s=STARTUP_S):
+    def wait_for(predicate, timeout_s=CEILING_S):
         with changed:
             return changed.wait_for(predicate, timeout_s)
 
@@ -120,7 +120,7 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
         assert wait_for(lambda: len(stops) == len(ids)), stops
         assert all("zenoh cmd/stop: operator" in reason for reason in stops.values())
         for p in procs[1:]:
-            assert p.wait(timeout=STARTUP_S) == 130
+            assert p.wait(timeout=CEILING_S) == 130
     finally:
         for sub in subs:
             sub.undeclare()

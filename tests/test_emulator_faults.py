@@ -15,7 +15,7 @@ import struct
 import time
 
 import pytest
-from conftest import STARTUP_S
+from conftest import CEILING_S
 from conftest import wait_until as poll
 from fleetctl_adapters.aria.receiver import PacketReceiver
 
@@ -49,7 +49,7 @@ def command(number: int, value: int) -> bytes:
     return bytes([0xFA, 0xFB, len(payload) + 2]) + payload + bytes([c >> 8, c & 0xFF])
 
 
-def wait_until(predicate, timeout: float = STARTUP_S, what: str = "condition"):
+def wait_until(predicate, timeout: float = CEILING_S, what: str = "condition"):
     value = poll(predicate, timeout, step=0.005)
     if not value:
         raise AssertionError(f"timed out waiting for {what}")

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import yaml
 from click.testing import CliRunner
-from conftest import STARTUP_S
+from conftest import CEILING_S
 from structlog.testing import capture_logs
 
 from fleetctl.audit.recording import read_recording
@@ -39,7 +39,7 @@ def test_lab4_over_the_fake_lab_with_noise_holds_its_lab_claims(tmp_path):
                                            "--record", str(record)])
         # whatever happened, every robot was stopped and its link closed at the end
         for rid, robot in lab.robots.items():
-            assert robot.wait_for(lambda r: not r.is_open and r.velocity() == (0.0, 0.0), STARTUP_S), rid
+            assert robot.wait_for(lambda r: not r.is_open and r.velocity() == (0.0, 0.0), CEILING_S), rid
     out = json.loads(result.stdout)
     assert out["end"] == "duration" and not out["partial"] and out["duration_s"] >= 40.0
     assert result.exit_code == (0 if out["ok"] else 3), result.output

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import STARTUP_S, wait_until
+from conftest import CEILING_S, wait_until
 from click.testing import CliRunner
 from mcap.reader import make_reader
 
@@ -100,7 +100,7 @@ def test_ctrl_c_while_the_command_starts_is_an_operator_stop(sim8_path, fleetctl
     is loading (no 'Aborted!', no traceback): at once, and once the run goes."""
     run = _fleetctl(fleetctl, "run", "--fleet", sim8_path, "--dry-run", "--no-record", "--duration", 600)
     # its first line takes SIGINT, then SIGTERM; before it, Ctrl-C is Python's own
-    assert wait_until(lambda: _catches(run.proc.pid, signal.SIGTERM), STARTUP_S), run.output
+    assert wait_until(lambda: _catches(run.proc.pid, signal.SIGTERM), CEILING_S), run.output
     if when == "running":
         run.wait_line("^t = ")
     run.proc.send_signal(signal.SIGINT)

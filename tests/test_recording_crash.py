@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from conftest import STARTUP_S, wait_until
+from conftest import CEILING_S, wait_until
 from mcap.reader import make_reader
 
 from fleetctl.audit.recording import read_recording
@@ -44,7 +44,7 @@ def _recorded_until(path: Path, seconds: float, proc: subprocess.Popen) -> None:
     if not wait_until(recorded, step=0.1):
         proc.kill()
         proc.communicate(timeout=10)
-        pytest.fail(f"no {seconds} s of recording within {STARTUP_S:g} s")
+        pytest.fail(f"no {seconds} s of recording within {CEILING_S:g} s")
 
 
 def _kill_at(path: Path, proc: subprocess.Popen, seconds: float, writer_too: bool) -> int:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from conftest import STARTUP_S
+from conftest import CEILING_S
 from mcap.reader import make_reader
 
 from fleetctl.audit.recording import read_recording
@@ -156,7 +156,7 @@ def test_dropped_link_marks_robot_lost_others_follow_policy(tmp_path):
         assert stopped[t >= t_lost].all(), "hold_all: every robot held"
         # the others were commanded to zero; the dropped one stopped by its own watchdog
         assert np.allclose(cmd[-1][[0, 1, 3]], 0.0), cmd[-1]
-        assert r3.wait_for(lambda r: np.allclose(r.velocity(), 0.0, atol=1e-3), timeout=STARTUP_S)
+        assert r3.wait_for(lambda r: np.allclose(r.velocity(), 0.0, atol=1e-3), timeout=CEILING_S)
     kinds = recorded_events(tmp_path / "lost.mcap")
     assert ("link_lost", ("R3",)) in kinds and ("hold_all", ("R1", "R2", "R3", "R4")) in kinds
 
@@ -192,7 +192,7 @@ def _wait_driving(lab: FakeLab, run) -> None:
     """Until the loop runs (its first progress line) and the main leader is driven."""
     run.wait_line(r"^t = .* moving \d/4")
     main = lab.robots["R4"]
-    assert main.wait_for(lambda r: abs(r.commanded()[0]) > 0.01, STARTUP_S), f"never drove the robots:\n{run.output}"
+    assert main.wait_for(lambda r: abs(r.commanded()[0]) > 0.01, CEILING_S), f"never drove the robots:\n{run.output}"
 
 
 def _free_port() -> int:
@@ -227,7 +227,7 @@ def test_operator_stop_stops_and_closes_every_robot(tmp_path, fleetctl, how):
         operator, heard = zenoh.open(session_config(Telemetry(connect=[f"tcp/127.0.0.1:{port}"]))), threading.Event()
         try:
             sub = operator.declare_subscriber("fleetctl/lab4/state", lambda _s: heard.set())
-            assert heard.wait(STARTUP_S), "no telemetry heard from the run"
+            assert heard.wait(CEILING_S), "no telemetry heard from the run"
             sent = time.monotonic()
             if how == "zenoh":
                 operator.put("fleetctl/lab4/cmd/stop", "test operator")
@@ -235,7 +235,7 @@ def test_operator_stop_stops_and_closes_every_robot(tmp_path, fleetctl, how):
                 run.proc.send_signal(signal.SIGTERM if how == "SIGTERM" else signal.SIGINT)
                 if how == "SIGINT twice":  # the second while the first is handled: robots being stopped
                     assert lab.robots["R4"].wait_for(lambda r: _stop_index(r.commands(since=sent)) is not None,
-                                                     STARTUP_S), run.output
+                                                     CEILING_S), run.output
                     run.proc.send_signal(signal.SIGINT)  # must not skip the stops
             code, out = run.finish()
         finally:
@@ -269,7 +269,7 @@ def test_sigkill_leaves_robots_to_their_watchdogs(tmp_path, fleetctl):
         for rid, robot in lab.robots.items():
             # no command for its watchdog's 2 s, then it brakes at its deceleration to a standstill
             assert robot.wait_for(lambda r: r.watchdog_tripped and np.allclose(r.velocity(), 0.0, atol=1e-3),
-                                  STARTUP_S), f"{rid}: its watchdog did not stop it"
+                                  CEILING_S), f"{rid}: its watchdog did not stop it"
             assert robot.is_open, f"{rid} was closed: the watchdog was not what stopped it"
 
 

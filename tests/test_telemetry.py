@@ -8,7 +8,7 @@ import threading
 import jsonschema
 import yaml
 import zenoh
-from conftest import STARTUP_S
+from conftest import CEILING_S
 
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, Ending
@@ -51,7 +51,7 @@ def test_state_and_events_are_published_and_a_zenoh_stop_ends_the_run(sim8_path)
     try:
         result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=30.0,
                            on_loop=lambda loop: confirmed.setdefault("gate", loop.safety))
-        assert stop_heard.wait(STARTUP_S), "the stop event was not published"
+        assert stop_heard.wait(CEILING_S), "the stop event was not published"
     finally:
         for sub in subs:
             sub.undeclare()
