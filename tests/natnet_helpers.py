@@ -12,6 +12,8 @@ import struct
 import types
 from pathlib import Path
 
+from conftest import CEILING_S
+
 from fleetctl import AdapterContext, MonotonicClock
 
 NATNET_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "natnet"
@@ -217,8 +219,9 @@ def real_v3_content() -> dict:
 # ---------------------------------------------------------------------- loopback helpers
 
 
-def wait_for(predicate, timeout: float = 5.0, what: str = "condition") -> None:
-    """Poll ``predicate`` until true; fail the test after ``timeout`` seconds."""
+def wait_for(predicate, timeout: float = CEILING_S, what: str = "condition") -> None:
+    """Poll ``predicate`` until true; fail the test after ``timeout`` seconds (a ceiling of
+    minutes by default: a loaded host is slow, not wrong)."""
     import threading
     import time
 

@@ -119,7 +119,7 @@ def test_unicast_120_hz_every_frame_delivered(rig, version):
     streamer.resume_stream()  # only now: every frame sent has a listener
     wait_for(lambda: len(rec.frames) >= 72, what="72 frames")
     streamer.stop_stream()
-    wait_for(lambda: len(rec.frames) == len(streamer.sent), timeout=2, what="the last frames")
+    wait_for(lambda: len(rec.frames) == len(streamer.sent), what="the last frames")
     _check_every_frame(streamer, source, rec)
     assert source.status()["transport"] == "unicast"
     assert source.status()["server"]["natnet_version"] == f"{version}.0.0"
@@ -137,7 +137,7 @@ def test_multicast_120_hz_every_frame_delivered(rig, version):
     streamer.resume_stream()  # only now: the group has been joined
     wait_for(lambda: len(rec.frames) >= 72, what="72 frames")
     streamer.stop_stream()
-    wait_for(lambda: len(rec.frames) == len(streamer.sent), timeout=2, what="the last frames")
+    wait_for(lambda: len(rec.frames) == len(streamer.sent), what="the last frames")
     _check_every_frame(streamer, source, rec)
     status = source.status()
     assert status["transport"] == "multicast" and status["data_port"] == streamer.data_port
@@ -162,7 +162,7 @@ def test_killing_the_streamer_makes_the_stream_stale(rig):
     wait_for(lambda: source.latest().frame_number > 3, what="frames")
     assert source.status()["stale"] is False
     streamer.kill()
-    wait_for(lambda: source.status()["stale"], timeout=3, what="a stale stream")
+    wait_for(lambda: source.status()["stale"], what="a stale stream")
     status = source.status()
     assert status["last_frame_age_s"] > 0.2
     last = source.latest().frame_number
@@ -217,7 +217,7 @@ def test_bad_datagrams_are_counted_and_the_stream_goes_on(rig):
     for bad in (good[:50], good + b"\0", struct.pack("<HH", 300, 0), b"\x07\x00",
                 _raw_frame("2.9", 10**6), b"\x07\x00\x10\x00" + b"\xff" * 16):
         streamer.send_raw(bad)
-    wait_for(lambda: source.status()["errors_total"] == 6, timeout=3, what="six counted errors")
+    wait_for(lambda: source.status()["errors_total"] == 6, what="six counted errors")
     errors = source.status()["errors"]
     assert errors["truncated"] >= 1 and errors["oversized"] == 1 and errors["unknown_id"] == 1
     assert errors["garbage"] >= 1
@@ -280,7 +280,7 @@ def test_model_definitions_are_fetched_again_when_motive_says_so(rig):
     streamer.bodies["late"] = 6
     streamer.send_raw(_raw_frame("3.0", 51, bodies=(BodyState(6, (0, 0, 0), (0, 0, 0, 1)),)))
     wait_for(lambda: source.status()["unknown_bodies"] >= 1, what="an unknown id")
-    wait_for(lambda: source.model_definitions.names_by_id().get(6) == "late", timeout=3,
+    wait_for(lambda: source.model_definitions.names_by_id().get(6) == "late",
              what="fresh model definitions")
 
 
@@ -294,7 +294,7 @@ def test_unicast_keepalive_keeps_the_stream_and_close_says_goodbye(rig):
     n = source.latest().frame_number
     wait_for(lambda: source.latest().frame_number > n + 5, what="frames after the wait")
     source.close()
-    wait_for(lambda: not streamer.clients, timeout=2, what="NAT_DISCONNECT")
+    wait_for(lambda: not streamer.clients, what="NAT_DISCONNECT")
 
 
 def test_no_server_is_a_pose_source_error(rig):

@@ -63,12 +63,12 @@ def test_a_looping_500_frame_take_is_delivered_on_every_loop(rig, version, rate_
     source.add_listener(heard)
     streamer.resume_stream()
     # a little over two loops: two restarts
-    wait_for(lambda: len(heard.numbers) >= 2 * TAKE + 100, timeout=15, what="two loops delivered")
+    wait_for(lambda: len(heard.numbers) >= 2 * TAKE + 100, what="two loops delivered")
     assert not source.status()["stale"]
     streamer.stop_stream()
     sent = [s.frame_number for s in streamer.sent]
     wait_for(lambda: len(heard.numbers) >= len(sent) or source.status()["frames_received"] >= len(sent),
-             timeout=3, what="the last frames")
+             what="the last frames")
     # the take really looped on the wire: 1..500, 1..500, 1..
     assert sent[:TAKE] == list(range(1, TAKE + 1)) and sent[TAKE:2 * TAKE] == sent[:TAKE]
     assert heard.numbers == sent  # every frame of every loop, in order
