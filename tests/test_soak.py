@@ -28,6 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
 SOAK_S = 120.0
 
+#: What a corrupted link leaves: its errors counted fast, or, when no frame survives for the
+#: SIP timeout before they add up, the link lost (both events of that robot).
+CORRUPTED = ("link_errors", "link_lost")
+
 #: (t s, console command, robot it concerns, what the recording must show). A fault every
 #: 10 s, the robots' own watchdogs and reconnects given time to recover in between.
 FAULTS = [
@@ -35,17 +39,17 @@ FAULTS = [
     (9.0, "show R1", None, None),
     (18.0, "stream off", None, "no_poses"),
     (19.0, "stream on", None, None),
-    (28.0, "corrupt R3 3 header,length", "R3", "link_errors"),
+    (28.0, "corrupt R3 3 header,length", "R3", CORRUPTED),
     (38.0, "drop R2", "R2", "link_lost"),
     (48.0, "hide R4 absent", "R4", "stale_pose"),
     (48.6, "show R4", None, None),
-    (58.0, "corrupt R1 3 any", "R1", "link_errors"),
+    (58.0, "corrupt R1 3 any", "R1", CORRUPTED),
     (68.0, "drop R4", "R4", "link_lost"),
     (78.0, "stream off", None, "no_poses"),
     (78.5, "stream on", None, None),
     (88.0, "hide R2", "R2", "stale_pose"),
     (88.4, "show R2", None, None),
-    (98.0, "corrupt R2 3 payload", "R2", "link_errors"),
+    (98.0, "corrupt R2 3 payload", "R2", CORRUPTED),
     (108.0, "drop R1", "R1", "link_lost"),
 ]
 
@@ -85,10 +89,11 @@ def test_a_long_run_through_every_kind_of_fault(tmp_path):
     for t, command, robot, kind in FAULTS:
         if kind is None:
             continue
-        window = [e for e in events if t <= e["t"] <= t + 4.0 and e["kind"] in (kind, "hold_all")]
+        window = [e for e in events if t <= e["t"] <= t + 4.0]
         if kind == "no_poses":
             assert any(e["kind"] == "hold_all" and e["cause"] == "no_poses" for e in window), (command, window)
         else:
-            assert any(e["kind"] == kind and robot in e["robots"] for e in window), (command, events)
+            kinds = kind if isinstance(kind, tuple) else (kind,)
+            assert any(e["kind"] in kinds and robot in e["robots"] for e in window), (command, window)
     assert result.verdict.min_distance >= fleet.avoidance.d, result.verdict.min_distance
     assert np.isfinite(result.verdict.min_distance)
