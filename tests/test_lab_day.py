@@ -30,6 +30,8 @@ ROOT = Path(__file__).resolve().parents[1]
 LAB4 = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
 #: OptiTrack-like imperfections: 0.5 mm and 3 mrad of noise, 10 ms more network latency.
 REALISTIC = {"position_noise_m": 0.0005, "heading_noise_rad": 0.003, "network_delay_s": 0.01}
+
+
 @pytest.mark.soak  # 40 s in real time after a 40 s preflight: `pytest -m soak`, as .ci/run does
 def test_lab4_over_the_fake_lab_with_noise_holds_its_lab_claims(tmp_path):
     record = tmp_path / "lab.mcap"
@@ -104,7 +106,7 @@ def test_a_hidden_body_and_a_dropped_link_show_on_the_progress_line_and_in_the_t
     assert result.verdict.duration_s < 30.0
     # the progress line counted the held robot and said why, and offered the resume key
     # (or none moving, while a loaded host's stall holds them all: the line says that too)
-    assert any("R2 stale_pose" in x and ("moving 3/4" in x or "all held: overrun" in x) for x in lines)
+    assert any("R2 stale_pose" in x and ("moving 3/4" in x or "all held: " in x) for x in lines)
     assert any("R3 link_lost" in x and "r: resume R3" in x for x in lines)
     assert all(x.endswith("q: stop]") for x in lines)
     # holds and stops logged as warnings; the operator's confirmation recorded

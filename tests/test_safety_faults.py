@@ -225,8 +225,8 @@ def test_operator_stop_stops_and_closes_every_robot(tmp_path, fleetctl, how):
         run = fleetctl("run", "--fleet", fleet, "--duration", 600, "--record", record)
         _wait_driving(lab, run)
         operator, heard = zenoh.open(session_config(Telemetry(connect=[f"tcp/127.0.0.1:{port}"]))), threading.Event()
+        sub = operator.declare_subscriber("fleetctl/lab4/state", lambda _s: heard.set())
         try:
-            sub = operator.declare_subscriber("fleetctl/lab4/state", lambda _s: heard.set())
             assert heard.wait(CEILING_S), "no telemetry heard from the run"
             sent = time.monotonic()
             if how == "zenoh":
