@@ -11,6 +11,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import pytest
+from conftest import wait_until
 from fleetctl_adapters.aria import AriaRobotLink
 
 from fleetctl import AdapterContext, MonotonicClock
@@ -44,20 +45,10 @@ def context() -> AdapterContext:
     return AdapterContext(fleet=None, clock=MonotonicClock())
 
 
-def wait_until(predicate: Callable[[], bool], timeout: float, step: float = 0.01) -> bool:
-    """Poll ``predicate`` until it holds (True) or ``timeout`` s pass (False)."""
-    deadline = time.monotonic() + timeout
-    while not predicate():
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(step)
-    return True
-
-
 def drive(lk: AriaRobotLink, v: float, w: float, until: Callable[[], bool], timeout: float) -> bool:
     """Send (v, w) every 10 ms, as the loop does every tick (a link stops a robot whose
     sends stop), until ``until()`` holds (True) or ``timeout`` s pass (False)."""
-    return wait_until(lambda: lk.send(v, w) or until(), timeout)
+    return bool(wait_until(lambda: lk.send(v, w) or until(), timeout))
 
 
 def angle_diff(a: float, b: float) -> float:

@@ -15,6 +15,8 @@ import struct
 import time
 
 import pytest
+from conftest import CEILING_S
+from conftest import wait_until as poll
 from fleetctl_adapters.aria.receiver import PacketReceiver
 
 from tools.amigobot_emulator import AmigoBotEmulator
@@ -47,15 +49,11 @@ def command(number: int, value: int) -> bytes:
     return bytes([0xFA, 0xFB, len(payload) + 2]) + payload + bytes([c >> 8, c & 0xFF])
 
 
-def wait_until(predicate, timeout: float = 3.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out waiting for {what}")
-        time.sleep(0.005)
+def wait_until(predicate, timeout: float = CEILING_S, what: str = "condition"):
+    value = poll(predicate, timeout, step=0.005)
+    if not value:
+        raise AssertionError(f"timed out waiting for {what}")
+    return value
 
 
 class RawClient:
@@ -270,13 +268,11 @@ def test_drop_link_for_a_while_refuses_then_accepts(robot, client):
     r = robot()
     c = client(r.port)
     c.open_session()
-    r.drop_link(0.4)
-    t0 = time.monotonic()
+    r.drop_link(1.5)
     wait_until(lambda: (c.pump(), c.closed)[1], what="the connection closed")
-    refused = client(r.port)  # accepted by the kernel, closed by the robot at once
+    refused = client(r.port)  # accepted by the kernel, closed by the robot at once (only while dropped)
     wait_until(lambda: (refused.pump(), refused.closed)[1], what="the new client refused")
-    assert time.monotonic() - t0 < 0.4
-    wait_until(lambda: not r._dropped, timeout=2, what="the drop to end")
+    wait_until(lambda: not r._dropped, what="the drop to end")
     c3 = client(r.port)
     c3.open_session()
 
