@@ -68,12 +68,14 @@ def test_sends_that_keep_coming_are_never_timed_out_even_when_nothing_is_written
     lk = link(emu, settings={"command_timeout_s": timeout})
     lk.connect()
     sends: list[tuple[float, float]] = []  # (start, end) of each send
-    t0 = time.monotonic()
-    while time.monotonic() - t0 < 4.0:
+    clock, t0 = MonotonicClock(), time.monotonic()
+    deadline = clock.now_ns()
+    for _ in range(400):  # 4 s of a 100 Hz loop, paced as the loop paces itself
         start = time.monotonic()
         lk.send(0.2, 0.0)
         sends.append((start, time.monotonic()))
-        time.sleep(0.01)
+        deadline += 10_000_000
+        clock.sleep_until(deadline)
     gaps = [(a, b) for (a, _), (_, b) in zip(sends, sends[1:]) if b - a > timeout]
     assert lk.counters.command_timeouts <= len(gaps)
     vel = [c for c in emu.commands(since=t0) if c.name == "VEL"]
