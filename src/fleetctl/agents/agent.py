@@ -7,9 +7,7 @@ Each tick k:
         → (v, w) within limits → SafetyGate (own robot) → own link → broadcast + tick row
 
 The agent knows nothing else about the fleet: the other rows of the law's input are NaN.
-A neighbour's ν is heard by the central loop's rule: of a neighbour in an earlier stage
-(main leader, then secondary leaders, then followers) the one of this tick, of any other
-the one of the previous tick; its turn rate is the previous tick's.
+What each tick hears is the central loop's rule (``agents/hearing.py``).
 
 - **Lock-step** (``lockstep=True``, a distributed dry run): tick k runs once the world's
   frame of tick k and every broadcast that rule names have arrived (a neighbour whose
@@ -29,20 +27,21 @@ from __future__ import annotations
 import math
 import time
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 
 import numpy as np
 import structlog
 import zenoh
 
+from fleetctl.agents.hearing import HearingRule
 from fleetctl.agents.inbox import Inbox
 from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, front_speed_bounds, inf_or,
-                                   link_row, listens_to, position_error_m, stage_of, wall_to_mono_ns)
+                                   link_row, position_error_m, stage_of, wall_to_mono_ns)
 from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point, unicycle_command
-from fleetctl.control.law import Broadcast, ContainmentLaw
+from fleetctl.control.law import ContainmentLaw
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.session.adapters import ESTOP
@@ -58,15 +57,6 @@ log = structlog.get_logger(__name__)
 STAGE_OFFSET = 0.15
 #: A healthy stand-in for the rows of robots this agent does not drive.
 _OTHER = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
-@dataclass
-class _Hearing:
-    """How this tick's broadcasts were heard: age (s) and lag (ticks) per neighbour, and the
-    neighbours not heard in time."""
-
-    age_s: dict[str, float] = field(default_factory=dict)
-    lag_ticks: dict[str, int] = field(default_factory=dict)
-    stale: list[str] = field(default_factory=list)
-
 
 class Agent:
     """Robot ``robot_id``'s law, gate and link.
@@ -97,8 +87,8 @@ class Agent:
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.stage = stage_of(self.law, self.i)
         self.offset_ns = round(self.stage * STAGE_OFFSET * self.period_ns)
-        self.neighbours = listens_to(self.law, self.i)
-        self._earlier = {self.ids[j] for j in self.neighbours if stage_of(self.law, j) < self.stage}
+        self.hearing = HearingRule(self.law, self.i, self.period_ns, fleet.telemetry.neighbour_timeout_s, lockstep)
+        self.neighbours = self.hearing.neighbours
         # real time: the oldest frame whose positions are still within position_error_m of
         # the truth (in lock-step a frame is its tick's, as in the central loop)
         self.max_frame_age_s = fleet.safety.pose_timeout_s
@@ -222,7 +212,7 @@ class Agent:
         k = 0
         while last is None or k <= last:
             with self.inbox.cv:
-                self.inbox.cv.wait_for(lambda: self._stop is not None or self._ready(k))
+                self.inbox.cv.wait_for(lambda: self._stop is not None or self.hearing.ready(self.inbox, k))
             if self._stop is not None:
                 return self._stop
             now = self._t0_mono + k * self.period_ns
@@ -233,23 +223,6 @@ class Agent:
         with self.inbox.cv:
             self.inbox.cv.wait_for(lambda: self._stop is not None or k in self.inbox.frames)
         return None
-
-    def _ready(self, k: int) -> bool:
-        """Tick k's frame is in, and every broadcast the rule names (or its agent is gone)."""
-        inbox = self.inbox
-        if k not in inbox.frames:
-            return False
-        for rid, ticks in self._needed(k).items():
-            if rid not in inbox.gone and not all(t in inbox.heard.get(rid, ()) for t in ticks):
-                return False
-        return True
-
-    def _needed(self, k: int) -> dict[str, tuple[int, ...]]:
-        """The broadcasts tick k hears: an earlier stage's of this tick (its ν) and of the
-        previous one (its turn rate); any other neighbour's of the previous tick. Before
-        tick 0 nothing is fed forward and nothing turns, as in the central loop."""
-        before = (k - 1,) if k >= 1 else ()
-        return {self.ids[j]: ((k, *before) if self.ids[j] in self._earlier else before) for j in self.neighbours}
 
     def _run_grid(self, last: int | None) -> Ending | None:
         """Tick k at t0 + k·period + the stage's offset; a starved process skips to the
@@ -338,7 +311,7 @@ class Agent:
         near = ok & (np.hypot(*(z - z[i]).T) < self.radius)
         near[i] = True
         sensed = np.where(near[:, None], z, np.nan)
-        heard, hearing = self._hear(k, start, z, pose[:, 2], ok)
+        heard, hearing = self.hearing.hear(self.inbox, k, start, z, pose[:, 2], ok)
         out, sent = self.law.step(t, heard, sensed, rows=[i])
         u = out.u[[i]]
         if not np.isfinite(u).all():
@@ -365,47 +338,6 @@ class Agent:
         }
         self._pub_tick.put(tick_payload(self.robot_id, row))
         self.ticks += 1
-
-    def _hear(self, k: int, now_ns: int, z: np.ndarray, theta: np.ndarray,
-              ok: np.ndarray) -> tuple[Broadcast, _Hearing]:
-        """The law's input: positions and headings of this robot and its neighbours from the
-        frame, the neighbours' ν and turn rates from their broadcasts (NaN for the rest of
-        the fleet), and how old and how many ticks behind each broadcast is."""
-        i, n = self.i, self._n
-        heard = Broadcast(np.full((n, 2), np.nan), np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n))
-        mine = [i, *self.neighbours]
-        heard.z[mine], heard.theta[mine] = z[mine], theta[mine]
-        hearing = _Hearing()
-        with self.inbox.cv:
-            got = {j: self._heard(k, self.ids[j]) for j in self.neighbours}
-        for j, (nu_entry, w_entry) in got.items():
-            rid = self.ids[j]
-            if nu_entry is not None:
-                heard.nu[j] = nu_entry[0].nu
-            if w_entry is not None:
-                heard.w[j] = w_entry[0].w
-            if not ok[j]:
-                hearing.stale.append(rid)  # its position is unknown
-            entry = nu_entry or w_entry
-            if entry is None:
-                if k > 0 or not self.lockstep:
-                    hearing.stale.append(rid)
-                continue
-            msg, rx = entry
-            hearing.age_s[rid] = (k - msg.tick) * self.period_ns * 1e-9 if self.lockstep else (now_ns - rx) * 1e-9
-            hearing.lag_ticks[rid] = k - msg.tick
-            if hearing.age_s[rid] > self.fleet.telemetry.neighbour_timeout_s or rid in self.inbox.gone:
-                hearing.stale.append(rid)
-        return heard, hearing
-
-    def _heard(self, k: int, rid: str) -> tuple[tuple | None, tuple | None]:
-        """The broadcasts whose ν and whose turn rate tick k hears of neighbour rid."""
-        if not self.lockstep:
-            newest = self.inbox.newest(rid)
-            return newest, newest
-        ticks = self._needed(k)[rid]
-        mine = self.inbox.heard.get(rid, {})
-        return mine.get(ticks[0]) if ticks else None, mine.get(k - 1)
 
     def _decide(self, t: float, sensed: np.ndarray, theta_i: float, command: tuple[float, float], fresh: bool,
                 status: RobotStatus, lateness: float, heard_fresh: bool):
