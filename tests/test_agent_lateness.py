@@ -13,7 +13,7 @@ import zenoh
 
 from conftest import CONFIG
 from fleetctl.agents.agent import Agent
-from fleetctl.agents.links import front_speed_bounds, position_error_m
+from fleetctl.agents.links import position_error_m
 from fleetctl.agents.net import config_for, free_loopback_port
 from fleetctl.agents.wire import FrameMsg
 from fleetctl.config import parse_fleet
@@ -68,7 +68,7 @@ def _tick(agent, rows, got, k: int, late_s: float = 0.0, frame_age_s: float = 0.
 
 def test_the_oldest_usable_frame_follows_from_the_speed_bound(fleet):
     bound = math.hypot(V_MAX, L * W_MAX)
-    assert front_speed_bounds(fleet, ["R1", "R8"]).tolist() == [bound, bound]
+    assert fleet.speed_bounds(["R1", "R8"])[1].tolist() == pytest.approx([bound, bound], rel=1e-15)
     assert position_error_m(fleet) == pytest.approx(0.5 * (0.2 - 0.15))
     agent = Agent(fleet, "R8", session=_NoSession())
     assert agent.max_frame_age_s == pytest.approx(0.025 / bound)  # 43 ms at 0.5 m/s and 2 rad/s

@@ -16,8 +16,8 @@ What each tick hears is the central loop's rule (``agents/hearing.py``).
 - **Real time**: tick k is due at t0 + k·period plus its stage's ``STAGE_OFFSET``, on the
   grid every agent shares, with the newest broadcasts. A tick that starts later than
   ``safety.overrun_s`` holds the robot at once (``overrun``); a pose frame older than the
-  time in which the fastest robot can move ``position_error_m`` (its speed bound from its
-  limits, else the law's a-priori bound plus the repulsion's) holds it as a stale pose; a
+  time in which the fastest robot can move ``position_error_m`` (its front point's speed
+  bound, ``Fleet.speed_bounds``) holds it as a stale pose; a
   neighbour's broadcast older than ``telemetry.neighbour_timeout_s`` holds it with
   ``stale_neighbour``. Held, the robot broadcasts ν = 0.
 """
@@ -35,7 +35,7 @@ import zenoh
 
 from fleetctl.agents.hearing import HearingRule
 from fleetctl.agents.inbox import Inbox
-from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, front_speed_bounds, inf_or,
+from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, inf_or,
                                    link_row, position_error_m, stage_of, wall_to_mono_ns)
 from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
@@ -93,7 +93,7 @@ class Agent:
         # the truth (in lock-step a frame is its tick's, as in the central loop)
         self.max_frame_age_s = fleet.safety.pose_timeout_s
         if not lockstep:
-            fastest = float(front_speed_bounds(fleet, self.ids).max())
+            fastest = float(fleet.speed_bounds(self.ids)[1].max())
             self.max_frame_age_s = min(self.max_frame_age_s, position_error_m(fleet) / fastest)
         self.keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
         self.clock = clock or MonotonicClock()

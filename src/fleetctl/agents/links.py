@@ -76,19 +76,6 @@ def position_error_m(fleet: Fleet) -> float:
     return 0.5 * (d - (fleet.safety.hard_distance_m or 0.75 * d))
 
 
-def front_speed_bounds(fleet: Fleet, ids) -> np.ndarray:
-    """Each robot's largest front-point speed, m/s: ‖u‖ ≤ √(v_max² + (l·w_max)²) within its
-    limits, else the law's a-priori bound on ν plus the repulsion's largest push (ε ρ_max)."""
-    bounds = fleet.plan().bounds
-    field = fleet.avoidance.epsilon * fleet.avoidance.rho_max
-    out = []
-    for rid in ids:
-        r = fleet.robot(rid)
-        v, w, l = fleet.limit(r, "v_max"), fleet.limit(r, "w_max"), fleet.limit(r, "l")
-        out.append(math.hypot(v, l * w) if v is not None and w is not None else bounds[rid] + field)
-    return np.array(out)
-
-
 def stage_of(law: ContainmentLaw, i: int) -> int:
     g = law.graph
     return 0 if i == g.main else 1 if i in set(g.secondary.tolist()) else 2

@@ -107,13 +107,9 @@ class JumpCheck(Sink):
 
     def on_start(self, info: RunInfo) -> None:
         fleet, n = info.fleet, len(info.ids)
-        robots = [fleet.robot(rid) for rid in info.ids]
-        l, v_max, w_max = (np.array([fleet.limit(r, k) or math.inf for r in robots], dtype=float)
-                           for k in ("l", "v_max", "w_max"))
-        law = self._bounds if self._bounds is not None else fleet.plan().bounds
-        u_law = np.array([law[rid] for rid in info.ids]) + _repulsion_bound(fleet.avoidance, n)
+        l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids], dtype=float)
         self.ids = info.ids
-        self.fixed = np.minimum(np.stack([v_max, np.hypot(v_max, l * w_max)]), u_law)  # 2×n: axis, front
+        self.fixed = fleet.speed_bounds(info.ids, self._bounds)  # 2×n: axis, front
         self.by_commands = info.pose_source != "replay"  # open loop on a recording: its poses are another run's
         self.u_max = np.zeros(n)
         sim = fleet.sim
@@ -161,7 +157,3 @@ class JumpCheck(Sink):
                   for i, rid in enumerate(self.ids) if self.ticks[i]}
         return Jumps(robots, {p: float(self.tol[k].max()) for k, p in enumerate(POINTS)})
 
-
-def _repulsion_bound(avoidance, n: int) -> float:
-    """max ‖ψ_i‖ a priori, m/s: every other robot in the annulus, each at most √2 ε ρ_max."""
-    return math.sqrt(2.0) * avoidance.epsilon * avoidance.rho_max * (n - 1) if avoidance.enabled else 0.0

@@ -331,6 +331,19 @@ class Fleet(_Model):
             measured=self.feedforward == "measured", exact=self.followers == "exact",
         )
 
+    def speed_bounds(self, ids, law_bounds: dict[str, float] | None = None) -> np.ndarray:
+        """Each robot's largest speed a priori, m/s, 2×n (wheel axis, front point): within its
+        limits |v| ≤ v_max and ‖u‖ ≤ √(v_max² + (l w_max)²), and never more than the law's
+        bound on ‖ν‖ (``law_bounds``, default ``plan().bounds``) plus the repulsion's largest
+        push, √2 ε ρ_max from each other robot in the annulus."""
+        robots = [self.robot(rid) for rid in ids]
+        l, v_max, w_max = (np.array([self.limit(r, k) or math.inf for r in robots], dtype=float)
+                           for k in ("l", "v_max", "w_max"))
+        law = law_bounds if law_bounds is not None else self.plan().bounds
+        a = self.avoidance
+        push = math.sqrt(2.0) * a.epsilon * a.rho_max * (len(robots) - 1) if a.enabled else 0.0
+        return np.minimum(np.stack([v_max, np.hypot(v_max, l * w_max)]), np.array([law[rid] for rid in ids]) + push)
+
     def plan(self) -> Plan:
         """W, δ_min, the velocity bounds and C1–C5 over the run's horizon (one lap at least)."""
         periods = [getattr(self.trajectory, "period", 0.0), getattr(self.formation.scaling, "period", 0.0)]
