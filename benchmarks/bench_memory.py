@@ -23,7 +23,8 @@ import numpy as np
 
 from fleetctl.config import load_fleet
 from fleetctl.control.geometry import pairwise_distances
-from fleetctl.sinks.base import RunInfo, Sink, TickRecord
+from fleetctl.records import RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.verdict import Metrics
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -43,7 +43,7 @@ from mcap.writer import CompressionType, Writer
 from fleetctl.config.scenarios import ring_fleet
 from fleetctl.control.geometry import hull_outline
 from fleetctl.session.run import run_fleet
-from fleetctl.sinks.base import RunInfo, TickRecord
+from fleetctl.records import RunInfo, TickRecord
 from fleetctl.sinks.channels import (
     JSON_CHANNELS,
     POSES_TOPIC,

@@ -169,7 +169,7 @@ def test_a_hold_is_excused_for_recovery_s_and_only_when_the_fleet_file_says_so(l
 
     from fleetctl.config import load_fleet
     from fleetctl.control.geometry import pairwise_distances
-    from fleetctl.sinks.base import RunInfo, TickRecord
+    from fleetctl.records import RunInfo, TickRecord
     from fleetctl.sinks.verdict import Metrics
 
     fleet = load_fleet(lab4_path)

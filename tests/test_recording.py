@@ -28,7 +28,8 @@ from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.run import run, run_fleet
 from fleetctl.sinks import protobuf
 from fleetctl.sinks import recorder as recording
-from fleetctl.sinks.base import Event, Sink
+from fleetctl.records import Event
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.channels import (
     FOXGLOVE_CHANNELS,
     JSON_CHANNELS,

@@ -255,3 +255,19 @@ def test_close_pairs_are_every_pair_within_the_radius():
         assert (r < s).all()
         found = sorted(zip(r.tolist(), s.tolist()))
         assert found == sorted(map(tuple, cKDTree(z).query_pairs(0.3, output_type="ndarray").tolist()))
+
+
+
+def test_the_hold_state_names_who_is_held_and_is_remade_only_on_a_change(lab4_path):
+    """The decision's HoldState says who is held and why (what the progress line prints),
+    and stays the same object while nothing changes."""
+    gate, _ = _gate(lab4_path, pose_resume_s=0.3)
+    stale = (True, False, True, True)
+    first = gate.check(_input(0.0, fresh=stale)).holds
+    assert dict(first.robot) == {"R2": frozenset({Hold.STALE_POSE})} and first.fleet == frozenset()
+    assert first.summary() == "1 held: R2 stale_pose"
+    assert gate.check(_input(0.01, fresh=stale)).holds is first
+    later = [gate.check(_input(t)).holds for t in np.arange(0.02, 0.40, 0.01)]
+    assert later[-1].robot == {} and later[-1].summary() == ""
+    none = gate.check(_input(0.5, fresh=(False,) * N)).holds
+    assert none.fleet == frozenset({Hold.NO_POSES}) and set(none.robot) == {"R1", "R2", "R3", "R4"}

@@ -47,7 +47,7 @@ from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.session.adapters import ESTOP
 from fleetctl.session.clock import MonotonicClock
 from fleetctl.session.gate import GateInput, SafetyGate
-from fleetctl.sinks.base import Event
+from fleetctl.records import Event
 from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix
 from fleetctl.types import RobotStatus
 

@@ -28,7 +28,7 @@ from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
 from fleetctl.control.reference import trajectory_point
 from fleetctl.reasons import End, Ending, cause_of, event_kind
-from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.telemetry import fleet_prefix
 from fleetctl.types import BodyPose, PoseFrame, RobotStatus
 

@@ -22,7 +22,7 @@ from fleetctl.registry import (
     validate_settings,
 )
 from fleetctl.session.adapters import AdapterContext, RobotLinkBase
-from fleetctl.sinks.base import Event
+from fleetctl.records import Event
 from fleetctl.types import RobotStatus
 
 

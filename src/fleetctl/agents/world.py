@@ -36,7 +36,7 @@ from fleetctl.config import Fleet
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import MonotonicClock, SimClock
-from fleetctl.sinks.base import Event
+from fleetctl.records import Event
 from fleetctl.sinks.telemetry import fleet_prefix
 from fleetctl.types import PoseFrame
 

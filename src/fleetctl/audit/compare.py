@@ -17,7 +17,8 @@ import numpy as np
 
 from fleetctl.audit.recording import Recording, Series, series
 from fleetctl.control.geometry import pairwise_distances
-from fleetctl.sinks.base import RunInfo, Sink, TickRecord
+from fleetctl.records import RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 
 PLOTS = ("compare_trajectories.png", "compare_errors.png", "compare_distances.png", "compare_controls.png")
 

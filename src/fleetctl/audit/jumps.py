@@ -35,7 +35,8 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from fleetctl.sinks.base import RunInfo, Sink, TickRecord
+from fleetctl.records import RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.verdict import Claim
 
 #: The claim a recording with a jump fails.

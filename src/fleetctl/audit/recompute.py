@@ -17,7 +17,8 @@ from fleetctl.errors import LinkError
 from fleetctl.session.adapters import ESTOP, PoseSourceBase, RobotLinkBase
 from fleetctl.session.clock import SimClock
 from fleetctl.session.loop import ControlLoop
-from fleetctl.sinks.base import Event, Sink, TickRecord
+from fleetctl.records import Event, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.types import EMPTY_FRAME, BodyPose, PoseFrame, RobotStatus
 
 

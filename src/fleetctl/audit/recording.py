@@ -24,7 +24,7 @@ from mcap.stream_reader import StreamReader
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError
 from fleetctl.sinks import protobuf
-from fleetctl.sinks.base import RunInfo
+from fleetctl.records import RunInfo
 from fleetctl.sinks.recorder import (
     EVENTS_TOPIC,
     FLEET_RESOLVED,

@@ -14,7 +14,7 @@ from fleetctl.audit.jumps import JumpCheck, Jumps
 from fleetctl.audit.recording import Recording, Series, run_info, series
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.reasons import cause_of, event_kind
-from fleetctl.sinks.base import Event, TickRecord
+from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.verdict import Metrics, Verdict
 
 

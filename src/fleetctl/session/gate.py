@@ -5,7 +5,7 @@ hard distance, geofence, lost link, battery, stall, motors off. For the fleet: h
 overruns, for a pose source that delivers nothing, and the configured policies. The gate
 never changes a command: a robot moves with the law's limited (v, w) or is commanded to
 stop (an e-stop for the distance rule). Every change of state is an
-:class:`~fleetctl.sinks.base.Event` carrying its :class:`~fleetctl.reasons.Hold`.
+:class:`~fleetctl.records.Event` carrying its :class:`~fleetctl.reasons.Hold`.
 
 The state is a boolean matrix (robot × reason), so a tick costs array operations, not a
 loop over robots: the links' statuses arrive as arrays (:class:`LinkStatuses`) and close
@@ -35,7 +35,7 @@ from fleetctl.control.geometry import (
 )
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
-from fleetctl.sinks.base import Event
+from fleetctl.records import NO_HOLDS, Event, HoldState
 from fleetctl.types import RobotStatus
 
 #: The reasons that stop one robot, in the order events are listed.
@@ -80,6 +80,7 @@ class Decision:
     estop: list[int] = field(default_factory=list)  # robots to e-stop now
     events: list[Event] = field(default_factory=list)
     ending: Ending | None = None  # a stop_all policy fired: the run must end
+    holds: HoldState = NO_HOLDS  # who is held after this tick, and why
 
 
 @dataclass(frozen=True)
@@ -145,6 +146,7 @@ class SafetyGate:
         self._errors_at = np.full((n, _ERROR_SLOTS), -1, dtype=np.int64)  # error totals at slot starts
         self._errors_slot = -1
         self._errors_warned = np.full(n, -math.inf)  # t of each robot's last link_errors event
+        self._holds = NO_HOLDS
 
     def confirm_resume(self, robot_id: str) -> None:
         """The operator's confirmation that a reconnected robot may move again (from any
@@ -162,6 +164,12 @@ class SafetyGate:
         """Why a robot is stopped now (empty: it may move, unless the fleet is held)."""
         row = self.active[self.ids.index(robot_id)]
         return {h for h, on in zip(ROBOT_HOLDS, row) if on}
+
+    def hold_state(self) -> HoldState:
+        """Who is held now, and why."""
+        robot = {self.ids[k]: frozenset(h for h, on in zip(ROBOT_HOLDS, self.active[k]) if on)
+                 for k in np.flatnonzero(_any_row(self.active))}
+        return HoldState(robot, frozenset(self.holds))
 
     def held(self, hold: Hold) -> np.ndarray:
         """Which robots ``hold`` stops now."""
@@ -189,9 +197,11 @@ class SafetyGate:
         ending = self._policies(inp)
         stopped = _any_row(self.active) | bool(self.holds)
         events += self._changes(inp.t, before, holds_before)
+        if events:
+            self._holds = self.hold_state()
         if ending:
             events.append(Event(inp.t, EventKind.STOP_ALL, ending.detail, level="error", cause=End.SAFETY))
-        return Decision(stopped, estop, events, ending)
+        return Decision(stopped, estop, events, ending, self._holds)
 
     def _poses(self, inp: GateInput) -> None:
         """Stale or untracked → stopped at once; resumes after pose_resume_s of fresh poses."""

@@ -41,7 +41,8 @@ from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
 from fleetctl.session.clock import Clock
 from fleetctl.session.gate import GateInput, LinkStatuses, SafetyGate
 from fleetctl.session.statuses import StatusView
-from fleetctl.sinks.base import Event, Sink, TickRecord
+from fleetctl.records import Event, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame, RobotStatus
 
 log = structlog.get_logger(__name__)
@@ -257,7 +258,7 @@ class ControlLoop:
             link_status=link_status,
             link_arrays=statuses,
             send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)),
-            source_status=dict(self.source.status()),
+            source_status=dict(self.source.status()), holds=decision.holds,
         )
         for sink in self.sinks:
             sink.on_tick(record)

@@ -21,7 +21,8 @@ from fleetctl.session.adapters import INITIAL_POSES_KEY, PoseSource, open_adapte
 from fleetctl.session.aria_model import aria_like
 from fleetctl.session.clock import Clock, SimClock
 from fleetctl.session.loop import ControlLoop
-from fleetctl.sinks.base import RunInfo, Sink, TickRecord
+from fleetctl.records import RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.verdict import Metrics, Verdict
 
 log = structlog.get_logger(__name__)

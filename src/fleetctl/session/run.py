@@ -25,7 +25,8 @@ from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import Clock, MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.session.preflight import check_limits, preflight
-from fleetctl.sinks.base import Event, RunInfo, Sink
+from fleetctl.records import Event, RunInfo
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.progress import EventLog
 from fleetctl.sinks.verdict import Metrics, Verdict
 

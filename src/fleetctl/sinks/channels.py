@@ -43,7 +43,7 @@ from foxglove.messages import FrameTransforms, PosesInFrame, SceneUpdate
 
 from fleetctl.control.reference import trajectory_point
 from fleetctl.sinks import foxglove as fox
-from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.messages import (  # noqa: F401  (the encoders are the channels' public names too)
     MetricsEncoder,
     PoseFrameEncoder,

@@ -17,7 +17,8 @@ from typing import Any
 import structlog
 
 from fleetctl.reasons import End, Ending, Hold
-from fleetctl.sinks.base import Sink, TickRecord
+from fleetctl.records import TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.progress import Holds
 
 log = structlog.get_logger(__name__)

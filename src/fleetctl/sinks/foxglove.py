@@ -82,7 +82,7 @@ def entity(t_ns: int, entity_id: str, frame_id: str = WORLD_FRAME, metadata: dic
 
 
 def log(t_ns: int, level: str, message: str, name: str = "fleetctl") -> Log:
-    """A log line; ``level`` as in :class:`fleetctl.sinks.base.Event`."""
+    """A log line; ``level`` as in :class:`fleetctl.records.Event`."""
     return Log(timestamp=timestamp(t_ns), level=_LOG_LEVELS.get(level.lower(), LogLevel.Unknown), message=message,
                name=name)
 

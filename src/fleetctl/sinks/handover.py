@@ -42,7 +42,7 @@ import structlog
 
 from fleetctl.errors import FleetError
 from fleetctl.reasons import Ending
-from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.packed import TickBatch, pack, shape_key
 from fleetctl.sinks.worker import HandOverSink, Work
 

@@ -22,7 +22,7 @@ import foxglove
 import numpy as np
 from foxglove.websocket import Capability
 
-from fleetctl.sinks.base import Event, RunInfo
+from fleetctl.records import Event, RunInfo
 from fleetctl.sinks.channels import FleetChannels
 from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.worker import QueuedSink, Work, WorkerStats

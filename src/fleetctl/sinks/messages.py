@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 import orjson
 
-from fleetctl.sinks.base import RunInfo, TickRecord
+from fleetctl.records import RunInfo, TickRecord
 from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import Layout, string_field
 from fleetctl.sinks.state import json_value

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetctl.sinks.base import TickRecord
+from fleetctl.records import TickRecord
 from fleetctl.types import BodyArrays, PoseFrame
 
 _SCALARS = ("t", "lateness_s", "compute_s")

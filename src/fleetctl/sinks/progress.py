@@ -17,7 +17,8 @@ import click
 import structlog
 
 from fleetctl.reasons import Ending, EventKind, Hold
-from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 
 log = structlog.get_logger("fleetctl.events")
 

@@ -33,7 +33,7 @@ from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
 from fleetctl import __version__
 from fleetctl.reasons import EventKind
-from fleetctl.sinks.base import Event, RunInfo, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.channels import (  # noqa: F401  (the topics are the recorder's public names)
     CHANNELS,
     EVENTS_TOPIC,

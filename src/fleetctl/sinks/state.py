@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetctl.sinks.base import RunInfo, TickRecord
+from fleetctl.records import RunInfo, TickRecord
 
 
 def fleet_state(record: TickRecord, info: RunInfo) -> dict:

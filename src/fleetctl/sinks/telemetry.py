@@ -31,7 +31,8 @@ import zenoh
 
 from fleetctl.config import Telemetry
 from fleetctl.reasons import End, Ending, EventKind
-from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.state import fleet_state
 
 log = structlog.get_logger(__name__)

@@ -12,7 +12,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from fleetctl.control.geometry import inside_hull, pair_indices
-from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 
 #: The article's simulation-grade tolerance (control-law.md §7), m: the default of
 #: ``claims.tracking_m`` and ``claims.formation_m``.

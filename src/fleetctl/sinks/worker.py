@@ -20,7 +20,8 @@ import numpy as np
 import structlog
 
 from fleetctl.reasons import Ending
-from fleetctl.sinks.base import Event, RunInfo, Sink, TickRecord
+from fleetctl.records import Event, RunInfo, TickRecord
+from fleetctl.sinks.base import Sink
 from fleetctl.sinks.packed import TickBatch, frame_shape
 
 log = structlog.get_logger(__name__)
