@@ -22,9 +22,6 @@ from fleetctl.sinks.telemetry import (
     stop_reason,
 )
 
-IDS = ("R1", "R2")
-
-
 class _Events(Sink):
     def __init__(self):
         self.events = []
@@ -56,13 +53,13 @@ def test_a_stop_is_understood_whatever_its_payload():
     assert stop_reason(b"\xff\xfe\x00") == "<3 bytes, not UTF-8>"
     assert stop_reason(b"x" * (MAX_COMMAND_BYTES + 1)) == f"<{MAX_COMMAND_BYTES + 1} bytes>"
     assert stop_reason(b"bumper\x1b[2J") == "bumper?[2J"
-    assert parse_command("p", "p/cmd/stop", b"\xff", IDS).kind == "stop"
+    assert parse_command("p", "p/cmd/stop", b"\xff").kind == "stop"
 
 
 @pytest.mark.parametrize("key, payload, kind, detail", [
     ("p/cmd/resume/R2", b"", "resume", ""),
     ("p/cmd/resume/R2", b"checked by Ana", "resume", ""),
-    ("p/cmd/resume/R9", b"", "ignored", "unknown robot"),
+    ("p/cmd/resume/R9", b"", "resume", ""),  # which robots exist is the session's answer
     ("p/cmd/resume/R2", b"\xff\xfe", "ignored", "not UTF-8"),
     ("p/cmd/resume/R2", b"x" * (MAX_COMMAND_BYTES + 1), "ignored", "-byte payload"),
     ("p/cmd/resume", b"", "ignored", "unknown command"),
@@ -70,7 +67,7 @@ def test_a_stop_is_understood_whatever_its_payload():
     ("p/cmd/reboot", b"\x00" * 10, "ignored", "10 bytes"),
 ])
 def test_commands_other_than_stop_are_taken_only_in_their_documented_form(key, payload, kind, detail):
-    cmd = parse_command("p", key, payload, IDS)
+    cmd = parse_command("p", key, payload)
     assert cmd.kind == kind
     assert detail in cmd.detail
 
@@ -112,6 +109,10 @@ def test_a_stop_with_any_payload_ends_a_realtime_run(sim8_path, payload, tmp_pat
     assert not any(e.kind is EventKind.STOP for e in sink.events[:-1])  # junk did not stop it
     kinds = [e.kind for e in sink.events]
     assert kinds.count(EventKind.COMMAND_IGNORED) == 2
+    # answered by the session at the start of a tick: stamped with that tick's time
+    ignored = [e for e in sink.events if e.kind is EventKind.COMMAND_IGNORED]
+    assert any("unknown robot 'R99'" in e.reason for e in ignored)
+    assert all(e.t * fleet.rate_hz == pytest.approx(round(e.t * fleet.rate_hz), abs=1e-6) for e in ignored)
     assert any(e.kind is EventKind.STOP and "zenoh cmd/stop" in e.reason for e in sink.events)
     recorded = read_recording(tmp_path / "run.mcap").events
     assert any(e["kind"] == "stop" and "zenoh cmd/stop" in e["reason"] for e in recorded)

@@ -1,5 +1,5 @@
 """Telemetry over a real Zenoh session on loopback: state and events out, the operator's
-stop and resume commands in."""
+stop and resume commands in, through the session's command port."""
 
 import json
 import socket
@@ -35,16 +35,18 @@ def test_state_and_events_are_published_and_a_zenoh_stop_ends_the_run(sim8_path)
 
     def on_event(sample):
         events.append(json.loads(sample.payload.to_bytes()))
+        if events[-1]["kind"] == "command_ignored" and "stop" not in sent:  # the resume was answered
+            sent["stop"] = True
+            operator.put("fleetctl/sim8/cmd/stop", "test operator")
+            enough.set()
         if events[-1]["kind"] == "stop":
             stop_heard.set()
 
     def on_state(sample):
         states.append(json.loads(sample.payload.to_bytes()))
         if len(states) == 10 and not sent:
+            sent["resume"] = True
             operator.put("fleetctl/sim8/cmd/resume/R3", "")
-            sent["stop"] = True
-            operator.put("fleetctl/sim8/cmd/stop", "test operator")
-            enough.set()
 
     subs = [operator.declare_subscriber("fleetctl/sim8/state", on_state),
             operator.declare_subscriber("fleetctl/sim8/events", on_event)]
@@ -66,4 +68,7 @@ def test_state_and_events_are_published_and_a_zenoh_stop_ends_the_run(sim8_path)
     ticks = [s["tick"] for s in states]
     assert ticks == sorted(ticks) and 4 <= ticks[1] - ticks[0] <= 6  # 20 Hz of a 100 Hz loop
     assert any(e["kind"] == "stop" and "zenoh" in e["reason"] for e in events)
-    assert confirmed["gate"].confirmed == ("R3",)
+    # R3 was not held: the session answered the resume, and the gate never heard of it
+    assert any(e["kind"] == "command_ignored" and e["robots"] == ["R3"] and "not waiting" in e["reason"]
+               for e in events), events
+    assert confirmed["gate"].confirmed == ()

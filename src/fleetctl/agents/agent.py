@@ -46,6 +46,7 @@ from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.session.adapters import ESTOP
 from fleetctl.session.clock import MonotonicClock
+from fleetctl.session.commands import CommandPort
 from fleetctl.session.gate import GateInput, SafetyGate
 from fleetctl.records import Event
 from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix
@@ -111,6 +112,9 @@ class Agent:
         self._token = None
         self._subs: list = []
         self._plane: CommandPlane | None = None
+        # the operator's commands for this robot; applied as they arrive (the gate records a
+        # resume at its next tick), answered for this robot alone
+        self.commands = CommandPort(self.ids, self.request_stop, drives=(robot_id,), on_command=self._apply_commands)
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
         self._pub_bc = FaultyPublisher(publisher(session, self.keys.broadcast(robot_id), lossless=lockstep),
@@ -131,8 +135,7 @@ class Agent:
             self._subs.append(s.declare_subscriber(k.broadcast(self.ids[j]), self._on_broadcast))
         self._subs.append(s.liveliness().declare_subscriber(k.alive_agents, self._on_agent, history=True))
         self._subs.append(s.declare_subscriber(k.start, self._on_start))
-        self._plane = CommandPlane(s, k.prefix, self.ids, self._t, self.request_stop,
-                                   self.gate.confirm_resume, self._emit)
+        self._plane = CommandPlane(s, k.prefix, self.commands)
         self.link.connect()
         self._token = s.liveliness().declare_token(k.alive_token("agent", self.robot_id))
 
@@ -171,11 +174,16 @@ class Agent:
             self.clock.interrupt()
 
     def request_stop(self, ending: Ending) -> None:
-        """Stop at the next tick (any thread, a signal handler)."""
+        """Stop at the next tick (any thread, a signal handler): a policy's ending, or an
+        operator's stop given to :attr:`commands`."""
         if self._stop is None:
             self._stop = ending
         self.inbox.wake()
         self.clock.interrupt()
+
+    def _apply_commands(self) -> None:
+        for event in self.commands.apply(self._t(), self.gate):
+            self._emit(event)
 
     # ------------------------------------------------------------------ running
 

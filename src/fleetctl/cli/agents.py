@@ -65,7 +65,7 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, lockstep
         source = open_pose_source(fleet, clock) if poses_from == "source" else None
         faults = Faults(broadcast_delay_ms * 1e-3, broadcast_loss, seed)
         a = Agent(fleet, robot_id, session, link=link, source=source, faults=faults, clock=clock, lockstep=lockstep)
-        with operator_stop(a.request_stop):
+        with operator_stop(a.commands.stop):
             a.open()
             try:
                 ending = a.run(duration if duration is not None else fleet.duration_s, wait_start_s=wait_start)
@@ -92,7 +92,7 @@ def world(fleet_path, connect, watchdog, lockstep) -> None:
     session = open_session(fleet.telemetry, connect)
     try:
         w = World(fleet, session, watchdog, lockstep=lockstep)
-        with operator_stop(w.request_stop):
+        with operator_stop(lambda request: w.request_stop(request.ending)):
             w.open()
             try:
                 w.run()
@@ -122,7 +122,7 @@ def poses(fleet_path, connect) -> None:
         source = open_pose_source(fleet, clock)
         pub = PosePublisher(fleet, session, Keys(fleet_prefix(fleet.telemetry, fleet.name)))
         period = round(1e9 / fleet.rate_hz)
-        with operator_stop(lambda e: (stop.append(e), clock.interrupt())):
+        with operator_stop(lambda request: (stop.append(request.ending), clock.interrupt())):
             source.start()
             try:
                 last, deadline = None, clock.now_ns()
@@ -160,7 +160,7 @@ def record(fleet_path, connect, out_path, idle, dry_run, limits) -> None:
     session = open_session(fleet.telemetry, connect)
     try:
         c = Collector(fleet, text, session, [Recorder(out_path or default_path(), when_full="wait")], dry_run=dry_run)
-        with operator_stop(lambda _e: done.set()):
+        with operator_stop(lambda _request: done.set()):
             c.open()
             try:
                 c.run(done, idle_s=idle)

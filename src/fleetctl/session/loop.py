@@ -39,6 +39,7 @@ from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
 from fleetctl.session.clock import Clock
+from fleetctl.session.commands import CommandPort
 from fleetctl.session.gate import GateInput, LinkStatuses, SafetyGate
 from fleetctl.session.statuses import StatusView
 from fleetctl.records import Event, TickRecord
@@ -145,13 +146,16 @@ class ControlLoop:
         self._single: list[int] = []
         self._owner: dict[int, tuple[_LinkGroup, int]] = {}
         self._stop_request: Ending | None = None
+        #: the operator's commands (console, Zenoh, signals) come through this port alone
+        self.commands = CommandPort(self.ids, self.request_stop)
         self.t0_ns = clock.now_ns()
         self.ticks = 0
 
     # ------------------------------------------------------------------ control
 
     def request_stop(self, ending: Ending) -> None:
-        """Ask the loop to stop at its next tick (safe from a signal handler or another thread)."""
+        """Ask the loop to stop at its next tick (safe from a signal handler or another
+        thread): a policy's ending, or an operator's stop given to :attr:`commands`."""
         if self._stop_request is None:
             self._stop_request = ending
         self.clock.interrupt()
@@ -171,6 +175,7 @@ class ControlLoop:
                 if self._stop_request:
                     ending = self._stop_request
                     break
+                self._apply_commands(deadline)
                 self._tick(deadline)
                 deadline += self.period_ns
                 self.clock.sleep_until(deadline)
@@ -182,6 +187,12 @@ class ControlLoop:
         finally:
             self.stop_all(ending)
         return ending
+
+    def _apply_commands(self, deadline_ns: int) -> None:
+        """The operator's commands since the last tick, at the time of the tick due now."""
+        if self.commands.pending:
+            for event in self.commands.apply((deadline_ns - self.t0_ns) * 1e-9, self.safety):
+                self.emit_event(event)
 
     def stop_all(self, ending: Ending) -> None:
         """Command every robot to stop, then close every link; never raises.

@@ -20,6 +20,7 @@ import structlog
 from fleetctl.config import Adapter, Fleet, Limits, load_fleet_with_source
 from fleetctl.control.analysis import Plan
 from fleetctl.errors import FleetError
+from fleetctl.operator import By, OperatorStop
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import Clock, MonotonicClock, SimClock
@@ -63,14 +64,15 @@ def with_limits(fleet: Fleet, v_max: float | None, w_max: float | None) -> Fleet
 
 
 @contextlib.contextmanager
-def operator_stop(request_stop: Callable[[Ending], None]):
-    """SIGINT and SIGTERM become an operator stop (the loop then stops every robot); a
-    second signal does not skip the stops. Only in the main thread, where signals arrive."""
+def operator_stop(stop: Callable[[OperatorStop], None]):
+    """SIGINT and SIGTERM become an operator stop, given to ``stop`` (a session's command
+    port: the loop then stops every robot); a second signal does not skip the stops. Only in
+    the main thread, where signals arrive."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
     def handler(signum: int, _frame) -> None:
-        request_stop(Ending(End.OPERATOR, signal.Signals(signum).name))
+        stop(OperatorStop(By.SIGNAL, signal.Signals(signum).name))
 
     previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -112,11 +114,11 @@ def run_fleet(
     if fleet.telemetry.enabled:
         from fleetctl.sinks.telemetry import ZenohTelemetry
 
-        loop.sinks.append(ZenohTelemetry(fleet.telemetry, fleet.name, loop))
+        loop.sinks.append(ZenohTelemetry(fleet.telemetry, fleet.name, loop.commands))
     info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns())
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
-    with operator_stop(loop.request_stop) if handle_signals else contextlib.nullcontext():
+    with operator_stop(loop.commands.stop) if handle_signals else contextlib.nullcontext():
         try:
             source.start()
             started = (clock.now_ns(), _frames(source))

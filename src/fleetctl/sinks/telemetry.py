@@ -9,20 +9,20 @@ Key expressions, under ``telemetry.prefix`` (default ``fleetctl/<fleet name>``):
                                 confirms a reconnected robot may move
     <prefix>/cmd/<anything else>  ignored, logged (rate-limited) and recorded as command_ignored
 
-A stop never depends on its payload: it is acted on before the payload is looked at, so
-nothing a sender puts there can keep the robots moving. The session talks only to the
-configured endpoints (no multicast scouting by default), so tests and dry runs stay on
-loopback; ``telemetry.zenoh_config`` names a Zenoh JSON5 file whose TLS, user/password
-authentication and access control apply as Zenoh documents them (docs/distributed.md).
+Commands go to the session's operator port (``fleetctl.operator.OperatorPort``), which
+answers what it cannot take (an unknown robot, a robot not waiting) with a command_ignored
+event; this module holds nothing of the loop or its gate. A stop never depends on its
+payload: it is acted on before the payload is looked at, so nothing a sender puts there can
+keep the robots moving. The session talks only to the configured endpoints (no multicast
+scouting by default), so tests and dry runs stay on loopback; ``telemetry.zenoh_config``
+names a Zenoh JSON5 file whose TLS, user/password authentication and access control apply
+as Zenoh documents them (docs/distributed.md).
 """
 
 from __future__ import annotations
 
 import json
 import math
-import threading
-import time
-from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +30,8 @@ import structlog
 import zenoh
 
 from fleetctl.config import Telemetry
-from fleetctl.reasons import End, Ending, EventKind
+from fleetctl.operator import By, OperatorPort, OperatorStop
+from fleetctl.reasons import Ending
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.state import fleet_state
@@ -51,8 +52,6 @@ def telemetry_state(record: TickRecord, info: RunInfo) -> dict:
 MAX_COMMAND_BYTES = 4096
 #: Characters of a stop's payload kept in its reason.
 STOP_TEXT_CHARS = 200
-#: At most one log line per this many seconds about ignored commands (each is still an event).
-IGNORED_LOG_INTERVAL_S = 1.0
 
 
 def session_config(cfg: Telemetry) -> zenoh.Config:
@@ -108,41 +107,34 @@ def stop_reason(data: bytes) -> str:
     return text[:STOP_TEXT_CHARS] or "no reason given"
 
 
-def parse_command(prefix: str, key: str, data: bytes, ids: Sequence[str]) -> Command:
-    """Classify a put on ``<prefix>/cmd/**`` (never raises)."""
+def parse_command(prefix: str, key: str, data: bytes) -> Command:
+    """Classify a put on ``<prefix>/cmd/**`` by its form (never raises); whether the
+    session can take it (a known robot, waiting) is the session's answer."""
     rest = key[len(prefix) + len("/cmd/"):] if key.startswith(prefix + "/cmd/") else None
     if rest == "stop":
         return Command("stop", detail=stop_reason(data))
     if rest is not None and rest.startswith("resume/"):
         robot = rest[len("resume/"):]
-        if robot not in ids:
-            return Command("ignored", detail=f"resume of unknown robot {robot[:64]!r}")
         if len(data) > MAX_COMMAND_BYTES:
-            return Command("ignored", robot, f"resume with a {len(data)}-byte payload (limit {MAX_COMMAND_BYTES})")
+            return Command("ignored", robot, f"resume of {robot[:64]!r} with a {len(data)}-byte payload "
+                                             f"(limit {MAX_COMMAND_BYTES})")
         try:
             data.decode("utf-8")
         except UnicodeDecodeError:
-            return Command("ignored", robot, "resume with a payload that is not UTF-8")
+            return Command("ignored", robot, f"resume of {robot[:64]!r} with a payload that is not UTF-8")
         return Command("resume", robot)
     shown = key[:120] + ("…" if len(key) > 120 else "")
     return Command("ignored", detail=f"unknown command {shown!r} ({len(data)} bytes)")
 
 
 class CommandPlane:
-    """Subscribes to ``<prefix>/cmd/**`` on ``session`` and hands each command over.
-
-    on_stop(Ending) and on_resume(robot id) run on Zenoh's thread; on_ignored(Event) too.
-    A stop is dispatched before anything else is done with the sample.
+    """Subscribes to ``<prefix>/cmd/**`` on ``session`` and hands each command to
+    ``commands``, the session's operator port (:class:`~fleetctl.operator.OperatorPort`),
+    on Zenoh's thread. A stop is handed over before anything else is done with the sample.
     """
 
-    def __init__(self, session, prefix: str, ids: Sequence[str], clock_t: Callable[[], float],
-                 on_stop: Callable[[Ending], None], on_resume: Callable[[str], None],
-                 on_ignored: Callable[[Event], None]):
-        self.prefix, self.ids, self._t = prefix, tuple(ids), clock_t
-        self._on_stop, self._on_resume, self._on_ignored = on_stop, on_resume, on_ignored
-        self._lock = threading.Lock()
-        self.ignored = 0
-        self._logged_at = -1e9
+    def __init__(self, session, prefix: str, commands: OperatorPort):
+        self.prefix, self.commands = prefix, commands
         self._stop_key = f"{prefix}/cmd/stop"
         self._subs = [
             session.declare_subscriber(self._stop_key, self._stop),
@@ -154,33 +146,20 @@ class CommandPlane:
             reason = stop_reason(_payload(sample))
         except Exception:  # nothing in the payload may prevent the stop
             reason = "payload not readable"
-        self._on_stop(Ending(End.OPERATOR, f"zenoh cmd/stop: {reason}"))
+        self.commands.stop(OperatorStop(By.ZENOH, f"cmd/stop: {reason}"))
 
     def _other(self, sample) -> None:
         key = str(sample.key_expr)
         if key == self._stop_key:
             return  # handled by its own subscriber
         try:
-            cmd = parse_command(self.prefix, key, _payload(sample), self.ids)
+            cmd = parse_command(self.prefix, key, _payload(sample))
             if cmd.kind == "resume":
-                self._on_resume(cmd.robot)
-                return
-            self._ignore(cmd)
+                self.commands.resume(cmd.robot, By.ZENOH)
+            else:
+                self.commands.ignore(By.ZENOH, cmd.detail, cmd.robot)
         except Exception as exc:  # Zenoh's thread must survive anything a sender puts
-            self._ignore(Command("ignored", detail=f"command not understood ({type(exc).__name__})"))
-
-    def _ignore(self, cmd: Command) -> None:
-        with self._lock:
-            self.ignored += 1
-            now = time.monotonic()
-            quiet = now - self._logged_at < IGNORED_LOG_INTERVAL_S
-            if not quiet:
-                self._logged_at = now
-            count = self.ignored
-        if not quiet:
-            log.warning("operator command ignored", detail=cmd.detail, ignored_so_far=count)
-        robots = (cmd.robot,) if cmd.robot else ()
-        self._on_ignored(Event(self._t(), EventKind.COMMAND_IGNORED, cmd.detail, robots, "warning"))
+            self.commands.ignore(By.ZENOH, f"command not understood ({type(exc).__name__})")
 
     def close(self) -> None:
         for sub in self._subs:
@@ -189,38 +168,29 @@ class CommandPlane:
 
 
 class ZenohTelemetry(Sink):
-    """Publishes the run on Zenoh; ``loop`` (a ControlLoop) receives the operator's commands."""
+    """Publishes the run on Zenoh; the operator's commands it hears go to ``commands``,
+    the session's operator port (it holds nothing else of the session)."""
 
-    def __init__(self, cfg: Telemetry, fleet_name: str, loop):
+    def __init__(self, cfg: Telemetry, fleet_name: str, commands: OperatorPort):
         self.cfg = cfg
         self.prefix = fleet_prefix(cfg, fleet_name)
-        self.loop = loop
+        self.commands = commands
         self.published = 0
         self._session = None
         self._plane: CommandPlane | None = None
         self._next_state_ns = 0
         self._info: RunInfo | None = None
-        self._ignored: list[Event] = []  # from Zenoh's thread, emitted on the loop's
-        self._ignored_lock = threading.Lock()
 
     def on_start(self, info: RunInfo) -> None:
         self._info = info
         self._session = zenoh.open(session_config(self.cfg))
         self._state = self._session.declare_publisher(f"{self.prefix}/state")
         self._events = self._session.declare_publisher(f"{self.prefix}/events")
-        self._plane = CommandPlane(self._session, self.prefix, self.loop.ids, self.loop._t,
-                                   self.loop.request_stop, self._resume, self._queue_ignored)
+        self._plane = CommandPlane(self._session, self.prefix, self.commands)
         log.info("telemetry", prefix=self.prefix, listen=self.cfg.listen, connect=self.cfg.connect)
 
     def on_tick(self, record: TickRecord) -> None:
-        if self._session is None:
-            return
-        if self._ignored:
-            with self._ignored_lock:
-                pending, self._ignored = self._ignored, []
-            for event in pending:
-                self.loop.emit_event(event)
-        if record.t_ns < self._next_state_ns:
+        if self._session is None or record.t_ns < self._next_state_ns:
             return
         self._next_state_ns = record.t_ns + int(1e9 / self.cfg.state_rate_hz)
         self._state.put(json.dumps(telemetry_state(record, self._info)))
@@ -238,12 +208,3 @@ class ZenohTelemetry(Sink):
         self._events.undeclare()
         self._session.close()
         self._session = None
-
-    def _resume(self, robot_id: str) -> None:
-        self.loop.safety.confirm_resume(robot_id)
-        log.info("operator confirmed resume", robot=robot_id)
-
-    def _queue_ignored(self, event: Event) -> None:
-        with self._ignored_lock:
-            if len(self._ignored) < 100:  # a flood is counted in the log, not queued without bound
-                self._ignored.append(event)
