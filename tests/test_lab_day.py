@@ -18,12 +18,12 @@ from structlog.testing import capture_logs
 
 from fleetctl.audit.recording import read_recording
 from fleetctl.cli.app import main
+from fleetctl.cli.console import Console
+from fleetctl.cli.progress import EventTable, Progress
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, EventKind, Hold
 from fleetctl.session.run import run_fleet
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.console import Console
-from fleetctl.sinks.progress import EventTable, Holds, Progress
 from tools.fakelab import FakeLab
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -77,9 +77,9 @@ def test_a_hidden_body_and_a_dropped_link_show_on_the_progress_line_and_in_the_t
     lines: list[str] = []
     with FakeLab(LAB4) as lab:
         fleet = parse_fleet(yaml.safe_dump(lab.fleet_data()), "<fake lab>")[0]
-        holds, table = Holds(), EventTable()
-        console = Console(holds, fd=read_fd)
-        progress = Progress(30.0, holds, keys=console.keys, tty=False, interval_s=0.0,
+        table = EventTable()
+        console = Console(fd=read_fd)
+        progress = Progress(30.0, keys=console.keys, tty=False, interval_s=0.0,
                             echo=lambda text, nl: lines.append(text))
         script = {"hidden": False, "shown": False, "dropped": False, "resumed": False, "stopped": False}
 
@@ -92,13 +92,14 @@ def test_a_hidden_body_and_a_dropped_link_show_on_the_progress_line_and_in_the_t
                 script["dropped"] = lab.command("drop R3 0.5") == "ok"
             elif script["dropped"] and not script["resumed"] and "r: resume R3" in console.keys():
                 script["resumed"] = os.write(write_fd, b"r") == 1  # the operator's key
-            elif script["resumed"] and Hold.LINK_LOST not in holds.robot["R3"] and not script["stopped"]:
+            elif script["resumed"] and Hold.LINK_LOST not in rec.holds.robot.get("R3", ()) and not script["stopped"]:
                 script["stopped"] = os.write(write_fd, b"q") == 1
 
         said: list[str] = []
         with capture_logs() as logs, console:
-            result = run_fleet(fleet, dry_run=False, duration_s=30.0, say=said.append, on_loop=console.attach,
-                               sinks=[holds, table, console, progress, Cues(step)])
+            result = run_fleet(fleet, dry_run=False, duration_s=30.0, say=said.append,
+                               on_loop=lambda loop: console.attach(loop.commands),
+                               sinks=[table, console, progress, Cues(step)])
     os.close(read_fd)
     os.close(write_fd)
     assert all(script.values()), script
@@ -145,8 +146,7 @@ def test_the_console_stop_key_ends_the_run_as_an_operator_stop(keys, sim8_path):
 
     fleet = load_fleet(sim8_path)
     read_fd, write_fd = os.pipe()
-    holds = Holds()
-    console = Console(holds, fd=read_fd)
+    console = Console(fd=read_fd)
     pressed = []
 
     def step(rec) -> None:
@@ -154,8 +154,9 @@ def test_the_console_stop_key_ends_the_run_as_an_operator_stop(keys, sim8_path):
             pressed.append(os.write(write_fd, keys))
 
     with console:
-        result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=20.0, on_loop=console.attach,
-                           sinks=[holds, console, Cues(step)], handle_signals=False, force=True)
+        result = run_fleet(fleet, dry_run=True, realtime=True, duration_s=20.0,
+                           on_loop=lambda loop: console.attach(loop.commands),
+                           sinks=[console, Cues(step)], handle_signals=False, force=True)
     os.close(read_fd)
     os.close(write_fd)
     assert result.ending.end is End.OPERATOR

@@ -1,20 +1,23 @@
-"""The session's operator-command port: Zenoh telemetry hands its commands to it and
-holds nothing of the loop or its gate; the loop applies them at its next tick,
+"""The session's operator-command port: the console and Zenoh telemetry hand their commands
+to it and hold nothing of the loop or its gate; the loop applies them at its next tick,
 stamped with that tick's time, and answers what it cannot take."""
 
 from __future__ import annotations
 
+import os
 import threading
 
+import numpy as np
 import pytest
 import zenoh
 from conftest import CEILING_S
 
 from fleetctl.agents.net import free_loopback_port
+from fleetctl.cli.console import Console
 from fleetctl.config import Telemetry, load_fleet
 from fleetctl.operator import By, OperatorStop
 from fleetctl.reasons import End, Ending, EventKind, Hold
-from fleetctl.records import RunInfo
+from fleetctl.records import HoldState, RunInfo, TickRecord
 from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import SimClock
 from fleetctl.session.gate import SafetyGate
@@ -51,6 +54,35 @@ def _holds_nothing_of_the_session(*objects) -> None:
     for obj in objects:
         held = [type(v).__name__ for v in vars(obj).values() if isinstance(v, (ControlLoop, SafetyGate))]
         assert not held, f"{type(obj).__name__} holds {held}"
+
+
+def _record(holds: HoldState, link_status: dict) -> TickRecord:
+    n, z = 2, np.zeros((2, 2))
+    return TickRecord(tick=0, t=0.0, t_ns=0, ref_p=np.zeros(2), ref_v=np.zeros(2), pose=np.zeros((n, 3)),
+                      pose_valid=np.ones(n, bool), pose_age_s=np.zeros(n), front=z, distances=np.zeros(1), target=z,
+                      nominal=z, repulsive=z, u=z, v=np.zeros(n), w=np.zeros(n), saturated=np.zeros(n, bool),
+                      stopped=np.ones(n, bool), lateness_s=0.0, compute_s=0.0, link_status=link_status, holds=holds)
+
+
+def test_the_console_gives_its_keys_to_the_port_alone():
+    port = FakePort(expected=2)
+    read_fd, write_fd = os.pipe()
+    try:
+        with Console(fd=read_fd) as console:
+            console.attach(port)
+            # R2 and R3 wait for the operator; only R3's link answers again
+            holds = HoldState({"R2": frozenset({Hold.LINK_LOST}), "R3": frozenset({Hold.LINK_LOST})})
+            console.on_tick(_record(holds, {"R2": RobotStatus(connected=False, lost=True),
+                                            "R3": RobotStatus(connected=True, motors_enabled=True)}))
+            assert console.keys() == "r: resume R3 · q: stop"
+            os.write(write_fd, b"rq")
+            assert port.all_in.wait(CEILING_S), port.calls
+            _holds_nothing_of_the_session(console)
+    finally:
+        os.close(read_fd)
+        os.close(write_fd)
+    assert port.calls == [("resume", "R3", By.CONSOLE), ("stop", OperatorStop(By.CONSOLE, "key 'q'"))]
+    assert port.calls[1][1].ending == Ending(End.OPERATOR, "console key 'q'")
 
 
 def _heard(operator, key: str) -> tuple:

@@ -11,13 +11,13 @@ import sys
 import click
 import structlog
 
+from fleetctl.cli.console import Console
 from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
+from fleetctl.cli.progress import EventTable, Progress
 from fleetctl.cli.verdict import format_verdict
 from fleetctl.config import Adapter, Fleet
 from fleetctl.reasons import EXIT_CLAIM, EXIT_OK, End
 from fleetctl.session.preflight import PreflightRefused, check_limits
-from fleetctl.sinks.console import Console
-from fleetctl.sinks.progress import EventTable, Holds, Progress
 from fleetctl.sinks.state import json_value
 
 log = structlog.get_logger(__name__)
@@ -74,15 +74,16 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
                 log.warning("preflight_forced", findings=forced.findings)
         return run_distributed(fleet_path, fleet, text, duration=duration, as_json=as_json, limits=limits,
                                record_path=None if no_record else (record_path or default_path()), realtime=realtime)
-    holds, table = Holds(), EventTable()
+    table = EventTable()
     # keys are read only from a terminal, and only while the wall clock paces the run
-    console = Console(holds, enabled=realtime or not dry_run)
-    sinks += [holds, table, console, Progress(duration, holds, keys=console.keys)]
+    console = Console(enabled=realtime or not dry_run)
+    sinks += [table, console, Progress(duration, keys=console.keys)]
     poses = Adapter(kind="replay", settings={"path": poses_from}) if poses_from else None
     with console, _naming_the_fix(fleet_path, ["--dry-run", "--realtime"], simulated=dry_run and realtime):
         result = run_fleet(
             fleet, text, dry_run=dry_run, realtime=realtime, duration_s=duration, sinks=sinks, poses=poses,
-            force=force, say=lambda line: click.echo(line, err=True), on_loop=console.attach,
+            force=force, say=lambda line: click.echo(line, err=True),
+            on_loop=lambda loop: console.attach(loop.commands),
         )
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # every robot is stopped: let the verdict print
     try:

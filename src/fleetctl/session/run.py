@@ -28,7 +28,7 @@ from fleetctl.session.loop import ControlLoop
 from fleetctl.session.preflight import check_limits, preflight
 from fleetctl.records import Event, RunInfo
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.progress import EventLog
+from fleetctl.sinks.eventlog import EventLog
 from fleetctl.sinks.verdict import Metrics, Verdict
 
 log = structlog.get_logger(__name__)

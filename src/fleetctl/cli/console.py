@@ -3,7 +3,9 @@ link came back may move again, another stops the run (every robot is commanded t
 
 Only a terminal is read, in cbreak mode (keys arrive one by one, Ctrl-C still works), and
 restored on the way out, however the run ends; piped or CI standard input is never read.
-The keys show on the progress line (:meth:`Console.keys`).
+The keys show on the progress line (:meth:`Console.keys`). A key becomes a command on the
+session's operator port; who waits for a confirmation is read from each tick's
+``TickRecord.holds``, so the console holds nothing of the loop or its gate.
 """
 
 from __future__ import annotations
@@ -16,10 +18,10 @@ from typing import Any
 
 import structlog
 
-from fleetctl.reasons import End, Ending, Hold
+from fleetctl.operator import By, OperatorPort, OperatorStop
+from fleetctl.reasons import Ending
 from fleetctl.records import TickRecord
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.progress import Holds
 
 log = structlog.get_logger(__name__)
 
@@ -30,17 +32,15 @@ POLL_S = 0.1
 
 class Console(Sink):
     """Reads keys from ``fd`` (default: standard input, if it is a terminal) on a thread
-    of its own while the run goes. Use it as a context manager around the run and hand
-    :meth:`attach` to ``run_fleet(on_loop=...)``.
+    of its own while the run goes. Use it as a context manager around the run and hand it
+    the session's command port with :meth:`attach` (``run_fleet(on_loop=...)``).
 
-    :param holds: the run's :class:`Holds`, to know who waits for a confirmation.
     :param fd: a file descriptor to read (a test passes a pipe); None: stdin when a TTY.
     :param enabled: False: no console at all (a dry run on the simulated clock).
     """
 
-    def __init__(self, holds: Holds, fd: int | None = None, enabled: bool = True):
-        self.holds = holds
-        self.loop: Any = None
+    def __init__(self, fd: int | None = None, enabled: bool = True):
+        self.commands: OperatorPort | None = None
         if not enabled:
             fd = None
         elif fd is None:
@@ -50,7 +50,8 @@ class Console(Sink):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._lock = threading.Lock()
-        self._reconnected: list[str] = []  # held for a lost link, and the link answers again
+        self._lost: list[str] = []  # held for a lost link
+        self._reconnected: list[str] = []  # of those, the ones whose link answers again
 
     @property
     def enabled(self) -> bool:
@@ -70,9 +71,9 @@ class Console(Sink):
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def attach(self, loop: Any) -> None:
-        """Called with the loop before its first tick: start reading keys."""
-        self.loop = loop
+    def attach(self, commands: OperatorPort) -> None:
+        """Called with the session's command port before the first tick: start reading keys."""
+        self.commands = commands
         if self.fd is not None and self._thread is None:
             self._thread = threading.Thread(target=self._read, name="console", daemon=True)
             self._thread.start()
@@ -91,13 +92,14 @@ class Console(Sink):
     # ------------------------------------------------------------------ the sink
 
     def on_tick(self, rec: TickRecord) -> None:
-        waiting = []
-        for rid in self.holds.waiting_for_operator():
+        lost = rec.holds.waiting_for_operator()
+        reconnected = []
+        for rid in lost:
             status = rec.link_status.get(rid)
             if status is not None and status.connected and not status.lost:
-                waiting.append(rid)
+                reconnected.append(rid)
         with self._lock:
-            self._reconnected = waiting
+            self._lost, self._reconnected = lost, reconnected
 
     def on_stop(self, ending: Ending) -> None:
         self._stop.set()
@@ -115,21 +117,19 @@ class Console(Sink):
 
     def press(self, key: str) -> str | None:
         """Act on one key; what it did (for the log), or None if nothing."""
-        if self.loop is None:
+        if self.commands is None:
             return None
         if key == STOP_KEY:
-            self.loop.request_stop(Ending(End.OPERATOR, f"console key {STOP_KEY!r}"))
+            self.commands.stop(OperatorStop(By.CONSOLE, f"key {STOP_KEY!r}"))
             return "stop"
         if key == RESUME_KEY:
             with self._lock:
-                waiting = list(self._reconnected)
+                waiting, lost = list(self._reconnected), list(self._lost)
             for rid in waiting:
-                self.loop.safety.confirm_resume(rid)
+                self.commands.resume(rid, By.CONSOLE)
             if waiting:
-                log.warning("operator confirmed resume", robots=waiting)
                 return "resume " + ",".join(waiting)
-            log.warning("no reconnected robot waits for a confirmation", held=sorted(
-                rid for rid, hs in self.holds.held().items() if Hold.LINK_LOST in hs))
+            log.warning("no reconnected robot waits for a confirmation", held=sorted(lost))
         return None
 
     def _read(self) -> None:

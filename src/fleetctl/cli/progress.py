@@ -1,9 +1,9 @@
-"""What the operator reads while a run goes: the progress line, the safety events as they
-come, and their table at the end.
+"""What the operator reads while a run goes: the progress line, and the table of safety
+events at the end.
 
-:class:`Holds` follows the gate's events to know, at any time, which robots are held and
-why; :class:`Progress` prints it once a second (rewritten in place on a terminal);
-:func:`event_table` is the table printed at the end of a run.
+:class:`Progress` prints, once a second (rewritten in place on a terminal), the time, the
+robots moving and who the gate holds and why (``TickRecord.holds``); :func:`event_table` is
+the table printed at the end of a run.
 """
 
 from __future__ import annotations
@@ -14,82 +14,16 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import click
-import structlog
 
 from fleetctl.reasons import Ending, EventKind, Hold
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
-
-log = structlog.get_logger("fleetctl.events")
 
 #: Events that are not about safety: the table at the end leaves them out.
 LIFECYCLE = {EventKind.START, EventKind.STOP, EventKind.PREFLIGHT}
 #: Safety events kept for the table; beyond it they are only counted (a flapping pose
 #: must not grow memory without bound).
 TABLE_ROWS = 200
-
-
-class Holds(Sink):
-    """Which robots are held now and why, from the gate's events: a robot's own holds
-    (stale pose, lost link, e-stop...) and the fleet's (``hold_all``, overrun)."""
-
-    def __init__(self):
-        self.robot: dict[str, set[Hold]] = {}
-        self.fleet: set[Hold] = set()
-        self.ids: tuple[str, ...] = ()
-
-    def on_start(self, info: RunInfo) -> None:
-        self.ids = info.ids
-        self.robot = {rid: set() for rid in info.ids}
-
-    def on_event(self, event: Event) -> None:
-        kind = event.kind
-        if isinstance(kind, Hold):
-            for rid in event.robots:
-                self.robot.setdefault(rid, set()).add(kind)
-        elif kind is EventKind.RESUME and isinstance(event.cause, Hold):
-            for rid in event.robots:
-                self.robot.get(rid, set()).discard(event.cause)
-        elif kind is EventKind.HOLD_ALL and isinstance(event.cause, Hold):
-            self.fleet.add(event.cause)
-        elif kind is EventKind.RELEASE and isinstance(event.cause, Hold):
-            self.fleet.discard(event.cause)
-
-    def held(self) -> dict[str, set[Hold]]:
-        """Robots held by a hold of their own, with its reasons."""
-        return {rid: hs for rid, hs in self.robot.items() if hs}
-
-    def waiting_for_operator(self) -> list[str]:
-        """Robots whose link is back and that wait for the operator's confirmation: still
-        held for a lost link while it answers again (``link_resume: operator``)."""
-        return [rid for rid, hs in self.robot.items() if Hold.LINK_LOST in hs]
-
-    def summary(self) -> str:
-        """``2 held: R2 stale_pose, R3 link_lost; all held: overrun`` (empty: none)."""
-        parts = []
-        held = self.held()
-        if held:
-            parts.append(f"{len(held)} held: " + ", ".join(
-                f"{rid} {'+'.join(sorted(h.value for h in hs))}" for rid, hs in held.items()))
-        if self.fleet:
-            parts.append("all held: " + "+".join(sorted(h.value for h in self.fleet)))
-        return "; ".join(parts)
-
-
-class EventLog(Sink):
-    """Logs every event at its own level: holds and stops as warnings (or errors), the
-    rest as info, so an operator without ``--verbose`` still sees what stopped a robot."""
-
-    def __init__(self):
-        self.tty = sys.stderr.isatty()
-
-    def on_event(self, event: Event) -> None:
-        level = event.level if event.level in ("warning", "error") else "info"
-        if self.tty and level != "info":  # clear the progress line this one replaces
-            sys.stderr.write("\r\x1b[K")
-        if isinstance(event.kind, Hold) and level == "info":
-            level = "warning"
-        getattr(log, level)(event.kind.value, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
 
 
 @dataclass
@@ -131,11 +65,9 @@ class Progress(Sink):
     """At most one line a second on stderr (rewritten in place on a terminal): elapsed
     and remaining time, robots held and why, and the console's keys if there is one."""
 
-    def __init__(self, duration: float | None, holds: Holds | None = None,
-                 keys: Callable[[], str] | None = None, tty: bool | None = None,
+    def __init__(self, duration: float | None, keys: Callable[[], str] | None = None, tty: bool | None = None,
                  echo: Callable[[str, bool], None] | None = None, interval_s: float = 1.0):
         self.duration = duration
-        self.holds = holds
         self.keys = keys
         self.tty = sys.stderr.isatty() if tty is None else tty
         self.interval_s = interval_s
@@ -156,7 +88,7 @@ class Progress(Sink):
             text = f"t = {rec.t:6.1f} s"
         stopped = int(rec.stopped.sum())
         text += f"  moving {self.n - stopped}/{self.n}"
-        why = self.holds.summary() if self.holds else ""
+        why = rec.holds.summary()
         if why:
             text += f"  {why}"
         elif stopped:
