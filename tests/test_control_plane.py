@@ -120,22 +120,24 @@ def test_a_stop_with_any_payload_ends_a_realtime_run(sim8_path, payload, tmp_pat
 
 
 def test_a_stop_request_ends_the_run_before_its_next_tick(sim8_path, tmp_path):
-    """On a simulated clock, where 'at once' is exact: a stop asked for during tick 100 is
-    taken before tick 101, and the stop event (every link stopped and closed) is its last."""
+    """On a simulated clock, where 'at once' is exact: a stop given to the session's command
+    port during tick 100 is taken before tick 101, and the stop event (every link stopped
+    and closed) is its last."""
     from fleetctl.config import load_fleet
+    from fleetctl.operator import By, OperatorStop
     from fleetctl.reasons import Ending
 
-    loops = []
+    ports = []
 
     class StopAt(Sink):
         def on_tick(self, record):
             if record.tick == 100:
-                loops[0].request_stop(Ending(End.OPERATOR, "test"))
+                ports[0].stop(OperatorStop(By.ZENOH, "cmd/stop: test"))
 
     record = tmp_path / "run.mcap"
     result = run_fleet(load_fleet(sim8_path), dry_run=True, duration_s=60.0, sinks=[StopAt(), Recorder(record)],
-                       on_loop=loops.append, handle_signals=False)
-    assert result.ending == Ending(End.OPERATOR, "test") and result.ticks == 101
+                       on_loop=lambda loop: ports.append(loop.commands), handle_signals=False)
+    assert result.ending == Ending(End.OPERATOR, "zenoh cmd/stop: test") and result.ticks == 101
     rec = read_recording(record)
     assert rec.ticks == list(range(101))
     stop = rec.events[-1]
