@@ -25,7 +25,6 @@ from fleetctl_adapters.natnet.protocol import (
     MessageId,
     Version,
     split_header,
-    supported,
 )
 
 log = structlog.get_logger(__name__)
@@ -65,15 +64,6 @@ PROBE_VERSIONS: tuple[tuple[Version, str], ...] = (
 )
 #: Probe the first frames that fail, then one in PROBE_EVERY (probing costs ~9 decodes).
 PROBE_FIRST, PROBE_EVERY = 32, 64
-
-
-def version_label(version: tuple[int, ...]) -> str:
-    """The layout range a version belongs to, e.g. (4, 2) -> "4.1-4.x"."""
-    label = "unsupported"
-    for probe, name in PROBE_VERSIONS:
-        if tuple(version[:2]) >= tuple(probe[:2]):
-            label = name
-    return label if supported(tuple(version)) else "unsupported"
 
 
 class PacketDecoder:

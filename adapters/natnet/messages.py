@@ -60,14 +60,6 @@ class Response(NamedTuple):
             return None
         return self.payload.split(b"\0", 1)[0].decode("utf-8", "replace")
 
-    @property
-    def as_int(self) -> int | None:
-        return struct.unpack("<i", self.payload)[0] if len(self.payload) == 4 else None
-
-    @property
-    def as_float(self) -> float | None:
-        return struct.unpack("<f", self.payload)[0] if len(self.payload) == 4 else None
-
 
 class EchoResponse(NamedTuple):
     """NAT_ECHORESPONSE: the client's echoed time, the server's ticks at receipt."""

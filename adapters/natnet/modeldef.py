@@ -15,6 +15,7 @@ from typing import NamedTuple
 from fleetctl_adapters.natnet.layout import (
     I32,
     I32X2,
+    I32X3,
     XYZ,
     check_bytes,
     check_count,
@@ -24,7 +25,6 @@ from fleetctl_adapters.natnet.layout import (
 from fleetctl_adapters.natnet.protocol import DecodeError, MessageId, split_header
 
 _QUAT = struct.Struct("<4f")
-_I32X3 = struct.Struct("<iii")
 _FORCE_PLATE_NUMBERS = struct.Struct("<2f3f144f12f")  # width, length, origin, cal., corners
 
 
@@ -224,7 +224,7 @@ def _force_plate(d: bytes, off: int, end: int, v: tuple[int, int]) -> tuple[Anal
     (fp_id,) = I32.unpack_from(d, off)
     serial, off = read_cstring(d, off + 4, end)
     off += _FORCE_PLATE_NUMBERS.size
-    _, _, n = _I32X3.unpack_from(d, off)  # plate type, channel data type, count
+    _, _, n = I32X3.unpack_from(d, off)  # plate type, channel data type, count
     names, off = _names(d, off + 12, end, n)
     return AnalogDescription(fp_id, "", serial, names), off
 
@@ -233,7 +233,7 @@ def _device(d: bytes, off: int, end: int, v: tuple[int, int]) -> tuple[AnalogDes
     (dev_id,) = I32.unpack_from(d, off)
     name, off = read_cstring(d, off + 4, end)
     serial, off = read_cstring(d, off, end)
-    _, _, n = _I32X3.unpack_from(d, off)  # device type, channel data type, count
+    _, _, n = I32X3.unpack_from(d, off)  # device type, channel data type, count
     names, off = _names(d, off + 12, end, n)
     return AnalogDescription(dev_id, name, serial, names), off
 
@@ -247,7 +247,7 @@ def _camera(d: bytes, off: int, end: int, v: tuple[int, int]) -> tuple[CameraDes
 
 def _asset(d: bytes, off: int, end: int, v: tuple[int, int]) -> tuple[AssetDescription, int]:
     name, off = read_cstring(d, off, end)
-    asset_type, asset_id, n = _I32X3.unpack_from(d, off)
+    asset_type, asset_id, n = I32X3.unpack_from(d, off)
     off += 12
     check_count(n, off, end, 20, "asset rigid body")
     bodies = []
