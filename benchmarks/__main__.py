@@ -40,7 +40,7 @@ from fleetctl.config.scenarios import scenario_fleet  # noqa: E402
 from fleetctl.control import law as law_module  # noqa: E402
 from fleetctl.session import gate as gate_module  # noqa: E402
 from fleetctl.session.adapters import open_adapters  # noqa: E402
-from fleetctl.session.clock import MonotonicClock, SimClock  # noqa: E402
+from fleetctl.clock import MonotonicClock, SimClock  # noqa: E402
 from fleetctl.session.loop import ControlLoop  # noqa: E402
 from fleetctl.sinks.base import Sink  # noqa: E402
 

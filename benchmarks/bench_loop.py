@@ -23,7 +23,7 @@ import structlog
 
 from fleetctl.config.scenarios import ring_fleet
 from fleetctl.reasons import End, Ending
-from fleetctl.session.clock import MonotonicClock, SimClock
+from fleetctl.clock import MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.session.run import open_adapters
 from fleetctl.sinks.base import Sink

@@ -38,7 +38,7 @@ if str(ROOT) not in sys.path:
 
 from fleetctl.config import parse_fleet  # noqa: E402
 from fleetctl.session.adapters import open_adapters  # noqa: E402
-from fleetctl.session.clock import MonotonicClock  # noqa: E402
+from fleetctl.clock import MonotonicClock  # noqa: E402
 from fleetctl.session.loop import ControlLoop  # noqa: E402
 from fleetctl.sinks.base import Sink  # noqa: E402
 

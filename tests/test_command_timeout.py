@@ -12,7 +12,7 @@ from fleetctl.config import parse_fleet
 from fleetctl.control.kinematics import integrate_arc
 from fleetctl.errors import ConfigError
 from fleetctl.session.adapters import open_adapters
-from fleetctl.session.clock import SimClock
+from fleetctl.clock import SimClock
 from fleetctl.session.run import run_fleet
 
 MS = 1_000_000  # ns

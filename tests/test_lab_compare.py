@@ -55,7 +55,7 @@ def test_the_aria_link_model_holds_rounds_and_ramps_as_an_amigobot():
     import math
 
     from fleetctl.session.aria_model import ACCEL, DECEL, AriaModel, AriaModelLink
-    from fleetctl.session.clock import SimClock
+    from fleetctl.clock import SimClock
 
     class Wheels:
         capabilities = frozenset()

@@ -7,7 +7,7 @@ import numpy as np
 
 from fleetctl.config.scenarios import scenario_fleet
 from fleetctl.session.adapters import open_adapters
-from fleetctl.session.clock import SimClock
+from fleetctl.clock import SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame

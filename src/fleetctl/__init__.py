@@ -18,10 +18,10 @@ from typing import Any
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "fleetctl.session.adapters": ("ESTOP", "INITIAL_POSES_KEY", "AdapterContext", "PoseSource", "PoseSourceBase",
-                                  "RobotLink", "RobotLinkBase"),
+    "fleetctl.interfaces": ("ESTOP", "INITIAL_POSES_KEY", "AdapterContext", "PoseSource", "PoseSourceBase",
+                            "RobotLink", "RobotLinkBase"),
     "fleetctl.types": ("EMPTY_FRAME", "BodyArrays", "BodyPose", "PoseFrame", "RobotStatus"),
-    "fleetctl.session.clock": ("Clock", "MonotonicClock", "SimClock"),
+    "fleetctl.clock": ("Clock", "MonotonicClock", "SimClock"),
     "fleetctl.control.kinematics": ("integrate_arc",),
     "fleetctl.audit.recording": ("message_decoder",),
     "fleetctl.errors": ("AdapterError", "AdapterNotFound", "ClosedError", "ConfigError", "FleetError", "LinkError",

@@ -44,8 +44,8 @@ from fleetctl.control.kinematics import front_point, unicycle_command
 from fleetctl.control.law import ContainmentLaw
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
-from fleetctl.session.adapters import ESTOP
-from fleetctl.session.clock import MonotonicClock
+from fleetctl.interfaces import ESTOP
+from fleetctl.clock import MonotonicClock
 from fleetctl.session.gate import GateInput, SafetyGate
 from fleetctl.records import Event
 from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix

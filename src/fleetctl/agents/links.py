@@ -21,7 +21,7 @@ from fleetctl.registry import (
     load_adapter,
     validate_settings,
 )
-from fleetctl.session.adapters import AdapterContext, RobotLinkBase
+from fleetctl.interfaces import AdapterContext, RobotLinkBase
 from fleetctl.records import Event
 from fleetctl.types import RobotStatus
 

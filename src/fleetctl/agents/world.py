@@ -35,7 +35,7 @@ from fleetctl.agents.wire import FrameMsg, Keys, loads
 from fleetctl.config import Fleet
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.adapters import open_adapters
-from fleetctl.session.clock import MonotonicClock, SimClock
+from fleetctl.clock import MonotonicClock, SimClock
 from fleetctl.records import Event
 from fleetctl.sinks.telemetry import fleet_prefix
 from fleetctl.types import PoseFrame

@@ -103,8 +103,9 @@ def first_measured_poses(rec: Recording, s: Series) -> dict[str, tuple[float, fl
 def simulate_from(fleet, initial: dict, duration_s: float, link_model: bool = False) -> dict[str, np.ndarray]:
     """The fleet on the simulated adapters and clock from ``initial`` poses, ideal mocap;
     ``link_model``: robots driven as the ARIA link drives AmigoBots (session.aria_model)."""
-    from fleetctl.session.adapters import INITIAL_POSES_KEY, open_adapters
-    from fleetctl.session.clock import SimClock
+    from fleetctl.interfaces import INITIAL_POSES_KEY
+    from fleetctl.session.adapters import open_adapters
+    from fleetctl.clock import SimClock
     from fleetctl.session.loop import ControlLoop
 
     ideal = fleet.model_copy(update={

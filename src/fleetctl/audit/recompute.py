@@ -14,8 +14,8 @@ import numpy as np
 
 from fleetctl.audit.recording import Recording, RecordingError
 from fleetctl.errors import LinkError
-from fleetctl.session.adapters import ESTOP, PoseSourceBase, RobotLinkBase
-from fleetctl.session.clock import SimClock
+from fleetctl.interfaces import ESTOP, PoseSourceBase, RobotLinkBase
+from fleetctl.clock import SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.base import Sink

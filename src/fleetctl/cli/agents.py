@@ -50,7 +50,7 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, lockstep
     from fleetctl.agents.agent import Agent
     from fleetctl.agents.links import Faults, open_own_link, open_pose_source
     from fleetctl.agents.net import open_session
-    from fleetctl.session.clock import MonotonicClock
+    from fleetctl.clock import MonotonicClock
 
     if lockstep and not dry_run:
         raise click.UsageError("--lockstep paces a simulated world: it needs --dry-run")
@@ -111,7 +111,7 @@ def poses(fleet_path, connect) -> None:
     from fleetctl.agents.net import open_session
     from fleetctl.agents.wire import Keys
     from fleetctl.agents.world import PosePublisher
-    from fleetctl.session.clock import MonotonicClock
+    from fleetctl.clock import MonotonicClock
     from fleetctl.sinks.telemetry import fleet_prefix
 
     fleet, _ = load(fleet_path, None)

@@ -77,7 +77,7 @@ class Calibration:
 def probe(fleet_path: str, calibrate: bool, only: tuple[str, ...], wait_s: float) -> None:
     """What the lab answers: mocap bodies, robot links; with --calibrate, body offsets."""
     from fleetctl.session.adapters import open_adapters
-    from fleetctl.session.clock import MonotonicClock
+    from fleetctl.clock import MonotonicClock
 
     fleet, _ = load(fleet_path, None)
     unknown = [rid for rid in only if rid not in fleet.ids]

@@ -1,5 +1,6 @@
-"""The running session: the adapter interfaces, the clock, the loop, the safety gate,
-the preflight and :func:`run`, which puts them together."""
+"""The running session: opening the adapters, the loop, the safety gate, the preflight and
+:func:`run`, which puts them together (the adapter interfaces and the clocks are the base
+layer's: :mod:`fleetctl.interfaces`, :mod:`fleetctl.clock`)."""
 
 from fleetctl.session.run import RunAborted, RunResult, run, run_fleet, with_limits
 

@@ -37,8 +37,8 @@ from fleetctl.control.kinematics import front_point, unicycle_command
 from fleetctl.control.law import Broadcast, ContainmentLaw
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
-from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
-from fleetctl.session.clock import Clock
+from fleetctl.interfaces import ESTOP, PoseSource, RobotLink
+from fleetctl.clock import Clock
 from fleetctl.session.gate import GateInput, LinkStatuses, SafetyGate
 from fleetctl.session.statuses import StatusView
 from fleetctl.records import Event, TickRecord

@@ -17,9 +17,10 @@ import structlog
 from fleetctl.config import Fleet
 from fleetctl.errors import FleetError, PoseSourceError
 from fleetctl.reasons import End, Ending
-from fleetctl.session.adapters import INITIAL_POSES_KEY, PoseSource, open_adapters
+from fleetctl.interfaces import INITIAL_POSES_KEY, PoseSource
+from fleetctl.session.adapters import open_adapters
 from fleetctl.session.aria_model import aria_like
-from fleetctl.session.clock import Clock, SimClock
+from fleetctl.clock import Clock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.records import RunInfo, TickRecord
 from fleetctl.sinks.base import Sink

@@ -22,7 +22,7 @@ from fleetctl.control.analysis import Plan
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import open_adapters
-from fleetctl.session.clock import Clock, MonotonicClock, SimClock
+from fleetctl.clock import Clock, MonotonicClock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.session.preflight import check_limits, preflight
 from fleetctl.records import Event, RunInfo
