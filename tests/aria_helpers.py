@@ -12,10 +12,10 @@ from dataclasses import dataclass
 
 import pytest
 from conftest import wait_until
-from fleetctl_adapters.aria import AriaRobotLink
+from fleetctl_adapters.aria import AriaRobotLink, Dynamics
 
 from fleetctl import AdapterContext, MonotonicClock
-from tools.amigobot_emulator import AmigoBotEmulator, Dynamics
+from tools.amigobot_emulator import AmigoBotEmulator
 
 #: Short timeouts so fault tests finish quickly; the robot's own timing stays real.
 FAST = {

@@ -9,6 +9,7 @@ import pytest
 from fleetctl_adapters.aria import (
     AMIGO,
     AMIGO_SH,
+    Dynamics,
     OdometryTracker,
     model_for_subclass,
     parse_config,
@@ -17,7 +18,7 @@ from fleetctl_adapters.aria import (
 )
 from fleetctl_adapters.aria.odometry import wheel_velocities
 
-from tools.amigobot_emulator import PROFILES, Dynamics, RobotCore
+from tools.amigobot_emulator import PROFILES, RobotCore
 
 H = bytes.fromhex
 DOC_SIP = H(
@@ -110,9 +111,8 @@ def test_config_packet_fields_in_the_documented_order():
     cfg = parse_config(payload)
     assert (cfg.robot_type, cfg.subtype, cfg.name) == ("Pioneer", "amigo", "Cfg")
     assert (cfg.trans_vel_top_mm_s, cfg.rot_vel_top_deg_s) == (500, 120)
-    # TOP accelerations: the emulator's FLASH TOPs where it models them, else its accelerations.
-    acc_top, rot_acc_top = getattr(dyn, "accel_top", dyn.accel), getattr(dyn, "rot_accel_top", dyn.rot_accel)
-    assert (cfg.trans_acc_top_mm_s2, cfg.rot_acc_top_deg_s2) == (round(acc_top * 1000), round(math.degrees(rot_acc_top)))
+    # TOP accelerations: the drive's FLASH TOPs (1000 mm/s², 300 deg/s² unless its ramps are steeper)
+    assert (cfg.trans_acc_top_mm_s2, cfg.rot_acc_top_deg_s2) == (1000, 300)
     assert cfg.sip_cycle_ms == 100 and cfg.watchdog_ms == 1500
     cut = payload.index(b"Cfg\0") + 5  # through the SIP cycle byte: no WATCHDOG
     assert parse_config(payload[:cut]).watchdog_ms is None

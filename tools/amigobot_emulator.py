@@ -4,7 +4,8 @@ Each emulated robot listens on its own TCP port (8101, 8102, ... as MobileSim do
 port 0 picks a free one) or owns a pseudo-terminal whose slave path a driver opens
 as a serial port. It answers the SYNC handshake with ``amigo`` or ``amigo-sh``
 strings, streams SIPs every 100 ms once OPEN, integrates unicycle motion under the
-AmigoBot's speed and acceleration limits, drops bad-checksum packets, stops the
+AmigoBot's speed and acceleration limits (the ARIA adapter's model of the drive,
+``fleetctl_adapters.aria.model``), drops bad-checksum packets, stops the
 drive after 2 s without a command (and resumes the last setpoints on the next
 one), handles CLOSE and new clients, and injects faults on demand.
 
@@ -14,6 +15,8 @@ HEAD, DHEAD) are logged but not executed; no sonar readings are simulated.
 
 The protocol code here is written from docs/aria-protocol.md on its own, not taken
 from the driver, so tests that run the driver against it check one against the other.
+The drive's dynamics are not protocol: they are the one model the ARIA adapter describes
+its robots with, so the preflight predicts what this emulator (and MobileSim) does.
 
 Python::
 
@@ -47,6 +50,8 @@ import tty
 from collections import deque
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+
+from fleetctl_adapters.aria.model import DYNAMICS, Dynamics
 
 # --- wire format (aria-protocol.md §1) -------------------------------------------------
 
@@ -153,30 +158,6 @@ class Deframer:
 
 
 @dataclass(frozen=True)
-class Dynamics:
-    """Drive limits, SI: m/s, rad/s, m/s², rad/s². Defaults: MobileSim's amigo model."""
-
-    max_v: float = 0.5
-    max_w: float = 0.87
-    accel: float = 0.3
-    decel: float = 0.75
-    rot_accel: float = 0.87
-    rot_decel: float = 2.5
-    estop_decel: float = 2.0  # E_STOP overrides the normal deceleration
-    estop_rot_decel: float = 6.0
-    # FLASH TOP (de)acceleration limits reported in the CONFIGpac: ARIA caps every
-    # SETA/SETRA (and its own decelerations) at them, so they must cover the decels.
-    # Never below the working values (raised to them if set lower).
-    accel_top: float = 1.0  # 1000 mm/s²
-    rot_accel_top: float = math.radians(300.0)  # 300 deg/s²
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "accel_top", max(self.accel_top, self.accel, self.decel))
-        object.__setattr__(self, "rot_accel_top",
-                           max(self.rot_accel_top, self.rot_accel, self.rot_decel))
-
-
-@dataclass(frozen=True)
 class Profile:
     """What differs between the two AmigoBot firmwares (aria-protocol.md, intro and §4)."""
 
@@ -188,8 +169,8 @@ class Profile:
 
 
 PROFILES = {
-    "amigo": Profile("amigo", 0.5083, 0.6154, False, Dynamics()),
-    "amigo-sh": Profile("amigo-sh", 1.0, 1.0, True, Dynamics(max_v=0.75)),
+    "amigo": Profile("amigo", 0.5083, 0.6154, False, DYNAMICS["amigo"]),
+    "amigo-sh": Profile("amigo-sh", 1.0, 1.0, True, DYNAMICS["amigo-sh"]),
 }
 #: Wheel track implied by DiffConvFactor 0.011 (rad/s per mm/s of half the difference).
 TRACK_M = 2.0 / 0.011 / 1000.0
@@ -204,15 +185,6 @@ class ReceivedCommand:
     number: int
     name: str
     arg: int | str | None
-
-
-def _approach(value: float, target: float, up: float, down: float, dt: float) -> float:
-    """Move ``value`` toward ``target``: at ``up`` when speeding up, ``down`` when slowing."""
-    speeding_up = abs(target) > abs(value) and value * target >= 0
-    step = (up if speeding_up else down) * dt
-    if abs(target - value) <= step:
-        return target
-    return value + math.copysign(step, target - value)
 
 
 def _wrap(theta: float) -> float:
@@ -257,9 +229,8 @@ class RobotCore:
 
     def _reset_limits(self) -> None:
         """SETV/SETA and friends revert to the FLASH defaults at CLOSE."""
-        d = self.dyn
-        self.v_lim, self.w_lim = d.max_v, d.max_w
-        self.accel, self.decel, self.rot_accel, self.rot_decel = d.accel, d.decel, d.rot_accel, d.rot_decel
+        self.v_lim, self.w_lim = self.dyn.max_v, self.dyn.max_w
+        self.ramps = self.dyn  # SETA / SETRA change these ramps
 
     # -- packets in ----------------------------------------------------------------
 
@@ -344,17 +315,16 @@ class RobotCore:
 
     def _setting_or_motion(self, number: int, value: int) -> None:
         d = self.dyn
-        if number == 5:  # SETA: + accel, - decel, mm/s²
-            # the firmware clips to the FLASH TOP values
+        if number == 5:  # SETA: + accel, - decel, mm/s² (the firmware caps them at the TOP values)
             if value > 0:
-                self.accel = min(value / 1000.0, d.accel_top)
+                self.ramps = self.ramps.with_ramps(accel=value / 1000.0)
             elif value < 0:
-                self.decel = min(-value / 1000.0, d.accel_top)
+                self.ramps = self.ramps.with_ramps(decel=-value / 1000.0)
         elif number == 23:  # SETRA, deg/s²
             if value > 0:
-                self.rot_accel = min(math.radians(value), d.rot_accel_top)
+                self.ramps = self.ramps.with_ramps(rot_accel=math.radians(value))
             elif value < 0:
-                self.rot_decel = min(math.radians(-value), d.rot_accel_top)
+                self.ramps = self.ramps.with_ramps(rot_decel=math.radians(-value))
         elif number == 6:
             self.v_lim = min(d.max_v, abs(value) / 1000.0)
         elif number == 10:
@@ -400,13 +370,11 @@ class RobotCore:
     def _slice(self, dt: float) -> None:
         v_t, w_t = self._targets()
         if self.estop_latched:
-            self.v = _approach(self.v, 0.0, 0.0, self.dyn.estop_decel, dt)
-            self.w = _approach(self.w, 0.0, 0.0, self.dyn.estop_rot_decel, dt)
+            self.v, self.w = self.dyn.halt((self.v, self.w), dt)
             if self.v == 0.0 and self.w == 0.0:
                 self.estop_latched = False
         else:
-            self.v = _approach(self.v, v_t, self.accel, self.decel, dt)
-            self.w = _approach(self.w, w_t, self.rot_accel, self.rot_decel, dt)
+            self.v, self.w = self.ramps.follow((self.v, self.w), (v_t, w_t), dt)
         v, w = self._body_speeds()
         x, y, th = self.pose
         if abs(w) < 1e-9:
@@ -486,8 +454,9 @@ class RobotCore:
         data += bytes([self.sip_cycle_ms, 0, 0]) + i(0, 1) + b"\0"  # SIP ms, HOSTBAUD, AUX1BAUD; gripper, front sonar; rear
         data += i(115, 0, self.watchdog_s * 1000) + b"\0"  # LOWBATTERY dV, REVCOUNT, WATCHDOG ms; NORMALMPACS
         data += i(0, 0, 0, 0)  # STALLVAL, STALLCOUNT, JOYVEL, JOYRVEL
-        data += i(deg(self.w_lim), self.v_lim * 1000, deg(self.rot_accel), deg(self.rot_decel), 0, 0, 0)
-        data += i(self.accel * 1000, self.decel * 1000, 0, 0, 0)
+        r = self.ramps
+        data += i(deg(self.w_lim), self.v_lim * 1000, deg(r.rot_accel), deg(r.rot_decel), 0, 0, 0)
+        data += i(r.accel * 1000, r.decel * 1000, 0, 0, 0)
         data += bytes(5) + b"\0" + i(0) + bytes(2) + i(0, 0) + s("E.0") + i(0, 0)
         return wire_frame(data)
 

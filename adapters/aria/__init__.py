@@ -2,10 +2,12 @@
 ARIA client-server protocol, through any pyserial URL (serial port or ``socket://``).
 
 Registered as the ``aria`` robot link. The packet API (framing, checksum, receiver,
-SIP decoding) is exported too, for tools and tests.
+SIP decoding) and the AmigoBot's drive (:class:`Dynamics`, the one model of its motion)
+are exported too, for tools and tests.
 """
 
 from fleetctl_adapters.aria.link import AriaRobotLink
+from fleetctl_adapters.aria.model import DYNAMICS, Dynamics
 from fleetctl_adapters.aria.odometry import OdometryTracker
 from fleetctl_adapters.aria.packet import (
     Command,
@@ -36,10 +38,12 @@ from fleetctl_adapters.aria.units import AMIGO, AMIGO_SH, RobotModel, model_for_
 __all__ = [
     "AMIGO",
     "AMIGO_SH",
+    "DYNAMICS",
     "AriaRobotLink",
     "AriaSettings",
     "Command",
     "CommandRefused",
+    "Dynamics",
     "Identity",
     "LinkCounters",
     "OdometryTracker",
