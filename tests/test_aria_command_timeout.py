@@ -94,7 +94,7 @@ def test_the_default_is_three_periods_of_the_slower_of_the_loop_and_the_link(lab
     fleet = load_fleet(lab4_path)  # 100 Hz loop, 20 Hz link
     lk = AriaRobotLink(Robot("R1", "socket://127.0.0.1:9"), fleet.robot_link.settings,
                        AdapterContext(fleet=fleet, clock=MonotonicClock()))
-    assert lk.command_timeout_s == pytest.approx(0.15)
+    assert lk.describe().command_timeout_s == pytest.approx(0.15)
     lk.close()
 
 

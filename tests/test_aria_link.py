@@ -234,6 +234,24 @@ def test_a_command_beyond_the_limits_is_refused_loudly_and_the_robot_stopped(emu
     assert emu.wait_for(lambda e: e.commanded() == pytest.approx((0.1, 0.0), abs=1e-9), CEILING_S)
 
 
+def test_the_robot_drives_as_the_link_describes_it(emulator, link):
+    """What describe() says is what reached the robot: the resolution VEL and RVEL carry,
+    and the ramps after the SETA / SETRA the settings sent (before connecting as after)."""
+    emu = emulator("amigo-sh", "Ramps")
+    lk = link(emu, settings={"trans_accel": 0.5, "trans_decel": 0.9, "rot_accel": 1.2, "rot_decel": 2.0})
+    before = lk.describe()
+    lk.connect()  # returns once a SIP shows the motors on: the settings' SETA / SETRA went first
+    after = lk.describe()
+    assert after.motion == emu.core.ramps and before.motion.follow((0, 0), (1, 1), 1) == after.motion.follow(
+        (0, 0), (1, 1), 1)
+    assert (after.motion.accel, after.motion.decel, after.motion.rot_accel) == (0.5, 0.9, math.radians(69))
+    assert after.motion.max_v == 0.75  # the robot said it is an amigo-sh
+    dv, dw = after.resolution
+    lk.send(0.1234, 0.5)
+    wire = (round(0.1234 / dv) * dv, round(0.5 / dw) * dw)
+    assert emu.wait_for(lambda e: e.commanded() == pytest.approx(wire, abs=1e-12), CEILING_S)
+
+
 def test_capabilities_are_declared_and_each_is_a_method():
     assert AriaRobotLink.capabilities == frozenset({"estop"})
     for name in AriaRobotLink.capabilities:

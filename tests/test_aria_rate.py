@@ -6,8 +6,8 @@ from __future__ import annotations
 import time
 
 import pytest
-from fleetctl_adapters.aria.link import SETPOINT_BYTES
 from fleetctl_adapters.aria.ratelimit import (
+    SETPOINT_BYTES,
     ByteBudget,
     RateMeter,
     command_budget_bytes_per_s,
@@ -55,7 +55,7 @@ def test_100_hz_on_a_9600_baud_link_is_cut_to_what_the_link_carries(emulator, li
     with capture_logs() as logs:
         lk = link(emu, settings={"command_rate_hz": 100, "baud": 9600})
         lk.connect()
-        assert lk.capacity_hz == pytest.approx(AMIGO_CAPACITY_HZ)
+        assert lk.describe().capacity_hz == pytest.approx(AMIGO_CAPACITY_HZ)
         t0 = time.monotonic()
         calls = _saturate(lk, 1.0)
         t1 = time.monotonic()
@@ -93,5 +93,5 @@ def test_a_fast_link_carries_more(emulator, link):
         lk = link(emu, settings={"baud": 115200, "command_rate_hz": 50})
         lk.connect()
     # 11520 bytes/s x 0.75 - 33 x 10 for SIPs = 8310 bytes/s = 461 setpoints/s
-    assert lk.capacity_hz == pytest.approx((11520 * 0.75 - 330) / 18)
+    assert lk.describe().capacity_hz == pytest.approx((11520 * 0.75 - 330) / 18)
     assert _events(logs, "aria.link_saturated") == []

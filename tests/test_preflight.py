@@ -49,6 +49,23 @@ def test_safe_fleet_passes(lab4_path):
     assert verdict.safe and verdict.findings == []
 
 
+def test_the_preflight_drives_the_robots_as_their_links_describe_themselves(lab4_path):
+    """A lab fleet's ARIA links say they write 20 setpoints/s in whole mm/s and deg/s to
+    robots that ramp; simulated links say nothing of the kind. Robots that reach each
+    command late saturate longer than ideal ones following the same law."""
+    from fleetctl.session.adapters import describe_links
+
+    lab = parse_fleet(lab4_path.read_text())[0]
+    ideal = lab.model_copy(update={"robot_link": lab.robot_link.model_copy(update={"kind": "sim", "settings": {}})})
+    said = describe_links(lab)
+    assert sorted(said) == ["R1", "R2", "R3", "R4"]
+    assert all(d.command_rate_hz == 20 and d.motion is not None and d.changes_commands for d in said.values())
+    assert all(not d.changes_commands and d.command_timeout_s == 0.03 for d in describe_links(ideal).values())
+    ramped, exact = simulate(lab, duration_s=5).verdict, simulate(ideal, duration_s=5).verdict
+    assert all(ramped.saturated_longest_s[r] >= exact.saturated_longest_s[r] for r in said)
+    assert ramped.saturated_longest_s["R1"] > exact.saturated_longest_s["R1"] + 0.5
+
+
 def test_check_simulate_reports_unsafe(colliding):
     result = CliRunner().invoke(main, ["check", "--fleet", str(colliding), "--simulate"])
     assert result.exit_code == EXIT_REFUSED

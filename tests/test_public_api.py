@@ -49,3 +49,21 @@ def test_adapters_are_found_by_entry_point_and_unknown_names_list_the_known():
     assert load_adapter(POSE_SOURCE_GROUP, "sim").__name__ == "SimPoseSource"
     with pytest.raises(AdapterNotFound, match="known: .*sim"):
         load_adapter(ROBOT_LINK_GROUP, "carrier-pigeon")
+
+
+def test_a_link_with_nothing_special_describes_itself_so():
+    """RobotLinkBase's describe(): no rate, resolution or motion, so a simulation leaves
+    its robot ideal; the interface requires describe() of every link."""
+    from fleetctl import LinkDescription, RobotLink, RobotLinkBase
+
+    class Plain(RobotLinkBase):
+        def _send(self, v, w):
+            pass
+
+    said = Plain("R1").describe()
+    assert said == LinkDescription() and not said.changes_commands
+    assert isinstance(Plain("R1"), RobotLink)
+    assert not isinstance(type("NoDescribe", (), {"robot_id": "R1", "capabilities": frozenset(),
+                                                  **{m: lambda self: None for m in
+                                                     ("connect", "send", "stop", "estop", "status", "close")}})(),
+                          RobotLink)

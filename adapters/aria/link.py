@@ -16,17 +16,16 @@ from dataclasses import asdict
 from typing import Any
 
 import structlog
-from fleetctl_adapters.aria.odometry import (
-    OdometryTracker,
-    compose,
-    inverse,
-    wheel_velocities,
-)
+from fleetctl_adapters.aria.model import DYNAMICS, Dynamics
+from fleetctl_adapters.aria.odometry import OdometryTracker
 from fleetctl_adapters.aria.packet import RESET_TYPES, Command, command
 from fleetctl_adapters.aria.ratelimit import (
+    SETPOINT_BYTES,
     ByteBudget,
     RateMeter,
-    command_budget_bytes_per_s,
+    SaturationWarning,
+    setpoint_budget,
+    sip_bytes_per_s,
 )
 from fleetctl_adapters.aria.refusal import (
     V_TOLERANCE,
@@ -35,30 +34,27 @@ from fleetctl_adapters.aria.refusal import (
     LinkCounters,
     summary,
 )
+from fleetctl_adapters.aria.reported import Reported
 from fleetctl_adapters.aria.session import (
+    CLOSE_FRAME,
     Cancelled,
     Session,
     close_session,
+    keepalive_for,
+    link_limits,
     open_session,
+    robot_limits,
+    session_totals,
 )
 from fleetctl_adapters.aria.settings import AriaSettings
 from fleetctl_adapters.aria.sip import Sip, is_sip, parse_sip
-from fleetctl_adapters.aria.units import AMIGO_SH, RobotModel, rvel_deg_s, vel_mm_s
+from fleetctl_adapters.aria.units import AMIGO_SH, COMMAND_RESOLUTION, RobotModel, rvel_deg_s, vel_mm_s
 
-from fleetctl import AdapterContext, LinkError, RobotLinkBase, RobotStatus
+from fleetctl import AdapterContext, LinkDescription, LinkError, RobotLinkBase, RobotStatus
 
 log = structlog.get_logger(__name__)
 
-#: Bytes of one full setpoint: a VEL and an RVEL frame (9 bytes each).
-SETPOINT_BYTES = 18
 _STOP_FRAMES = command(Command.VEL, 0) + command(Command.RVEL, 0)
-#: Sonar readings assumed per SIP for the byte budget when the sonar is on (3 bytes each).
-_SONAR_READINGS_PER_SIP = 3
-def sip_bytes_per_s(model: RobotModel, sonar: bool, sip_period_s: float = 0.1) -> float:
-    """Bytes/s of the robot's SIP stream."""
-    per_sip = model.sip_frame_bytes + (3 * _SONAR_READINGS_PER_SIP if sonar else 0)
-    return per_sip / sip_period_s
-
 
 
 class AriaRobotLink(RobotLinkBase):
@@ -78,7 +74,7 @@ class AriaRobotLink(RobotLinkBase):
         super().__init__(str(robot.id))
         self.settings = settings if isinstance(settings, AriaSettings) else AriaSettings.model_validate(settings or {})
         self.url = str(robot.link)
-        self._robot_limits = _robot_limits(robot, context)
+        self._robot_limits = robot_limits(robot, context)
         self._context = context
         self._log = log.bind(robot=self.robot_id)
         self.counters = LinkCounters()
@@ -95,9 +91,9 @@ class AriaRobotLink(RobotLinkBase):
         self._keepalive_s = self.settings.keepalive_s
         self._last_send = -math.inf  # monotonic s of the newest send()
         self._command_timeout_s = self.settings.command_timeout(getattr(getattr(context, "fleet", None), "rate_hz", None))
-        self._warned: set[str] = set()
+        self._saturated = SaturationWarning(self._log, self.settings.baud, self.settings.command_rate_hz)
         self._rx_totals: dict[str, int] = {}
-        self._reset_status()
+        self._reported = Reported()
         self._budget = self._make_budget(AMIGO_SH, 0.1)  # until the robot says what it is
 
     # -- RobotLinkBase hooks ------------------------------------------------------
@@ -113,7 +109,7 @@ class AriaRobotLink(RobotLinkBase):
     def _send(self, v: float, w: float) -> None:
         """Carry (v, w) as is, rounded to VEL's 1 mm/s and RVEL's 1 deg/s; refuse,
         and stop the robot, a command beyond its limits (:class:`CommandRefused`)."""
-        v_max, w_max = self._limits()
+        v_max, w_max = link_limits(self._session, self._robot_limits)
         if not (abs(v) <= v_max + V_TOLERANCE and abs(w) <= w_max + W_TOLERANCE):  # NaN fails too
             self.counters.refused += 1
             self._log.warning("aria.command_refused", v=v, w=w, v_max=v_max, w_max=w_max)
@@ -129,8 +125,8 @@ class AriaRobotLink(RobotLinkBase):
             self._last_send = now
         if changed:
             rate = self._setpoint_rate.mark(now)
-            if rate > self.capacity_hz * 1.1 + 1:
-                self._warn_saturated(requested_hz=rate)
+            if rate > self._capacity_hz() * 1.1 + 1:
+                self._saturated(rate, self._capacity_hz())
 
     def _stop(self) -> None:
         self._write_now(_STOP_FRAMES, (0, 0))
@@ -145,20 +141,8 @@ class AriaRobotLink(RobotLinkBase):
         counters = self.link_counters()  # before the state lock, which it takes
         now = time.monotonic()
         with self._state_lock:
-            age = now - self._last_sip_t if self._last_sip_t is not None else math.inf
             up = self._session is not None and not self.closed
-            return RobotStatus(
-                connected=up and not self._lost and age <= self.settings.sip_timeout_s,
-                lost=self._lost,
-                link_age_s=age,
-                odometry=self._odometry,
-                wheel_velocities=self._wheels,
-                battery_v=self._battery_v,
-                stalled=self._stalled,
-                motors_enabled=self._motors_enabled,
-                detail=f"{self._detail}; {summary(counters)}",
-                counters=counters,
-            )
+            return self._reported.status(now, up, self.settings.sip_timeout_s, summary(counters), counters)
 
     def _close(self) -> None:
         self._closing.set()
@@ -169,7 +153,7 @@ class AriaRobotLink(RobotLinkBase):
                 self._log.warning("aria.io_thread_stuck", timeout_s=self.settings.close_timeout_s)
         with self._state_lock:
             session, self._session = self._session, None
-            self._detail = "closed"
+            self._reported.detail = "closed"
         if session is not None:
             close_session(session)
             self._retire(session)
@@ -177,13 +161,21 @@ class AriaRobotLink(RobotLinkBase):
 
     # -- public extras ------------------------------------------------------------
 
-    @property
-    def command_timeout_s(self) -> float:
-        """s without a send after which the I/O thread stops the robot."""
-        return self._command_timeout_s
+    def describe(self) -> LinkDescription:
+        """Setpoints at ``command_rate_hz`` (of the ``capacity_hz`` the byte budget carries), in
+        VEL's whole mm/s and RVEL's whole deg/s, followed on the AmigoBot's ramps."""
+        return LinkDescription(capacity_hz=self._capacity_hz(), command_rate_hz=self.settings.command_rate_hz,
+                               command_timeout_s=self._command_timeout_s, resolution=COMMAND_RESOLUTION,
+                               motion=self._dynamics())
 
-    @property
-    def capacity_hz(self) -> float:
+    def _dynamics(self) -> Dynamics:
+        """The robot's drive after the SETA / SETRA the settings send; before a session
+        says which AmigoBot it is, amigo's (amigo-sh differs only in its top speed)."""
+        session, s = self._session, self.settings
+        drive = DYNAMICS.get(session.model.subclass if session is not None else s.model, DYNAMICS["amigo"])
+        return drive.with_ramps(s.trans_accel, s.trans_decel, s.rot_accel, s.rot_decel)
+
+    def _capacity_hz(self) -> float:
         """Full setpoints (VEL + RVEL) per second the link's byte budget carries."""
         return self._budget.rate / SETPOINT_BYTES
 
@@ -200,24 +192,15 @@ class AriaRobotLink(RobotLinkBase):
             totals = dict(self._rx_totals)
             session = self._session
         if session is not None:
-            for k, v in self._session_totals(session).items():
+            for k, v in session_totals(session).items():
                 totals[k] = totals.get(k, 0) + v
         out.update(totals)
-        return out
-
-    @staticmethod
-    def _session_totals(session: Session) -> dict[str, int]:
-        stats = session.stream.receiver.stats
-        out = {"frames" if k == "packets" else k: v for k, v in asdict(stats).items()}
-        out["false_headers"] = stats.false_headers
-        out["bytes_written"] = session.port.bytes_written
-        out["bytes_read"] = session.port.bytes_read
         return out
 
     def _retire(self, session: Session) -> None:
         """Fold a finished session's receiver counters into the link's totals."""
         with self._state_lock:
-            for k, v in self._session_totals(session).items():
+            for k, v in session_totals(session).items():
                 self._rx_totals[k] = self._rx_totals.get(k, 0) + v
 
     # -- the I/O thread -----------------------------------------------------------
@@ -251,7 +234,7 @@ class AriaRobotLink(RobotLinkBase):
             self._handle(payload, time.monotonic())
         now = time.monotonic()
         with self._state_lock:
-            last = self._last_sip_t
+            last = self._reported.last_sip_t
         if last is not None and now - last > self.settings.sip_timeout_s:
             raise LinkError(f"no SIP for {now - last:.2f} s", self.robot_id)
         self._expire(session, now)
@@ -351,32 +334,18 @@ class AriaRobotLink(RobotLinkBase):
     def _start_session(self, session: Session, now: float) -> None:
         self._budget = self._make_budget(session.model, session.sip_period_s)
         self._check_command_rate()
-        self._keepalive_s = self._keepalive_for(session)
-        tracker = OdometryTracker(session.model)
-        first = tracker.update(session.first_sip)
+        self._keepalive_s = keepalive_for(session, self.settings)
         with self._state_lock:
-            # After a reconnect the odometry continues from the last pose reported
-            # (motion during the outage is not counted), whatever the robot's counters did.
-            last = self._odometry
-            self._odom_base = (0.0, 0.0, 0.0) if last is None else compose(last, inverse(first))
-            self._tracker = tracker
             self._setpoint = (0.0, 0.0)
             self._sent, self._last_write, self._next_write = (0, 0), now, now
-            self._lost = False
             self._session = session
-            self._detail = f"{session.model.subclass} {session.identity.name!r} at {self.url}"
-        self._take_sip(session.first_sip, now, pose=first)
+            detail = f"{session.model.subclass} {session.identity.name!r} at {self.url}"
+            self._reported.start(OdometryTracker(session.model), session.first_sip, now, detail)
+        self.counters.sips += 1
 
-    def _take_sip(self, sip: Sip, now: float, pose: tuple[float, float, float] | None = None) -> None:
+    def _take_sip(self, sip: Sip, now: float) -> None:
         with self._state_lock:
-            tracker = self._tracker
-            model = tracker.model
-            self._odometry = compose(self._odom_base, pose if pose is not None else tracker.update(sip))
-            self._wheels = wheel_velocities(sip, model)
-            self._battery_v = sip.battery_dv / 10.0
-            self._stalled = sip.left_stalled or sip.right_stalled
-            self._motors_enabled = sip.motors_enabled
-            self._last_sip_t = now
+            self._reported.take(sip, now)
         self.counters.sips += 1
 
     def _lose(self, session: Session, exc: LinkError) -> None:
@@ -385,13 +354,11 @@ class AriaRobotLink(RobotLinkBase):
         self._log.warning("aria.link_lost", error=str(exc))
         with self._state_lock:
             self._session = None
-            self._lost = True
             self._setpoint = (0.0, 0.0)
-            self._wheels, self._motors_enabled = None, False  # unknown now; odometry stays the last known
-            self._detail = f"lost: {exc}; reconnecting" if self.settings.reconnect else f"lost: {exc}"
+            self._reported.lose(f"lost: {exc}; reconnecting" if self.settings.reconnect else f"lost: {exc}")
         try:
             # The robot may still hear us: stop it and CLOSE so the next session syncs cleanly.
-            session.port.write(_STOP_FRAMES + CLOSE_ON_LOSS)
+            session.port.write(_STOP_FRAMES + CLOSE_FRAME)
         except LinkError:
             pass  # the link is what failed; the robot's watchdog stops it within 2 s
         session.port.close()
@@ -405,7 +372,7 @@ class AriaRobotLink(RobotLinkBase):
         except LinkError as exc:
             self._log.info("aria.reconnect_failed", error=str(exc))
             with self._state_lock:
-                self._detail = f"lost: {exc}; reconnecting"
+                self._reported.detail = f"lost: {exc}; reconnecting"
             return False
         if self._closing.is_set():
             close_session(session)
@@ -417,77 +384,16 @@ class AriaRobotLink(RobotLinkBase):
 
     # -- helpers ------------------------------------------------------------------
 
-    def _reset_status(self) -> None:
-        self._lost = False
-        self._last_sip_t: float | None = None
-        self._odometry: tuple[float, float, float] | None = None
-        self._odom_base = (0.0, 0.0, 0.0)
-        self._tracker: OdometryTracker | None = None
-        self._wheels: tuple[float, float] | None = None
-        self._battery_v: float | None = None
-        self._stalled = False
-        self._motors_enabled = False
-        self._detail = "not connected"
-
-    def _limits(self) -> tuple[float, float]:
-        session = self._session
-        if session is not None:
-            return session.v_max, session.w_max
-        v_cap, w_cap = self._robot_limits
-        v = AMIGO_SH.abs_max_trans_mm_s / 1000.0
-        w = math.radians(AMIGO_SH.abs_max_rot_deg_s)
-        return min(v, v_cap or math.inf), min(w, w_cap or math.inf)
-
-    def _keepalive_for(self, session: Session) -> float:
-        """keepalive_s, tightened to a third of the watchdog the robot reports in its CONFIGpac."""
-        watchdog_ms = session.config.watchdog_ms if session.config else None
-        if watchdog_ms and watchdog_ms > 0 and self.settings.keepalive_s > watchdog_ms / 3000.0:
-            self._log.info("aria.keepalive_tightened", watchdog_ms=watchdog_ms, keepalive_s=watchdog_ms / 3000.0)
-            return watchdog_ms / 3000.0
-        return self.settings.keepalive_s
-
     def _make_budget(self, model: RobotModel, sip_period_s: float) -> ByteBudget:
-        sips = sip_bytes_per_s(model, self.settings.sonar, sip_period_s)
-        rate = command_budget_bytes_per_s(self.settings.baud, self.settings.link_utilization, sips)
-        return ByteBudget(rate, burst=2 * SETPOINT_BYTES, now=time.monotonic())
+        sips = sip_bytes_per_s(model.sip_frame_bytes, self.settings.sonar, sip_period_s)
+        return setpoint_budget(self.settings.baud, self.settings.link_utilization, sips, time.monotonic())
 
     def _check_command_rate(self) -> None:
-        if self.settings.command_rate_hz > self.capacity_hz:
-            self._warn_saturated(requested_hz=self.settings.command_rate_hz)
+        if self.settings.command_rate_hz > self._capacity_hz():
+            self._saturated(self.settings.command_rate_hz, self._capacity_hz())
 
-    def _warn_saturated(self, requested_hz: float) -> None:
-        self._warn_once(
-            "saturated",
-            "aria.link_saturated",
-            requested_hz=round(requested_hz, 1),
-            capacity_hz=round(self.capacity_hz, 1),
-            baud=self.settings.baud,
-            detail=_SATURATED_ADVICE if requested_hz == self.settings.command_rate_hz else _FAST_LOOP_ADVICE,
-        )
-
-    def _warn_once(self, key: str, event: str, **kw: Any) -> None:
-        if key not in self._warned:
-            self._warned.add(key)
-            self._log.warning(event, **kw)
-
-
-CLOSE_ON_LOSS = command(Command.CLOSE, 1)
-_SATURATED_ADVICE = ("robot_link.settings.command_rate_hz is above what this baud rate carries: lower it to "
-                     "the capacity (or raise baud where the robot allows)")
-_FAST_LOOP_ADVICE = ("the loop changes setpoints faster than the link carries; the newest is written at "
-                     "command_rate_hz and older ones are replaced, not queued: nothing to change unless the "
-                     "robots lag (then lower rate_hz)")
 
 
 def _wire(setpoint: tuple[float, float]) -> tuple[int, int]:
     """(VEL mm/s, RVEL deg/s) that carry ``setpoint``."""
     return vel_mm_s(setpoint[0]), rvel_deg_s(setpoint[1])
-
-
-def _robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:
-    """(v_max m/s, w_max rad/s) of the robot, falling back on the fleet's limits when
-    the context carries a fleet config (``fleet.limit(robot, name)``)."""
-    limit = getattr(getattr(context, "fleet", None), "limit", None)
-    if callable(limit):
-        return limit(robot, "v_max"), limit(robot, "w_max")
-    return getattr(robot, "v_max", None), getattr(robot, "w_max", None)

@@ -61,3 +61,43 @@ class RateMeter:
         while self._times and now - self._times[0] > self.window_s:
             self._times.popleft()
         return len(self._times) / self.window_s
+
+
+#: Bytes of one full setpoint: a VEL and an RVEL frame (9 bytes each).
+SETPOINT_BYTES = 18
+#: Sonar readings assumed per SIP for the byte budget when the sonar is on (3 bytes each).
+SONAR_READINGS_PER_SIP = 3
+
+
+def sip_bytes_per_s(sip_frame_bytes: int, sonar: bool, sip_period_s: float = 0.1) -> float:
+    """Bytes/s of the robot's SIP stream (frames of ``sip_frame_bytes`` without sonar)."""
+    return (sip_frame_bytes + (3 * SONAR_READINGS_PER_SIP if sonar else 0)) / sip_period_s
+
+
+def setpoint_budget(baud: int, utilization: float, sip_bytes: float, now: float) -> ByteBudget:
+    """The link's write budget: what ``baud`` carries beside the SIPs, two setpoints of burst."""
+    return ByteBudget(command_budget_bytes_per_s(baud, utilization, sip_bytes), burst=2 * SETPOINT_BYTES, now=now)
+
+
+_SATURATED_ADVICE = ("robot_link.settings.command_rate_hz is above what this baud rate carries: lower it to "
+                     "the capacity (or raise baud where the robot allows)")
+_FAST_LOOP_ADVICE = ("the loop changes setpoints faster than the link carries; the newest is written at "
+                     "command_rate_hz and older ones are replaced, not queued: nothing to change unless the "
+                     "robots lag (then lower rate_hz)")
+
+
+class SaturationWarning:
+    """``aria.link_saturated``, once a link: setpoints asked faster than it carries, and
+    whether to act (a command rate above the capacity) or not (a loop faster than the link)."""
+
+    def __init__(self, log, baud: int, command_rate_hz: float) -> None:
+        self._log, self._baud, self._command_rate_hz = log, baud, command_rate_hz
+        self._said = False
+
+    def __call__(self, requested_hz: float, capacity_hz: float) -> None:
+        if self._said:
+            return
+        self._said = True
+        advice = _SATURATED_ADVICE if requested_hz == self._command_rate_hz else _FAST_LOOP_ADVICE
+        self._log.warning("aria.link_saturated", requested_hz=round(requested_hz, 1),
+                          capacity_hz=round(capacity_hz, 1), baud=self._baud, detail=advice)

@@ -12,7 +12,8 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import structlog
 from fleetctl_adapters.aria.packet import (
@@ -34,7 +35,7 @@ from fleetctl_adapters.aria.sip import (
     parse_sync2,
 )
 from fleetctl_adapters.aria.transport import Port
-from fleetctl_adapters.aria.units import MODELS, RobotModel, model_for_subclass
+from fleetctl_adapters.aria.units import AMIGO_SH, MODELS, RobotModel, model_for_subclass
 
 from fleetctl import LinkError, LinkTimeout
 
@@ -300,3 +301,43 @@ def close_session(session: Session) -> None:
     except LinkError as exc:
         log.info("aria.close_unsent", robot=session.port.robot_id, error=str(exc))
     session.port.close()
+
+
+def session_totals(session: Session) -> dict[str, int]:
+    """A session's receiver counters (``packets`` as ``frames``) and its port's byte counts."""
+    stats = session.stream.receiver.stats
+    out = {"frames" if k == "packets" else k: v for k, v in asdict(stats).items()}
+    out["false_headers"] = stats.false_headers
+    out["bytes_written"] = session.port.bytes_written
+    out["bytes_read"] = session.port.bytes_read
+    return out
+
+
+def keepalive_for(session: Session, settings: AriaSettings) -> float:
+    """keepalive_s, tightened to a third of the watchdog the robot reports in its CONFIGpac."""
+    watchdog_ms = session.config.watchdog_ms if session.config else None
+    if watchdog_ms and watchdog_ms > 0 and settings.keepalive_s > watchdog_ms / 3000.0:
+        log.info("aria.keepalive_tightened", robot=session.port.robot_id, watchdog_ms=watchdog_ms,
+                 keepalive_s=watchdog_ms / 3000.0)
+        return watchdog_ms / 3000.0
+    return settings.keepalive_s
+
+
+def robot_limits(robot: Any, context: Any) -> tuple[float | None, float | None]:
+    """(v_max m/s, w_max rad/s) of the robot, falling back on the fleet's limits when
+    the context carries a fleet config (``fleet.limit(robot, name)``)."""
+    limit = getattr(getattr(context, "fleet", None), "limit", None)
+    if callable(limit):
+        return limit(robot, "v_max"), limit(robot, "w_max")
+    return getattr(robot, "v_max", None), getattr(robot, "w_max", None)
+
+
+def link_limits(session: Session | None, robot_limits: tuple[float | None, float | None]) -> tuple[float, float]:
+    """(v_max m/s, w_max rad/s) the link carries: the session's, or before one the robot's
+    capped by ARIA's ceilings."""
+    if session is not None:
+        return session.v_max, session.w_max
+    v_cap, w_cap = robot_limits
+    v = AMIGO_SH.abs_max_trans_mm_s / 1000.0
+    w = math.radians(AMIGO_SH.abs_max_rot_deg_s)
+    return min(v, v_cap or math.inf), min(w, w_cap or math.inf)

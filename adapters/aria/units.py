@@ -55,6 +55,10 @@ def model_for_subclass(subclass: str) -> RobotModel | None:
     return None
 
 
+#: (m/s, rad/s) steps a command is carried in: VEL takes whole mm/s, RVEL whole deg/s.
+COMMAND_RESOLUTION = (0.001, math.radians(1.0))
+
+
 def vel_mm_s(v: float) -> int:
     """VEL argument (mm/s) for a forward speed in m/s."""
     return round(v * 1000.0)

@@ -30,6 +30,7 @@ from fleetctl import (
     INITIAL_POSES_KEY,
     AdapterContext,
     BodyArrays,
+    LinkDescription,
     PoseFrame,
     PoseSourceBase,
     PoseSourceError,
@@ -278,6 +279,10 @@ class SimRobotLink(RobotLinkBase):
         self._fleet = SimFleetLinks.of(self._world)
         self._fleet.opened[self._world.index[self.robot_id]] = True
         self._fleet._members[self.robot_id] = self
+
+    def describe(self) -> LinkDescription:
+        """Every command carried at once, exactly; the robot stops after the command timeout."""
+        return LinkDescription(command_timeout_s=self.settings.timeout_s(self._context.fleet.rate_hz))
 
     def fleet_links(self) -> SimFleetLinks | None:
         """The fleet-level links this robot belongs to (None before ``connect``)."""

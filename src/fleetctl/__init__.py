@@ -1,8 +1,9 @@
 """fleetctl: run a decentralized containment law on a fleet of differential-drive robots.
 
-The public surface: what adapters may use (the two interfaces, their base classes, the
-data types, the clocks, the errors, the exact unicycle step a simulator needs and the
-decoder of a recorded channel). The
+The public surface: what adapters may use (the two interfaces, their base classes and a
+link's description of itself, the data types, the clocks, the errors, the exact unicycle
+step a simulator needs and the decoder of a recorded channel), each from a layer no higher
+than ``sinks`` (tests/test_layers.py), so an adapter reaches nothing above. The
 scripting API is :mod:`fleetctl.session` (run, run_fleet) and :mod:`fleetctl.config`
 (load_fleet).
 
@@ -18,8 +19,8 @@ from typing import Any
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "fleetctl.interfaces": ("ESTOP", "INITIAL_POSES_KEY", "AdapterContext", "PoseSource", "PoseSourceBase",
-                            "RobotLink", "RobotLinkBase"),
+    "fleetctl.interfaces": ("ESTOP", "INITIAL_POSES_KEY", "AdapterContext", "LinkDescription", "MotionModel",
+                            "PoseSource", "PoseSourceBase", "RobotLink", "RobotLinkBase"),
     "fleetctl.types": ("EMPTY_FRAME", "BodyArrays", "BodyPose", "PoseFrame", "RobotStatus"),
     "fleetctl.clock": ("Clock", "MonotonicClock", "SimClock"),
     "fleetctl.control.kinematics": ("integrate_arc",),

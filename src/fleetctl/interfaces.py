@@ -34,6 +34,41 @@ INITIAL_POSES_KEY = "sim.initial_poses"
 ESTOP = "estop"
 
 
+class MotionModel(Protocol):
+    """How a robot's drive follows the setpoint its link carries (its firmware's ramps)."""
+
+    def follow(self, drive: tuple[float, float], setpoint: tuple[float, float], dt: float) -> tuple[float, float]:
+        """(v m/s, w rad/s) the robot drives ``dt`` s after driving ``drive``, told ``setpoint``."""
+
+
+@dataclass(frozen=True)
+class LinkDescription:
+    """What a robot link does to a command, as the link says it (``RobotLink.describe()``).
+
+    None means nothing to say: a link that carries every command at once, exactly, to a
+    robot that drives it at once (the simulated one). The preflight and ``replay
+    --compare-sim`` drive their simulated robots as ``command_rate_hz``, ``resolution`` and
+    ``motion`` say; the start-up lines print the rates.
+
+    capacity_hz: full setpoints per second the link can carry (ARIA: its byte budget).
+    command_rate_hz: setpoints per second it writes; the newest command waits for the next write.
+    command_timeout_s: s without a send after which the link stops its robot.
+    resolution: (m/s, rad/s) steps a command is carried in (ARIA: 1 mm/s, 1 deg/s).
+    motion: how the robot follows a setpoint (an AmigoBot's acceleration ramps).
+    """
+
+    capacity_hz: float | None = None
+    command_rate_hz: float | None = None
+    command_timeout_s: float | None = None
+    resolution: tuple[float, float] | None = None
+    motion: MotionModel | None = None
+
+    @property
+    def changes_commands(self) -> bool:
+        """Whether the robot drives anything but each command, at once, as sent."""
+        return any(x is not None for x in (self.command_rate_hz, self.resolution, self.motion))
+
+
 @runtime_checkable
 class PoseSource(Protocol):
     def start(self) -> None: ...
@@ -46,7 +81,9 @@ class PoseSource(Protocol):
 class RobotLink(Protocol):
     """A robot's link. ``send`` carries (v, w) as given, within the robot's limits (the loop
     applies them); a command the link cannot carry is refused with a LinkError, never
-    changed. ``capabilities`` declares the optional calls it supports (:data:`ESTOP`)."""
+    changed. ``capabilities`` declares the optional calls it supports (:data:`ESTOP`).
+    ``describe()`` says what the link does to a command; it holds before ``connect()``
+    (which alone reaches the robot), and may sharpen after it."""
 
     robot_id: str
     capabilities: frozenset[str]
@@ -56,6 +93,7 @@ class RobotLink(Protocol):
     def stop(self) -> None: ...
     def estop(self) -> None: ...
     def status(self) -> RobotStatus: ...
+    def describe(self) -> LinkDescription: ...
     def close(self) -> None: ...
 
 
@@ -162,6 +200,10 @@ class RobotLinkBase(_Closable):
 
     def status(self) -> RobotStatus:
         return self._status()
+
+    def describe(self) -> LinkDescription:
+        """Nothing special: each command carried at once, as sent (override to say more)."""
+        return LinkDescription()
 
     def close(self) -> None:
         with self._close_lock:

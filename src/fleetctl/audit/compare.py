@@ -75,7 +75,7 @@ class Comparison:
             "max_w_diff")} | {"largest_m": self.largest_m}
 
     def format(self) -> str:
-        robots = "robots driven as the ARIA link drives AmigoBots" if self.link_model else "ideal robots"
+        robots = "robots driven as the lab's links drive them" if self.link_model else "ideal robots"
         lines = [f"compared with the simulation from the recording's first measured poses ({robots}; "
                  f"{self.ticks} ticks, {self.duration_s:.2f} s):",
                  f"  largest deviation {self.largest_m * 1e3:.1f} mm ({self.largest_robot} at t = "
@@ -102,7 +102,8 @@ def first_measured_poses(rec: Recording, s: Series) -> dict[str, tuple[float, fl
 
 def simulate_from(fleet, initial: dict, duration_s: float, link_model: bool = False) -> dict[str, np.ndarray]:
     """The fleet on the simulated adapters and clock from ``initial`` poses, ideal mocap;
-    ``link_model``: robots driven as the ARIA link drives AmigoBots (session.aria_model)."""
+    ``link_model``: robots driven as the fleet's own links say they drive them (their
+    ``describe()``: the ARIA link's rate, resolution and AmigoBot ramps; session.modelled)."""
     from fleetctl.interfaces import INITIAL_POSES_KEY
     from fleetctl.session.adapters import open_adapters
     from fleetctl.clock import SimClock
@@ -115,9 +116,10 @@ def simulate_from(fleet, initial: dict, duration_s: float, link_model: bool = Fa
     clock, collect = SimClock(), _Collect()
     source, links, _, kinds = open_adapters(ideal, clock, dry_run=True, shared={INITIAL_POSES_KEY: initial})
     if link_model:
-        from fleetctl.session.aria_model import aria_like
+        from fleetctl.session.adapters import describe_links
+        from fleetctl.session.modelled import modelled_links
 
-        links = aria_like(ideal, links, clock)
+        links = modelled_links(links, describe_links(ideal), clock)
     loop = ControlLoop(ideal, source, links, clock, [collect], log_events=False)
     collect.on_start(RunInfo.of(ideal, "", kinds, True, clock.now_ns()))
     with source:

@@ -1,10 +1,11 @@
-"""Open a fleet's adapters by name: its pose source and one robot link per robot."""
+"""Open a fleet's adapters by name: its pose source and one robot link per robot; ask its
+robot links what they do to a command."""
 
 from __future__ import annotations
 
-from fleetctl.clock import Clock
+from fleetctl.clock import Clock, SimClock
 from fleetctl.config import Adapter, Fleet
-from fleetctl.interfaces import AdapterContext, PoseSource, RobotLink
+from fleetctl.interfaces import AdapterContext, LinkDescription, PoseSource, RobotLink
 from fleetctl.registry import (
     POSE_SOURCE_GROUP,
     ROBOT_LINK_GROUP,
@@ -32,3 +33,14 @@ def open_adapters(
     link_settings = validate_settings(link_cls, link_cfg.settings)
     links = {r.id: link_cls(r, link_settings, context) for r in fleet.robots}
     return source, links, context, (src_cfg.kind, link_cfg.kind)
+
+
+def describe_links(fleet: Fleet) -> dict[str, LinkDescription]:
+    """What the fleet's own robot links say they do to a command, one per robot.
+
+    Asked of links made for it and never connected (a link reaches its robot only in
+    ``connect()``), so a simulation can drive its robots as the lab's links will."""
+    cls = load_adapter(ROBOT_LINK_GROUP, fleet.robot_link.kind)
+    settings = validate_settings(cls, fleet.robot_link.settings)
+    context = AdapterContext(fleet=fleet, clock=SimClock())
+    return {r.id: cls(r, settings, context).describe() for r in fleet.robots}

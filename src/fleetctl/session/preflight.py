@@ -18,8 +18,8 @@ from fleetctl.config import Fleet
 from fleetctl.errors import FleetError, PoseSourceError
 from fleetctl.reasons import End, Ending
 from fleetctl.interfaces import INITIAL_POSES_KEY, PoseSource
-from fleetctl.session.adapters import open_adapters
-from fleetctl.session.aria_model import aria_like
+from fleetctl.session.adapters import describe_links, open_adapters
+from fleetctl.session.modelled import modelled_links
 from fleetctl.clock import Clock, SimClock
 from fleetctl.session.loop import ControlLoop
 from fleetctl.records import RunInfo, TickRecord
@@ -85,7 +85,7 @@ def _simulated_verdict(fleet: Fleet, duration_s: float, shared: dict,
     clock = SimClock()
     metrics, cancel = Metrics(bounds=fleet.plan().bounds), _Cancel(cancelled)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run=True, shared=shared)
-    links = aria_like(fleet, links, clock)  # robots driven over ARIA: its rate, resolution, ramps
+    links = modelled_links(links, describe_links(fleet), clock)  # as the lab's links drive them
     loop = cancel.loop = ControlLoop(fleet, source, links, clock, [metrics, cancel], log_events=False)
     metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns()))
     with source:

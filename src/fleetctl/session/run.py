@@ -218,14 +218,14 @@ def device_lines(fleet: Fleet, source, links, clock: Clock, started: tuple[int, 
         if status.battery_v is not None:
             line += f", battery {status.battery_v:.1f} V"
         line += ", motors on" if status.motors_enabled else ", motors off"
-        capacity = getattr(link, "capacity_hz", None)
-        rate = getattr(getattr(link, "settings", None), "command_rate_hz", None)
+        said = link.describe()
+        rate, capacity = said.command_rate_hz, said.capacity_hz
         if capacity is not None and rate is not None:
             line += f"; {rate:g} setpoints/s of the {capacity:.1f} its link carries"
             if rate > capacity:
                 line += " (lower robot_link.settings.command_rate_hz)"
         lines.append(line)
-    rates = {getattr(getattr(link, "settings", None), "command_rate_hz", None) for link in links.values()} - {None}
+    rates = {link.describe().command_rate_hz for link in links.values()} - {None}
     if rates and fleet.rate_hz > max(rates):
         lines.append(f"note: the loop computes {fleet.rate_hz:g} commands/s and each link writes its newest at "
                      f"{max(rates):g}/s; a link_saturated warning says just that (nothing queues). If it says "
