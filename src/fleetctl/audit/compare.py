@@ -170,11 +170,20 @@ def write_compare_plots(c: Comparison, d: float, folder: str | Path) -> list[Pat
 
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    a, t = c.arrays, c.arrays["t"]
     colors = [f"C{j % 10}" for j in range(len(c.ids))]
-    figs = []
+    figs = [_trajectories(Figure(figsize=(7, 6)), c, colors), _errors(Figure(figsize=(8, 5)), c, colors),
+            _distances(Figure(figsize=(8, 4)), c, d), _controls(Figure(figsize=(8, 6)), c, colors)]
+    paths = []
+    for name, fig in zip(PLOTS, figs):
+        FigureCanvasAgg(fig)
+        path = folder / name
+        fig.savefig(path, dpi=110)
+        paths.append(path)
+    return paths
 
-    fig = Figure(figsize=(7, 6))
+
+def _trajectories(fig, c: Comparison, colors: list[str]):
+    a = c.arrays
     ax = fig.add_subplot()
     ax.plot(a["ref"][:, 0], a["ref"][:, 1], color="0.6", lw=0.8, label="m(t)")
     for j, rid in enumerate(c.ids):
@@ -185,9 +194,11 @@ def write_compare_plots(c: Comparison, d: float, folder: str | Path) -> list[Pat
     ax.set_ylabel("y [m]")
     ax.set_title("front points: experiment (solid), simulation (dashed)")
     ax.legend(fontsize=7, loc="best")
-    figs.append(fig)
+    return fig
 
-    fig = Figure(figsize=(8, 5))
+
+def _errors(fig, c: Comparison, colors: list[str]):
+    a, t = c.arrays, c.arrays["t"]
     ax = fig.add_subplot()
     for j, rid in enumerate(c.ids):
         ax.semilogy(t, np.maximum(a["exp_err"][:, j], 1e-7), color=colors[j], lw=1.0, label=rid)
@@ -196,9 +207,11 @@ def write_compare_plots(c: Comparison, d: float, folder: str | Path) -> list[Pat
     ax.set_ylabel("error to target [m]")
     ax.set_title("tracking / formation / containment errors: experiment vs simulation")
     ax.legend(fontsize=7, ncol=4)
-    figs.append(fig)
+    return fig
 
-    fig = Figure(figsize=(8, 4))
+
+def _distances(fig, c: Comparison, d: float):
+    a, t = c.arrays, c.arrays["t"]
     ax = fig.add_subplot()
     ax.plot(t, a["exp_dmin"], color="C0", label="experiment")
     ax.plot(t, a["sim_dmin"], color="C1", ls="--", label="simulation")
@@ -206,9 +219,11 @@ def write_compare_plots(c: Comparison, d: float, folder: str | Path) -> list[Pat
     ax.set_xlabel("t [s]")
     ax.set_ylabel("closest pair [m]")
     ax.legend(fontsize=8)
-    figs.append(fig)
+    return fig
 
-    fig = Figure(figsize=(8, 6))
+
+def _controls(fig, c: Comparison, colors: list[str]):
+    a, t = c.arrays, c.arrays["t"]
     ax1, ax2 = fig.add_subplot(2, 1, 1), fig.add_subplot(2, 1, 2)
     for j, rid in enumerate(c.ids):
         ax1.plot(t, a["exp_v"][:, j], color=colors[j], lw=0.8, label=rid)
@@ -219,12 +234,4 @@ def write_compare_plots(c: Comparison, d: float, folder: str | Path) -> list[Pat
     ax2.set_ylabel("w [rad/s]")
     ax2.set_xlabel("t [s]")
     ax1.legend(fontsize=7, ncol=4)
-    figs.append(fig)
-
-    paths = []
-    for name, fig in zip(PLOTS, figs):
-        FigureCanvasAgg(fig)
-        path = folder / name
-        fig.savefig(path, dpi=110)
-        paths.append(path)
-    return paths
+    return fig
