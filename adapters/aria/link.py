@@ -50,7 +50,7 @@ from fleetctl_adapters.aria.settings import AriaSettings
 from fleetctl_adapters.aria.sip import Sip, is_sip, parse_sip
 from fleetctl_adapters.aria.units import AMIGO_SH, COMMAND_RESOLUTION, RobotModel, rvel_deg_s, vel_mm_s
 
-from fleetctl import AdapterContext, LinkDescription, LinkError, RobotLinkBase, RobotStatus
+from fleetctl import ESTOP, AdapterContext, LinkDescription, LinkError, RobotLinkBase, RobotStatus
 
 log = structlog.get_logger(__name__)
 
@@ -68,7 +68,7 @@ class AriaRobotLink(RobotLinkBase):
 
     Settings = AriaSettings
     #: What the link offers beyond the RobotLink protocol: ``estop()``.
-    capabilities: frozenset[str] = frozenset({"estop"})
+    capabilities: frozenset[str] = frozenset({ESTOP})
 
     def __init__(self, robot: Any, settings: AriaSettings | dict | None, context: AdapterContext | Any) -> None:
         super().__init__(str(robot.id))
