@@ -19,7 +19,7 @@ from fleetctl.operator import By, OperatorStop
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.records import HoldState, RunInfo, TickRecord
 from fleetctl.session.adapters import open_adapters
-from fleetctl.session.clock import SimClock
+from fleetctl.clock import SimClock
 from fleetctl.session.gate import SafetyGate
 from fleetctl.session.loop import ControlLoop
 from fleetctl.sinks.base import Sink
