@@ -72,6 +72,39 @@ def test_field_uses_only_agents_within_the_sensing_radius():
     assert np.allclose(inactive[:2], alone) and np.all(inactive[2] == 0)
 
 
+def _kd_tree_repulsion(z, field, active):
+    """The field as it was computed with a KD-tree's pairs (the reference for bit equality)."""
+    from scipy.spatial import cKDTree
+
+    psi = np.zeros_like(z)
+    idx = np.flatnonzero(active)
+    pairs = cKDTree(z[idx]).query_pairs(field.radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return psi
+    r, s = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    diff = z[r] - z[s]
+    beta = np.hypot(diff[:, 0], diff[:, 1])
+    gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)
+    unit = np.nan_to_num(diff / beta[:, None])
+    push = (gain[:, None] * unit) @ P_FOCUS.T
+    np.add.at(psi, r, push)
+    np.add.at(psi, s, -push)
+    return psi
+
+
+@pytest.mark.parametrize("n", [4, 8, 16, 17, 60])
+def test_field_is_bit_for_bit_the_kd_trees(n):
+    """Crowded fleets (several neighbours each, so the order of the sums matters), some
+    robots not sensed: the field is exactly the one computed over a KD-tree's pairs."""
+    rng = np.random.default_rng(n)
+    for _ in range(30):
+        z = rng.uniform(0, 0.15 * np.sqrt(n), (n, 2))
+        active = rng.random(n) > 0.1
+        ours = repulsion(z, AV, active)
+        assert np.abs(ours).max() > 0
+        assert np.array_equal(ours, _kd_tree_repulsion(z, AV, active))
+
+
 def _sim8_fleet(sim8_path, avoid=False, **changes):
     data = yaml.safe_load(sim8_path.read_text())
     if not avoid:

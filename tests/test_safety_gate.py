@@ -213,49 +213,59 @@ def test_link_errors_counted_from_the_first_report_not_from_zero(lab4_path):
     assert [e.robots for e in d.events if e.kind == "link_errors"] == [("R1",)]
 
 
-def test_the_distance_rule_finds_the_same_pairs_with_a_tree_as_among_all_pairs():
-    """Above DENSE_PAIRS_MAX robots the gate looks for close pairs with a KD-tree; the robots
-    it e-stops are those the all-pairs rule stops."""
-    from fleetctl.config.scenarios import scenario_fleet
-    from fleetctl.session import gate as gate_module
+def _all_pairs_estops(z, v, w, theta, l, hard, d, lookahead_s):
+    """The distance rule over every pair (the textbook form): the robots it e-stops."""
+    from fleetctl.control.kinematics import front_velocity
 
-    fleet = scenario_fleet("grid", 100)
+    ahead = z + front_velocity(v, w, theta, l) * lookahead_s
+    hit = set()
+    for r in range(len(z)):
+        for s in range(r + 1, len(z)):
+            now, later = np.hypot(*(z[r] - z[s])), np.hypot(*(ahead[r] - ahead[s]))
+            if now < hard or (now < d and later < hard):  # NaN (never seen) compares False
+                hit |= {r, s}
+    return sorted(hit)
+
+
+@pytest.mark.parametrize("n", [12, 100])
+def test_the_distance_rule_e_stops_the_robots_the_all_pairs_rule_stops(n):
+    """Below and above DENSE_PAIRS_MAX (all pairs, then a KD-tree): the same robots."""
+    from fleetctl.config.scenarios import scenario_fleet
+
+    fleet = scenario_fleet("grid", n)
     ids = [r.id for r in fleet.robots]
+    l = np.full(n, 0.15)
     rng = np.random.default_rng(3)
     for trial in range(20):
-        z = rng.uniform(0, 4, (100, 2))  # dense enough for a few close pairs
-        z[rng.random(100) < 0.1] = np.nan  # some never seen
-        inp = GateInput(t=0.0, z=z, theta=rng.uniform(-3, 3, 100), v=rng.uniform(-0.5, 0.5, 100),
-                        w=rng.uniform(-2, 2, 100), fresh=np.ones(100, bool), statuses=[OK] * 100,
-                        send_failed=np.zeros(100, bool), lateness_s=0.0)
-        tree = SafetyGate(fleet, ids, np.full(100, 0.15)).check(inp)
-        dense_max = gate_module.DENSE_PAIRS_MAX
-        try:
-            gate_module.DENSE_PAIRS_MAX = 1000
-            dense = SafetyGate(fleet, ids, np.full(100, 0.15)).check(inp)
-        finally:
-            gate_module.DENSE_PAIRS_MAX = dense_max
-        assert tree.estop == dense.estop
-        assert (tree.stopped == dense.stopped).all()
-        assert trial or tree.estop  # the first configuration has close pairs: the test bites
+        z = rng.uniform(0, 0.4 * np.sqrt(n), (n, 2))  # dense enough for a few close pairs
+        z[rng.random(n) < 0.1] = np.nan  # some never seen
+        v, w, theta = rng.uniform(-0.5, 0.5, n), rng.uniform(-2, 2, n), rng.uniform(-3, 3, n)
+        gate = SafetyGate(fleet, ids, l)
+        inp = GateInput(t=0.0, z=z, theta=theta, v=v, w=w, fresh=np.ones(n, bool), statuses=[OK] * n,
+                        send_failed=np.zeros(n, bool), lateness_s=0.0)
+        expected = _all_pairs_estops(z, v, w, theta, l, gate.hard, gate.d, gate.cfg.distance_lookahead_s)
+        assert gate.check(inp).estop == expected
+        assert trial or expected  # the first configuration has close pairs: the test bites
 
 
-def test_close_pairs_are_every_pair_within_the_radius():
+def test_close_pairs_are_a_kd_trees_pairs_in_its_order():
+    """The one neighbour search lists the pairs a KD-tree lists, in the same order, so the
+    law's sums over them are bit for bit a KD-tree's."""
     from scipy.spatial import cKDTree
 
     from fleetctl.control.geometry import close_pairs
 
     rng = np.random.default_rng(7)
-    for trial in range(100):
-        n = int(rng.integers(2, 400))
-        z = rng.uniform(-5, 5, (n, 2)) * rng.uniform(0.05, 2.0)
+    for trial in range(200):
+        n = int(rng.integers(2, 40)) if trial < 150 else int(rng.integers(40, 400))
+        z = rng.uniform(-1, 1, (n, 2)) * rng.uniform(0.05, 0.2) * np.sqrt(n)
         if trial % 10 == 0:
-            z[: n // 2] = z[0]  # many points in one cell
+            z[: n // 2] = z[0]  # many points at one place
         r, s = close_pairs(z, 0.3)
         assert (r < s).all()
-        found = sorted(zip(r.tolist(), s.tolist()))
-        assert found == sorted(map(tuple, cKDTree(z).query_pairs(0.3, output_type="ndarray").tolist()))
-
+        tree = cKDTree(z).query_pairs(0.3, output_type="ndarray")
+        assert list(zip(r.tolist(), s.tolist())) == list(map(tuple, tree.tolist()))
+        assert trial or len(r) > 2
 
 
 def test_the_hold_state_names_who_is_held_and_is_remade_only_on_a_change(lab4_path):

@@ -1,4 +1,4 @@
-"""Plane geometry over the fleet: pairwise distances, convex hulls, the arena's fence.
+"""Plane geometry over the fleet: pairwise distances, close pairs, convex hulls, the arena's fence.
 
 Points are rows of (n×2) arrays in metres, control frame.
 """
@@ -9,7 +9,7 @@ import functools
 from typing import Any
 
 import numpy as np
-from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 from scipy.spatial.distance import pdist
 
 
@@ -80,46 +80,23 @@ def pair_distances(z: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
     return np.hypot(d[:, 0], d[:, 1])
 
 
-#: The cells a cell's pairs are looked for in: itself and half its 8 neighbours, so each
-#: pair of cells is visited once.
-_CELL_OFFSETS = ((0, 0), (1, -1), (1, 0), (1, 1), (0, 1))
+#: Up to this many points, close pairs are looked for among all k²/2 pairs: cheaper than a
+#: tree, and in the very order of a KD-tree this small (scipy's leaf size: one leaf, pairs
+#: listed r, then s, ascending), so sums over the pairs stay bit for bit those of a tree.
+DENSE_PAIRS_MAX = 16
 
 
 def close_pairs(z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(r, s), r < s, of every pair of points (k×2, finite) at most ``radius`` apart.
+    """(r, s), r < s, of every pair of points (k×2, finite) at most ``radius`` apart: the
+    fleet's one neighbour search (the law's repulsion, the gate's distance rule).
 
-    Points are sorted into square cells of side ``radius``; a pair can only lie in one
-    cell or two neighbouring ones, so the work grows with the points and their close
-    neighbours, not with all k² pairs (the same pairs as a KD-tree's ``query_pairs``, at
-    a fraction of its cost for a fleet spread over an arena).
+    Up to DENSE_PAIRS_MAX points, among all pairs; above, with a KD-tree (O(k log k), not
+    O(k²)), in the order of its ``query_pairs``.
     """
-    n = len(z)
-    cell = np.floor(z / radius).astype(np.int64)
-    cell -= cell.min(axis=0)
-    width = int(cell[:, 1].max()) + 3  # a column of padding on each side: no wrap-around
-    key = cell[:, 0] * width + cell[:, 1] + 1
-    order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
-    rows, cols = [], []
-    for dx, dy in _CELL_OFFSETS:
-        target = sorted_key + (dx * width + dy)
-        hi = np.searchsorted(sorted_key, target, "right")
-        if dx == 0 and dy == 0:
-            lo = np.arange(1, n + 1)  # within its own cell: only the points after this one
-            hi = np.maximum(hi, lo)
-        else:
-            lo = np.searchsorted(sorted_key, target, "left")
-        count = hi - lo
-        total = int(count.sum())
-        if total:
-            start = np.cumsum(count) - count
-            rows.append(order[np.repeat(np.arange(n), count)])
-            cols.append(order[np.arange(total) - np.repeat(start - lo, count)])
-    if not rows:
-        none = np.zeros(0, dtype=np.intp)
-        return none, none
-    r, s = np.concatenate(rows), np.concatenate(cols)
-    d = z[r] - z[s]
-    keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius
-    r, s = r[keep], s[keep]
-    return np.minimum(r, s), np.maximum(r, s)
+    if len(z) <= DENSE_PAIRS_MAX:
+        r, s = pair_indices(len(z))
+        d = z[r] - z[s]
+        keep = np.flatnonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius)
+        return r[keep], s[keep]
+    pairs = cKDTree(z).query_pairs(radius, output_type="ndarray")
+    return pairs[:, 0], pairs[:, 1]

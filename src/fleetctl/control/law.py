@@ -19,8 +19,8 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
-from scipy.spatial import cKDTree
 
+from fleetctl.control.geometry import close_pairs
 from fleetctl.control.graph import Graph
 from fleetctl.control.reference import (
     Rotation,
@@ -124,16 +124,16 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
     """ψ_r = Σ_{s ≠ r, β_rs < d + width} ε ρ(β_rs) P ẑ_rs for every robot (n×2, m/s).
 
     ``active`` marks the robots whose position is sensed; the others neither feel nor exert it.
-    The neighbour search is a KD-tree: O(n log n), not O(n²).
+    Neighbours are found by the fleet's one search, ``geometry.close_pairs``.
     """
     psi = np.zeros_like(z)
     if not field.enabled or len(z) < 2:
         return psi
     idx = np.arange(len(z)) if active is None else np.flatnonzero(active)
-    pairs = cKDTree(z[idx]).query_pairs(field.radius, output_type="ndarray")
-    if len(pairs) == 0:
+    r, s = close_pairs(z[idx], field.radius)
+    if len(r) == 0:
         return psi
-    r, s = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    r, s = idx[r], idx[s]
     diff = z[r] - z[s]
     beta = np.hypot(diff[:, 0], diff[:, 1])
     gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)

@@ -9,7 +9,8 @@ stop (an e-stop for the distance rule). Every change of state is an
 
 The state is a boolean matrix (robot × reason), so a tick costs array operations, not a
 loop over robots: the links' statuses arrive as arrays (:class:`LinkStatuses`) and close
-pairs are found through a grid of cells above a few dozen robots, not among all n² pairs.
+pairs are found by the fleet's one neighbour search (``geometry.close_pairs``, the law's
+too), not among all n² pairs of a large fleet.
 
 A link that reports error counters (``RobotStatus.counters``) raises a ``link_errors``
 warning when they grow by more than :data:`LINK_ERRORS_MAX` within
@@ -26,13 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetctl.config import Fleet
-from fleetctl.control.geometry import (
-    close_pairs,
-    inside_fence,
-    pair_distances,
-    pair_indices,
-    pairwise_distances,
-)
+from fleetctl.control.geometry import close_pairs, inside_fence, pair_distances
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.records import NO_HOLDS, Event, HoldState
@@ -50,16 +45,13 @@ LINK_ERRORS_MAX = 5
 LINK_ERRORS_WINDOW_S = 1.0
 _ERROR_SLOTS = 10  # the window is tracked in slots of WINDOW / SLOTS
 
-#: Up to this many robots, the distance rule compares all pairs (cheaper than a tree).
-DENSE_PAIRS_MAX = 24
-
 
 @dataclass
 class GateInput:
     """One tick's facts: t (s), front points z (n×2, m; NaN for a robot never seen), headings
     θ (rad), the commanded (v, w), which poses are fresh, link statuses, links whose send
-    failed, the tick's lateness (s), optionally the pairwise front-point distances, and for
-    an agent whether its neighbours' broadcasts are fresh."""
+    failed, the tick's lateness (s), and for an agent whether its neighbours' broadcasts
+    are fresh."""
 
     t: float
     z: np.ndarray
@@ -70,7 +62,7 @@ class GateInput:
     statuses: Sequence[RobotStatus] | LinkStatuses
     send_failed: np.ndarray
     lateness_s: float
-    distances: np.ndarray | None = None  # pairwise ‖z_r − z_s‖ (triu order), if the caller has them
+    distances: np.ndarray | None = None  # no longer read (the distance rule finds its own close pairs)
     heard_fresh: np.ndarray | None = None
 
 
@@ -117,9 +109,6 @@ class LinkStatuses:
                    np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
 
 
-_Statuses = LinkStatuses  # the earlier private name
-
-
 class SafetyGate:
     """Decides each tick which robots move. Robot order is the fleet's; l: front-point
     distances (m), for predicting where the commands take the front points."""
@@ -129,7 +118,6 @@ class SafetyGate:
         self.ids = tuple(ids)
         self.l = l
         n = len(ids)
-        self._pairs = pair_indices(n) if n <= DENSE_PAIRS_MAX else None  # n² / 2 pairs: only for a few robots
         self.d = fleet.avoidance.d
         self.hard = self.cfg.hard_distance_m or 0.75 * self.d
         self.active = np.zeros((n, len(ROBOT_HOLDS)), dtype=bool)  # why each robot is stopped
@@ -299,28 +287,16 @@ class SafetyGate:
         at the commanded velocities, so that the robots brake before the limit. (Above d
         the law itself keeps the pair apart; a straight-line prediction there would only
         cry wolf during the avoidance manoeuvres.)"""
-        seen = ~np.isnan(inp.z[:, 0])
-        if len(self.ids) <= DENSE_PAIRS_MAX:
-            r, s = self._pairs
-            both = seen[r] & seen[s]
-            if not both.any():
-                return []
-            now = pairwise_distances(inp.z) if inp.distances is None else inp.distances
-            near = both & (now < max(self.hard, self.d))  # both rules need this: usually no pair
-            if not near.any():
-                return []
-            later = pairwise_distances(self._ahead(inp, self.cfg.distance_lookahead_s))
-            close = np.flatnonzero(near & ((now < self.hard) | ((now < self.d) & (later < self.hard))))
-        else:
-            # both rules need the pair closer than max(hard, d) now: only those are checked
-            idx = np.flatnonzero(seen)
-            if len(idx) < 2:
-                return []
-            r, s = close_pairs(inp.z[idx], max(self.hard, self.d))
-            r, s = idx[r], idx[s]
-            now = pair_distances(inp.z, r, s)
-            ahead = self._ahead(inp, self.cfg.distance_lookahead_s)
-            close = np.flatnonzero((now < self.hard) | ((now < self.d) & (pair_distances(ahead, r, s) < self.hard)))
+        seen = np.flatnonzero(~np.isnan(inp.z[:, 0]))
+        if len(seen) < 2:
+            return []
+        r, s = close_pairs(inp.z[seen], max(self.hard, self.d))  # both rules need the pair this close now
+        if len(r) == 0:
+            return []
+        r, s = seen[r], seen[s]
+        now = pair_distances(inp.z, r, s)
+        later = pair_distances(self._ahead(inp, self.cfg.distance_lookahead_s), r, s)
+        close = np.flatnonzero((now < self.hard) | ((now < self.d) & (later < self.hard)))
         if len(close) == 0:
             return []
         hit = np.zeros(len(self.ids), dtype=bool)
