@@ -19,7 +19,10 @@ What each tick hears is the central loop's rule (``agents/hearing.py``).
   time in which the fastest robot can move ``position_error_m`` (its front point's speed
   bound, ``Fleet.speed_bounds``) holds it as a stale pose; a
   neighbour's broadcast older than ``telemetry.neighbour_timeout_s`` holds it with
-  ``stale_neighbour``. Held, the robot broadcasts ν = 0.
+  ``stale_neighbour``.
+
+The tick's computation (law, (v, w), gate, and what a held robot broadcasts: ν = 0) is the
+central loop's own, ``session/tick.py`` with ``rows=[i]``.
 """
 
 from __future__ import annotations
@@ -35,28 +38,26 @@ import zenoh
 
 from fleetctl.agents.hearing import HearingRule
 from fleetctl.agents.inbox import Inbox
-from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, inf_or,
-                                   link_row, position_error_m, stage_of, wall_to_mono_ns)
+from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, link_row,
+                                   position_error_m, stage_of, wall_to_mono_ns)
 from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
 from fleetctl.config import Fleet
-from fleetctl.control.kinematics import front_point, unicycle_command
+from fleetctl.control.kinematics import front_point
 from fleetctl.control.law import ContainmentLaw
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.session.adapters import ESTOP
 from fleetctl.session.clock import MonotonicClock
-from fleetctl.session.gate import GateInput, SafetyGate
-from fleetctl.records import Event
+from fleetctl.session.gate import Decision, SafetyGate
+from fleetctl.session.tick import Limits, TickInput, TickOutput, run_tick
+from fleetctl.records import Event, HoldState
 from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix
-from fleetctl.types import RobotStatus
 
 log = structlog.get_logger(__name__)
 
 #: A stage's tick runs this fraction of a period after the previous stage's (1.5 ms at 100 Hz), real time.
 STAGE_OFFSET = 0.15
-#: A healthy stand-in for the rows of robots this agent does not drive.
-_OTHER = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
 
 class Agent:
     """Robot ``robot_id``'s law, gate and link.
@@ -78,11 +79,8 @@ class Agent:
             raise ConfigError([f"robot {robot_id!r} is not in the fleet (robots: {', '.join(self.ids)})"])
         self.robot_id, self.i = robot_id, self.ids.index(robot_id)
         n = len(self.ids)
-        robots = [fleet.robot(r) for r in self.ids]
-        self.l = np.array([fleet.limit(r, "l") for r in robots])
-        self.v_max = np.array([inf_or(fleet.limit(r, "v_max")) for r in robots])
-        self.w_max = np.array([inf_or(fleet.limit(r, "w_max")) for r in robots])
-        self.bodies = [r.body_key for r in robots]
+        self.limits = Limits.of(fleet, self.ids)
+        self.bodies = [fleet.robot(r).body_key for r in self.ids]
         self.radius = fleet.avoidance.d + fleet.avoidance.width
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.stage = stage_of(self.law, self.i)
@@ -99,7 +97,7 @@ class Agent:
         self.clock = clock or MonotonicClock()
         # an agent holds its robot at the first late tick, not after overrun_ticks of them
         once = fleet.model_copy(update={"safety": fleet.safety.model_copy(update={"overrun_ticks": 1})})
-        self.gate = SafetyGate(once, self.ids, self.l)
+        self.gate = SafetyGate(once, self.ids, self.limits.l)
         self.delays: deque[float] = deque(maxlen=100_000)  # neighbours' broadcasts: publish to arrival, s
         self.inbox = Inbox(keep_frames=lockstep)
         self.link = link or WorldLink(robot_id, session, self.keys, lossless=lockstep)
@@ -113,6 +111,7 @@ class Agent:
         self._plane: CommandPlane | None = None
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
+        self._send_failed = False  # the last send raised: the gate holds the robot (link_lost)
         self._pub_bc = FaultyPublisher(publisher(session, self.keys.broadcast(robot_id), lossless=lockstep),
                                        faults, self.period_ns)
         self._pub_tick = publisher(session, self.keys.tick(robot_id), lossless=True)  # the record
@@ -252,7 +251,7 @@ class Agent:
         pose, ok, _, _ = self._frame(self.clock.now_ns(), None)
         if ok[self.i]:
             x, y, th = pose[self.i]
-            z = front_point(x, y, th, self.l[self.i])
+            z = front_point(x, y, th, self.limits.l[self.i])
             self._pub_bc.put(BroadcastMsg(self.robot_id, -1, 0.0, time.time_ns(), tuple(map(float, z)), (0.0, 0.0),
                                           float(th), 0.0, True).encode(), self.clock.now_ns())
 
@@ -307,52 +306,41 @@ class Agent:
         lateness = (start - deadline_ns) * 1e-9
         pose, ok, age, frame = self._frame(start, k if self.lockstep else None)
         fresh = bool(ok[i]) and age <= self.max_frame_age_s
-        z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.l)
+        z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.limits.l)
         near = ok & (np.hypot(*(z - z[i]).T) < self.radius)
         near[i] = True
         sensed = np.where(near[:, None], z, np.nan)
         heard, hearing = self.hearing.hear(self.inbox, k, start, z, pose[:, 2], ok)
-        out, sent = self.law.step(t, heard, sensed, rows=[i])
-        u = out.u[[i]]
-        if not np.isfinite(u).all():
-            u = np.zeros_like(u)  # a neighbour never heard: held below, and no NaN reaches the link
-        v, w, u, saturated = unicycle_command(u, pose[[i], 2], self.l[[i]], self.v_max[[i]], self.w_max[[i]])
         status = self.link.status()
-        decision = self._decide(t, sensed, pose[i, 2], (v[0], w[0]), fresh, status, lateness, not hearing.stale)
-        stopped = bool(decision.stopped[i])
-        command = (0.0, 0.0) if stopped else (float(v[0]), float(w[0]))
-        nu = (0.0, 0.0) if stopped else tuple(map(float, sent.nu[i]))
-        self._pub_bc.put(BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, z[i])), nu,
-                                      float(pose[i, 2]), command[1], stopped).encode(), start)
-        failed = self._send(k, decision, command)  # after the broadcast: the world moves on once it has every command
-        self._report(decision, hearing.stale)
+        done = run_tick(self.law, self.gate, self.limits,
+                        TickInput(t, heard, sensed, np.array([fresh]), [status], np.array([self._send_failed]),
+                                  lateness, np.array([not hearing.stale])), rows=[i])
+        command = (float(done.v[0]), float(done.w[0]))
+        self._publish(k, t, start, done)  # before the command: the world moves on once it has every command
+        self._send_failed = self._send(k, done.decision, command)
+        self._report(done.decision, hearing.stale)
         row = {
             "tick": k, "t": t, "stamp_ns": time.time_ns(), "frame": frame, "pose": pose[i].tolist(), "pose_valid": fresh,
-            "pose_age_s": float(age), "front": z[i].tolist(), "target": out.target[i].tolist(),
-            "nominal": out.nominal[i].tolist(), "repulsive": out.repulsive[i].tolist(), "u": u[0].tolist(),
-            "v": command[0], "w": command[1], "saturated": bool(saturated[0]) and not stopped, "stopped": stopped,
-            "holds": self._holds(), "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
-            "ref": [*map(float, out.reference.p), *map(float, out.reference.v)],
-            "heard_age_s": hearing.age_s, "heard_lag_ticks": hearing.lag_ticks, "send_failed": failed,
+            "pose_age_s": float(age), "front": z[i].tolist(), "target": done.law.target[i].tolist(),
+            "nominal": done.law.nominal[i].tolist(), "repulsive": done.law.repulsive[i].tolist(),
+            "u": done.u[0].tolist(), "v": command[0], "w": command[1], "saturated": bool(done.saturated[0]),
+            "stopped": bool(done.stopped[0]), "holds": self._holds(done.decision.holds),
+            "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
+            "ref": [*map(float, done.law.reference.p), *map(float, done.law.reference.v)],
+            "heard_age_s": hearing.age_s, "heard_lag_ticks": hearing.lag_ticks, "send_failed": self._send_failed,
             "link": link_row(status),
         }
         self._pub_tick.put(tick_payload(self.robot_id, row))
         self.ticks += 1
 
-    def _decide(self, t: float, sensed: np.ndarray, theta_i: float, command: tuple[float, float], fresh: bool,
-                status: RobotStatus, lateness: float, heard_fresh: bool):
-        """The gate on this robot's row alone (the others' rows stand in as healthy and still)."""
-        i, n = self.i, self._n
-        v, w, theta = np.zeros(n), np.zeros(n), np.zeros(n)
-        v[i], w[i], theta[i] = command[0], command[1], theta_i
-        fresh_all, heard_all = np.ones(n, dtype=bool), np.ones(n, dtype=bool)
-        fresh_all[i], heard_all[i] = fresh, heard_fresh
-        statuses = [_OTHER] * n
-        statuses[i] = status
-        return self.gate.check(GateInput(t, sensed, theta, v, w, fresh_all, statuses, np.zeros(n, dtype=bool),
-                                         lateness, None, heard_all))
+    def _publish(self, k: int, t: float, now_ns: int, done: TickOutput) -> None:
+        """This robot's broadcast of tick k, as the tick made it (ν = 0 while held)."""
+        b, i = done.broadcast, self.i
+        self._pub_bc.put(BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, b.z[i])),
+                                      tuple(map(float, b.nu[i])), float(b.theta[i]), float(b.w[i]),
+                                      bool(done.stopped[0])).encode(), now_ns)
 
-    def _send(self, k: int, decision, command: tuple[float, float]) -> bool:
+    def _send(self, k: int, decision: Decision, command: tuple[float, float]) -> bool:
         """Command the robot (an e-stop first if the gate says so); whether the link failed."""
         if isinstance(self.link, WorldLink):
             self.link.tick = k
@@ -365,7 +353,7 @@ class Agent:
             log.warning("send failed", robot=self.robot_id, error=str(exc))
             return True
 
-    def _report(self, decision, stale: list[str]) -> None:
+    def _report(self, decision: Decision, stale: list[str]) -> None:
         """This robot's events (a stale neighbour named), and a policy's end of the run."""
         for event in decision.events:
             if self.robot_id in event.robots or not event.robots:
@@ -377,5 +365,6 @@ class Agent:
         if decision.ending:
             self.request_stop(decision.ending)
 
-    def _holds(self) -> list[str]:
-        return sorted(h.value for h in self.gate.reasons(self.robot_id)) + sorted(h.value for h in self.gate.holds)
+    def _holds(self, holds: HoldState) -> list[str]:
+        """Why this robot is held after the tick: its own holds, then the fleet's."""
+        return sorted(h.value for h in holds.robot.get(self.robot_id, ())) + sorted(h.value for h in holds.fleet)

@@ -127,10 +127,6 @@ def delay_summary(delays_s) -> dict:
             "delay_ms_max": float(ms.max()), "heard": len(ms)}
 
 
-def inf_or(x: float | None) -> float:
-    return math.inf if x is None else x
-
-
 def open_own_link(fleet: Fleet, robot_id: str, clock) -> object:
     """The fleet's robot link for this robot alone, through the adapter registry."""
     cls = load_adapter(ROBOT_LINK_GROUP, fleet.robot_link.kind)

@@ -86,17 +86,26 @@ def pair_distances(z: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
 DENSE_PAIRS_MAX = 16
 
 
-def close_pairs(z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
-    """(r, s), r < s, of every pair of points (k×2, finite) at most ``radius`` apart: the
-    fleet's one neighbour search (the law's repulsion, the gate's distance rule).
+def close_pairs(z: np.ndarray, radius: float, known: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(r, s), r < s, of every pair of points at most ``radius`` apart, among the rows of z
+    (k×2) that ``known`` marks (None: all; the others may be NaN): the fleet's one neighbour
+    search (the law's repulsion, the gate's distance rule).
 
     Up to DENSE_PAIRS_MAX points, among all pairs; above, with a KD-tree (O(k log k), not
     O(k²)), in the order of its ``query_pairs``.
     """
+    if known is not None and not known.all():
+        idx = np.flatnonzero(known)
+        r, s = _close_pairs(z[idx], radius)
+        return idx[r], idx[s]
+    return _close_pairs(z, radius)
+
+
+def _close_pairs(z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     if len(z) <= DENSE_PAIRS_MAX:
         r, s = pair_indices(len(z))
         d = z[r] - z[s]
-        keep = np.flatnonzero(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius)
+        keep = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius).nonzero()[0]
         return r[keep], s[keep]
     pairs = cKDTree(z).query_pairs(radius, output_type="ndarray")
     return pairs[:, 0], pairs[:, 1]

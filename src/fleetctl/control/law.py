@@ -129,11 +129,9 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
     psi = np.zeros_like(z)
     if not field.enabled or len(z) < 2:
         return psi
-    idx = np.arange(len(z)) if active is None else np.flatnonzero(active)
-    r, s = close_pairs(z[idx], field.radius)
+    r, s = close_pairs(z, field.radius, active)
     if len(r) == 0:
         return psi
-    r, s = idx[r], idx[s]
     diff = z[r] - z[s]
     beta = np.hypot(diff[:, 0], diff[:, 1])
     gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)

@@ -62,7 +62,6 @@ class GateInput:
     statuses: Sequence[RobotStatus] | LinkStatuses
     send_failed: np.ndarray
     lateness_s: float
-    distances: np.ndarray | None = None  # no longer read (the distance rule finds its own close pairs)
     heard_fresh: np.ndarray | None = None
 
 
@@ -287,13 +286,10 @@ class SafetyGate:
         at the commanded velocities, so that the robots brake before the limit. (Above d
         the law itself keeps the pair apart; a straight-line prediction there would only
         cry wolf during the avoidance manoeuvres.)"""
-        seen = np.flatnonzero(~np.isnan(inp.z[:, 0]))
-        if len(seen) < 2:
-            return []
-        r, s = close_pairs(inp.z[seen], max(self.hard, self.d))  # both rules need the pair this close now
+        # both rules need the pair this close now; a robot never seen is in no pair
+        r, s = close_pairs(inp.z, max(self.hard, self.d), ~np.isnan(inp.z[:, 0]))
         if len(r) == 0:
             return []
-        r, s = seen[r], seen[s]
         now = pair_distances(inp.z, r, s)
         later = pair_distances(self._ahead(inp, self.cfg.distance_lookahead_s), r, s)
         close = np.flatnonzero((now < self.hard) | ((now < self.d) & (later < self.hard)))

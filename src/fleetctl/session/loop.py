@@ -1,7 +1,7 @@
 """The fixed-rate control loop: one tick, one pipeline.
 
-    poses (PoseSource.latest) → law (ContainmentLaw.step) → (v, w) within limits
-    (unicycle_command) → who may move (SafetyGate.check) → links (RobotLink.send) → sinks
+    poses (PoseSource.latest) → the tick (``session/tick.py``: law, (v, w) within limits,
+    safety gate; every row) → links (RobotLink.send) → sinks
 
 Deadlines advance by one period from the previous deadline on the loop's clock (never
 ``sleep(period)``), so compute time does not accumulate as drift; lateness and compute
@@ -23,7 +23,6 @@ allow it (both are duck-typed, so an adapter needs nothing from this module):
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from collections.abc import Mapping, Sequence
@@ -33,14 +32,15 @@ import structlog
 
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
-from fleetctl.control.kinematics import front_point, unicycle_command
+from fleetctl.control.kinematics import front_point
 from fleetctl.control.law import Broadcast, ContainmentLaw
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
 from fleetctl.session.clock import Clock
-from fleetctl.session.gate import GateInput, LinkStatuses, SafetyGate
+from fleetctl.session.gate import LinkStatuses, SafetyGate
 from fleetctl.session.statuses import StatusView
+from fleetctl.session.tick import Limits, TickInput, TickOutput, run_tick
 from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame, RobotStatus
@@ -131,14 +131,11 @@ class ControlLoop:
         self.sinks = list(sinks)
         self.law = ContainmentLaw(fleet.law_spec())
         self.ids = self.law.graph.ids
-        robots = [fleet.robot(rid) for rid in self.ids]
-        self.l = np.array([fleet.limit(r, "l") for r in robots])
-        self.v_max = np.array([_or_inf(fleet.limit(r, "v_max")) for r in robots])
-        self.w_max = np.array([_or_inf(fleet.limit(r, "w_max")) for r in robots])
+        self.limits = Limits.of(fleet, self.ids)
         self.period_ns = round(1e9 / fleet.rate_hz)
-        self.poses = FleetPoses([r.body_key for r in robots], fleet.safety.pose_timeout_s)
+        self.poses = FleetPoses([fleet.robot(rid).body_key for rid in self.ids], fleet.safety.pose_timeout_s)
         self.broadcast = Broadcast.silent(len(self.ids))  # what every robot published last tick
-        self.safety = SafetyGate(fleet, self.ids, self.l)
+        self.safety = SafetyGate(fleet, self.ids, self.limits.l)
         self._send_failed = np.zeros(len(self.ids), dtype=bool)
         self._index = {rid: k for k, rid in enumerate(self.ids)}
         self._groups: list[_LinkGroup] | None = None  # resolved at the first tick (links connect first)
@@ -226,43 +223,43 @@ class ControlLoop:
         lateness_s = (start_ns - deadline_ns) * 1e-9
         frame = self.source.latest()
         fresh, age = self.poses.update(frame, start_ns)
-        seen = self.poses.seen
         x, y, th = self.poses.pose.T
-        z = front_point(x, y, th, self.l)
-        sensed = np.where(seen[:, None], z, np.nan)
-        out, sent = self.law.step(t, self.broadcast.heard(z, th), sensed)
-        v, w, u, saturated = unicycle_command(out.u, th, self.l, self.v_max, self.w_max)
+        z = front_point(x, y, th, self.limits.l)
         if self._groups is None:
             self._group_links()
         statuses, link_status = self._statuses()
-        # all pairs only for a sink that wants them (once a tick, shared with the gate)
-        wanted = any(sink.needs_distances for sink in self.sinks)
-        distances = pairwise_distances(z) if wanted else None
-        decision = self.safety.check(
-            GateInput(t, sensed, th, v, w, fresh, statuses, self._send_failed, lateness_s, distances)
-        )
-        v, w = np.where(decision.stopped, 0.0, v), np.where(decision.stopped, 0.0, w)
-        # a held robot feeds nothing forward: it does not move (the agents' rule too)
-        self.broadcast = Broadcast(sent.z, np.where(decision.stopped[:, None], 0.0, sent.nu), sent.theta, w)
-        self._send(v, w, decision.estop)
+        sensed = np.where(self.poses.seen[:, None], z, np.nan)
+        done = run_tick(self.law, self.safety, self.limits, TickInput(
+            t, self.broadcast.heard(z, th), sensed, fresh, statuses, self._send_failed, lateness_s))
+        self.broadcast = done.broadcast
+        decision = done.decision
+        self._send(done.v, done.w, decision.estop)
         for event in decision.events:
             self.emit_event(event)
         if decision.ending:
             self.request_stop(decision.ending)
-        record = TickRecord(
-            tick=self.ticks, t=t, t_ns=deadline_ns, ref_p=out.reference.p, ref_v=out.reference.v,
-            pose=self.poses.pose.copy(), pose_valid=fresh, pose_age_s=age, front=z, distances=distances,
-            target=out.target, nominal=out.nominal, repulsive=out.repulsive, u=u, v=v, w=w,
-            saturated=saturated & ~decision.stopped, stopped=decision.stopped, lateness_s=lateness_s,
-            compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns, frame=frame,
-            link_status=link_status,
-            link_arrays=statuses,
-            send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)),
-            source_status=dict(self.source.status()), holds=decision.holds,
-        )
+        record = self._record(done, t, deadline_ns, start_ns, work_start, lateness_s, frame, fresh, age, statuses,
+                              link_status)
         for sink in self.sinks:
             sink.on_tick(record)
         self.ticks += 1
+
+    def _record(self, done: TickOutput, t: float, deadline_ns: int, start_ns: int, work_start: int,
+                lateness_s: float, frame: PoseFrame, fresh: np.ndarray, age: np.ndarray, statuses: LinkStatuses,
+                link_status: Mapping[str, RobotStatus]) -> TickRecord:
+        """The tick's record; the all-pairs distances (n²/2) only if a sink wants them."""
+        out, z = done.law, self.broadcast.z
+        wanted = any(sink.needs_distances for sink in self.sinks)
+        return TickRecord(
+            tick=self.ticks, t=t, t_ns=deadline_ns, ref_p=out.reference.p, ref_v=out.reference.v,
+            pose=self.poses.pose.copy(), pose_valid=fresh, pose_age_s=age, front=z,
+            distances=pairwise_distances(z) if wanted else None, target=out.target, nominal=out.nominal,
+            repulsive=out.repulsive, u=done.u, v=done.v, w=done.w, saturated=done.saturated, stopped=done.stopped,
+            lateness_s=lateness_s, compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns,
+            frame=frame, link_status=link_status, link_arrays=statuses,
+            send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)),
+            source_status=dict(self.source.status()), holds=done.decision.holds,
+        )
 
     def _group_links(self) -> None:
         """Sort the links into fleet-level groups (one call per group a tick) and the rest."""
@@ -353,10 +350,6 @@ class ControlLoop:
             log.info(event.kind.value, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
         for sink in self.sinks:
             sink.on_event(event)
-
-
-def _or_inf(limit: float | None) -> float:
-    return math.inf if limit is None else limit
 
 
 def _stop_and_close_all(batch: list[tuple[str, RobotLink]]) -> None:

@@ -1,0 +1,165 @@
+"""One control tick, for every robot (the central loop) or for one (an agent).
+
+    TickInput ─▶ ContainmentLaw.step ─u─▶ unicycle_command ─(v, w)─▶ SafetyGate.check ─▶ TickOutput
+
+:func:`run_tick` is the tick's whole computation; its callers only gather the inputs (poses,
+what each robot heard, link statuses) and act on the outputs (send, publish, record). The
+central loop (``session/loop.py``) calls it with ``rows=None``, an agent
+(``agents/agent.py``) with ``rows=[i]``: the same numbers, so a lock-step distributed dry
+run equals the central one bit for bit.
+
+- **What a held robot broadcasts.** A robot the gate stops broadcasts ν = 0 (its front
+  point, heading and turn rate, 0, as usual): it does not move, so no listener may feed
+  forward a velocity it does not have. This rule is :func:`_broadcast`, and nowhere else.
+- **One robot's gate.** With ``rows``, the gate sees the computed rows only: every other
+  robot stands in as healthy and still (a fresh pose, a connected link, a zero command),
+  so no rule holds it and no fleet hold (``hold_all``, no poses) comes from it; the
+  distance rule still sees the positions the robot senses.
+- **No NaN reaches a link.** A computed row whose u is not finite (an agent's neighbour
+  never heard, so its position unknown) is commanded zero; the gate holds that robot
+  (``stale_neighbour``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fleetctl.config import Fleet
+from fleetctl.control.kinematics import unicycle_command
+from fleetctl.control.law import Broadcast, ContainmentLaw, LawOutput
+from fleetctl.session.gate import Decision, GateInput, LinkStatuses, SafetyGate
+from fleetctl.types import RobotStatus
+
+#: How a robot that this tick does not compute stands in at the gate: healthy, linked.
+_STAND_IN = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Per robot, in fleet order: front-point distance l (m), speed (m/s) and turn-rate
+    (rad/s) limits (inf: none)."""
+
+    l: np.ndarray
+    v_max: np.ndarray
+    w_max: np.ndarray
+
+    @classmethod
+    def of(cls, fleet: Fleet, ids: Sequence[str]) -> Limits:
+        robots = [fleet.robot(rid) for rid in ids]
+
+        def limit(name: str) -> np.ndarray:
+            return np.array([math.inf if x is None else x for x in (fleet.limit(r, name) for r in robots)], dtype=float)
+
+        return cls(limit("l"), limit("v_max"), limit("w_max"))
+
+    def rows(self, rows: Sequence[int]) -> Limits:
+        return Limits(self.l[rows], self.v_max[rows], self.w_max[rows])
+
+
+# TickInput and TickOutput are made every tick: plain slots (a frozen dataclass's __init__
+# costs several times more).
+
+
+@dataclass(slots=True)
+class TickInput:
+    """One tick's inputs.
+
+    Of the whole fleet (n rows, fleet order): ``heard``, the law's input (each robot's
+    newest broadcast; the computed rows' front points and headings are this tick's), and
+    ``sensed``, the positions sensed for avoidance and the distance rule (NaN: not sensed).
+    Of the computed rows only (n entries, or one per row of ``rows``): ``fresh`` (the pose
+    is fresh and tracked), ``statuses`` (the links'), ``send_failed`` (the link's last send
+    failed), ``heard_fresh`` (an agent: its neighbours' broadcasts are fresh; None: not
+    judged). t: s; lateness_s: how late the tick started, s.
+    """
+
+    t: float
+    heard: Broadcast
+    sensed: np.ndarray
+    fresh: np.ndarray
+    statuses: LinkStatuses | Sequence[RobotStatus]
+    send_failed: np.ndarray
+    lateness_s: float
+    heard_fresh: np.ndarray | None = None
+
+
+@dataclass(slots=True)
+class TickOutput:
+    """What a tick computed.
+
+    law: the law's output (reference, target, nominal, repulsive; n rows, meaningful in the
+    computed ones). Of the computed rows (n entries, or one per row of ``rows``): v (m/s),
+    w (rad/s), the commands (0 for a stopped robot); u, the front-point velocity within
+    the limits (n×2, m/s); saturated, a limit scaled u of a moving robot; stopped.
+    broadcast: what every computed robot publishes (n rows). decision: the gate's events,
+    e-stops, ending and holds.
+    """
+
+    law: LawOutput
+    v: np.ndarray
+    w: np.ndarray
+    u: np.ndarray
+    saturated: np.ndarray
+    stopped: np.ndarray
+    broadcast: Broadcast
+    decision: Decision
+
+
+def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: Limits, inp: TickInput,
+             rows: Sequence[int] | None = None) -> TickOutput:
+    """The law, the (v, w) mapping and the gate for ``rows`` (None: every robot)."""
+    out, sent = law.step(inp.t, inp.heard, inp.sensed, rows)
+    if rows is None:
+        theta, u, lim = inp.heard.theta, out.u, limits
+    else:
+        theta, u, lim = inp.heard.theta[rows], _finite(out.u[rows]), limits.rows(rows)
+    v, w, u, saturated = unicycle_command(u, theta, lim.l, lim.v_max, lim.w_max)
+    if rows is None:
+        gate_input = GateInput(inp.t, inp.sensed, theta, v, w, inp.fresh, inp.statuses, inp.send_failed,
+                               inp.lateness_s, inp.heard_fresh)
+    else:
+        gate_input = _rows_only(inp, rows, theta, v, w)
+    decision = gate.check(gate_input)
+    stopped = decision.stopped if rows is None else decision.stopped[rows]
+    v, w = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w)
+    return TickOutput(out, v, w, u, saturated & ~stopped, stopped, _broadcast(sent, decision.stopped, w, rows),
+                      decision)
+
+
+def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequence[int] | None) -> Broadcast:
+    """What the computed robots publish: front point, heading, commanded turn rate, and the
+    ν the law fed forward, or 0 for a held robot (the module's rule: it does not move)."""
+    if rows is not None:
+        w_all = sent.w.copy()
+        w_all[rows] = w
+        w = w_all
+    return Broadcast(sent.z, np.where(stopped[:, None], 0.0, sent.nu), sent.theta, w)
+
+
+def _rows_only(inp: TickInput, rows: Sequence[int], theta: np.ndarray, v: np.ndarray, w: np.ndarray) -> GateInput:
+    """The gate's input with only ``rows`` computed: the other robots stand in as healthy
+    and still (fresh, linked, heading 0, commanded zero)."""
+    n = len(inp.sensed)
+    v_all, w_all, theta_all = np.zeros(n), np.zeros(n), np.zeros(n)
+    v_all[rows], w_all[rows], theta_all[rows] = v, w, theta
+    fresh, failed = np.ones(n, dtype=bool), np.zeros(n, dtype=bool)
+    fresh[rows], failed[rows] = inp.fresh, inp.send_failed
+    heard_fresh = None
+    if inp.heard_fresh is not None:
+        heard_fresh = np.ones(n, dtype=bool)
+        heard_fresh[rows] = inp.heard_fresh
+    statuses = [_STAND_IN] * n
+    for k, status in zip(rows, inp.statuses):
+        statuses[k] = status
+    return GateInput(inp.t, inp.sensed, theta_all, v_all, w_all, fresh, statuses, failed, inp.lateness_s,
+                     heard_fresh)
+
+
+def _finite(u: np.ndarray) -> np.ndarray:
+    """u with every row that is not finite set to zero."""
+    ok = np.isfinite(u).all(axis=1)
+    return u if ok.all() else np.where(ok[:, None], u, 0.0)
