@@ -1,6 +1,6 @@
 """Loop benchmark: cost per tick against fleet size, and rate/jitter on the wall clock.
 
-    .venv/bin/python benchmarks/bench_loop.py [--seconds 3]
+    .venv/bin/python benchmarks/bench_loop.py [--seconds 3] [--cost-only]
 
 (The fuller table, with baselines, is ``python -m benchmarks``.)
 
@@ -85,6 +85,7 @@ def sleep_period_baseline(n: int, seconds: float) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="wall-clock seconds per paced run")
+    parser.add_argument("--cost-only", action="store_true", help="only the cost per tick (part 1)")
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
 
@@ -94,6 +95,8 @@ def main() -> None:
     for n in (25, 50, 100, 200):
         cost = cost_per_tick(n, 10.0)
         print(f"  N = {n:3d}: {cost:8.1f} µs/tick   {cost / base:5.2f}× the baseline for {n / 8:5.1f}× the robots")
+    if args.cost_only:
+        return
 
     print(f"\npacing at 100 Hz on the monotonic clock ({args.seconds:g} s each)")
     for n in (8, 100):

@@ -23,7 +23,7 @@ from fleetctl.session.adapters import open_adapters
 from fleetctl.session.clock import SimClock
 from fleetctl.session.gate import SafetyGate
 from fleetctl.session.loop import ControlLoop
-from fleetctl.session.tick import Limits, TickInput, run_tick
+from fleetctl.session.tick import LimitArrays, TickInput, run_tick
 from fleetctl.sinks.base import Sink
 
 OK = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
@@ -88,7 +88,7 @@ def _agent(fleet, law, limits, central, held_at):
 
 def test_a_robot_computes_alone_what_the_fleet_computes_for_it_and_broadcasts_nu_0_held(sim8):
     law = ContainmentLaw(sim8.law_spec())
-    limits = Limits.of(sim8, law.graph.ids)
+    limits = LimitArrays.of(sim8, law.graph.ids)
     i = law.graph.ids.index(HELD)
     central = _central(sim8, law, limits, 3, held_at=2)
     alone = _agent(sim8, law, limits, central, held_at=2)
@@ -183,7 +183,7 @@ def leader_agent(sim8):
 def test_an_agent_broadcasts_nu_0_for_its_held_robot_as_the_central_tick_does(sim8, leader_agent):
     agent, heard, got = leader_agent
     law = ContainmentLaw(sim8.law_spec())
-    limits = Limits.of(sim8, law.graph.ids)
+    limits = LimitArrays.of(sim8, law.graph.ids)
     central = _central(sim8, law, limits, 2, held_at=2)
     i = agent.i
     for k, valid in ((0, True), (1, False)):

@@ -22,7 +22,8 @@ What each tick hears is the central loop's rule (``agents/hearing.py``).
   ``stale_neighbour``.
 
 The tick's computation (law, (v, w), gate, and what a held robot broadcasts: ν = 0) is the
-central loop's own, ``session/tick.py`` with ``rows=[i]``.
+central loop's own, ``session/tick.py`` with ``rows=[i]``; as there, a send that fails holds
+the robot from the next tick (``link_lost``).
 """
 
 from __future__ import annotations
@@ -50,7 +51,7 @@ from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.session.adapters import ESTOP
 from fleetctl.session.clock import MonotonicClock
 from fleetctl.session.gate import Decision, SafetyGate
-from fleetctl.session.tick import Limits, TickInput, TickOutput, run_tick
+from fleetctl.session.tick import LimitArrays, TickInput, TickOutput, run_tick
 from fleetctl.records import Event, HoldState
 from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix
 
@@ -79,7 +80,7 @@ class Agent:
             raise ConfigError([f"robot {robot_id!r} is not in the fleet (robots: {', '.join(self.ids)})"])
         self.robot_id, self.i = robot_id, self.ids.index(robot_id)
         n = len(self.ids)
-        self.limits = Limits.of(fleet, self.ids)
+        self.limits = LimitArrays.of(fleet, self.ids)
         self.bodies = [fleet.robot(r).body_key for r in self.ids]
         self.radius = fleet.avoidance.d + fleet.avoidance.width
         self.period_ns = round(1e9 / fleet.rate_hz)

@@ -4,7 +4,8 @@ Own pose, neighbours' positions and headings: the pose frame of tick k. Of a nei
 an earlier stage (main leader, then secondary leaders, then followers) the ν of tick k, of
 any other the ν of tick k − 1; every neighbour's turn rate of tick k − 1. Before tick 0
 nothing is fed forward and nothing turns. In lock-step the rule names exact ticks; in real
-time the newest broadcast stands in for both.
+time the newest broadcast stands in for both. A held neighbour's broadcast carries ν = 0
+(the tick's one rule, ``session/tick.py``), so that is what its listeners feed forward.
 """
 
 from __future__ import annotations

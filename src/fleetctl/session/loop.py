@@ -40,7 +40,7 @@ from fleetctl.session.adapters import ESTOP, PoseSource, RobotLink
 from fleetctl.session.clock import Clock
 from fleetctl.session.gate import LinkStatuses, SafetyGate
 from fleetctl.session.statuses import StatusView
-from fleetctl.session.tick import Limits, TickInput, TickOutput, run_tick
+from fleetctl.session.tick import LimitArrays, TickInput, TickOutput, run_tick
 from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame, RobotStatus
@@ -131,7 +131,7 @@ class ControlLoop:
         self.sinks = list(sinks)
         self.law = ContainmentLaw(fleet.law_spec())
         self.ids = self.law.graph.ids
-        self.limits = Limits.of(fleet, self.ids)
+        self.limits = LimitArrays.of(fleet, self.ids)
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.poses = FleetPoses([fleet.robot(rid).body_key for rid in self.ids], fleet.safety.pose_timeout_s)
         self.broadcast = Broadcast.silent(len(self.ids))  # what every robot published last tick

@@ -8,15 +8,16 @@ central loop (``session/loop.py``) calls it with ``rows=None``, an agent
 (``agents/agent.py``) with ``rows=[i]``: the same numbers, so a lock-step distributed dry
 run equals the central one bit for bit.
 
-- **What a held robot broadcasts.** A robot the gate stops broadcasts ν = 0 (its front
-  point, heading and turn rate, 0, as usual): it does not move, so no listener may feed
-  forward a velocity it does not have. This rule is :func:`_broadcast`, and nowhere else.
+- **What a held robot broadcasts.** A robot the gate stops broadcasts ν = 0, with its
+  front point, heading and commanded turn rate (0) as usual: it does not move, so no
+  listener may feed forward a velocity it does not have. This rule is :func:`_broadcast`,
+  and nowhere else.
 - **One robot's gate.** With ``rows``, the gate sees the computed rows only: every other
   robot stands in as healthy and still (a fresh pose, a connected link, a zero command),
   so no rule holds it and no fleet hold (``hold_all``, no poses) comes from it; the
   distance rule still sees the positions the robot senses.
 - **No NaN reaches a link.** A computed row whose u is not finite (an agent's neighbour
-  never heard, so its position unknown) is commanded zero; the gate holds that robot
+  whose position it does not know) is commanded zero; the gate holds that robot
   (``stale_neighbour``).
 """
 
@@ -39,7 +40,7 @@ _STAND_IN = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
 
 
 @dataclass(frozen=True, slots=True)
-class Limits:
+class LimitArrays:
     """Per robot, in fleet order: front-point distance l (m), speed (m/s) and turn-rate
     (rad/s) limits (inf: none)."""
 
@@ -48,7 +49,7 @@ class Limits:
     w_max: np.ndarray
 
     @classmethod
-    def of(cls, fleet: Fleet, ids: Sequence[str]) -> Limits:
+    def of(cls, fleet: Fleet, ids: Sequence[str]) -> LimitArrays:
         robots = [fleet.robot(rid) for rid in ids]
 
         def limit(name: str) -> np.ndarray:
@@ -56,8 +57,8 @@ class Limits:
 
         return cls(limit("l"), limit("v_max"), limit("w_max"))
 
-    def rows(self, rows: Sequence[int]) -> Limits:
-        return Limits(self.l[rows], self.v_max[rows], self.w_max[rows])
+    def rows(self, rows: Sequence[int]) -> LimitArrays:
+        return LimitArrays(self.l[rows], self.v_max[rows], self.w_max[rows])
 
 
 # TickInput and TickOutput are made every tick: plain slots (a frozen dataclass's __init__
@@ -109,7 +110,7 @@ class TickOutput:
     decision: Decision
 
 
-def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: Limits, inp: TickInput,
+def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: LimitArrays, inp: TickInput,
              rows: Sequence[int] | None = None) -> TickOutput:
     """The law, the (v, w) mapping and the gate for ``rows`` (None: every robot)."""
     out, sent = law.step(inp.t, inp.heard, inp.sensed, rows)
@@ -118,12 +119,7 @@ def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: Limits, inp: TickInp
     else:
         theta, u, lim = inp.heard.theta[rows], _finite(out.u[rows]), limits.rows(rows)
     v, w, u, saturated = unicycle_command(u, theta, lim.l, lim.v_max, lim.w_max)
-    if rows is None:
-        gate_input = GateInput(inp.t, inp.sensed, theta, v, w, inp.fresh, inp.statuses, inp.send_failed,
-                               inp.lateness_s, inp.heard_fresh)
-    else:
-        gate_input = _rows_only(inp, rows, theta, v, w)
-    decision = gate.check(gate_input)
+    decision = gate.check(_gate_input(inp, rows, theta, v, w))
     stopped = decision.stopped if rows is None else decision.stopped[rows]
     v, w = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w)
     return TickOutput(out, v, w, u, saturated & ~stopped, stopped, _broadcast(sent, decision.stopped, w, rows),
@@ -140,9 +136,13 @@ def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequen
     return Broadcast(sent.z, np.where(stopped[:, None], 0.0, sent.nu), sent.theta, w)
 
 
-def _rows_only(inp: TickInput, rows: Sequence[int], theta: np.ndarray, v: np.ndarray, w: np.ndarray) -> GateInput:
-    """The gate's input with only ``rows`` computed: the other robots stand in as healthy
+def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v: np.ndarray,
+                w: np.ndarray) -> GateInput:
+    """The gate's input; with only ``rows`` computed, the other robots stand in as healthy
     and still (fresh, linked, heading 0, commanded zero)."""
+    if rows is None:
+        return GateInput(inp.t, inp.sensed, theta, v, w, inp.fresh, inp.statuses, inp.send_failed, inp.lateness_s,
+                         inp.heard_fresh)
     n = len(inp.sensed)
     v_all, w_all, theta_all = np.zeros(n), np.zeros(n), np.zeros(n)
     v_all[rows], w_all[rows], theta_all[rows] = v, w, theta
