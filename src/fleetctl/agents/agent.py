@@ -111,9 +111,9 @@ class Agent:
         self._token = None
         self._subs: list = []
         self._plane: CommandPlane | None = None
-        # the operator's commands for this robot; applied as they arrive (the gate records a
-        # resume at its next tick), answered for this robot alone
-        self.commands = CommandPort(self.ids, self.request_stop, drives=(robot_id,), on_command=self._apply_commands)
+        # the operator's commands for this robot, applied at the start of its next tick (as the
+        # central loop does: never from Zenoh's thread into a gate at work), answered for it alone
+        self.commands = CommandPort(self.ids, self.request_stop, drives=(robot_id,))
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
         self._send_failed = False  # the last send raised: the gate holds the robot (link_lost)
@@ -312,6 +312,7 @@ class Agent:
         work = time.perf_counter_ns()
         i = self.i
         t = self._tick_t = k * self.period_ns * 1e-9
+        self._apply_commands()
         lateness = (start - deadline_ns) * 1e-9
         pose, ok, age, frame = self._frame(start, k if self.lockstep else None)
         fresh = bool(ok[i]) and age <= self.max_frame_age_s

@@ -222,7 +222,7 @@ def _frame(msg: dict) -> PoseFrame:
     return PoseFrame(bodies, msg["capture_ns"], msg["receive_ns"], msg["frame_number"], dict(msg["latency"]))
 
 
-_LOOP_EVENTS_EXCLUDED = {"start", "stop", "preflight", "preflight_forced"}  # raised outside a tick
+_LOOP_EVENTS_EXCLUDED = {"start", "stop", "preflight", "preflight_forced", "command_ignored"}  # not from a tick's inputs
 
 
 def _compare(rec: Recording, ticks: list[int], capture: _Capture, listed: int, incomplete: str | None) -> Recompute:

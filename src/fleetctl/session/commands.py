@@ -53,16 +53,15 @@ class CommandPort:
     """The operator's commands for robots ``ids``, of which this session drives ``drives``
     (default: all; an agent drives one and leaves the others' resumes to their agents).
 
-    on_stop: the session's own stop (any thread, a signal handler); on_command: called after
-    a resume or an ignored command is queued (an agent applies it at once; the loop, None,
-    applies at its next tick).
+    on_stop: the session's own stop (any thread, a signal handler). The session applies the
+    rest at the start of its next tick (:meth:`apply`).
     """
 
     def __init__(self, ids: Sequence[str], on_stop: Callable[[Ending], None], *,
-                 drives: Sequence[str] | None = None, on_command: Callable[[], None] | None = None):
+                 drives: Sequence[str] | None = None):
         self.ids = tuple(ids)
         self.drives = frozenset(self.ids if drives is None else drives)
-        self._on_stop, self._on_command = on_stop, on_command
+        self._on_stop = on_stop
         self._pending: deque[_Pending] = deque()
         self.dropped = 0  # commands beyond MAX_PENDING
         self.ignored = 0
@@ -115,8 +114,6 @@ class CommandPort:
             self._say("operator commands dropped: too many at once", by=cmd.by.value, dropped_so_far=self.dropped)
             return
         self._pending.append(cmd)
-        if self._on_command is not None:
-            self._on_command()
 
     def _ignored(self, t: float, cmd: _Pending, detail: str) -> Event:
         self.ignored += 1
