@@ -38,7 +38,7 @@ if str(ROOT) not in sys.path:
 
 from fleetctl.config.scenarios import scenario_fleet  # noqa: E402
 from fleetctl.control import law as law_module  # noqa: E402
-from fleetctl.session import gate as gate_module  # noqa: E402
+from fleetctl.control import geometry as geometry_module  # noqa: E402
 from fleetctl.session.adapters import open_adapters  # noqa: E402
 from fleetctl.clock import MonotonicClock, SimClock  # noqa: E402
 from fleetctl.session.loop import ControlLoop  # noqa: E402
@@ -116,13 +116,13 @@ def dense_repulsion(z, field, active=None):
 @contextlib.contextmanager
 def all_pairs():
     """The O(N²) tick: all-pairs repulsion, all-pairs distance rule, all distances computed."""
-    saved = law_module.repulsion, getattr(gate_module, "DENSE_PAIRS_MAX", None)  # None: before it existed
-    law_module.repulsion, gate_module.DENSE_PAIRS_MAX = dense_repulsion, 10**9
+    saved = law_module.repulsion, geometry_module.DENSE_PAIRS_MAX
+    law_module.repulsion, geometry_module.DENSE_PAIRS_MAX = dense_repulsion, 10**9  # every pair, whatever N
     _Timing.needs_distances = True
     try:
         yield
     finally:
-        law_module.repulsion, gate_module.DENSE_PAIRS_MAX = saved
+        law_module.repulsion, geometry_module.DENSE_PAIRS_MAX = saved
         _Timing.needs_distances = False
 
 
