@@ -91,21 +91,8 @@ def probe(fleet_path: str, calibrate: bool, only: tuple[str, ...], wait_s: float
         source.start()
         tracked = _listen(fleet, source, wait_s)
         problems += _report_mocap(fleet, source, tracked, kinds[0], wait_s)
-        connected = []
-        for r in fleet.robots:
-            link = links[r.id]
-            try:
-                link.connect()
-            except Exception as exc:  # report every robot, whatever one of them does
-                click.echo(f"robot {r.id}: link {r.link} does NOT connect: {type(exc).__name__}: {exc}")
-                problems += 1
-                continue
-            st = link.status()
-            what = st.detail.split(";", 1)[0] if st.detail else type(link).__name__
-            battery = f"battery {st.battery_v:.1f} V" if st.battery_v is not None else "battery not reported"
-            click.echo(f"robot {r.id}: link {r.link} connects: {what}; {battery}; "
-                       f"motors {'on' if st.motors_enabled else 'OFF'}")
-            connected.append(r.id)
+        connected = _report_links(fleet, links)
+        problems += len(fleet.robots) - len(connected)
         if calibrate:
             chosen = [rid for rid in (only or fleet.ids) if rid in connected and tracked.get(rid)]
             skipped = [rid for rid in (only or fleet.ids) if rid not in chosen]
@@ -135,6 +122,25 @@ def probe(fleet_path: str, calibrate: bool, only: tuple[str, ...], wait_s: float
             link.close()
         source.close()
     sys.exit(EXIT_OK if problems == 0 else EXIT_ERROR)
+
+
+def _report_links(fleet, links) -> list[str]:
+    """Connect every robot's link and say what answered; the robots that connected."""
+    connected = []
+    for r in fleet.robots:
+        link = links[r.id]
+        try:
+            link.connect()
+        except Exception as exc:  # report every robot, whatever one of them does
+            click.echo(f"robot {r.id}: link {r.link} does NOT connect: {type(exc).__name__}: {exc}")
+            continue
+        st = link.status()
+        what = st.detail.split(";", 1)[0] if st.detail else type(link).__name__
+        battery = f"battery {st.battery_v:.1f} V" if st.battery_v is not None else "battery not reported"
+        click.echo(f"robot {r.id}: link {r.link} connects: {what}; {battery}; "
+                   f"motors {'on' if st.motors_enabled else 'OFF'}")
+        connected.append(r.id)
+    return connected
 
 
 def _stop_all(links) -> None:
