@@ -16,7 +16,8 @@ from fleetctl.reasons import End, EventKind, Hold
 
 @dataclass(frozen=True, slots=True)
 class RunInfo:
-    """What a run is: its fleet, the adapters in use and the start time (clock ns)."""
+    """What a run is: its fleet, the adapters in use, the start time (clock ns) and
+    whether its clock is the host's monotonic clock (``realtime``) or a simulated one."""
 
     fleet: Any
     fleet_text: str
@@ -27,13 +28,16 @@ class RunInfo:
     dry_run: bool
     start_ns: int
     period_s: float
+    realtime: bool
 
     @classmethod
-    def of(cls, fleet: Any, fleet_text: str, kinds: tuple[str, str], dry_run: bool, start_ns: int) -> RunInfo:
+    def of(cls, fleet: Any, fleet_text: str, kinds: tuple[str, str], dry_run: bool, start_ns: int,
+           realtime: bool = False) -> RunInfo:
         """The run of ``fleet`` (a validated fleet config) on the adapters named ``kinds``."""
         ids = tuple(r.id for r in fleet.robots)
         roles = tuple(r.role.value for r in fleet.robots)
-        return cls(fleet, fleet_text, ids, roles, kinds[0], kinds[1], dry_run, start_ns, 1.0 / fleet.rate_hz)
+        return cls(fleet, fleet_text, ids, roles, kinds[0], kinds[1], dry_run, start_ns, 1.0 / fleet.rate_hz,
+                   realtime)
 
 
 @dataclass(frozen=True, slots=True)

@@ -151,7 +151,9 @@ class Collector:
         return ending
 
     def _start(self) -> None:
-        info = RunInfo.of(self.fleet, self.fleet_text, ("zenoh", "zenoh"), self.dry_run, self.t0_mono)
+        # a lab run's agents are on the wall clock; a dry run's may be in lock-step
+        info = RunInfo.of(self.fleet, self.fleet_text, ("zenoh", "zenoh"), self.dry_run, self.t0_mono,
+                          realtime=not self.dry_run)
         for sink in self.sinks:
             sink.on_start(info)
         self._started = True

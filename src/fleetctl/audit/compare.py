@@ -118,7 +118,7 @@ def simulate_from(fleet, initial: dict, duration_s: float, link_model: bool = Fa
 
         links = aria_like(ideal, links, clock)
     loop = ControlLoop(ideal, source, links, clock, [collect], log_events=False)
-    collect.on_start(RunInfo.of(ideal, "", kinds, True, clock.now_ns()))
+    collect.on_start(RunInfo.of(ideal, "", kinds, True, clock.now_ns(), realtime=False))
     with source:
         for link in links.values():
             link.connect()

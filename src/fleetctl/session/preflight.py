@@ -86,7 +86,7 @@ def _simulated_verdict(fleet: Fleet, duration_s: float, shared: dict,
     source, links, _, kinds = open_adapters(fleet, clock, dry_run=True, shared=shared)
     links = aria_like(fleet, links, clock)  # robots driven over ARIA: its rate, resolution, ramps
     loop = cancel.loop = ControlLoop(fleet, source, links, clock, [metrics, cancel], log_events=False)
-    metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns()))
+    metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns(), realtime=False))
     with source:
         for link in links.values():
             link.connect()

@@ -113,7 +113,7 @@ def run_fleet(
         from fleetctl.sinks.telemetry import ZenohTelemetry
 
         loop.sinks.append(ZenohTelemetry(fleet.telemetry, fleet.name, loop))
-    info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns())
+    info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns(), realtime=not isinstance(clock, SimClock))
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
     with operator_stop(loop.request_stop) if handle_signals else contextlib.nullcontext():
