@@ -1,6 +1,6 @@
 """PNG plots of a recording, like the article's figures (matplotlib, Agg, no display).
 
-``write_plots(series, d, w, folder)`` writes four files:
+``write_plots(series, d, w, folder, claims)`` writes four files:
 
 - ``trajectories.png``: front-point paths in the plane, the reference m(t), and snapshots
   of the fleet (robots and the leaders' hull) at four instants;
@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -23,18 +24,18 @@ from scipy.spatial import cKDTree
 from fleetctl.audit.recording import Series
 from fleetctl.control.geometry import hull_outline
 from fleetctl.sinks.foxglove import ROLE_COLORS
-from fleetctl.sinks.verdict import ERROR_TOLERANCE
 
 PLOTS = ("trajectories.png", "errors.png", "controls.png", "distances.png")
 _DPI = 120
 _ALL_PAIRS_UP_TO = 12  # robots; beyond, pairs are too many lines to read
 
 
-def write_plots(s: Series, d: float, w: float, folder: str | Path) -> list[Path]:
-    """Write the four plots into ``folder`` (created); ``d``, ``w``: avoidance radii, m."""
+def write_plots(s: Series, d: float, w: float, folder: str | Path, claims: Any = None) -> list[Path]:
+    """Write the four plots into ``folder`` (created); ``d``, ``w``: avoidance radii, m;
+    ``claims``: the fleet's claims, whose tolerances the error plot draws (None: none)."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    figures = (_trajectories(s), _errors(s), _controls(s), _distances(s, d, w))
+    figures = (_trajectories(s), _errors(s, claims), _controls(s), _distances(s, d, w))
     paths = []
     for name, fig in zip(PLOTS, figures):
         FigureCanvasAgg(fig)
@@ -73,20 +74,22 @@ def _trajectories(s: Series) -> Figure:
     return fig
 
 
-def _errors(s: Series) -> Figure:
+def _errors(s: Series, claims: Any) -> Figure:
     fig = Figure(figsize=(9, 7), layout="constrained")
     axes = fig.subplots(3, 1, sharex=True)
     err = np.hypot(*(s.front - s.target).transpose(2, 0, 1))
     groups = (("main_leader", "tracking error ‖z_n − m‖"), ("leader", "formation error"),
               ("follower", "containment error ‖z_i − (W z_L)_i‖"))
-    for ax, (role, title) in zip(axes, groups):
+    claimed = (None, None, None) if claims is None else (claims.tracking_m, claims.formation_m, claims.containment_m)
+    for ax, (role, title), tolerance in zip(axes, groups, claimed):
         for i, (rid, r) in enumerate(zip(s.ids, s.roles)):
             if r == role:
                 ax.semilogy(s.t, np.maximum(err[:, i], 1e-12), lw=0.9, label=rid)
-        ax.axhline(ERROR_TOLERANCE, color="k", ls=":", lw=0.8)
+        if tolerance is not None:  # the fleet's own claim (none: only the hull is judged)
+            ax.axhline(tolerance, color="k", ls=":", lw=0.8, label=f"claim {tolerance:g} m")
         ax.set(ylabel="m", title=title)
         ax.grid(True, which="both", alpha=0.3)
-        if ax.lines[:-1]:
+        if ax.lines:
             ax.legend(loc="upper right", fontsize=7, ncol=4)
     axes[-1].set_xlabel("t (s)")
     return fig

@@ -76,7 +76,7 @@ def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool
         from fleetctl.audit.plots import write_plots
 
         avoid = rec.fleet.avoidance
-        out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.width, plots_dir)]
+        out["plots"] = [str(p) for p in write_plots(s, avoid.d, avoid.width, plots_dir, rec.fleet.claims)]
         if comparison is not None:
             from fleetctl.audit.compare import write_compare_plots
 
