@@ -1,5 +1,6 @@
 """The live view: a real Foxglove WebSocket client (``websockets``, protocol
-``foxglove.sdk.v1``) on ``fleetctl run --dry-run --realtime --live``."""
+``foxglove.sdk.v1``) on ``fleetctl run --dry-run --realtime --live``, served by the
+recording's writer process: the run's own process encodes nothing."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import signal
 import struct
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -23,8 +25,9 @@ from click.testing import CliRunner
 from protobuf_schema import Schema
 
 from fleetctl.cli import main
-from fleetctl.sinks.channels import CHANNELS, JSON_CHANNELS, STATE_TOPIC, TF_TOPIC
-from fleetctl.sinks.live import LiveView, parse_address
+from fleetctl.reasons import End, Ending
+from fleetctl.sinks.recorder import Recorder, parse_address
+from fleetctl.sinks.schemas import CHANNELS, JSON_CHANNELS, STATE_TOPIC, TF_TOPIC
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,12 +133,31 @@ def test_the_run_ends_normally_with_a_viewer_connected(live_run):
 
 def test_nobody_watching_costs_no_message(short_records):
     info, records = short_records
-    view = LiveView(port=0)
+    view = Recorder(None, live=("127.0.0.1", 0))  # no file: only what a viewer subscribes to is built
     view.on_start(info)
     for rec in records:
         view.on_tick(rec)
-    view.on_stop("duration")
-    assert view.port and view.stats.written == 0 and view.dropped == 0
+    view.on_stop(Ending(End.DURATION))
+    assert view.port and view.finished and view.written == 0 and view.dropped == 0
+
+
+def test_the_runs_process_of_a_recorded_live_run_loads_no_encoder_and_no_sdk():
+    """The loop's process only packs: the encoders and the Foxglove SDK are the writer's."""
+    code = ("import sys\n"
+            "from fleetctl.config import load_fleet\n"
+            "from fleetctl.session.run import run_fleet\n"
+            "from fleetctl.sinks.recorder import Recorder\n"
+            "r = Recorder(sys.argv[1], live=('127.0.0.1', 0))\n"
+            "run_fleet(load_fleet('config/sim8.yaml'), duration_s=1.0, sinks=[r])\n"
+            "print(r.written, r.port, sorted(m for m in sys.modules if m.split('.')[0] == 'foxglove'"
+            " or m in ('fleetctl.sinks.channels', 'fleetctl.sinks.messages', 'fleetctl.sinks.writer')))\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = subprocess.run([sys.executable, "-c", code, f"{tmp}/live.mcap"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    written, port, loaded = out.stdout.splitlines()[-1].split(" ", 2)  # after the log lines
+    assert int(written) > 3 * 100 and int(port) > 0  # state, poses and timing of 100 ticks at least; served
+    assert loaded.strip() == "[]"
 
 
 @pytest.fixture(scope="module")

@@ -1,16 +1,18 @@
 """The MCAP recorder: every channel decoded with the schema it declares (Foxglove's own
 channels with the SDK's protobuf schemas, read by a decoder built from the file alone),
 raw inputs, metadata, a recording of the former JSON-only format still replayed bit for
-bit, and a full queue that drops (and counts) instead of blocking the loop."""
+bit, a full queue that drops (and counts) instead of blocking a real-time loop, and a
+writer process that imports nothing of the session, audit, agents, command line or adapters."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 import math
+import pickle
 import re
 import struct
-import threading
+import time
 
 import jsonschema
 import numpy as np
@@ -26,24 +28,26 @@ from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.run import run, run_fleet
-from fleetctl.sinks import protobuf
-from fleetctl.sinks import recorder as recording
 from fleetctl.records import Event
+from fleetctl.sinks import protobuf
+from fleetctl.sinks import schemas as recording
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.channels import (
-    FOXGLOVE_CHANNELS,
-    JSON_CHANNELS,
-    PROTOBUF_CHANNELS,
-    StateEncoder,
-    pose_frame_message,
-)
-from fleetctl.sinks.packed import TickBatch
-from fleetctl.sinks.recorder import CHANNELS, Recorder, ThreadRecorder
+from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, PROTOBUF_CHANNELS
+from fleetctl.sinks.messages import StateEncoder
+from fleetctl.sinks.packed import TickBatch, pack
+from fleetctl.sinks.reading import reader
+from fleetctl.sinks.recorder import Recorder
+from fleetctl.sinks.schemas import CHANNELS
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state
 
 DURATION_S = 72.0
 TICKS = 7201  # 72 s at 100 Hz, ticks 0..7200
 LEGACY = ROOT / "tests" / "data" / "legacy-sim8-1.5s.mcap"
+
+
+def batch_of(records, dropped: int = 0, status: bool = False) -> TickBatch:
+    """The ticks as the writer process gets them: packed by the loop's side, unpickled."""
+    return TickBatch(len(records[0].v), [pickle.loads(pack(r, status, dropped))[1:] for r in records])
 
 
 @pytest.fixture(scope="module")
@@ -208,7 +212,7 @@ def test_the_state_message_holds_what_fleet_state_holds(short_run):
     state, schema = StateEncoder(info), Schema(protobuf.descriptor_set())
 
     def encode(rec):
-        return state.many(TickBatch.of([rec]))[0]
+        return state.many(batch_of([rec]))[0]
 
     for rec in records[::7]:
         assert _bits(schema.decode("fleetctl.FleetState", encode(rec))) == _bits(fleet_state(rec, info))
@@ -223,7 +227,7 @@ def test_the_state_message_holds_what_fleet_state_holds(short_run):
 
 
 def test_the_per_tick_encoders_round_trip_every_float_bit_for_bit(short_run):
-    from fleetctl.sinks.channels import MetricsEncoder, PoseFrameEncoder, TimingEncoder
+    from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, TimingEncoder
 
     info, records = short_run
     state, frame, timing, metrics = StateEncoder(info), PoseFrameEncoder(), TimingEncoder(), MetricsEncoder(info)
@@ -233,7 +237,7 @@ def test_the_per_tick_encoders_round_trip_every_float_bit_for_bit(short_run):
         scale = 10.0 ** rng.uniform(-300, 300, size=rec.pose.shape)
         rec = dataclasses.replace(rec, pose=rng.standard_normal(rec.pose.shape) * scale, lateness_s=rng.random() * 1e-7,
                                   send_failed=("R2", "R7"))
-        (state_msg,), (frame_msg,), (timing_msg,) = (e.many(TickBatch.of([rec], 3)) for e in (state, frame, timing))
+        (state_msg,), (frame_msg,), (timing_msg,) = (e.many(batch_of([rec], 3)) for e in (state, frame, timing))
         msg = schema.decode("fleetctl.FleetState", state_msg)
         got = np.array([[r["pose"]["x"], r["pose"]["y"], r["pose"]["theta"]] for r in msg["robots"]])
         assert got.tobytes() == rec.pose.tobytes()
@@ -242,15 +246,19 @@ def test_the_per_tick_encoders_round_trip_every_float_bit_for_bit(short_run):
             "compute_s": rec.compute_s, "dropped": 3, "send_failed": ["R2", "R7"]}
         decoded = schema.decode("fleetctl.PoseFrame", frame_msg)
         decoded["latency"] = {e["key"]: e["value"] for e in decoded.get("latency", [])}  # a map: its entries
-        assert decoded == pose_frame_message(rec.tick, rec.frame)
-        json.loads(metrics.many(TickBatch.of([rec]))[0])
+        f = rec.frame
+        assert decoded == {"tick": rec.tick, "capture_ns": f.capture_ns, "receive_ns": f.receive_ns,
+                           "frame_number": f.frame_number, "latency": dict(f.latency),
+                           "bodies": [{"name": k, "x": b.x, "y": b.y, "theta": b.theta, "valid": b.valid}
+                                      for k, b in f.bodies.items()]}
+        json.loads(metrics.many(batch_of([rec]))[0])
 
 
 def test_the_library_reader_and_the_written_out_reader_agree(recorded):
     """``fleetctl replay`` decodes with the protobuf library; the test's reader, written
     from the encoding, reads the same messages."""
     schema = recorded["schemas"][recording.STATE_TOPIC]
-    decode = protobuf.reader(schema.name, schema.data)
+    decode = reader(schema.name, schema.data)
     with recorded["path"].open("rb") as f:
         for _, channel, message in list(make_reader(f).iter_messages(topics=[recording.STATE_TOPIC]))[::97]:
             assert decode(message.data) == Schema(schema.data).decode(schema.name, message.data)
@@ -431,13 +439,13 @@ def test_the_writer_process_reports_a_file_it_cannot_open_before_the_run_starts(
         recorder.on_start(info)
 
 
-def test_a_full_hand_over_queue_drops_and_counts_ticks_and_the_file_says_so(tmp_path, short_run):
+def test_a_full_queue_of_a_real_time_run_drops_and_counts_ticks_but_keeps_events(tmp_path, short_run):
     """The loop hands 60 ticks over at once to a queue of 4: the writer process gets those
     the queue held, the rest are counted as dropped, and the events all arrive."""
     info, records = short_run
-    path = tmp_path / "child-drops.mcap"
-    recorder = Recorder(path, queue_size=4, when_full="drop")
-    recorder.on_start(info)
+    path = tmp_path / "drops.mcap"
+    recorder = Recorder(path, queue_size=4)  # when_full="auto": a real-time run drops
+    recorder.on_start(dataclasses.replace(info, realtime=True))
     for rec in records[:60]:
         recorder.on_tick(rec)
     recorder.on_event(Event(0.5, Hold.ESTOP, "operator", ("R3",), "error"))
@@ -445,98 +453,60 @@ def test_a_full_hand_over_queue_drops_and_counts_ticks_and_the_file_says_so(tmp_
     rec = read_recording(path)
     assert recorder.dropped > 0 and len(rec.ticks) + recorder.dropped == 60
     assert rec.metadata["recording"]["dropped"] == str(recorder.dropped)
-    assert [e["kind"] for e in rec.events] == ["start", "estop"]
-    assert recorder.stats.finished
-    assert recorder.written == int(rec.metadata["recording"]["written"]) == sum(rec.counts.values())
-
-
-@pytest.fixture
-def blocked_writer(monkeypatch):
-    """The writer thread stops at its first tick until ``release`` is set."""
-    entered, release = threading.Event(), threading.Event()
-    original = recording._Session.ticks
-
-    def ticks(self, *args):
-        entered.set()
-        release.wait(10.0)
-        original(self, *args)
-
-    monkeypatch.setattr(recording._Session, "ticks", ticks)
-    yield entered, release
-    release.set()
-
-
-def test_a_full_queue_drops_and_counts_ticks_but_keeps_events(tmp_path, short_run, blocked_writer):
-    info, records = short_run
-    entered, release = blocked_writer
-    path = tmp_path / "drops.mcap"
-    recorder = ThreadRecorder(path, queue_size=4, when_full="drop")
-    recorder.on_start(info)
-    recorder.on_tick(records[0])
-    assert entered.wait(5.0)  # the writer holds tick 0; the queue is empty
-    for rec in records[1:50]:
-        recorder.on_tick(rec)  # returns at once: 4 fit, the rest are dropped
-    recorder.on_event(Event(0.5, Hold.ESTOP, "operator", ("R3",), "error"))  # never dropped
-    assert recorder.dropped == 45
-    release.set()
-    for rec in records[50:60]:
-        _put_when_room(recorder, rec)
-    recorder.on_stop(Ending(End.DURATION))
-    rec = read_recording(path)
-    assert rec.ticks == [0, 1, 2, 3, 4, *range(50, 60)]
-    assert rec.metadata["recording"]["dropped"] == "45"
+    assert rec.metadata["fleetctl"]["realtime"] == "true"
     assert [e["kind"] for e in rec.events] == ["start", "estop"]  # the loop, not driven here, raises "stop"
-    again = recompute(rec)
-    assert again.ticks == 5 and "tick 5" in again.incomplete and again.identical
+    assert recorder.finished
+    assert recorder.written == int(rec.metadata["recording"]["written"]) == sum(rec.counts.values())
+    again = recompute(rec)  # what was kept replays exactly
+    assert again.identical and again.ticks == len(rec.ticks)
 
 
-def _put_when_room(recorder: ThreadRecorder, rec) -> None:
-    """Hand over a record once the writer has room (bounded wait)."""
-    from conftest import wait_until
-
-    assert wait_until(lambda: not recorder._queue.full(), step=0.005), "the writer never made room"
-    dropped = recorder.dropped
-    recorder.on_tick(rec)
-    assert recorder.dropped == dropped
-
-
-def test_a_simulated_clock_running_ahead_waits_instead_of_dropping(tmp_path, short_run, blocked_writer):
+def test_a_simulated_clock_waits_for_room_instead_of_dropping(tmp_path, short_run):
     info, records = short_run
-    entered, release = blocked_writer
-    recorder = ThreadRecorder(tmp_path / "wait.mcap", queue_size=4)  # when_full="auto"
+    assert not info.realtime  # a dry run on the simulated clock says so
+    recorder = Recorder(tmp_path / "wait.mcap", queue_size=4)
     recorder.on_start(info)
-    recorder.on_tick(records[0])
-    assert entered.wait(5.0)
-    for rec in records[1:5]:
-        recorder.on_tick(rec)  # the queue is now full
-    timer = threading.Timer(0.2, release.set)
-    timer.start()
-    ahead = dataclasses.replace(records[5], now_ns=records[0].now_ns + 100 * 10**9)  # 100 s of clock at once
-    recorder.on_tick(ahead)  # waits for the writer rather than drop
-    timer.join(5.0)
+    for rec in records[:60]:
+        recorder.on_tick(rec)  # waits for the writer rather than drop
     recorder.on_stop(Ending(End.DURATION))
     assert recorder.dropped == 0
-    assert read_recording(tmp_path / "wait.mcap").ticks == [0, 1, 2, 3, 4, 5]
+    assert read_recording(tmp_path / "wait.mcap").ticks == list(range(60))
 
 
-def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tmp_path, short_run, blocked_writer):
-    info, records = short_run  # 0.6 s of clock: not ahead of the wall clock
-    entered, release = blocked_writer
+def test_a_writer_behind_a_real_time_loop_skips_the_view_but_keeps_every_tick(tmp_path, short_run):
+    """Ticks that started more than BEHIND_S ago when the writer reaches them are written
+    without the Foxglove view; the fleetctl channels keep every tick."""
+    from fleetctl.sinks.writer import BEHIND_S
+
+    info, records = short_run
+    now = time.monotonic_ns()
+    late, fresh = now - round(10 * BEHIND_S * 1e9), now + 60 * 10**9
+    ticks = [dataclasses.replace(r, now_ns=late if r.tick < 30 else fresh) for r in records[:60]]
     path = tmp_path / "behind.mcap"
-    recorder = ThreadRecorder(path, queue_size=100)
-    recorder.on_start(info)
-    recorder.on_tick(records[0])
-    assert entered.wait(5.0)
-    for rec in records[1:61]:
-        recorder.on_tick(rec)  # 60 queued behind the writer
-    release.set()
+    recorder = Recorder(path)
+    recorder.on_start(dataclasses.replace(info, realtime=True))
+    for rec in ticks:
+        recorder.on_tick(rec)
     recorder.on_stop(Ending(End.DURATION))
-    assert recorder.dropped == 0
     rec = read_recording(path)
-    assert rec.ticks == list(range(61))
-    # tick k is written with 60 − k records behind it: the view is skipped while that is large
-    shown = [k for k in range(0, 61, 5) if k == 0 or 60 - k < recording.SHED_BACKLOG]
-    assert rec.counts[recording.TF_TOPIC] == len(shown) < 13
+    assert recorder.dropped == 0 and rec.ticks == list(range(60))
+    assert rec.counts[recording.TF_TOPIC] == len(range(30, 60, 5))  # the view of the fresh ticks only
+
+
+def test_the_writer_process_imports_no_session_audit_agents_cli_or_adapter(tmp_path, short_run):
+    """What crosses to the writer is plain values: it needs only the sinks and the layers below."""
+    info, records = short_run
+    recorder = Recorder(tmp_path / "imports.mcap", live=("127.0.0.1", 0))
+    recorder.on_start(info)
+    for rec in records:
+        recorder.on_tick(rec)
+    recorder.on_event(Event(0.5, Hold.ESTOP, "operator", ("R3",), "error"))
+    recorder.on_stop(Ending(End.DURATION))
+    modules = recorder.writer_modules
+    assert {"fleetctl.sinks.writer", "fleetctl.sinks.channels", "fleetctl.config.models"} <= set(modules)
+    above = ("fleetctl.session", "fleetctl.audit", "fleetctl.agents", "fleetctl.cli", "fleetctl_adapters")
+    assert [m for m in modules if m.split(".")[0] == "fleetctl_adapters" or m.startswith(above)] == []
+    assert read_recording(tmp_path / "imports.mcap").status  # statuses crossed, as plain values
 
 
 # ---------------------------------------------------------------- the Foxglove layout
@@ -577,12 +547,12 @@ def _leaves(node):
 
 
 def test_metrics_are_computed_off_the_loop_as_the_loop_computes_distances(short_run):
-    from fleetctl.sinks.channels import MetricsEncoder
+    from fleetctl.sinks.messages import MetricsEncoder
 
     info, records = short_run
     assert Recorder.needs_distances is False
     n, (rows, cols) = len(info.ids), np.triu_indices(len(info.ids), 1)
-    for rec, text in zip(records, MetricsEncoder(info).many(TickBatch.of(records))):
+    for rec, text in zip(records, MetricsEncoder(info).many(batch_of(records))):
         message = json.loads(text)
         square = np.full((n, n), np.inf)
         square[rows, cols] = square[cols, rows] = rec.distances  # as the loop computed them
@@ -594,14 +564,15 @@ def test_metrics_are_computed_off_the_loop_as_the_loop_computes_distances(short_
 
 def test_a_batch_encodes_each_tick_as_the_tick_alone(short_run):
     """The writer process encodes runs of ticks at once: the same bytes as one by one."""
-    from fleetctl.sinks.channels import MetricsEncoder, PoseFrameEncoder, TimingEncoder
+    from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, TimingEncoder
 
     info, records = short_run
     for make in (lambda: StateEncoder(info), PoseFrameEncoder, TimingEncoder, lambda: MetricsEncoder(info)):
-        together, alone = make().many(TickBatch.of(records[:40])), make()
-        assert together == [alone.many(TickBatch.of([rec]))[0] for rec in records[:40]]
-    batch = TickBatch.of(records[:40])
-    assert [r.tick for r in (batch.select([3, 17]).record(i) for i in range(2))] == [records[3].tick, records[17].tick]
+        together, alone = make().many(batch_of(records[:40])), make()
+        assert together == [alone.many(batch_of([rec]))[0] for rec in records[:40]]
+    picked = batch_of(records[:40]).select([3, 17])
+    assert picked.ints[:, 0].tolist() == [records[3].tick, records[17].tick]
+    assert np.array_equal(picked.column("pose"), np.stack([records[3].pose, records[17].pose]))
 
 
 def test_foxglove_messages_of_mixed_timestamp_lengths_encode_together_as_alone(short_run):
@@ -645,7 +616,7 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
         Vector3,
     )
 
-    from fleetctl.sinks.foxglove import ROLE_COLORS, SceneLayouts, convex_outline
+    from fleetctl.sinks.foxglove import ROLE_COLORS, SceneLayouts, leaders_outline
 
     info, records = short_run
     rec = records[-1]
@@ -658,7 +629,7 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
         return Pose(position=Vector3(x=x, y=y, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
 
     def sdk_scene(front):
-        hull, loop = convex_outline(front[leaders])
+        hull, loop = leaders_outline(front[leaders])
         kind = LinePrimitiveLineType.LineLoop if loop else LinePrimitiveLineType.LineStrip
         line = LinePrimitive(type=kind, pose=at(0.0, 0.0), thickness=0.02, color=Color(r=0.95, g=0.55, b=0.1, a=1.0),
                              points=[Point3(x=x, y=y, z=0.0) for x, y in hull])
@@ -671,7 +642,7 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
             ("leaders_hull", {"lines": [line]}), ("targets", {"spheres": spheres}), ("reference", {"spheres": [ref]}))])
 
     schema, ours = SceneUpdate.get_schema(), SceneLayouts(info.roles)
-    strict, decode = Schema(schema.data), protobuf.reader(schema.name, schema.data)  # decode: every field, defaults too
+    strict, decode = Schema(schema.data), reader(schema.name, schema.data)  # decode: every field, defaults too
     for front, kind in ((rec.front, 1), (on_a_line, 0)):
         (mine,) = ours.scene_updates([t_ns], front[None], rec.target[None], rec.ref_p[None])
         strict.decode(schema.name, mine)
@@ -683,22 +654,22 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
 
 
 def test_a_tick_crosses_to_the_writer_process_as_the_loop_had_it(short_run):
-    import pickle
-
-    from fleetctl.sinks.packed import pack
-
     info, records = short_run
-    n = len(info.ids)
     for rec in records[::13]:
-        item = pickle.loads(pack(rec, status=True, dropped=2))
-        again = TickBatch(n, [item[1:]]).record(0)
+        batch = batch_of([rec], dropped=2, status=True)
         for name in ("pose", "pose_valid", "pose_age_s", "front", "target", "nominal", "repulsive", "u", "v", "w",
                      "saturated", "stopped", "ref_p", "ref_v"):
-            assert np.array_equal(getattr(again, name), np.asarray(getattr(rec, name)), equal_nan=True), name
-        assert (again.tick, again.t, again.t_ns, again.now_ns) == (rec.tick, rec.t, rec.t_ns, rec.now_ns)
-        assert (again.lateness_s, again.compute_s, again.send_failed) == (rec.lateness_s, rec.compute_s, rec.send_failed)
-        assert dict(again.frame.bodies) == dict(rec.frame.bodies) and again.frame.latency == rec.frame.latency
-        assert (again.frame.capture_ns, again.frame.receive_ns) == (rec.frame.capture_ns, rec.frame.receive_ns)
-        assert again.link_status == dict(rec.link_status)  # the loop's status view, built in the child
-        assert again.source_status == rec.source_status and item[1][3] == 2
-    assert TickBatch(n, [pickle.loads(pack(records[0], status=False, dropped=0))[1:]]).record(0).link_status == {}
+            assert np.array_equal(batch.column(name)[0], np.asarray(getattr(rec, name)), equal_nan=True), name
+        assert batch.ints[0].tolist() == [rec.tick, rec.t_ns, rec.now_ns, 2]
+        assert batch.column("t")[0] == rec.t and batch.send_failed[0] == rec.send_failed
+        assert (batch.column("lateness_s")[0], batch.column("compute_s")[0]) == (rec.lateness_s, rec.compute_s)
+        frame = rec.frame
+        assert batch.heads[0] == (frame.capture_ns, frame.receive_ns, frame.frame_number, dict(frame.latency),
+                                  tuple(frame.bodies))
+        assert batch.column("bodies")[0].tolist() == [[b.x, b.y, b.theta] for b in frame.bodies.values()]
+        links, source = batch.statuses[0]
+        assert source == rec.source_status
+        assert [(row[0], row[1:]) for row in links] == [
+            (rid, (s.connected, s.lost, s.link_age_s, s.odometry, s.wheel_velocities, s.battery_v, s.stalled,
+                   s.motors_enabled, s.detail)) for rid, s in rec.link_status.items()]
+    assert batch_of(records[:1]).statuses == (None,)  # not due: no status crosses

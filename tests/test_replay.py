@@ -24,10 +24,10 @@ from fleetctl.audit.report import report, verdict
 from fleetctl.cli import main
 from fleetctl.errors import FleetError, LinkError
 from fleetctl.session.run import run, run_fleet
-from fleetctl.sinks import protobuf
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.channels import PROTOBUF_CHANNELS
-from fleetctl.sinks.recorder import STATE_TOPIC, Recorder
+from fleetctl.sinks.reading import reader
+from fleetctl.sinks.recorder import Recorder
+from fleetctl.sinks.schemas import PROTOBUF_CHANNELS, STATE_TOPIC
 
 TICKS = 1201
 
@@ -130,7 +130,7 @@ def _protobuf_editor(schema, edit, topic):
     for file in descriptor_pb2.FileDescriptorSet.FromString(schema.data).file:
         pool.Add(file)
     cls = message_factory.GetMessageClass(pool.FindMessageTypeByName(schema.name))
-    decode = protobuf.reader(schema.name, schema.data)
+    decode = reader(schema.name, schema.data)
     return lambda data: json_format.ParseDict(edit(topic, decode(data)), cls()).SerializeToString()
 
 

@@ -17,29 +17,25 @@ from __future__ import annotations
 
 import bisect
 import math
-import struct
-from collections.abc import Callable
 from pathlib import Path
 
-from mcap.exceptions import InvalidMagic, McapError
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
 from pydantic import BaseModel, ConfigDict, Field
 
 from fleetctl import (
     EMPTY_FRAME,
     AdapterContext,
     BodyPose,
+    FleetError,
     PoseFrame,
     PoseSourceBase,
     PoseSourceError,
-    message_decoder,
+    read_recording,
 )
 
 __all__ = ["ReplayPoseSource"]
 
 POSES_TOPIC = "/fleet/poses"  # the recording's channel of raw pose frames
-_TORN = (McapError, struct.error, ValueError, EOFError, RuntimeError, OSError)
+TIMING_TOPIC = "/fleet/timing"  # each tick's deadline: the log time of its frame
 
 
 class ReplaySettings(BaseModel):
@@ -70,17 +66,19 @@ class ReplayPoseSource(PoseSourceBase):
     def _start(self) -> None:
         path = Path(self.settings.path)
         try:
-            messages = _read_frames(path)
+            rec = read_recording(path, topics=(POSES_TOPIC, TIMING_TOPIC))
         except OSError as exc:
             raise PoseSourceError(f"replay: cannot read {path}: {exc}") from exc
-        except InvalidMagic as exc:
+        except FleetError as exc:
             raise PoseSourceError(f"replay: {path} is not an MCAP recording") from exc
-        messages, self._torn = messages
-        if not messages:
+        self._torn = rec.truncation if not rec.complete else None
+        ticks = sorted(set(rec.frames) & set(rec.timing))
+        if not ticks:
             raise PoseSourceError(f"replay: {path} holds no {POSES_TOPIC} frames")
-        self._load(path, messages)
+        self._load(path, [(rec.timing[k]["t_ns"], rec.frames[k]) for k in ticks])
 
     def _load(self, path: Path, messages: list[tuple[int, dict]]) -> None:
+        """``messages``: (its tick's deadline, frame) in tick order."""
         start_ns = messages[0][0] + round(self.settings.start_s * 1e9)  # the first tick's time
         missing = set(self._bodies) - {b["name"] for _, m in messages for b in m["bodies"]}
         if missing:
@@ -111,28 +109,6 @@ class ReplayPoseSource(PoseSourceBase):
             "exhausted": bool(self._frames) and self._delivered == len(self._frames),
             "torn": self._torn or "",
         }
-
-
-def _read_frames(path: Path) -> tuple[list[tuple[int, dict]], str | None]:
-    """(log time, message) of every pose frame, in order, and why reading stopped early."""
-    schemas: dict[int, Schema] = {}
-    decoders: dict[int, Callable[[bytes], dict]] = {}  # the poses channel's id → its decoder
-    out: list[tuple[int, dict]] = []
-    with path.open("rb") as f:
-        try:
-            for record in StreamReader(f, validate_crcs=True).records:
-                if isinstance(record, Schema):
-                    schemas[record.id] = record
-                elif isinstance(record, Channel) and record.topic == POSES_TOPIC:
-                    decoders[record.id] = message_decoder(POSES_TOPIC, record.message_encoding,
-                                                         schemas.get(record.schema_id))
-                elif isinstance(record, Message) and record.channel_id in decoders:
-                    out.append((record.log_time, decoders[record.channel_id](record.data)))
-        except InvalidMagic:
-            raise
-        except _TORN as exc:
-            return sorted(out, key=lambda m: m[1]["tick"]), f"{type(exc).__name__}: {exc}"
-    return sorted(out, key=lambda m: m[1]["tick"]), None
 
 
 def _frame(msg: dict, shift_ns: int) -> PoseFrame:

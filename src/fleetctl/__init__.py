@@ -23,7 +23,7 @@ _EXPORTS = {
     "fleetctl.types": ("EMPTY_FRAME", "BodyArrays", "BodyPose", "PoseFrame", "RobotStatus"),
     "fleetctl.session.clock": ("Clock", "MonotonicClock", "SimClock"),
     "fleetctl.control.kinematics": ("integrate_arc",),
-    "fleetctl.audit.recording": ("message_decoder",),
+    "fleetctl.sinks.reading": ("read_recording",),
     "fleetctl.errors": ("AdapterError", "AdapterNotFound", "ClosedError", "ConfigError", "FleetError", "LinkError",
                         "LinkTimeout", "PoseSourceError"),
 }

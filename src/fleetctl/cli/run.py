@@ -24,7 +24,7 @@ log = structlog.get_logger(__name__)
 
 
 def _live_address(text: str) -> tuple[str, int]:
-    from fleetctl.sinks.live import parse_address
+    from fleetctl.sinks.recorder import parse_address
 
     return parse_address(text)
 
@@ -55,11 +55,9 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
     if poses_from and not dry_run:
         raise click.UsageError("--poses-from drives the law open loop from a recording: it needs --dry-run")
     fleet, text = load(fleet_path, limits)
-    sinks = [] if no_record else [Recorder(record_path or default_path())]
-    if live := click.get_current_context().meta.get("live"):
-        from fleetctl.sinks.live import LiveView
-
-        sinks.append(LiveView(*live))
+    live = click.get_current_context().meta.get("live")
+    record = None if no_record else record_path or default_path()
+    sinks = [Recorder(record, live=live)] if record or live else []  # one writer process for both
     duration = duration if duration is not None else fleet.duration_s
     if agents:
         from fleetctl.cli.agents import run_distributed

@@ -39,32 +39,21 @@ from typing import Any
 
 import foxglove
 import numpy as np
-from foxglove.messages import FrameTransforms, PosesInFrame, SceneUpdate
+from foxglove.messages import FrameTransforms, Log, PosesInFrame, SceneUpdate
 
 from fleetctl.control.reference import trajectory_point
+from fleetctl.records import RunInfo
 from fleetctl.sinks import foxglove as fox
-from fleetctl.records import Event, RunInfo, TickRecord
-from fleetctl.sinks.messages import (  # noqa: F401  (the encoders are the channels' public names too)
-    MetricsEncoder,
-    PoseFrameEncoder,
-    StateEncoder,
-    TimingEncoder,
-    dumps,
-    pose_frame_message,
-    status_message,
-)
+from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, StateEncoder, TimingEncoder, dumps, status_message
 from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import descriptor_set
 from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     CHANNELS,
-    EVENT_SCHEMA,
     EVENTS_TOPIC,
     FOXGLOVE_CHANNELS,
     FRONT_TOPIC,
-    GATE_STATUS_FIELDS,
     JSON_CHANNELS,
     LOG_TOPIC,
-    METRICS_SCHEMA,
     METRICS_TOPIC,
     POSES_TOPIC,
     PROTOBUF_CHANNELS,
@@ -72,14 +61,15 @@ from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     ROBOTS_TOPIC,
     SCENE_TOPIC,
     STATE_TOPIC,
-    STATUS_SCHEMA,
     STATUS_TOPIC,
     TF_TOPIC,
     TIMING_TOPIC,
 )
 
-#: Foxglove channels whose messages are encoded here, from fixed layouts, with the SDK's schema.
-ENCODED_HERE = {TF_TOPIC: FrameTransforms, FRONT_TOPIC: PosesInFrame, SCENE_TOPIC: SceneUpdate}
+#: The SDK's message type of each Foxglove schema: its schema goes in the file. The
+#: transforms, front points and scene are encoded here from fixed layouts
+#: (fox.TransformLayouts, fox.SceneLayouts), the rest by the SDK.
+SDK_TYPES = {cls.get_schema().name: cls for cls in (FrameTransforms, Log, PosesInFrame, SceneUpdate)}
 
 
 def _every(rate_hz: float, target_hz: float) -> int:
@@ -87,80 +77,51 @@ def _every(rate_hz: float, target_hz: float) -> int:
     return max(1, round(rate_hz / target_hz)) if target_hz > 0 else 0
 
 
-# ------------------------------------------------------------------ the channels
-
-
-class StatusSchedule:
-    """When a tick's ``/fleet/status`` is written: every ``status_hz`` of ticks, and at once
-    when a field the safety gate reads changes, so a replay can rebuild every tick's gate
-    input from the decimated channel."""
-
-    def __init__(self, rate_hz: float, status_hz: float):
-        self.every = _every(rate_hz, status_hz)
-        self.flags: tuple | None = None
-
-    def due(self, rec: TickRecord) -> bool:
-        flags = _gate_flags(rec)
-        changed, self.flags = flags != self.flags, flags
-        return changed or bool(self.every and rec.tick % self.every == 0)
-
-
 class FleetChannels:
     """Every channel of a run in one Foxglove context, and what a tick puts on each.
 
-    A context carries its messages to the sinks opened on it: an MCAP file, the
+    The context carries each message to the sinks opened on it: the MCAP file, the
     WebSocket server, or both. ``only_subscribed`` skips building what no sink wants (a
-    live view nobody watches costs nothing).
+    live view nobody watches, with no file, costs nothing).
 
     :param visual_hz: rate of the Foxglove scene, transform, front-point and metrics channels.
-    :param status_hz: rate of link and pose-source status.
     """
 
     def __init__(self, context: foxglove.Context, info: RunInfo, *, visual_hz: float = 20.0,
-                 status_hz: float = 10.0, only_subscribed: bool = False):
-        self.info = info
+                 only_subscribed: bool = False):
+        self.info, self.only_subscribed = info, only_subscribed
         rate = 1.0 / info.period_s
-        self.visual_every = _every(rate, visual_hz)
-        self.status = StatusSchedule(rate, status_hz)
-        self.reference_every = _every(rate, 1.0)
-        self.only_subscribed = only_subscribed
+        self.visual_every, self.reference_every = _every(rate, visual_hz), _every(rate, 1.0)
         self.channels: dict[str, Any] = {}
-        for topic, (name, schema) in JSON_CHANNELS.items():
+        for topic, (_, schema) in JSON_CHANNELS.items():
             self.channels[topic] = foxglove.Channel(topic, schema=schema, context=context)
         protobuf = descriptor_set()
         for topic, name in PROTOBUF_CHANNELS.items():
             self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
                                                     schema=foxglove.Schema(name=name, encoding="protobuf", data=protobuf))
-        for topic, cls in FOXGLOVE_CHANNELS.items():
-            if topic in ENCODED_HERE:  # Foxglove's schema, our bytes (fox.TransformLayouts, fox.SceneLayouts)
-                self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
-                                                        schema=ENCODED_HERE[topic].get_schema())
-            else:
-                self.channels[topic] = cls(topic, context=context)
+        for topic, name in FOXGLOVE_CHANNELS.items():
+            self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
+                                                    schema=SDK_TYPES[name].get_schema())
         fleet = info.fleet
         self.l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids])
-        self.reference_path = _reference_path(fleet)
-        self.arena = fox.arena_outline(fleet)
-        self.state = StateEncoder(info)
-        self.frame = PoseFrameEncoder()
-        self.timing = TimingEncoder()
-        self.metrics = MetricsEncoder(info)
-        self.transforms = fox.TransformLayouts(info.ids)
-        self.scene = fox.SceneLayouts(info.roles)
-        self.written = 0
+        self.reference_path, self.arena = _reference_path(fleet), fox.arena_outline(fleet)
+        self.state, self.frame, self.timing = StateEncoder(info), PoseFrameEncoder(), TimingEncoder()
+        self.metrics, self.transforms, self.scene = MetricsEncoder(info), fox.TransformLayouts(info.ids), \
+            fox.SceneLayouts(info.roles)
+        self.written = self.seen_dropped = 0
         self.stopped: tuple | None = None  # the robots as last drawn
         self.robots_msg: Any = None
         self.reference_msg: Any = None
         self.t0_ns: int | None = None
-        self.pending: list[tuple[Event, int]] = []  # events before the first tick's time is known
-        self.seen_dropped = 0
-        self.who = "recorder"  # who dropped records, in the drop warning
+        self.pending: list[tuple] = []  # events before the first tick's time is known
 
     def _wants(self, topic: str) -> bool:
         return not self.only_subscribed or self.channels[topic].has_sinks()
 
     def _log(self, topic: str, t_ns: int, message: Any) -> None:
-        self.channels[topic].log(message, log_time=max(0, int(t_ns)))
+        """One message: bytes, or an SDK message (encoded here)."""
+        data = message if isinstance(message, bytes) else message.encode()
+        self.channels[topic].log(data, log_time=max(0, int(t_ns)))
         self.written += 1
 
     def _log_each(self, topic: str, stamps: list[int], messages: Any) -> None:
@@ -171,21 +132,14 @@ class FleetChannels:
             log(message, max(0, t_ns), None)
         self.written += len(stamps)
 
-    def ticks(self, batch: TickBatch, visual: Any = True, status: Any = None) -> None:
-        """Log the messages of a batch of ticks, each channel's for all of them at once.
-
-        :param visual: False skips the Foxglove view (a writer behind catches up): one flag,
-            or one per tick.
-        :param status: per tick, whether its status is due, as the loop's side decided it;
-            None (or a None for a tick): decided here, see :class:`StatusSchedule`.
-        """
-        k, ints = batch.k, batch.ints
-        visual = np.broadcast_to(visual, k)
-        status = (None,) * k if status is None else status
+    def ticks(self, batch: TickBatch, visual: Any = True) -> None:
+        """Log the messages of a batch of ticks, each channel's for all of them at once;
+        ``visual`` False (one flag, or one per tick) skips the Foxglove view of a tick."""
+        ints, visual = batch.ints, np.broadcast_to(visual, batch.k)
         if self.t0_ns is None:
             self.t0_ns = int(ints[0, 1])  # the loop's start: tick 0's deadline
-            for event, tick in self.pending:
-                self._event(event, tick, self.t0_ns)
+            for event in self.pending:
+                self._event(self.t0_ns, *event)
             self.pending.clear()
         stamps = ints[:, 1].tolist()
         if self._wants(STATE_TOPIC):
@@ -194,13 +148,12 @@ class FleetChannels:
             self._log_each(POSES_TOPIC, stamps, self.frame.many(batch))
         if self._wants(TIMING_TOPIC):
             self._log_each(TIMING_TOPIC, stamps, self.timing.many(batch))
-        stopped, every, views = batch.column("stopped"), self.visual_every, []
+        stopped, t_s, every, views = batch.column("stopped"), batch.column("t").tolist(), self.visual_every, []
         for i, (tick, t, dropped) in enumerate(ints[:, [0, 1, 3]].tolist()):
             if visual[i] and every and tick % every == 0:
                 views.append(i)
-            due = self.status.due(batch.record(i)) if status[i] is None else status[i]
-            if due and self._wants(STATUS_TOPIC):
-                self._log(STATUS_TOPIC, t, dumps(status_message(batch.record(i))))
+            if batch.statuses[i] is not None and self._wants(STATUS_TOPIC):
+                self._log(STATUS_TOPIC, t, dumps(status_message(t_s[i], tick, batch.statuses[i])))
             if visual[i]:
                 self._scene_constants(tick, t, stopped[i])
             self._note_drops(t, dropped)
@@ -240,39 +193,29 @@ class FleetChannels:
 
     def _note_drops(self, t_ns: int, dropped: int) -> None:
         if dropped > self.seen_dropped and self._wants(LOG_TOPIC):
-            text = f"{self.who}: queue full, {dropped - self.seen_dropped} record(s) dropped ({dropped} in all)"
+            text = f"recorder: queue full, {dropped - self.seen_dropped} record(s) dropped ({dropped} in all)"
             self._log(LOG_TOPIC, t_ns, fox.log(t_ns, "warning", text))
             self.seen_dropped = dropped
 
-    def event(self, event: Event, tick: int) -> None:
+    def event(self, t_s: float, message: bytes, level: str, text: str) -> None:
+        """An event (its ``fleetctl.Event`` JSON and its log line), at ``t_s`` after the first tick."""
         if self.t0_ns is None:
-            self.pending.append((event, tick))
+            self.pending.append((t_s, message, level, text))
         else:
-            self._event(event, tick, self.t0_ns)
+            self._event(self.t0_ns, t_s, message, level, text)
 
     def flush_pending(self) -> None:
         """Log the events still waiting for a first tick (a run that never ticked)."""
-        for event, tick in self.pending:
-            self._event(event, tick, self.info.start_ns)
+        for event in self.pending:
+            self._event(self.info.start_ns, *event)
         self.pending.clear()
 
-    def _event(self, event: Event, tick: int, t0_ns: int) -> None:
-        t_ns = t0_ns + round(event.t * 1e9)
+    def _event(self, t0_ns: int, t_s: float, message: bytes, level: str, text: str) -> None:
+        t_ns = t0_ns + round(t_s * 1e9)
         if self._wants(EVENTS_TOPIC):
-            message = {**event.to_dict(), "tick": tick, "data": dict(event.data)}
-            self._log(EVENTS_TOPIC, t_ns, dumps(message))
+            self._log(EVENTS_TOPIC, t_ns, message)
         if self._wants(LOG_TOPIC):
-            robots = f" [{', '.join(event.robots)}]" if event.robots else ""
-            self._log(LOG_TOPIC, t_ns, fox.log(t_ns, event.level, f"{event.kind}: {event.reason}{robots}"))
-
-
-def _gate_flags(rec: TickRecord) -> tuple:
-    """What the safety gate read of every link this tick, to compare with the last tick's:
-    from the record's arrays when the loop gave them (no RobotStatus is built for it)."""
-    a = rec.link_arrays
-    if a is None:
-        return tuple(tuple(getattr(s, f) for f in GATE_STATUS_FIELDS) for s in rec.link_status.values())
-    return tuple(np.ascontiguousarray(x).tobytes() for x in (a.connected, a.lost, a.battery_v, a.stalled, a.motors))
+            self._log(LOG_TOPIC, t_ns, fox.log(t_ns, level, text))
 
 
 def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> np.ndarray:

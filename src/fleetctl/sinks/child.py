@@ -1,4 +1,4 @@
-"""The entry of a sink's child process (:mod:`fleetctl.sinks.handover`):
+"""The entry of the writer process (:mod:`fleetctl.sinks.writer`):
 
     python -m fleetctl.sinks.child <in fd> <out fd>
 
@@ -10,7 +10,7 @@ the robots' agents starting at the same instant, need.
 import os
 import sys
 
-#: The child's niceness: below the loop, so that the loop, woken at its deadline, takes the
+#: The writer's niceness: below the loop, so that the loop, woken at its deadline, takes the
 #: core at once (at equal priority the scheduler may first let a running writer finish its
 #: slice, about a millisecond); the queue absorbs the writer's waits.
 CHILD_NICE = 10
@@ -19,6 +19,6 @@ if __name__ == "__main__":
     os.nice(CHILD_NICE)
     from multiprocessing.connection import Connection
 
-    from fleetctl.sinks.handover import serve
+    from fleetctl.sinks.writer import serve
 
     serve(Connection(int(sys.argv[1]), writable=False), Connection(int(sys.argv[2]), readable=False))

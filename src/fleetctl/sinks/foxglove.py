@@ -31,6 +31,7 @@ from foxglove.messages import (
     Vector3,
 )
 
+from fleetctl.control.geometry import hull_outline
 from fleetctl.sinks.protobuf import Layout, timestamp_body
 
 #: The fixed frame every message is expressed in.
@@ -112,28 +113,12 @@ def robots_update(t_ns: int, ids: Sequence[str], roles: Sequence[str], l: Sequen
                                  for i, r, lk, s in zip(ids, roles, l, stopped)])
 
 
-def convex_outline(points: np.ndarray) -> tuple[np.ndarray, bool]:
-    """The convex hull's vertices counterclockwise, and whether it is a polygon (False: the
-    points are on a line or one point, returned as they are). The drawing's hull: Andrew's
-    monotone chain over the few leaders, a fraction of Qhull's set-up cost per tick."""
-    pts = np.asarray(points, dtype=float)
-    if len(pts) < 3 or not np.isfinite(pts).all():
-        return pts, False
-    order = sorted(set(map(tuple, pts.tolist())))
-
-    def chain(seq):
-        out: list = []
-        for p in seq:
-            while len(out) >= 2 and ((out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
-                                     - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])) <= 0:
-                out.pop()
-            out.append(p)
-        return out
-
-    hull = chain(order)[:-1] + chain(reversed(order))[:-1]
-    if len(hull) < 3:
-        return pts, False
-    return np.array(hull), True
+def leaders_outline(points: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The leaders' hull as drawn: its vertices and whether it is a polygon (False: the
+    points themselves, on a line, one point, or not all measured)."""
+    if not np.isfinite(points).all():
+        return points, False
+    return hull_outline(points)
 
 
 def reference_update(t_ns: int, path: np.ndarray, arena: np.ndarray | None = None) -> SceneUpdate:
@@ -260,7 +245,7 @@ class SceneLayouts:
     def scene_updates(self, t_ns: Sequence[int], front: np.ndarray, target: np.ndarray,
                       ref_p: np.ndarray) -> list[bytes]:
         """Each tick's scene (front, target: k×n×2 m; ref_p: k×2, m(t))."""
-        hulls = [convex_outline(f[self.leaders]) for f in front]
+        hulls = [leaders_outline(f[self.leaders]) for f in front]
         stamps = [timestamp_body(t) for t in t_ns]
         keys = [(len(stamp), len(hull), loop) for stamp, (hull, loop) in zip(stamps, hulls)]
 

@@ -9,17 +9,10 @@ from typing import Any
 import numpy as np
 import orjson
 
-from fleetctl.records import RunInfo, TickRecord
+from fleetctl.records import RunInfo
 from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import Layout, string_field
-from fleetctl.sinks.state import json_value
-
-
-def dumps(message: Any) -> bytes:
-    """JSON of a message (orjson: a float as its shortest repr, a non-finite one as null;
-    numpy values, sets and other objects through :func:`~fleetctl.sinks.state.json_value`,
-    so a float32 is written as the double it is, as ``json.dumps`` did)."""
-    return orjson.dumps(message, default=json_value, option=orjson.OPT_NON_STR_KEYS)
+from fleetctl.sinks.state import dumps  # noqa: F401  (the channels' JSON)
 
 
 def _quote(text: str) -> bytes:
@@ -108,39 +101,25 @@ def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
-def pose_frame_message(tick: int, frame: Any) -> dict:
-    """``fleetctl.PoseFrame`` of the frame a tick used (every body, as delivered), as a dict."""
-    return {
-        "tick": tick,
-        "capture_ns": int(frame.capture_ns),
-        "receive_ns": int(frame.receive_ns),
-        "frame_number": int(frame.frame_number),
-        "latency": {k: float(v) for k, v in frame.latency.items()},
-        "bodies": [
-            {"name": name, "x": _finite(b.x), "y": _finite(b.y), "theta": _finite(b.theta), "valid": bool(b.valid)}
-            for name, b in frame.bodies.items()
-        ],
-    }
-
-
-def status_message(rec: TickRecord) -> dict:
-    """``fleetctl.Status`` of a tick: each link's RobotStatus and the pose source's counters."""
+def status_message(t: float, tick: int, statuses: tuple) -> dict:
+    """``fleetctl.Status`` of a tick from its packed statuses (:func:`~fleetctl.sinks.packed.pack`):
+    each link's RobotStatus and the pose source's counters."""
+    rows, source = statuses
     links = []
-    for rid, s in rec.link_status.items():
-        odo, wheels = s.odometry, s.wheel_velocities
+    for rid, connected, lost, age, odo, wheels, battery, stalled, motors, detail in rows:
         links.append({
             "id": rid,
-            "connected": bool(s.connected),
-            "lost": bool(s.lost),
-            "link_age_s": _finite(s.link_age_s),
+            "connected": bool(connected),
+            "lost": bool(lost),
+            "link_age_s": _finite(age),
             "odometry": None if odo is None else {"x": float(odo[0]), "y": float(odo[1]), "theta": float(odo[2])},
             "wheel_velocities": None if wheels is None else {"left": float(wheels[0]), "right": float(wheels[1])},
-            "battery_v": None if s.battery_v is None else float(s.battery_v),
-            "stalled": bool(s.stalled),
-            "motors_enabled": bool(s.motors_enabled),
-            "detail": str(s.detail),
+            "battery_v": None if battery is None else float(battery),
+            "stalled": bool(stalled),
+            "motors_enabled": bool(motors),
+            "detail": str(detail),
         })
-    return {"t": rec.t, "tick": rec.tick, "links": links, "source": dict(rec.source_status)}
+    return {"t": t, "tick": tick, "links": links, "source": source}
 
 
 class MetricsEncoder:

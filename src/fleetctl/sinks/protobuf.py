@@ -1,4 +1,4 @@
-"""The per-tick channels in protobuf: their schema, an encoder from fixed layouts, a reader.
+"""The per-tick channels in protobuf: their schema and an encoder from fixed layouts.
 
 ``/fleet/state``, ``/fleet/poses`` and ``/fleet/timing`` carry a message every tick. Their
 strings (ids, roles, body names) are constant for a run and every number is fixed-width
@@ -9,8 +9,7 @@ are carried as they are, and a reader gets back the very doubles the loop used.
 
 The schema is a ``FileDescriptorSet`` (package ``fleetctl``) built here from
 :data:`MESSAGES`; Foxglove and any protobuf reader decode the channels with it and nothing
-else. :func:`reader` decodes with the ``protobuf`` library into the dicts that the JSON
-channels of former recordings held, so every reader takes both.
+else; :mod:`fleetctl.sinks.reading` decodes them with the ``protobuf`` library.
 """
 
 from __future__ import annotations
@@ -20,7 +19,7 @@ from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from google.protobuf import descriptor_pb2
 
 PACKAGE = "fleetctl"
 
@@ -206,63 +205,3 @@ class Encoder:
         if self.raw_count:
             out[:, self.raw] = np.tile(np.asarray(r, dtype=np.uint8).reshape(k, -1), self.raw_count)
         return out
-
-
-# ------------------------------------------------------------------ reading
-
-
-@cache
-def _classes(schema: bytes) -> descriptor_pool.DescriptorPool:
-    pool = descriptor_pool.DescriptorPool()
-    for file in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
-        pool.Add(file)
-    return pool
-
-
-def reader(schema_name: str, schema: bytes):
-    """``decode(data) -> dict`` for a channel of protobuf messages ``schema_name`` declared
-    with ``schema`` (its FileDescriptorSet): every field present, a map as a dict, a
-    repeated field as a list."""
-    cls = message_factory.GetMessageClass(_classes(schema).FindMessageTypeByName(schema_name))
-    convert = _converter(cls.DESCRIPTOR)
-
-    def decode(data: bytes) -> dict:
-        return convert(cls.FromString(data))
-
-    return decode
-
-
-def _converter(descriptor):
-    """A function turning a message of ``descriptor`` into a dict (built once per type)."""
-    plan = []
-    for f in descriptor.fields:
-        sub = f.message_type
-        if sub is not None and sub.GetOptions().map_entry:
-            plan.append((f.name, "map", None))
-        elif sub is not None:
-            plan.append((f.name, "list" if _repeated(f) else "msg", _converter(sub)))
-        else:
-            plan.append((f.name, "scalars" if _repeated(f) else "scalar", None))
-
-    def convert(message) -> dict:
-        out = {}
-        for name, how, sub in plan:
-            value = getattr(message, name)
-            if how == "scalar":
-                out[name] = value
-            elif how == "msg":
-                out[name] = sub(value)
-            elif how == "list":
-                out[name] = [sub(v) for v in value]
-            elif how == "map":
-                out[name] = dict(value)
-            else:
-                out[name] = list(value)
-        return out
-
-    return convert
-
-
-def _repeated(field) -> bool:
-    repeated = getattr(field, "is_repeated", None)  # protobuf ≥ 6; ``label`` before
-    return field.label == field.LABEL_REPEATED if repeated is None else repeated

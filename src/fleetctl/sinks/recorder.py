@@ -1,242 +1,239 @@
-"""MCAP recording of a run, written by the Foxglove SDK: what a lab needs to audit, view
-and re-run a session.
+"""Recording of a run to MCAP and its live view in Foxglove, from one writer process.
 
-The channels are those of :mod:`fleetctl.sinks.channels` (the same as the live view's).
-Attachments: ``fleet.yaml`` (the file as loaded) and ``fleet.resolved.json`` (the
-validated config, limits overrides applied). Metadata ``fleetctl`` (version, host,
-adapters, rates) at the start and ``recording`` (written, dropped, stop reason, the
-writer's CPU time) at the end.
+    Recorder("logs/run.mcap")                                  # the file
+    Recorder("logs/run.mcap", live=("127.0.0.1", 8765))        # the file and the live view
+    Recorder(None, live=parse_address("0.0.0.0:8765"))         # the live view only
 
-Off the loop's interpreter: the loop only packs the tick's numbers; a child process
-(:mod:`fleetctl.sinks.handover`) encodes them and hands the bytes to the SDK's writer,
-whose compression and file writes run in native code. Crash survival: the writer closes its chunk and flushes
-the file every ``flush_s`` (0.25 s) of wall time, so a SIGKILL loses at most that and what
-is queued; every complete chunk stays readable (``fleetctl replay`` reads up to the break).
+The loop's side (this module) only packs each tick (:func:`~fleetctl.sinks.packed.pack`: a
+few µs, no system call) onto a bounded queue; a sender thread writes everything queued to
+the writer process (:mod:`fleetctl.sinks.writer`) every ``batch_s`` (0.25 s) in one pipe
+write, whose system call releases the interpreter lock. Measured in a 100 Hz run, a batch
+every 0.25 s costs the writer half the CPU of one every 50 ms, each wake paying a cold
+start. A writer thread in the loop's process would share its interpreter: on a 2-core
+machine a second busy Python thread doubles the CPU the same encoding costs, and the loop,
+woken at its deadline, waits for the lock.
+
+A full queue drops the tick and counts it (events are never dropped), unless the run is
+not real time: a simulated clock waits for room instead (no robot is delayed, the record
+is kept). The writer runs in a session of its own: a Ctrl-C at the terminal reaches only
+the run's process, whose stop ends the writer after the last tick.
 """
 
 from __future__ import annotations
 
-import json
 import os
-import platform
-import socket
+import pickle
+import subprocess
 import sys
-import time
-from collections.abc import Sequence
+import threading
+from collections import deque
 from datetime import UTC, datetime
+from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
 
-import foxglove
+import numpy as np
 import structlog
-from foxglove.mcap import MCAPCompression, MCAPWriteOptions
 
-from fleetctl import __version__
-from fleetctl.reasons import EventKind
+from fleetctl.errors import FleetError
+from fleetctl.reasons import Ending, EventKind
 from fleetctl.records import Event, RunInfo, TickRecord
-from fleetctl.sinks.channels import (  # noqa: F401  (the topics are the recorder's public names)
-    CHANNELS,
-    EVENTS_TOPIC,
-    FRONT_TOPIC,
-    GATE_STATUS_FIELDS,
-    JSON_CHANNELS,
-    LOG_TOPIC,
-    METRICS_TOPIC,
-    POSES_TOPIC,
-    REFERENCE_TOPIC,
-    ROBOTS_TOPIC,
-    SCENE_TOPIC,
-    STATE_TOPIC,
-    STATUS_TOPIC,
-    TF_TOPIC,
-    TIMING_TOPIC,
-    FleetChannels,
-    StatusSchedule,
-    pose_frame_message,
-    status_message,
-)
-from fleetctl.sinks.handover import ChildSink
-from fleetctl.sinks.packed import TickBatch
-from fleetctl.sinks.worker import SHED_BACKLOG, QueuedSink, Work, WorkerStats  # noqa: F401
+from fleetctl.sinks.base import Sink
+from fleetctl.sinks.state import dumps
+from fleetctl.sinks.packed import LENGTH, pack
+from fleetctl.sinks.schemas import STATE_TOPIC  # noqa: F401  (the recording's first topic, as it was named here)
 
 log = structlog.get_logger(__name__)
 
-FLEET_YAML = "fleet.yaml"
-FLEET_RESOLVED = "fleet.resolved.json"
-
-_COMPRESSION = {"none": None, "lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd}
-#: zstd at level 1: on a run's messages a third of the CPU of the SDK's default level, and
-#: files no larger (measured with benchmarks/bench_recorder.py's runs: 1.13 vs 1.24 kB a
-#: tick at N = 8).
-_LEVEL = {"zstd": 1}
-
-#: Kept for callers of the former name.
-RecorderStats = WorkerStats
+DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
 
 
 def default_path(directory: str | Path = "logs") -> Path:
     """``logs/<UTC timestamp>.mcap``."""
-    stamp = datetime.now(UTC).strftime("%Y-%m-%dT%H-%M-%S")
-    return Path(directory) / f"{stamp}.mcap"
+    return Path(directory) / f"{datetime.now(UTC).strftime('%Y-%m-%dT%H-%M-%S')}.mcap"
 
 
-class _Options:
-    """The recorder's file options, checked where they are given."""
+def parse_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` → (host, port); the host defaults to loopback.
 
-    def __init__(self, path: str | Path, chunk_size: int = 512 * 1024, flush_s: float = 0.25,
-                 visual_hz: float = 20.0, status_hz: float = 10.0, compression: str = "zstd"):
-        if compression not in _COMPRESSION:
-            raise ValueError(f"compression must be one of {sorted(_COMPRESSION)}, not {compression!r}")
-        self.path = Path(path)
-        self.options = dict(chunk_size=chunk_size, flush_s=flush_s, visual_hz=visual_hz, status_hz=status_hz,
-                            compression=compression)
+    :raises ValueError: not a port number in 0–65535 (0: any free port).
+    """
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") if sep else DEFAULT_HOST
+    try:
+        number = int(port)
+    except ValueError:
+        raise ValueError(f"expected [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765, not {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise ValueError(f"port {number} is not in 0–65535")
+    return host or DEFAULT_HOST, number
 
 
-class Recorder(ChildSink):
-    """Loop sink writing an MCAP file from a child process (see :mod:`fleetctl.sinks.handover`):
-    the loop packs each tick's numbers, the child encodes, compresses and writes.
+class StatusSchedule:
+    """When a tick's link statuses go along: every ``status_hz`` of ticks, and at once
+    when a field the safety gate reads changes, so a replay can rebuild every tick's gate
+    input from the decimated ``/fleet/status``."""
 
-    :param path: the MCAP file to write (its folder is created; an existing file is replaced).
+    def __init__(self, rate_hz: float, status_hz: float):
+        self.every = max(1, round(rate_hz / status_hz)) if status_hz > 0 else 0
+        self.flags: tuple | None = None
+
+    def due(self, rec: TickRecord) -> bool:
+        a = rec.link_arrays  # what the gate read, as arrays when the loop gave them
+        if a is None:
+            flags = tuple((s.connected, s.lost, s.battery_v, s.stalled, s.motors_enabled)
+                          for s in rec.link_status.values())
+        else:
+            flags = tuple(np.ascontiguousarray(x).tobytes() for x in (a.connected, a.lost, a.battery_v, a.stalled,
+                                                                      a.motors))
+        changed, self.flags = flags != self.flags, flags
+        return changed or bool(self.every and rec.tick % self.every == 0)
+
+
+class Recorder(Sink):
+    """Loop sink recording the run to an MCAP file and, with ``live``, serving it to
+    Foxglove, both from one writer process (see the module docstring).
+
+    :param path: the MCAP file (its folder is created; an existing file is replaced); None: none.
+    :param live: (host, port) of the live view's WebSocket server (port 0: any free one,
+        :attr:`port` tells which once started); None: no live view.
     :param queue_size: ticks the loop may hand over before the writer catches up.
+    :param when_full: ``drop`` the tick (and count it), ``wait`` for room, or ``auto``:
+        drop in a real-time run, wait on a simulated clock.
     :param chunk_size: bytes of messages per chunk at most (before compression).
     :param flush_s: wall-clock s between chunk closes and file flushes (bounds crash loss).
     :param visual_hz: rate of the Foxglove scene, transform, front-point and metrics channels, Hz.
     :param status_hz: rate of link and pose-source status, Hz.
     :param compression: ``zstd`` (level 1), ``lz4`` or ``none`` (Foxglove reads all three).
-    :param when_full: see :class:`~fleetctl.sinks.worker.QueuedSink`.
     """
 
-    thread_name = "fleetctl-recorder"
+    name = "fleetctl-recorder"
+    needs_distances = False  # the writer computes the distances it draws
+    batch_s = 0.25  # at most this much is lost with the run's process and its writer both killed
+    start_timeout_s = 60.0
 
-    def __init__(self, path: str | Path, queue_size: int = 4096, when_full: str = "auto", **options: Any):
-        super().__init__(queue_size=queue_size, when_full=when_full)
-        self._file = _Options(path, **options)
-        self.path = self._file.path
-
-    def on_start(self, info: RunInfo) -> None:
-        """Start the writer (the file is open when this returns) and record the start."""
-        rate = 1.0 / info.period_s
-        self._schedule = StatusSchedule(rate, self._file.options["status_hz"])
-        super().on_start(info)
-        self.on_event(Event(0.0, EventKind.START, _start_reason(info), data={"by": "recorder"}))
-
-    def _work_args(self, info: RunInfo) -> tuple:
-        return (open_session, self.path, info, self._file.options)
-
-    def _status_due(self, rec: TickRecord) -> bool:
-        return self._schedule.due(rec)
-
-
-class ThreadRecorder(QueuedSink):
-    """The same recording written by a thread of the loop's process (:class:`QueuedSink`):
-    no child to start, at the price of sharing the interpreter with the loop."""
-
-    thread_name = "fleetctl-recorder"
-
-    def __init__(self, path: str | Path, queue_size: int = 4096, when_full: str = "auto", **options: Any):
-        super().__init__(queue_size=queue_size, when_full=when_full)
-        self._file = _Options(path, **options)
-        self.path = self._file.path
+    def __init__(self, path: str | Path | None = None, *, live: tuple[str, int] | None = None,
+                 queue_size: int = 4096, when_full: str = "auto", chunk_size: int = 512 * 1024,
+                 flush_s: float = 0.25, visual_hz: float = 20.0, status_hz: float = 10.0,
+                 compression: str = "zstd"):
+        if when_full not in ("auto", "drop", "wait"):
+            raise ValueError(f"when_full must be auto, drop or wait, not {when_full!r}")
+        if compression not in ("none", "lz4", "zstd"):
+            raise ValueError(f"compression must be none, lz4 or zstd, not {compression!r}")
+        self.path = None if path is None else Path(path)
+        self.live, self.queue_size, self.when_full, self.status_hz = live, queue_size, when_full, status_hz
+        self.options = dict(chunk_size=chunk_size, flush_s=flush_s, visual_hz=visual_hz, compression=compression)
+        self.port: int | None = None
+        self.dropped = self.written = 0
+        self.writer_cpu_s = 0.0
+        self.writer_modules: list[str] = []  # the fleetctl modules the writer process imported
+        self.finished = False
+        self._items: deque[bytes] = deque()
+        self._room = threading.Condition()
+        self._stopping = threading.Event()
+        self._sender: threading.Thread | None = None
+        self._ticks = 0
 
     def on_start(self, info: RunInfo) -> None:
-        """Open the file and write its config and metadata; start the writer."""
-        super().on_start(info)
-        self._put_event(Event(0.0, EventKind.START, _start_reason(info), data={"by": "recorder"}))
+        """Start the writer process and wait until its file and server are open (it fails
+        here, before any robot moves), then record the start."""
+        self._schedule = StatusSchedule(1.0 / info.period_s, self.status_hz)
+        self._wait = self.when_full == "wait" or (self.when_full == "auto" and not info.realtime)
+        port = self._spawn((self.path, self.live, info, self.options))
+        if self.live is not None:
+            self.port = port
+            # Printed, not logged: the operator needs the address whatever the log level.
+            print(f"live view on ws://{self.live[0]}:{port} (Foxglove: Open connection, Foxglove WebSocket)",
+                  file=sys.stderr)
+        self._sender = threading.Thread(target=self._send, name=f"{self.name}-sender", daemon=True)
+        self._sender.start()
+        mode = "dry run" if info.dry_run else "lab run"
+        self.on_event(Event(0.0, EventKind.START, data={"by": "recorder"}, reason=(
+            f"{mode} of {info.fleet.name}: {len(info.ids)} robots at {1.0 / info.period_s:g} Hz, "
+            f"poses {info.pose_source}, links {info.robot_link}")))
 
-    def _open(self, info: RunInfo) -> Work:
-        return _Session(self.path, info, self.stats, **self._file.options)
-
-
-def open_session(path: Path, info: RunInfo, options: dict) -> tuple[Work, int]:
-    """The recorder's work in its child process: the open file and the fleet's size."""
-    return _Session(path, info, WorkerStats(), **options), len(info.ids)
-
-
-def _start_reason(info: RunInfo) -> str:
-    mode = "dry run" if info.dry_run else "lab run"
-    return (
-        f"{mode} of {info.fleet.name}: {len(info.ids)} robots at {1.0 / info.period_s:g} Hz, "
-        f"poses {info.pose_source}, links {info.robot_link}"
-    )
-
-
-class _Session(Work):
-    """The writer side: one MCAP file, written only from the recorder's thread."""
-
-    batch_s = 0.1  # at most 0.1 s of ticks gather behind a real-time loop (less than flush_s)
-
-    def __init__(self, path: Path, info: RunInfo, stats: WorkerStats, *, chunk_size: int, flush_s: float,
-                 visual_hz: float, status_hz: float, compression: str):
-        self.info, self.stats, self.idle_s = info, stats, flush_s
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.context = foxglove.Context()  # this file's channels only
-        options = MCAPWriteOptions(compression=_COMPRESSION[compression], chunk_size=chunk_size, profile="",
-                                   compression_level=_LEVEL.get(compression, 0),
-                                   compression_threads=0)  # compress on this thread: the loop keeps its core
-        self.writer = foxglove.open_mcap(path, allow_overwrite=True, context=self.context, writer_options=options)
-        self.channels = FleetChannels(self.context, info, visual_hz=visual_hz, status_hz=status_hz)
-        self._write_config(visual_hz, status_hz)
-        self.writer.flush()
-
-    def _write_config(self, visual_hz: float, status_hz: float) -> None:
-        info, w = self.info, self.writer
-        wall_ns = time.time_ns()
-        if info.fleet_text:
-            w.attach(log_time=max(0, info.start_ns), create_time=wall_ns, name=FLEET_YAML,
-                     media_type="application/yaml", data=info.fleet_text.encode())
-        resolved = json.dumps(info.fleet.model_dump(mode="json"), indent=2).encode()
-        w.attach(log_time=max(0, info.start_ns), create_time=wall_ns, name=FLEET_RESOLVED,
-                 media_type="application/json", data=resolved)
-        w.write_metadata("fleetctl", {
-            "version": __version__,
-            "fleet": info.fleet.name,
-            "robots": ",".join(info.ids),
-            "roles": ",".join(info.roles),
-            "pose_source": info.pose_source,
-            "robot_link": info.robot_link,
-            "dry_run": str(info.dry_run).lower(),
-            "rate_hz": repr(1.0 / info.period_s),
-            "start_ns": str(info.start_ns),
-            "started_utc": datetime.now(UTC).isoformat(timespec="seconds"),
-            "host": socket.gethostname(),
-            "platform": platform.platform(),
-            "python": platform.python_version(),
-            "writer_pid": str(os.getpid()),
-            "command": " ".join(sys.argv),
-            "visual_hz": repr(visual_hz),
-            "status_hz": repr(status_hz),
-            "foxglove_sdk": _sdk_version(),
-        })
-
-    def ticks(self, batch: TickBatch, visual: Any, status: Sequence[bool | None]) -> None:
-        self.channels.ticks(batch, visual, status)
-        self.stats.written = self.channels.written
-
-    def event(self, event: Event, tick: int) -> None:
-        self.channels.event(event, tick)
-        self.stats.written = self.channels.written
-
-    def idle(self) -> None:
-        self.writer.flush()  # close the chunk: a crash now loses at most flush_s
-
-    def finish(self, reason: str, cpu_s: float) -> None:
+    def _spawn(self, arguments: tuple) -> int | None:
+        """The writer process: a fresh interpreter running :mod:`fleetctl.sinks.child` (nothing
+        of the caller's script is imported again), in a session of its own. Its port."""
+        to_child, from_child = os.pipe(), os.pipe()
+        command = [sys.executable, "-m", "fleetctl.sinks.child", str(to_child[0]), str(from_child[1])]
+        self._process = subprocess.Popen(command, pass_fds=(to_child[0], from_child[1]), start_new_session=True)
+        os.close(to_child[0])
+        os.close(from_child[1])
+        self._conn, self._replies = Connection(to_child[1], readable=False), Connection(from_child[0], writable=False)
         try:
-            self.channels.flush_pending()
-            self.stats.written = self.channels.written
-            self.writer.write_metadata("recording", {
-                "written": str(self.stats.written),
-                "dropped": str(self.stats.dropped),
-                "stop_reason": reason,
-                "writer_cpu_s": f"{cpu_s:.3f}",
-            })
-        finally:
-            self.writer.close()
+            self._conn.send(arguments)
+            answer = self._replies.recv() if self._replies.poll(self.start_timeout_s) else ("failed", "no answer")
+        except (EOFError, OSError):
+            answer = ("failed", f"its process ended at start (exit {self._process.poll()})")
+        if answer[0] != "ready":
+            self._close()
+            raise FleetError(f"{self.name}: {answer[1]}")
+        return answer[1]
 
+    def on_tick(self, record: TickRecord) -> None:
+        """Pack the tick and queue it: no system call; a full queue drops it (see ``when_full``)."""
+        if self._sender is None:
+            return
+        self._ticks += 1
+        if not self._sender.is_alive() or (len(self._items) >= self.queue_size and not self._wait_for_room()):
+            self.dropped += 1  # the writer is gone or behind: count, never block a real-time loop
+            return
+        self._items.append(pack(record, self._schedule.due(record), self.dropped))
 
-def _sdk_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+    def _wait_for_room(self, timeout_s: float = 10.0) -> bool:
+        with self._room:
+            return self._wait and self._room.wait_for(lambda: len(self._items) < self.queue_size, timeout_s)
 
-    try:
-        return version("foxglove-sdk")
-    except PackageNotFoundError:  # pragma: no cover - an unpackaged build
-        return "?"
+    def on_event(self, event: Event) -> None:
+        if self._sender is None or not self._sender.is_alive():
+            return
+        message = dumps({**event.to_dict(), "tick": self._ticks, "data": dict(event.data)})
+        robots = f" [{', '.join(event.robots)}]" if event.robots else ""
+        text = f"{event.kind}: {event.reason}{robots}"
+        self._items.append(pickle.dumps(("event", event.t, message, event.level, text)))
+
+    def on_stop(self, ending: Ending) -> None:
+        """Send what is queued and the stop; wait up to 10 s for the writer to finish."""
+        if self._sender is None:
+            return
+        self._items.append(pickle.dumps(("stop", str(ending), self.dropped)))
+        self._stopping.set()
+        self._sender.join(10.0)
+        try:
+            if self._replies.poll(10.0):
+                report = self._replies.recv()
+                self.written, self.writer_cpu_s = report["written"], report["cpu_s"]
+                self.writer_modules, self.finished = report["modules"], True
+        except (EOFError, OSError):
+            pass
+        if not self.finished:
+            log.error("writer ended without its report", sink=self.name, exit=self._process.poll())
+        self._close()
+        self._sender = None
+
+    def _send(self) -> None:
+        """Every ``batch_s``, everything queued in one write (the pipe's back-pressure is
+        this thread's alone: the loop never waits on it)."""
+        items = self._items
+        while True:
+            stopping = self._stopping.wait(self.batch_s)
+            batch = [items.popleft() for _ in range(len(items))]
+            with self._room:
+                self._room.notify_all()
+            if batch:
+                try:
+                    self._conn.send_bytes(b"".join(LENGTH.pack(len(x)) + x for x in batch))
+                except OSError as exc:  # the writer is gone: nothing more can be written
+                    log.error("writer process lost", sink=self.name, error=str(exc))
+                    return
+            if stopping and not items:
+                return
+
+    def _close(self) -> None:
+        self._conn.close()
+        try:
+            self._process.wait(10.0)
+        except subprocess.TimeoutExpired:
+            log.error("writer did not finish in 10 s", sink=self.name)
+            self._process.kill()
+        self._replies.close()

@@ -1,14 +1,7 @@
-"""The recording's channels: their topics, the protobuf messages of the per-tick channels,
-the JSON schemas of the other fleetctl channels and the SDK types of Foxglove's own (the contract a recording, the live view and replay share)."""
+"""The recording's channels: their topics and schemas, the JSON schemas of the rarer
+fleetctl channels, the attachments (the contract a recording, the live view and replay share)."""
 
 from __future__ import annotations
-
-from foxglove.channels import (
-    FrameTransformsChannel,
-    LogChannel,
-    PosesInFrameChannel,
-    SceneUpdateChannel,
-)
 
 STATE_TOPIC = "/fleet/state"
 POSES_TOPIC = "/fleet/poses"
@@ -23,8 +16,11 @@ ROBOTS_TOPIC = "/fleet/scene/robots"
 REFERENCE_TOPIC = "/fleet/scene/reference"
 FRONT_TOPIC = "/fleet/front_points"
 
+#: The attachments: the fleet file as loaded, and the validated config (limits overrides applied).
+FLEET_YAML = "fleet.yaml"
+FLEET_RESOLVED = "fleet.resolved.json"
+
 _NUM, _INT, _STR, _BOOL = {"type": "number"}, {"type": "integer"}, {"type": "string"}, {"type": "boolean"}
-_NUM_OR_NULL = {"type": ["number", "null"]}
 
 EVENT_SCHEMA = {
     "title": "fleetctl.Event",
@@ -112,20 +108,15 @@ JSON_CHANNELS: dict[str, tuple[str, dict]] = {
     EVENTS_TOPIC: ("fleetctl.Event", EVENT_SCHEMA),
 }
 
-#: topic → the SDK's typed channel of Foxglove's own schemas.
-FOXGLOVE_CHANNELS: dict[str, type] = {
-    LOG_TOPIC: LogChannel,
-    TF_TOPIC: FrameTransformsChannel,
-    FRONT_TOPIC: PosesInFrameChannel,
-    SCENE_TOPIC: SceneUpdateChannel,
-    ROBOTS_TOPIC: SceneUpdateChannel,
-    REFERENCE_TOPIC: SceneUpdateChannel,
+#: topic → Foxglove's own schema (protobuf, with the schema the SDK ships).
+FOXGLOVE_CHANNELS: dict[str, str] = {
+    LOG_TOPIC: "foxglove.Log",
+    TF_TOPIC: "foxglove.FrameTransforms",
+    FRONT_TOPIC: "foxglove.PosesInFrame",
+    SCENE_TOPIC: "foxglove.SceneUpdate",
+    ROBOTS_TOPIC: "foxglove.SceneUpdate",
+    REFERENCE_TOPIC: "foxglove.SceneUpdate",
 }
 
 #: topic → schema name, every channel.
-CHANNELS: dict[str, str] = PROTOBUF_CHANNELS | {t: name for t, (name, _) in JSON_CHANNELS.items()} | {
-    t: f"foxglove.{cls.__name__.removesuffix('Channel')}" for t, cls in FOXGLOVE_CHANNELS.items()
-}
-
-#: The RobotStatus fields the safety gate reads: a change of any is recorded at once.
-GATE_STATUS_FIELDS = ("connected", "lost", "battery_v", "stalled", "motors_enabled")
+CHANNELS: dict[str, str] = PROTOBUF_CHANNELS | {t: name for t, (name, _) in JSON_CHANNELS.items()} | FOXGLOVE_CHANNELS

@@ -6,6 +6,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import orjson
 
 from fleetctl.records import RunInfo, TickRecord
 
@@ -54,6 +55,13 @@ def json_value(obj: Any) -> Any:
     if isinstance(obj, (set, tuple)):
         return list(obj)
     return str(obj)
+
+
+def dumps(message: Any) -> bytes:
+    """JSON of a message (orjson: a float as its shortest repr, a non-finite one as null;
+    numpy values, sets and other objects through :func:`json_value`, so a float32 is
+    written as the double it is, as ``json.dumps`` did)."""
+    return orjson.dumps(message, default=json_value, option=orjson.OPT_NON_STR_KEYS)
 
 
 def _xy(a: np.ndarray) -> dict:

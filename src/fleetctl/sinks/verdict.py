@@ -18,8 +18,6 @@ from fleetctl.sinks.base import Sink
 #: The article's simulation-grade tolerance (control-law.md §7), m: the default of
 #: ``claims.tracking_m`` and ``claims.formation_m``.
 ERROR_TOLERANCE = 1e-3
-#: Claims about convergence are judged after this transient by default, s.
-TRANSIENT_S = 10.0
 
 
 class Quantiles:

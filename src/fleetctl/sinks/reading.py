@@ -1,0 +1,308 @@
+"""The one reader of a recording: up to a break if the run was killed, every fleetctl
+channel decoded (protobuf with the schema the file declares, or the JSON of former
+recordings), Foxglove's own channels counted. ``fleetctl replay`` audits what it returns,
+and the replay pose source (``fleetctl.read_recording``) takes its frames.
+
+    rec = read_recording("logs/2026-12-12T10-31-02.mcap")
+    rec.complete, rec.truncation        # summary present? why reading stopped
+    rec.states[0]["robots"][0]["v"]     # tick 0's FleetState, as a dict
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import struct
+from collections.abc import Collection
+from dataclasses import dataclass, field
+from functools import cache, cached_property
+from pathlib import Path
+from typing import Any
+
+import orjson
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
+
+from fleetctl.config import Fleet, parse_fleet
+from fleetctl.errors import FleetError
+from fleetctl.sinks.schemas import (
+    EVENTS_TOPIC,
+    FLEET_RESOLVED,
+    FLEET_YAML,
+    POSES_TOPIC,
+    STATE_TOPIC,
+    STATUS_TOPIC,
+    TIMING_TOPIC,
+)
+
+#: What a torn tail can raise while it is parsed (lz4 raises RuntimeError).
+_TORN = (McapError, struct.error, ValueError, EOFError, RuntimeError)
+try:
+    import zstandard
+
+    _TORN += (zstandard.ZstdError,)
+except ImportError:  # pragma: no cover - mcap installs it
+    pass
+
+#: The length a chunk has on disk while the SDK's writer still fills it.
+_OPEN_CHUNK = 2**64 - 1
+
+#: The channels read and decoded; the Foxglove ones are only counted.
+DECODED = frozenset((STATE_TOPIC, POSES_TOPIC, TIMING_TOPIC, STATUS_TOPIC, EVENTS_TOPIC))
+
+
+class RecordingError(FleetError):
+    """A file that is not a readable fleetctl recording."""
+
+
+# ------------------------------------------------------------------ reading
+
+
+@dataclass
+class Recording:
+    """What a recording holds, decoded. Per-tick channels are keyed by tick.
+
+    complete: the file ends with its summary and footer (closed by the recorder).
+    truncation: why reading stopped before the end (None for a complete file).
+    """
+
+    path: Path
+    size_bytes: int
+    complete: bool = False
+    truncation: str | None = None
+    metadata: dict[str, dict[str, str]] = field(default_factory=dict)
+    attachments: dict[str, bytes] = field(default_factory=dict)
+    channels: dict[str, str] = field(default_factory=dict)  # topic → schema name
+    counts: dict[str, int] = field(default_factory=dict)  # topic → messages read
+    states: dict[int, dict] = field(default_factory=dict)
+    frames: dict[int, dict] = field(default_factory=dict)
+    timing: dict[int, dict] = field(default_factory=dict)
+    status: list[dict] = field(default_factory=list)
+    events: list[dict] = field(default_factory=list)
+
+    @cached_property
+    def ticks(self) -> list[int]:
+        """Ticks whose state and timing were both read (a torn tail may hold half a tick)."""
+        return sorted(set(self.states) & set(self.timing))
+
+    @cached_property
+    def fleet(self) -> Fleet:
+        """The fleet as run: the resolved config if recorded, else the fleet file."""
+        for name in (FLEET_RESOLVED, FLEET_YAML):
+            if name in self.attachments:
+                return parse_fleet(self.attachments[name].decode(), f"{self.path}:{name}")[0]
+        raise RecordingError(f"{self.path}: no fleet config attached (the file is torn before its config)")
+
+    @property
+    def ids(self) -> tuple[str, ...]:
+        first = self.states[self.ticks[0]]
+        return tuple(r["id"] for r in first["robots"])
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        first = self.states[self.ticks[0]]
+        return tuple(r["role"] for r in first["robots"])
+
+    @property
+    def run_metadata(self) -> dict[str, str]:
+        return self.metadata.get("fleetctl", {})
+
+
+def read_recording(path: str | Path, topics: Collection[str] = DECODED) -> Recording:
+    """Read a recording record by record, decoding the channels of ``topics``; a torn tail
+    ends the reading and is reported.
+
+    :raises RecordingError: not an MCAP file, or (reading every channel) no tick could be read.
+    """
+    path = Path(path)
+    rec = Recording(path=path, size_bytes=path.stat().st_size)
+    with path.open("rb") as f:
+        try:
+            _read_records(StreamReader(f, validate_crcs=True).records, rec, topics)
+        except InvalidMagic as exc:
+            raise RecordingError(f"{path}: not an MCAP file ({exc})") from None
+        except _TORN as exc:
+            rec.truncation = _torn(f.tell(), rec.size_bytes, exc)
+    rec.events.sort(key=lambda e: (e["t"], e.get("tick", 0)))  # an overflowed event may be written late
+    if topics == DECODED and not rec.ticks:
+        raise RecordingError(f"{path}: no complete tick recorded" + (f" ({rec.truncation})" if rec.truncation else ""))
+    return rec
+
+
+def _torn(at: int, size: int, exc: Exception) -> str:
+    if str(_OPEN_CHUNK) in str(exc):  # the SDK writes a chunk's length when it closes it
+        return (f"the file stops inside the chunk being written (byte {at} of {size}; no summary or footer: "
+                "the recorder did not close it)")
+    if at >= size:  # the reader ran out of bytes: cut at a record boundary, or inside the last record
+        cut = "" if isinstance(exc, EndOfFile) else "; its last record is cut short"
+        return f"the file stops at byte {size} with no summary or footer (the recorder did not close it){cut}"
+    return f"a torn record ends the file (byte {at} of {size}: {type(exc).__name__} {exc})".replace(" )", ")")
+
+
+def _read_records(records, rec: Recording, topics: Collection[str]) -> None:
+    schemas: dict[int, Schema] = {}
+    channels: dict[int, tuple[str, Any]] = {}  # id → (topic, decoder)
+    data_end = False
+    for record in records:
+        if isinstance(record, Schema):
+            schemas[record.id] = record
+        elif isinstance(record, Channel):
+            schema = schemas.get(record.schema_id)
+            channels[record.id] = (record.topic, message_decoder(record.topic, record.message_encoding, schema))
+            rec.channels[record.topic] = schema.name if schema else ""
+        elif isinstance(record, Message):
+            topic, decode = channels.get(record.channel_id, ("", None))
+            rec.counts[topic] = rec.counts.get(topic, 0) + 1
+            if topic in topics:
+                _take(rec, topic, decode(record.data))
+        elif isinstance(record, Attachment):
+            rec.attachments[record.name] = record.data
+        elif isinstance(record, Metadata):
+            rec.metadata[record.name] = dict(record.metadata)
+        elif isinstance(record, DataEnd):
+            data_end = True
+        elif isinstance(record, Footer):
+            rec.complete = data_end
+    if not rec.complete:
+        rec.truncation = "the file ends before its summary and footer (the recorder did not close it)"
+
+
+def _take(rec: Recording, topic: str, msg: dict) -> None:
+    if topic == STATE_TOPIC:
+        rec.states[msg["tick"]] = msg
+    elif topic == POSES_TOPIC:
+        rec.frames[msg["tick"]] = msg
+    elif topic == TIMING_TOPIC:
+        rec.timing[msg["tick"]] = msg
+    elif topic == STATUS_TOPIC:
+        rec.status.append(msg)
+    else:
+        rec.events.append(msg)
+
+
+def message_decoder(topic: str, encoding: str, schema: Schema | None):
+    """``decode(data) -> dict`` for a fleetctl channel: protobuf with the schema the file
+    declares (the per-tick channels), else JSON (:func:`decode_message`)."""
+    if encoding == "protobuf" and schema is not None:
+        return reader(schema.name, schema.data)
+    return lambda data: decode_message(topic, data)
+
+
+def decode_message(topic: str, data: bytes) -> dict:
+    """A JSON message of a fleetctl channel as the readers take it: written by orjson (a
+    non-finite number is ``null``) or by the stdlib in recordings of before (``NaN``,
+    ``Infinity`` tokens), the nulls that stood for NaN read back as NaN."""
+    try:
+        msg = orjson.loads(data)
+    except orjson.JSONDecodeError:
+        return json.loads(data)
+    if b"null" in data and topic in _NAN_AGAIN:
+        _NAN_AGAIN[topic](msg)
+    return msg
+
+
+# A recording writes a non-finite number as null; where the messages of the former format
+# held NaN (a robot never seen, a latency not measured), they are read back as NaN, so
+# every reader sees the numbers the loop had. Where null has a meaning of its own (a link
+# that never answered, a battery not reported, a coordinate of /fleet/poses), it stays.
+
+
+def _nan(x):
+    return math.nan if x is None else x
+
+
+def _state_nan(msg: dict) -> dict:
+    ref = msg.get("reference")
+    if isinstance(ref, dict):
+        msg["reference"] = {k: _nan(v) for k, v in ref.items()}
+    for r in msg.get("robots", ()):
+        for key, value in r.items():
+            if value is None:
+                r[key] = math.nan
+            elif isinstance(value, dict):
+                r[key] = {k: _nan(v) for k, v in value.items()}
+    return msg
+
+
+def _frame_nan(msg: dict) -> dict:
+    latency = msg.get("latency")
+    if isinstance(latency, dict):
+        msg["latency"] = {k: _nan(v) for k, v in latency.items()}
+    return msg
+
+
+def _timing_nan(msg: dict) -> dict:
+    for key in ("lateness_s", "compute_s"):
+        if key in msg:
+            msg[key] = _nan(msg[key])
+    return msg
+
+
+def _status_nan(msg: dict) -> dict:
+    for link in msg.get("links", ()):
+        for key in ("odometry", "wheel_velocities"):
+            if isinstance(link.get(key), dict):
+                link[key] = {k: _nan(v) for k, v in link[key].items()}
+    return msg
+
+
+_NAN_AGAIN = {STATE_TOPIC: _state_nan, POSES_TOPIC: _frame_nan, TIMING_TOPIC: _timing_nan, STATUS_TOPIC: _status_nan}
+
+
+@cache
+def _classes(schema: bytes) -> descriptor_pool.DescriptorPool:
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
+        pool.Add(file)
+    return pool
+
+
+def reader(schema_name: str, schema: bytes):
+    """``decode(data) -> dict`` for a channel of protobuf messages ``schema_name`` declared
+    with ``schema`` (its FileDescriptorSet): every field present, a map as a dict, a
+    repeated field as a list."""
+    cls = message_factory.GetMessageClass(_classes(schema).FindMessageTypeByName(schema_name))
+    convert = _converter(cls.DESCRIPTOR)
+
+    def decode(data: bytes) -> dict:
+        return convert(cls.FromString(data))
+
+    return decode
+
+
+def _converter(descriptor):
+    """A function turning a message of ``descriptor`` into a dict (built once per type)."""
+    plan = []
+    for f in descriptor.fields:
+        sub = f.message_type
+        if sub is not None and sub.GetOptions().map_entry:
+            plan.append((f.name, "map", None))
+        elif sub is not None:
+            plan.append((f.name, "list" if _repeated(f) else "msg", _converter(sub)))
+        else:
+            plan.append((f.name, "scalars" if _repeated(f) else "scalar", None))
+
+    def convert(message) -> dict:
+        out = {}
+        for name, how, sub in plan:
+            value = getattr(message, name)
+            if how == "scalar":
+                out[name] = value
+            elif how == "msg":
+                out[name] = sub(value)
+            elif how == "list":
+                out[name] = [sub(v) for v in value]
+            elif how == "map":
+                out[name] = dict(value)
+            else:
+                out[name] = list(value)
+        return out
+
+    return convert
+
+
+def _repeated(field) -> bool:
+    repeated = getattr(field, "is_repeated", None)  # protobuf ≥ 6; ``label`` before
+    return field.label == field.LABEL_REPEATED if repeated is None else repeated
