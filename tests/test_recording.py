@@ -34,7 +34,7 @@ from fleetctl.sinks import schemas as recording
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, PROTOBUF_CHANNELS
 from fleetctl.sinks.messages import StateEncoder
-from fleetctl.sinks.packed import TickBatch, pack
+from fleetctl.sinks.packed import TickBatch, pack, pack_status
 from fleetctl.sinks.reading import reader
 from fleetctl.sinks.recorder import Recorder
 from fleetctl.sinks.schemas import CHANNELS
@@ -47,7 +47,11 @@ LEGACY = ROOT / "tests" / "data" / "legacy-sim8-1.5s.mcap"
 
 def batch_of(records, dropped: int = 0, status: bool = False) -> TickBatch:
     """The ticks as the writer process gets them: packed by the loop's side, unpickled."""
-    return TickBatch(len(records[0].v), [pickle.loads(pack(r, status, dropped))[1:] for r in records])
+    items = []
+    for r in records:
+        statuses = pickle.loads(pack_status(r.link_status, r.source_status))[1:] if status else None
+        items.append([*pickle.loads(pack(r, dropped))[1:], statuses])
+    return TickBatch(len(records[0].v), items)
 
 
 @pytest.fixture(scope="module")
@@ -669,7 +673,7 @@ def test_a_tick_crosses_to_the_writer_process_as_the_loop_had_it(short_run):
         assert batch.column("bodies")[0].tolist() == [[b.x, b.y, b.theta] for b in frame.bodies.values()]
         links, source = batch.statuses[0]
         assert source == rec.source_status
-        assert [(row[0], row[1:]) for row in links] == [
+        assert list(links) == [
             (rid, (s.connected, s.lost, s.link_age_s, s.odometry, s.wheel_velocities, s.battery_v, s.stalled,
                    s.motors_enabled, s.detail)) for rid, s in rec.link_status.items()]
     assert batch_of(records[:1]).statuses == (None,)  # not due: no status crosses

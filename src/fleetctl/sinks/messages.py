@@ -106,7 +106,7 @@ def status_message(t: float, tick: int, statuses: tuple) -> dict:
     each link's RobotStatus and the pose source's counters."""
     rows, source = statuses
     links = []
-    for rid, connected, lost, age, odo, wheels, battery, stalled, motors, detail in rows:
+    for rid, (connected, lost, age, odo, wheels, battery, stalled, motors, detail) in rows:
         links.append({
             "id": rid,
             "connected": bool(connected),

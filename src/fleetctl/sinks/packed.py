@@ -1,7 +1,8 @@
 """A tick packed by the loop for the writer process, and a run of packed ticks as arrays.
 
-The loop packs each tick into one buffer of doubles and one of flags (:func:`pack`), with
-plain values only (no object of the session or of an adapter crosses). The writer stacks a
+The loop packs each tick into one buffer of doubles and one of flags (:func:`pack`), and
+when due its link statuses (:func:`pack_status`), with plain values only: no object of the
+session or of an adapter crosses. The writer stacks a
 run of them into a :class:`TickBatch`: one row per tick, one column range per field, so an
 encoder fills a channel's messages for the whole run in one numpy scatter.
 
@@ -16,6 +17,7 @@ import pickle
 import struct
 from collections.abc import Mapping, Sequence
 from functools import cache
+from operator import attrgetter
 from typing import Any
 
 import numpy as np
@@ -28,6 +30,7 @@ _PLANAR = ("front", "target", "nominal", "repulsive", "u")
 #: The RobotStatus fields a ``/fleet/status`` link holds, in the order they are packed.
 LINK_FIELDS = ("connected", "lost", "link_age_s", "odometry", "wheel_velocities", "battery_v", "stalled",
                "motors_enabled", "detail")
+_LINK_VALUES = attrgetter(*LINK_FIELDS)
 
 
 def body_arrays(bodies: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -42,13 +45,12 @@ def body_arrays(bodies: Any) -> tuple[np.ndarray, np.ndarray]:
 
 
 def link_rows(statuses: Mapping[str, Any]) -> tuple[tuple, ...]:
-    """Each link's (id, *LINK_FIELDS): plain values, built here where the statuses are."""
-    return tuple((rid, *(getattr(s, f) for f in LINK_FIELDS)) for rid, s in statuses.items())
+    """Each link's (id, LINK_FIELDS values): plain values, built here where the statuses are."""
+    return tuple(zip(statuses, map(_LINK_VALUES, statuses.values())))
 
 
-def pack(rec: TickRecord, status: bool, dropped: int) -> bytes:
-    """A ``("tick", ints, doubles, flags, frame head, send_failed, statuses)`` item of the
-    hand-over, pickled (``status``: the link statuses are due and go along)."""
+def pack(rec: TickRecord, dropped: int) -> bytes:
+    """A ``("tick", ints, doubles, flags, frame head, send_failed)`` item of the hand-over, pickled."""
     frame, head = rec.frame, None
     body_pose, body_valid = np.zeros((0, 3)), np.zeros(0, dtype=bool)
     if frame is not None:
@@ -58,15 +60,21 @@ def pack(rec: TickRecord, status: bool, dropped: int) -> bytes:
                               *(getattr(rec, k).ravel() for k in _PLANAR), rec.v, rec.w, rec.pose_age_s,
                               np.ravel(body_pose)))
     flags = np.concatenate((rec.pose_valid, rec.saturated, rec.stopped, body_valid)).astype(np.uint8)
-    statuses = (link_rows(rec.link_status), dict(rec.source_status)) if status else None
     item = ("tick", (rec.tick, rec.t_ns, rec.now_ns, dropped), doubles.tobytes(), flags.tobytes(), head,
-            rec.send_failed, statuses)
+            rec.send_failed)
     return pickle.dumps(item, protocol=pickle.HIGHEST_PROTOCOL)
+
+
+def pack_status(links: Mapping[str, Any], source: Mapping[str, Any]) -> bytes:
+    """A ``("status", link rows, source counters)`` item: the statuses of the tick before it.
+    Built off the loop's thread (by the sender): a loop's status view builds its statuses
+    only when read, and reading them costs more than packing the whole tick."""
+    return pickle.dumps(("status", link_rows(links), dict(source)), protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def shape_key(item: tuple) -> tuple:
     """What the ticks of one batch share: their frame's bodies and latency keys (or no
-    frame), of an unpickled item without its kind."""
+    frame), of an unpickled tick item without its kind."""
     head = item[3]
     return (None,) if head is None else (head[4], tuple(head[3]))
 
@@ -75,8 +83,8 @@ class TickBatch:
     """Consecutive ticks of an ``n``-robot fleet with the same :func:`shape_key`, as arrays.
 
     ``ints`` (k×4: tick, t_ns, now_ns, dropped), ``doubles`` and ``flags`` (k rows of the
-    packed layout), ``heads``, ``send_failed``, ``statuses`` (one per tick); ``column(name)``
-    a field over the run (k×…).
+    packed layout), ``heads``, ``send_failed``, ``statuses`` (one per tick: the unpickled
+    :func:`pack_status` without its kind, or None); ``column(name)`` a field over the run (k×…).
     """
 
     def __init__(self, n: int, items: Sequence[tuple]):

@@ -39,7 +39,7 @@ from fleetctl.reasons import Ending, EventKind
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.state import dumps
-from fleetctl.sinks.packed import LENGTH, pack
+from fleetctl.sinks.packed import LENGTH, pack, pack_status
 from fleetctl.sinks.schemas import STATE_TOPIC  # noqa: F401  (the recording's first topic, as it was named here)
 
 log = structlog.get_logger(__name__)
@@ -127,7 +127,7 @@ class Recorder(Sink):
         self.writer_cpu_s = 0.0
         self.writer_modules: list[str] = []  # the fleetctl modules the writer process imported
         self.finished = False
-        self._items: deque[bytes] = deque()
+        self._items: deque[bytes | tuple] = deque()  # a tuple: a tick and its statuses, for the sender
         self._room = threading.Condition()
         self._stopping = threading.Event()
         self._sender: threading.Thread | None = None
@@ -178,7 +178,9 @@ class Recorder(Sink):
         if not self._sender.is_alive() or (len(self._items) >= self.queue_size and not self._wait_for_room()):
             self.dropped += 1  # the writer is gone or behind: count, never block a real-time loop
             return
-        self._items.append(pack(record, self._schedule.due(record), self.dropped))
+        tick = pack(record, self.dropped)
+        due = self._schedule.due(record)
+        self._items.append((tick, record.link_status, record.source_status) if due else tick)
 
     def _wait_for_room(self, timeout_s: float = 10.0) -> bool:
         with self._room:
@@ -222,7 +224,7 @@ class Recorder(Sink):
                 self._room.notify_all()
             if batch:
                 try:
-                    self._conn.send_bytes(b"".join(LENGTH.pack(len(x)) + x for x in batch))
+                    self._conn.send_bytes(b"".join(LENGTH.pack(len(x)) + x for x in _framed(batch)))
                 except OSError as exc:  # the writer is gone: nothing more can be written
                     log.error("writer process lost", sink=self.name, error=str(exc))
                     return
@@ -237,3 +239,14 @@ class Recorder(Sink):
             log.error("writer did not finish in 10 s", sink=self.name)
             self._process.kill()
         self._replies.close()
+
+
+def _framed(batch: list) -> list[bytes]:
+    """The pipe's items of a batch: a tick queued with its statuses becomes two."""
+    out = []
+    for item in batch:
+        if isinstance(item, bytes):
+            out.append(item)
+        else:
+            out += [item[0], pack_status(item[1], item[2])]
+    return out

@@ -109,7 +109,10 @@ class Writer:
                 if kind == "tick":
                     if run and (len(run) >= RUN_MAX or shape_key(item) != shape_key(run[-1])):
                         self._ticks(run)
-                    run.append(item)
+                    run.append([*item, None])
+                    continue
+                if kind == "status":  # the statuses of the tick just before
+                    run[-1][-1] = item
                     continue
                 self._ticks(run)
                 if kind == "event":
