@@ -42,16 +42,22 @@ WAYS = ("off", "recorder", "live+viewer")
 
 
 class _Probe(Sink):
-    """Measures the run from its first tick to its stop: the process's CPU, lateness."""
+    """Measures the run from its first tick to its stop: the process's CPU, lateness (and
+    with ``keep`` its records)."""
 
-    def __init__(self) -> None:
+    def __init__(self, keep: bool = False) -> None:
         self.late_ms: list[float] = []
-        self.records: list = []
+        self.records: list | None = [] if keep else None
+
+    def on_start(self, info) -> None:
+        self.info = info
 
     def on_tick(self, rec) -> None:
         if not self.late_ms:
             self.cpu0 = time.process_time()
         self.late_ms.append(rec.lateness_s * 1e3)
+        if self.records is not None:
+            self.records.append(rec)
 
     def on_stop(self, ending) -> None:
         self.cpu_s = time.process_time() - self.cpu0
@@ -171,18 +177,10 @@ def encoders(n: int, k: int = 25) -> dict:
     from fleetctl.sinks.packed import TickBatch, pack
     from fleetctl.sinks.protobuf import descriptor_set
 
-    kept: dict = {"records": []}
-
-    class Keep(Sink):
-        def on_start(self, info):
-            kept["info"] = info
-
-        def on_tick(self, rec):
-            kept["records"].append(rec)
-
-    run_fleet(ring_fleet(n, rate_hz=100.0), dry_run=True, duration_s=(k - 1) / 100.0, sinks=[Keep()], force=True,
+    probe = _Probe(keep=True)
+    run_fleet(ring_fleet(n, rate_hz=100.0), dry_run=True, duration_s=(k - 1) / 100.0, sinks=[probe], force=True,
               handle_signals=False)
-    info, records = kept["info"], kept["records"][:k]
+    info, records = probe.info, probe.records[:k]
     batch = TickBatch(n, [[*pickle.loads(pack(r, 0))[1:], None] for r in records])
     pool = descriptor_pool.DescriptorPool()
     for file in descriptor_pb2.FileDescriptorSet.FromString(descriptor_set()).file:
