@@ -22,15 +22,17 @@ topic                      schema (encoding)             rate
 ``/fleet/scene/reference`` ``foxglove.SceneUpdate``      1 Hz: the planned path and the arena
 =========================  ============================  ===========================================
 
-Encoding cost decides the encodings. The per-tick channels are protobuf from fixed layouts
-(:mod:`fleetctl.sinks.protobuf`): one numpy scatter of a whole batch of ticks' numbers
-(:class:`~fleetctl.sinks.packed.TickBatch`), no float formatted, every double carried
-exactly (NaN included), so a replay reads back the very doubles the loop used. The rarer
-fleetctl channels are JSON with JSON schemas (orjson; a number that is not finite is
-written ``null``). The transforms, front points and scene are Foxglove's own schemas,
-encoded here from layouts the same way (:data:`ENCODED_HERE`); the robots, reference and
-log are the SDK's typed messages. Foxglove decodes all of them with the schemas in the
-file and plots any field (``/fleet/state.robots[:]{id=="R1"}.v``).
+Encoding cost decides the encodings (measured by benchmarks/bench_recorder.py). The
+per-tick channels are protobuf from fixed layouts (:mod:`fleetctl.sinks.protobuf`): one
+numpy scatter of a whole batch of ticks' numbers (:class:`~fleetctl.sinks.packed.TickBatch`),
+20× (N = 8) to 100× (N = 100) cheaper than the protobuf runtime's messages, no float
+formatted, every double carried exactly (NaN included), so a replay reads back the very
+doubles the loop used. The rarer fleetctl channels are JSON with JSON schemas (orjson; a
+number that is not finite is written ``null``). The transforms, front points and scene are
+Foxglove's own schemas encoded from layouts the same way (5× to 14× cheaper than the SDK's
+typed messages); the robots, reference and log, rare, are the SDK's typed messages
+(:data:`SDK_TYPES`). Foxglove decodes all of them with the schemas in the file and plots
+any field (``/fleet/state.robots[:]{id=="R1"}.v``).
 """
 
 from __future__ import annotations

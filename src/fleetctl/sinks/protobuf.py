@@ -72,6 +72,21 @@ def descriptor_set() -> bytes:
     return descriptor_pb2.FileDescriptorSet(file=[file]).SerializeToString()
 
 
+_JSON = {"double": {"type": ["number", "null"]}, "fixed32": {"type": "integer", "minimum": 0},
+         "sfixed64": {"type": "integer"}, "bool": {"type": "boolean"}, "string": {"type": "string"},
+         "map": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}
+
+
+def json_schema(message: str) -> dict:
+    """The JSON schema of ``message`` of :data:`MESSAGES` as a dict (decoded, or in JSON
+    where a non-finite double is null): every field required."""
+    properties = {}
+    for name, kind, _ in MESSAGES[message]:
+        one = _JSON[kind] if kind in _JSON else json_schema(kind)
+        properties[name.lstrip("*")] = {"type": "array", "items": one} if name.startswith("*") else one
+    return {"type": "object", "required": list(properties), "properties": properties}
+
+
 # ------------------------------------------------------------------ fixed layouts
 
 _WIDTH = {"d": 8, "I": 4, "q": 8, "?": 1}

@@ -198,57 +198,32 @@ def decode_message(topic: str, data: bytes) -> dict:
         msg = orjson.loads(data)
     except orjson.JSONDecodeError:
         return json.loads(data)
-    if b"null" in data and topic in _NAN_AGAIN:
-        _NAN_AGAIN[topic](msg)
-    return msg
+    return _nan_again(topic, msg) if b"null" in data else msg
 
 
-# A recording writes a non-finite number as null; where the messages of the former format
-# held NaN (a robot never seen, a latency not measured), they are read back as NaN, so
-# every reader sees the numbers the loop had. Where null has a meaning of its own (a link
-# that never answered, a battery not reported, a coordinate of /fleet/poses), it stays.
-
-
-def _nan(x):
-    return math.nan if x is None else x
-
-
-def _state_nan(msg: dict) -> dict:
-    ref = msg.get("reference")
-    if isinstance(ref, dict):
-        msg["reference"] = {k: _nan(v) for k, v in ref.items()}
-    for r in msg.get("robots", ()):
-        for key, value in r.items():
-            if value is None:
-                r[key] = math.nan
-            elif isinstance(value, dict):
-                r[key] = {k: _nan(v) for k, v in value.items()}
-    return msg
-
-
-def _frame_nan(msg: dict) -> dict:
-    latency = msg.get("latency")
-    if isinstance(latency, dict):
-        msg["latency"] = {k: _nan(v) for k, v in latency.items()}
-    return msg
-
-
-def _timing_nan(msg: dict) -> dict:
-    for key in ("lateness_s", "compute_s"):
-        if key in msg:
-            msg[key] = _nan(msg[key])
-    return msg
-
-
-def _status_nan(msg: dict) -> dict:
-    for link in msg.get("links", ()):
+def _nan_again(topic: str, msg: dict) -> dict:
+    """A recording writes a non-finite number as null; where the messages of the former
+    format held NaN (a robot never seen, a latency not measured), they are read back as
+    NaN, so every reader sees the numbers the loop had. Where null has a meaning of its own
+    (a link that never answered, a battery not reported, a coordinate of /fleet/poses), it stays."""
+    if topic in (STATE_TOPIC, TIMING_TOPIC):
+        return _nan(msg)
+    if topic == POSES_TOPIC and isinstance(msg.get("latency"), dict):
+        msg["latency"] = _nan(msg["latency"])
+    for link in msg.get("links", ()) if topic == STATUS_TOPIC else ():
         for key in ("odometry", "wheel_velocities"):
             if isinstance(link.get(key), dict):
-                link[key] = {k: _nan(v) for k, v in link[key].items()}
+                link[key] = _nan(link[key])
     return msg
 
 
-_NAN_AGAIN = {STATE_TOPIC: _state_nan, POSES_TOPIC: _frame_nan, TIMING_TOPIC: _timing_nan, STATUS_TOPIC: _status_nan}
+def _nan(node: Any) -> Any:
+    """A decoded message (or part of one) with every null read as NaN."""
+    if isinstance(node, dict):
+        return {k: _nan(v) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_nan(v) for v in node]
+    return math.nan if node is None else node
 
 
 @cache

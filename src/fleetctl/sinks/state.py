@@ -9,6 +9,7 @@ import numpy as np
 import orjson
 
 from fleetctl.records import RunInfo, TickRecord
+from fleetctl.sinks.protobuf import json_schema
 
 
 def fleet_state(record: TickRecord, info: RunInfo) -> dict:
@@ -68,56 +69,12 @@ def _xy(a: np.ndarray) -> dict:
     return {"x": float(a[0]), "y": float(a[1])}
 
 
-#: A number of the state; null when it was not finite (e.g. the pose of a robot never seen).
-_NUM = {"type": ["number", "null"]}
-_XY = {"type": "object", "properties": {"x": _NUM, "y": _NUM}, "required": ["x", "y"]}
-
-#: JSON schema of ``/fleet/state`` messages.
+#: JSON schema of ``/fleet/state`` messages, from the protobuf message they are recorded as
+#: (one definition of the shape): a telemetry subscriber's JSON and a replay's decoded dicts.
 FLEET_STATE_SCHEMA = {
     "$schema": "https://json-schema.org/draft/2020-12/schema",
     "title": "fleetctl.FleetState",
-    "description": "One control tick (SI units, control frame); a number that was not finite is null",
-    "type": "object",
-    "required": ["t", "tick", "reference", "robots"],
-    "properties": {
-        "t": {"type": "number", "description": "s since start"},
-        "tick": {"type": "integer", "minimum": 0},
-        "lateness_s": {**_NUM, "description": "telemetry only: how late the tick started, s"},
-        "reference": {
-            "type": "object",
-            "description": "m(t) (m) and its velocity (m/s), control frame",
-            "required": ["x", "y", "vx", "vy"],
-            "properties": {k: _NUM for k in ("x", "y", "vx", "vy")},
-        },
-        "robots": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "required": [
-                    "id", "role", "pose", "pose_valid", "front", "target", "nominal",
-                    "repulsive", "u", "v", "w", "saturated", "stopped",
-                ],
-                "properties": {
-                    "id": {"type": "string"},
-                    "role": {"enum": ["main_leader", "leader", "follower"]},
-                    "pose": {
-                        "type": "object",
-                        "required": ["x", "y", "theta"],
-                        "properties": {k: _NUM for k in ("x", "y", "theta")},
-                    },
-                    "pose_valid": {"type": "boolean"},
-                    "front": _XY,
-                    "target": _XY,
-                    "nominal": _XY,
-                    "repulsive": _XY,
-                    "u": _XY,
-                    "v": {**_NUM, "description": "m/s"},
-                    "w": {**_NUM, "description": "rad/s"},
-                    "saturated": {"type": "boolean"},
-                    "stopped": {"type": "boolean"},
-                    "pose_age_s": {**_NUM, "description": "telemetry only: s since the pose was measured"},
-                },
-            },
-        },
-    },
+    "description": "One control tick (SI units: m, m/s, rad, rad/s; control frame); a number that was not finite "
+                   "is null in JSON",
+    **json_schema("FleetState"),
 }
