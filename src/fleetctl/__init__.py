@@ -24,7 +24,7 @@ _EXPORTS = {
     "fleetctl.types": ("EMPTY_FRAME", "BodyArrays", "BodyPose", "PoseFrame", "RobotStatus"),
     "fleetctl.clock": ("Clock", "MonotonicClock", "SimClock"),
     "fleetctl.control.kinematics": ("integrate_arc",),
-    "fleetctl.audit.recording": ("message_decoder",),
+    "fleetctl.sinks.reading": ("read_recording",),
     "fleetctl.errors": ("AdapterError", "AdapterNotFound", "ClosedError", "ConfigError", "FleetError", "LinkError",
                         "LinkTimeout", "PoseSourceError"),
 }

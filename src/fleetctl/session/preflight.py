@@ -87,7 +87,7 @@ def _simulated_verdict(fleet: Fleet, duration_s: float, shared: dict,
     source, links, _, kinds = open_adapters(fleet, clock, dry_run=True, shared=shared)
     links = modelled_links(links, describe_links(fleet), clock)  # as the lab's links drive them
     loop = cancel.loop = ControlLoop(fleet, source, links, clock, [metrics, cancel], log_events=False)
-    metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns()))
+    metrics.on_start(RunInfo.of(fleet, "", kinds, True, clock.now_ns(), realtime=False))
     with source:
         for link in links.values():
             link.connect()
