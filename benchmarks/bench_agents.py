@@ -22,7 +22,8 @@ import numpy as np
 import yaml
 
 from fleetctl.agents.launch import run_agents
-from fleetctl.audit.recording import read_recording, series
+from fleetctl.sinks.reading import read_recording
+from fleetctl.audit.recording import series
 from fleetctl.config import parse_fleet
 
 ROOT = Path(__file__).resolve().parents[1]

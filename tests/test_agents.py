@@ -22,7 +22,8 @@ from conftest import CONFIG, ROOT
 from fleetctl.agents.launch import AgentsResult, _spawn_all, _wind_down, run_agents
 from fleetctl.agents.net import config_for, free_loopback_port, hub_config
 from fleetctl.agents.world import COMMAND_TIMEOUT_TICKS
-from fleetctl.audit.recording import read_recording, series
+from fleetctl.sinks.reading import read_recording
+from fleetctl.audit.recording import series
 from fleetctl.audit.report import verdict
 from fleetctl.config import load_fleet_with_source
 from fleetctl.errors import ConfigError

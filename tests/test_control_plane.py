@@ -9,7 +9,7 @@ import zenoh
 from conftest import CEILING_S
 
 from fleetctl.agents.net import free_loopback_port
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import EXIT_INTERRUPTED, End, EventKind
 from fleetctl.session.run import run_fleet

@@ -9,7 +9,7 @@ import yaml
 from click.testing import CliRunner
 
 from fleetctl.audit.compare import PLOTS, compare_sim
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.cli.app import main
 from fleetctl.config import parse_fleet
 from fleetctl.session.run import run_fleet

@@ -16,7 +16,7 @@ from click.testing import CliRunner
 from conftest import CEILING_S
 from structlog.testing import capture_logs
 
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.cli.app import main
 from fleetctl.cli.console import Console
 from fleetctl.cli.progress import EventTable, Progress

@@ -7,7 +7,7 @@ import pytest
 import yaml
 from click.testing import CliRunner
 
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.cli.app import main
 from fleetctl.config import load_fleet, parse_fleet
 from fleetctl.reasons import EXIT_CONFIG, EXIT_REFUSED

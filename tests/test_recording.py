@@ -23,7 +23,7 @@ from mcap.reader import make_reader
 from protobuf_schema import Schema, SchemaError
 
 from fleetctl.audit.recompute import recompute
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, Hold
@@ -32,7 +32,7 @@ from fleetctl.records import Event
 from fleetctl.sinks import protobuf
 from fleetctl.sinks import schemas as recording
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.channels import FOXGLOVE_CHANNELS, JSON_CHANNELS, PROTOBUF_CHANNELS
+from fleetctl.sinks.schemas import FOXGLOVE_CHANNELS, JSON_CHANNELS, PROTOBUF_CHANNELS
 from fleetctl.sinks.messages import StateEncoder
 from fleetctl.sinks.packed import TickBatch, pack, pack_status
 from fleetctl.sinks.reading import reader

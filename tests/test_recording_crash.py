@@ -17,7 +17,7 @@ from click.testing import CliRunner
 from conftest import CEILING_S, wait_until
 from mcap.reader import make_reader
 
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.cli import main
 from fleetctl.errors import FleetError
 

@@ -19,7 +19,7 @@ from mcap.writer import Writer
 
 from fleetctl.audit.plots import PLOTS
 from fleetctl.audit.recompute import recompute
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.audit.report import report, verdict
 from fleetctl.cli import main
 from fleetctl.errors import FleetError, LinkError

@@ -22,7 +22,8 @@ from click.testing import CliRunner
 from conftest import CONFIG
 
 from fleetctl.audit.jumps import CLAIM, COMMAND_MARGIN, FLOOR_M
-from fleetctl.audit.recording import read_recording, series
+from fleetctl.sinks.reading import read_recording
+from fleetctl.audit.recording import series
 from fleetctl.audit.report import audit, verdict
 from fleetctl.cli import main
 from fleetctl.config import load_fleet_with_source, parse_fleet

@@ -8,7 +8,7 @@ import yaml
 from click.testing import CliRunner
 
 from fleetctl import AdapterContext, PoseSourceError, SimClock
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.cli import main
 from fleetctl.config import parse_fleet
 from fleetctl.registry import POSE_SOURCE_GROUP, load_adapter

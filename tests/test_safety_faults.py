@@ -20,7 +20,7 @@ import yaml
 from conftest import CEILING_S
 from mcap.reader import make_reader
 
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, EventKind, Hold
 from fleetctl.session.run import run_fleet

@@ -20,7 +20,7 @@ from fleetctl.agents.watch import (
     update_from_row,
     update_from_state,
 )
-from fleetctl.audit.recording import read_recording
+from fleetctl.sinks.reading import read_recording
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, Ending
 from fleetctl.session.run import run_fleet

@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from fleetctl.audit.recording import Recording, Series, series
+from fleetctl.sinks.reading import Recording
+from fleetctl.audit.recording import Series, series
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.records import RunInfo, TickRecord
 from fleetctl.sinks.base import Sink

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetctl.audit.recording import Recording, RecordingError
+from fleetctl.sinks.reading import Recording, RecordingError
 from fleetctl.errors import LinkError
 from fleetctl.interfaces import ESTOP, PoseSourceBase, RobotLinkBase
 from fleetctl.clock import SimClock

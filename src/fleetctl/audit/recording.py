@@ -1,6 +1,6 @@
 """A recording read back as per-tick arrays, for the audit.
 
-    rec = read_recording("logs/2026-12-12T10-31-02.mcap")   # the one reader (fleetctl.sinks.reading)
+    rec = read_recording("logs/2026-12-12T10-31-02.mcap")   # fleetctl.sinks.reading, the one reader
     series(rec).front                   # every tick's front points (ticks × n × 2)
 """
 
@@ -12,12 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleetctl.records import RunInfo
-from fleetctl.sinks.reading import (  # noqa: F401  (the audit's names for the one reader)
-    FLEET_YAML,
-    Recording,
-    RecordingError,
-    read_recording,
-)
+from fleetctl.sinks.reading import FLEET_YAML, Recording
 
 
 @dataclass

@@ -11,7 +11,8 @@ from __future__ import annotations
 import numpy as np
 
 from fleetctl.audit.jumps import JumpCheck, Jumps
-from fleetctl.audit.recording import Recording, Series, run_info, series
+from fleetctl.sinks.reading import Recording
+from fleetctl.audit.recording import Series, run_info, series
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.reasons import cause_of, event_kind
 from fleetctl.records import Event, TickRecord

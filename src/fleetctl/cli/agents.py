@@ -258,7 +258,7 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
     import json
 
     from fleetctl.agents.launch import cleanup, run_agents
-    from fleetctl.audit.recording import RecordingError, read_recording
+    from fleetctl.sinks.reading import RecordingError, read_recording
     from fleetctl.audit.report import verdict
     from fleetctl.cli.verdict import format_verdict
     from fleetctl.sinks.state import json_value

@@ -56,7 +56,8 @@ def replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool,
 def _replay(log_path: str, as_json: bool, plots_dir: str | None, recompute: bool, listed: int,
             compare_sim: bool = False) -> None:
     from fleetctl.audit.recompute import recompute as recompute_recording
-    from fleetctl.audit.recording import read_recording, series
+    from fleetctl.sinks.reading import read_recording
+    from fleetctl.audit.recording import series
     from fleetctl.audit.report import audit, report
 
     rec = read_recording(log_path)

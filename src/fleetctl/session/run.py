@@ -109,12 +109,7 @@ def run_fleet(
     the_plan = fleet.plan()
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
-    # events are logged at their own level (holds and stops as warnings) by EventLog
-    loop = ControlLoop(fleet, source, links, clock, [metrics, *sinks, EventLog()], log_events=False)
-    if fleet.telemetry.enabled:
-        from fleetctl.sinks.telemetry import ZenohTelemetry
-
-        loop.sinks.append(ZenohTelemetry(fleet.telemetry, fleet.name, loop.commands))
+    loop = _observed_loop(fleet, source, links, clock, [metrics, *sinks])
     info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns(), realtime=not isinstance(clock, SimClock))
     duration = duration_s if duration_s is not None else fleet.duration_s
     running = False
@@ -129,11 +124,7 @@ def run_fleet(
                 check = _check_limits(fleet, force, say)
             _start_sinks(loop, info, check)
             if not loop.stop_requested:
-                for link in links.values():
-                    link.connect()
-                if not dry_run:
-                    for line in device_lines(fleet, source, links, clock, started):
-                        say(line)
+                _connect(fleet, source, links, clock, started, dry_run, say)
             if on_loop:
                 on_loop(loop)
             running = True
@@ -146,6 +137,26 @@ def run_fleet(
         raise RunAborted(ending)
     record = next((s.path for s in sinks if s.path), None)
     return RunResult(ending, metrics.verdict(), the_plan, record, loop.ticks)
+
+
+def _observed_loop(fleet: Fleet, source, links, clock: Clock, sinks: list[Sink]) -> ControlLoop:
+    """The loop with its observers: events are logged at their own level (holds and stops as
+    warnings) by EventLog, and telemetry publishes when the fleet asks for it."""
+    loop = ControlLoop(fleet, source, links, clock, [*sinks, EventLog()], log_events=False)
+    if fleet.telemetry.enabled:
+        from fleetctl.sinks.telemetry import ZenohTelemetry
+
+        loop.sinks.append(ZenohTelemetry(fleet.telemetry, fleet.name, loop.commands))
+    return loop
+
+
+def _connect(fleet: Fleet, source, links, clock: Clock, started, dry_run: bool, say) -> None:
+    """Connect every link; in the lab, say what each device answered."""
+    for link in links.values():
+        link.connect()
+    if not dry_run:
+        for line in device_lines(fleet, source, links, clock, started):
+            say(line)
 
 
 def _clock(dry_run: bool, realtime: bool) -> Clock:

@@ -46,11 +46,10 @@ from foxglove.messages import FrameTransforms, Log, PosesInFrame, SceneUpdate
 from fleetctl.control.reference import trajectory_point
 from fleetctl.records import RunInfo
 from fleetctl.sinks import foxglove as fox
-from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, StateEncoder, TimingEncoder, dumps, status_message
+from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, StateEncoder, TimingEncoder, status_message
 from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import descriptor_set
-from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
-    CHANNELS,
+from fleetctl.sinks.schemas import (
     EVENTS_TOPIC,
     FOXGLOVE_CHANNELS,
     FRONT_TOPIC,
@@ -67,6 +66,7 @@ from fleetctl.sinks.schemas import (  # noqa: F401  (the channels' public names)
     TF_TOPIC,
     TIMING_TOPIC,
 )
+from fleetctl.sinks.state import dumps
 
 #: The SDK's message type of each Foxglove schema: its schema goes in the file. The
 #: transforms, front points and scene are encoded here from fixed layouts

@@ -12,7 +12,6 @@ import orjson
 from fleetctl.records import RunInfo
 from fleetctl.sinks.packed import TickBatch
 from fleetctl.sinks.protobuf import Layout, string_field
-from fleetctl.sinks.state import dumps  # noqa: F401  (the channels' JSON)
 
 
 def _quote(text: str) -> bytes:

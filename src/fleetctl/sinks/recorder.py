@@ -40,7 +40,6 @@ from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.state import dumps
 from fleetctl.sinks.packed import LENGTH, pack, pack_status
-from fleetctl.sinks.schemas import STATE_TOPIC  # noqa: F401  (the recording's first topic, as it was named here)
 
 log = structlog.get_logger(__name__)
 
