@@ -60,3 +60,27 @@ def test_the_command_prints_to_stdout_and_refuses_bad_sizes():
     assert out.exit_code == 0 and parse_fleet(out.output)[0].name == "grid16"
     bad = runner.invoke(main, ["scenario", "grid", "--robots", "5"])
     assert bad.exit_code != 0 and "at least 9" in bad.output
+
+
+def test_the_one_hull_is_qhulls_hull_and_judges_inside_as_its_facets_do():
+    """geometry's monotone chain gives Qhull's vertices, counter-clockwise, and the same
+    inside/outside verdicts as Qhull's facet equations (the hull the verdict and the scene use)."""
+    import numpy as np
+    from scipy.spatial import ConvexHull
+
+    from fleetctl.control.geometry import hull_outline
+
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        pts = rng.normal(size=(int(rng.integers(3, 12)), 2))
+        outline, polygon = hull_outline(pts)
+        qhull = ConvexHull(pts)
+        assert polygon and {tuple(p) for p in outline} == {tuple(p) for p in pts[qhull.vertices]}
+        area2 = np.sum(outline[:, 0] * np.roll(outline[:, 1], -1) - np.roll(outline[:, 0], -1) * outline[:, 1])
+        assert area2 > 0  # counter-clockwise
+        probes = rng.normal(size=(40, 2)) * 1.2
+        eq = qhull.equations
+        assert (inside_hull(probes, pts) == np.all(probes @ eq[:, :2].T + eq[:, 2] <= 1e-9, axis=1)).all()
+    line = np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])
+    assert hull_outline(line)[1] is False
+    assert inside_hull(np.array([[1.5, 1.5], [1.5, 1.6]]), line).tolist() == [True, False]
