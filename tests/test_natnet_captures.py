@@ -253,7 +253,10 @@ def test_v2_9_frames(k, number):
     (rb,) = frame.rigid_bodies
     assert rb.id == 2 and rb.tracking_valid
     assert len(frame.labeled_markers) == 3
-    assert frame.force_plates == () and frame.sections[5][1] == 0
+    # 2.9: a force-plate count (0) right before the 26-byte 2.x suffix, and no devices yet
+    assert frame.force_plates == () and frame.sections[5] == frame.size - 4 - 26
+    assert frame.raw[frame.sections[5]:frame.sections[5] + 4] == bytes(4)
+    assert frame.sections[6] is None and frame.devices == ()
     assert frame.software_latency == _f32(frame.timestamp)
 
 

@@ -4,6 +4,7 @@ and the on-demand section decoders (skeleton bones are rigid bodies too)."""
 from __future__ import annotations
 
 import struct
+from itertools import repeat
 from typing import NamedTuple
 
 from fleetctl_adapters.natnet.layout import (
@@ -47,6 +48,25 @@ class RigidBody(NamedTuple):
         if self.params is None:
             return self.mean_error is None or self.mean_error != 0.0
         return bool(self.params & 0x01)
+
+
+#: The values of one 3.0+ rigid body in a frame's flat run (layout.RIGID_BODY).
+BODY_VALUES = 10
+
+
+def group_bodies(values: tuple) -> tuple[RigidBody, ...]:
+    """A flat run of 3.0+ body values -> one RigidBody per body.
+
+    The grouping runs in C (slices, zip, map): a Python loop per body costs more
+    than reading the bytes did.
+    """
+    v = values
+    if len(v) == BODY_VALUES:  # one body: the zips would cost more than they save
+        return (tuple.__new__(RigidBody, (v[0], v[1:4], v[4:8], v[8], v[9], None)),)
+    n = len(v) // BODY_VALUES
+    return tuple(map(tuple.__new__, repeat(RigidBody, n), zip(
+        v[0::10], zip(v[1::10], v[2::10], v[3::10]), zip(v[4::10], v[5::10], v[6::10], v[7::10]),
+        v[8::10], v[9::10], repeat(None, n))))
 
 
 def read_rigid_body_2x(d: bytes, off: int, end: int, lay: Layout) -> tuple[RigidBody, int]:

@@ -16,36 +16,42 @@ import struct
 from typing import NamedTuple
 
 from fleetctl_adapters.natnet import sections as _sections
-from fleetctl_adapters.natnet.bodies import RigidBody, read_rigid_body_2x
+from fleetctl_adapters.natnet.bodies import RigidBody, group_bodies, read_rigid_body_2x
 from fleetctl_adapters.natnet.layout import (
+    BODY_RUNS,
+    HEAD,
     I32,
     I32X2,
-    RIGID_BODY,
+    I32X3,
     Layout,
+    body_run,
     check_bytes,
     check_count,
     cstring_end,
     layout_for,
 )
-from fleetctl_adapters.natnet.protocol import HEADER, DecodeError, Version, split_header
+from fleetctl_adapters.natnet.protocol import DecodeError, Version, split_header
 
-Span = tuple[int, int, int]  # (offset of the first item, item count, byte count or -1)
 _new = tuple.__new__
 
 
 class FrameOfData(NamedTuple):
     """A decoded NAT_FRAMEOFDATA. Fields a version does not carry are None.
 
+    body_values: the rigid bodies as read: from 3.0 on one flat run of
+    (id, x, y, z, qx, qy, qz, qw, mean error, params) per body, grouped into
+    RigidBody objects only when ``rigid_bodies`` is read; before 3.0 the
+    RigidBody objects themselves (each carries its own marker list).
     timestamp: s since Motive started (2.6+). The three ``*_ticks`` are uint64
     ticks of the server's clock (3.0+; divide by the server-info frequency).
     precision_seconds/fraction: the 4.1+ external-clock timestamp (0 if absent).
     software_latency: the 2.x "latency" float (untrustworthy; natnet.md §3.2).
-    raw, sections: the datagram and where each skipped section starts, for
-    the on-demand properties.
+    raw, sections: the datagram and, per skipped section, the offset of its
+    count (None if the version has no such section), for the on-demand properties.
     """
 
     frame_number: int
-    rigid_bodies: tuple[RigidBody, ...]
+    body_values: tuple
     timecode: int
     timecode_subframe: int
     timestamp: float | None
@@ -58,7 +64,13 @@ class FrameOfData(NamedTuple):
     software_latency: float | None
     version: Version
     raw: bytes
-    sections: tuple[Span | None, ...]
+    sections: tuple[int | None, ...]
+
+    @property
+    def rigid_bodies(self) -> tuple[RigidBody, ...]:
+        if self.version[0] < 3:
+            return self.body_values
+        return group_bodies(self.body_values)
 
     @property
     def size(self) -> int:
@@ -101,19 +113,19 @@ class FrameOfData(NamedTuple):
 
     @property
     def force_plates(self) -> tuple[_sections.AnalogData, ...]:
-        return _sections.analog(self.raw, self.sections[5], "force plate")
+        return _sections.analog(self.raw, self.sections[5], layout_for(self.version), "force plate")
 
     @property
     def devices(self) -> tuple[_sections.AnalogData, ...]:
-        return _sections.analog(self.raw, self.sections[6], "device")
+        return _sections.analog(self.raw, self.sections[6], layout_for(self.version), "device")
 
     @property
     def section_bytes(self) -> dict[str, int] | None:
         """The 4.1+ byte count of every section but the rigid bodies (None before 4.1)."""
-        if self.sections[0] is None or self.sections[0][2] < 0:
+        if self.version < (4, 1):
             return None
-        names = _sections.SECTION_NAMES
-        return {n: s[2] for n, s in zip(names, self.sections, strict=True) if s is not None}
+        names, raw = _sections.SECTION_NAMES, self.raw
+        return {n: I32.unpack_from(raw, at + 4)[0] for n, at in zip(names, self.sections, strict=True)}
 
 
 def decode_frame(datagram: bytes, version: tuple[int, ...] | Layout) -> FrameOfData:
@@ -125,82 +137,124 @@ def decode_frame(datagram: bytes, version: tuple[int, ...] | Layout) -> FrameOfD
     lay = version if isinstance(version, Layout) else layout_for(version)
     if type(datagram) is not bytes:
         datagram = bytes(datagram)
-    if len(datagram) < 4 or datagram[0] != 7 or datagram[1] != 0 or \
-            len(datagram) != 4 + HEADER.unpack_from(datagram)[1]:
+    end = len(datagram)
+    if end < 16:
+        _reject_short(datagram, lay)
+    msg_id, size, frame_number, n, k = HEAD.unpack_from(datagram)
+    if msg_id != 7 or size != end - 4:
         msg_id, _ = split_header(datagram)  # raises the precise error
         raise DecodeError("garbage", f"message id {msg_id} is not a frame of data")
     try:
         if lay.byte_counts:
-            return _decode_counted(datagram, lay)
-        return _decode_plain(datagram, lay)
+            return _decode_counted(datagram, lay, frame_number)
+        return _decode_plain(datagram, lay, frame_number, n, k)
     except struct.error as exc:  # a fixed-size read ran past the end
         raise DecodeError("truncated", str(exc)) from None
 
 
-def _decode_plain(d: bytes, lay: Layout) -> FrameOfData:
+def _reject_short(d: bytes, lay: Layout) -> None:
+    """A datagram too short for a header, the frame number and two counts: the
+    header's error if it has one, else what the first count makes of it."""
+    msg_id, _ = split_header(d)
+    if msg_id != 7:
+        raise DecodeError("garbage", f"message id {msg_id} is not a frame of data")
+    if not lay.byte_counts and len(d) >= 12 and I32.unpack_from(d, 8)[0] < 0:
+        raise DecodeError("garbage", f"negative marker set count {I32.unpack_from(d, 8)[0]}")
+    raise DecodeError("truncated", f"{len(d)} bytes: no room for the frame's first counts")
+
+
+def _decode_plain(d: bytes, lay: Layout, frame_number: int, n: int, k: int) -> FrameOfData:
     """Before 4.1: no byte counts, so every section is walked.
 
-    Empty sections (the usual case) skip the helper calls; every count is still
-    checked against the bytes left before it is used.
+    ``n`` is the marker-set count and ``k`` the other-marker count if there are
+    no marker sets. Empty sections (the usual case) skip the helper calls;
+    every count is checked against the bytes left before it is used.
     """
     end = len(d)
-    frame_number, n = I32X2.unpack_from(d, 4)
-    ms = (12, n, -1)
-    off = _skip_marker_sets(d, 12, end, n) if n else 12
+    if n:
+        off = _skip_marker_sets(d, 12, end, n)
+        (k,) = I32.unpack_from(d, off)
+        off += 4
+    else:
+        off = 16
+    om = off - 4
+    if k < 0 or 12 * k > end - off:
+        check_count(k, off, end, 12, "other marker")
+    off += 12 * k
     (n,) = I32.unpack_from(d, off)
     off += 4
-    if n < 0 or 12 * n > end - off:
-        check_count(n, off, end, 12, "other marker")
-    om = (off, n, -1)
-    off += 12 * n
-    (n,) = I32.unpack_from(d, off)
-    bodies, off = _read_bodies(d, off + 4, end, n, lay)
-    sk = lm = fp = dv = None
+    if lay.rb_markers:
+        bodies, off = _read_bodies_2x(d, off, end, n, lay)
+    else:  # 3.0+: the whole run of bodies in one read
+        if n < 0 or 38 * n > end - off:
+            check_count(n, off, end, 38, "rigid body")
+        bodies = (BODY_RUNS.get(n) or body_run(n)).unpack_from(d, off)
+        off += 38 * n
+    sk = lm = None
     if lay.skeletons:
+        sk = off
         (n,) = I32.unpack_from(d, off)
-        sk = (off + 4, n, -1)
         off = _skip_skeletons(d, off + 4, end, n, lay) if n else off + 4
     if lay.labeled:
+        lm = off
         (n,) = I32.unpack_from(d, off)
         off += 4
-        size = lay.lm_struct.size
+        size = lay.lm_size
         if n < 0 or size * n > end - off:
             check_count(n, off, end, size, "labeled marker")
-        lm = (off, n, -1)
         off += size * n
+    tail = lay.tail
+    if tail is not None and end - off == tail.size:
+        nf, nd, tc, sub, ts, mid, rcv, tx, params, tag = tail.unpack_from(d, off)
+        if not (nf or nd or tag):  # no force plates, no devices, and the end tag
+            # as _finish builds it, without the call
+            return _new(FrameOfData, (frame_number, bodies, tc, sub, ts, mid, rcv, tx, None, None,
+                                      params & 0xFFFF, None, lay.version, d,
+                                      (8, om, sk, None, lm, off, off + 4)))
+    return _decode_analog_and_suffix(d, off, lay, frame_number, bodies, (8, om, sk, None, lm))
+
+
+def _decode_analog_and_suffix(
+    d: bytes, off: int, lay: Layout, frame_number: int, bodies: tuple, spans: tuple,
+) -> FrameOfData:
+    """The force plates and devices of a pre-4.1 frame, then its suffix."""
+    end = len(d)
+    fp = dv = None
     if lay.force_plates:
         (n,) = I32.unpack_from(d, off)
-        fp = (off + 4, n, -1)
+        fp = off
         off = _skip_analog(d, off + 4, end, n) if n else off + 4
     if lay.devices:
         (n,) = I32.unpack_from(d, off)
-        dv = (off + 4, n, -1)
+        dv = off
         off = _skip_analog(d, off + 4, end, n) if n else off + 4
-    return _finish(d, off, lay, frame_number, bodies, (ms, om, sk, None, lm, fp, dv))
+    values = lay.suffix.unpack_from(d, off)
+    _check_end(d, off, lay)
+    return _finish(lay, frame_number, bodies, values, d, (*spans, fp, dv))
 
 
-def _decode_counted(d: bytes, lay: Layout) -> FrameOfData:
+def _decode_counted(d: bytes, lay: Layout, frame_number: int) -> FrameOfData:
     """4.1+: each section count is followed by its body's byte count.
 
     Fixed-size sections must fill their byte count exactly; the others are
     skipped by it (the on-demand decoders check them when asked).
     """
     end = len(d)
-    (frame_number,) = I32.unpack_from(d, 4)
     off = 8
-    spans: list[Span] = []
-    bodies: tuple[RigidBody, ...] = ()
+    spans: list[int] = []
+    bodies: tuple = ()
     for what, size, fixed in lay.counted_sections:
         n, nb = I32X2.unpack_from(d, off)
-        off += 8
-        if n < 0 or nb < 0 or nb > end - off or (nb != n * size if fixed else n * size > nb):
-            _reject(n, nb, off, end, size, what, fixed)
+        if n < 0 or nb < 0 or nb > end - off - 8 or (nb != n * size if fixed else n * size > nb):
+            _reject(n, nb, off + 8, end, size, what, fixed)
         if what == "rigid body":
-            bodies = _read_bodies(d, off, end, n, lay)[0]
+            bodies = body_run(n).unpack_from(d, off + 8)
         else:
-            spans.append((off, n, nb))
-        off += nb
-    return _finish(d, off, lay, frame_number, bodies, tuple(spans))
+            spans.append(off)
+        off += 8 + nb
+    values = lay.suffix.unpack_from(d, off)
+    _check_end(d, off, lay)
+    return _finish(lay, frame_number, bodies, values, d, tuple(spans))
 
 
 def _reject(n: int, nb: int, off: int, end: int, size: int, what: str, fixed: bool) -> None:
@@ -213,22 +267,8 @@ def _reject(n: int, nb: int, off: int, end: int, size: int, what: str, fixed: bo
     raise DecodeError("garbage", f"{n} {what}s cannot fit in {nb} B")
 
 
-def _read_bodies(
-    d: bytes, off: int, end: int, n: int, lay: Layout
-) -> tuple[tuple[RigidBody, ...], int]:
-    """(rigid bodies, offset after them)."""
-    if not lay.rb_markers:
-        if n < 0 or 38 * n > end - off:
-            check_count(n, off, end, 38, "rigid body")
-        if n == 1:  # the common lab case, without the slice
-            i, x, y, z, qx, qy, qz, qw, e, p = RIGID_BODY.unpack_from(d, off)
-            return (_new(RigidBody, (i, (x, y, z), (qx, qy, qz, qw), e, p, None)),), off + 38
-        stop = off + 38 * n
-        # tuple.__new__ skips the NamedTuple's Python-level __new__: a third faster per body
-        bodies = tuple([_new(RigidBody, (i, (x, y, z), (qx, qy, qz, qw), e, p, None))
-                        for i, x, y, z, qx, qy, qz, qw, e, p
-                        in RIGID_BODY.iter_unpack(memoryview(d)[off:stop])])
-        return bodies, stop
+def _read_bodies_2x(d: bytes, off: int, end: int, n: int, lay: Layout) -> tuple[tuple, int]:
+    """(the frame's RigidBody objects, offset after them) before 3.0."""
     check_count(n, off, end, 36, "rigid body")
     out = []
     for _ in range(n):
@@ -238,17 +278,17 @@ def _read_bodies(
 
 
 def _skip_marker_sets(d: bytes, off: int, end: int, n: int) -> int:
-    check_count(n, off, end, 5, "marker set")  # at least a NUL and a count each
-    find, unpack = d.find, I32.unpack_from
+    if n < 0 or 5 * n > end - off:  # at least a NUL and a count each
+        check_count(n, off, end, 5, "marker set")
+    unpack = I32.unpack_from
     for _ in range(n):
-        z = find(b"\0", off, end)
+        z = d.find(b"\0", off, end)
         if z < 0:
             cstring_end(d, off, end)  # raises the precise error
         (k,) = unpack(d, z + 1)
-        off = z + 5
-        if k < 0 or 12 * k > end - off:
-            check_count(k, off, end, 12, "marker-set marker")
-        off += 12 * k
+        off = z + 5 + 12 * k
+        if k < 0 or off > end:
+            check_count(k, z + 5, end, 12, "marker-set marker")
     return off
 
 
@@ -282,15 +322,18 @@ def _skip_analog(d: bytes, off: int, end: int, n: int) -> int:
     return off
 
 
-def _finish(
-    d: bytes, off: int, lay: Layout, frame_number: int,
-    bodies: tuple[RigidBody, ...], spans: tuple[Span | None, ...],
-) -> FrameOfData:
-    """Read the suffix; the payload must end exactly after a zero end tag."""
-    values = lay.suffix.unpack_from(d, off)
+def _check_end(d: bytes, off: int, lay: Layout) -> None:
+    """The payload must end exactly after the suffix."""
     left = len(d) - off - lay.suffix.size
     if left:
         raise DecodeError("wrong_version", f"{left} bytes left after the suffix")
+
+
+def _finish(
+    lay: Layout, frame_number: int, bodies: tuple, values: tuple, d: bytes,
+    spans: tuple[int | None, ...],
+) -> FrameOfData:
+    """The frame, from its suffix values; the end-of-data tag must be zero."""
     if lay.ticks:  # 3.0+, unpacked in place (the common cases)
         if lay.precision:
             tc, sub, ts, mid, rcv, tx, ps, pf, params, tag = values

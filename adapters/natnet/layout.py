@@ -15,6 +15,10 @@ from fleetctl_adapters.natnet.protocol import DecodeError, Version, supported
 I32 = struct.Struct("<i")
 I32X2 = struct.Struct("<ii")
 I32X3 = struct.Struct("<iii")
+#: A frame's first 16 bytes: message id, payload length, frame number, then the
+#: first section's count and the next int32 (the other-marker count before 4.1,
+#: when there are no marker sets).
+HEAD = struct.Struct("<HHiii")
 XYZ = struct.Struct("<3f")
 #: A rigid body from 3.0 on: id, x y z, qx qy qz qw, mean error, params (38 bytes).
 #: The int16 params are read as unsigned bits.
@@ -60,7 +64,12 @@ class Layout:
         self.lm_struct = struct.Struct(
             "<i3ff" + ("h" if self.lm_params else "") + ("f" if self.lm_residual else "")
         )
+        self.lm_size = self.lm_struct.size
         self.suffix = struct.Struct(self._suffix_format())
+        #: 3.0-4.0: the force-plate and device counts with the suffix, read at once
+        #: when both sections are empty (the usual case).
+        self.tail = struct.Struct("<ii" + self.suffix.format[1:]) \
+            if self.ticks and not self.byte_counts else None
         #: 4.1+: (name, item size, fixed size?) of each section in wire order; a
         #: variable section needs at least ``item size`` bytes per item.
         self.counted_sections = (
@@ -86,6 +95,22 @@ class Layout:
         ps, pf = (next(it), next(it)) if self.precision else (None, None)
         params = next(it) & 0xFFFF if self.frame_params else None
         return latency, timecode, subframe, timestamp, mid, rcv, tx, ps, pf, params, next(it)
+
+
+BODY_RUNS: dict[int, struct.Struct] = {}
+
+
+def body_run(n: int) -> struct.Struct:
+    """The struct of ``n`` consecutive 3.0+ rigid bodies, one read for the whole run.
+
+    Cached per count: a stream keeps the same number of bodies frame after frame.
+    """
+    run = BODY_RUNS.get(n)
+    if run is None:
+        if len(BODY_RUNS) >= 64:  # bounded, whatever counts a stream shows
+            BODY_RUNS.clear()
+        run = BODY_RUNS[n] = struct.Struct("<" + RIGID_BODY.format[1:] * n)
+    return run
 
 
 @lru_cache(maxsize=32)

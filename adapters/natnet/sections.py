@@ -33,7 +33,7 @@ SECTION_NAMES = (
 )
 
 Vec3 = tuple[float, float, float]
-Span = tuple[int, int, int]
+Span = tuple[int, int, int, int]
 _F = TypeVar("_F", bound=Callable)
 
 
@@ -111,15 +111,21 @@ class AnalogData(NamedTuple):
     channels: tuple[tuple[float, ...], ...]
 
 
-def _bounds(raw: bytes, span: Span) -> tuple[int, int]:
-    """(start, end) of a section; end is the 4.1+ byte count's limit if there is one."""
-    off, _, nbytes = span
-    return off, (off + nbytes if nbytes >= 0 else len(raw))
+def _span(raw: bytes, at: int, lay: Layout) -> Span:
+    """(first item, item count, end, byte count or -1) of the section counted at ``at``.
+
+    The end is the 4.1+ byte count's limit if there is one, else the datagram's.
+    """
+    if lay.byte_counts:
+        n, nbytes = I32X2.unpack_from(raw, at)
+        return at + 8, n, at + 8 + nbytes, nbytes
+    (n,) = I32.unpack_from(raw, at)
+    return at + 4, n, len(raw), -1
 
 
 def _done(off: int, span: Span, what: str) -> None:
     """In 4.1+, the decoded items must use exactly the section's byte count."""
-    start, _, nbytes = span
+    start, _, _, nbytes = span
     if nbytes >= 0 and off - start != nbytes:
         raise DecodeError("wrong_version", f"{what}: used {off - start} B of {nbytes}")
 
@@ -130,13 +136,13 @@ def _xyz_list(raw: bytes, off: int, end: int, n: int, what: str) -> tuple[tuple[
 
 
 @_guarded
-def marker_sets(raw: bytes, span: Span | None, lay: Layout) -> tuple[MarkerSet, ...]:
-    if span is None:
+def marker_sets(raw: bytes, at: int | None, lay: Layout) -> tuple[MarkerSet, ...]:
+    if at is None:
         return ()
-    off, end = _bounds(raw, span)
-    check_count(span[1], off, end, 5, "marker set")
+    span = off, n, end, _ = _span(raw, at, lay)
+    check_count(n, off, end, 5, "marker set")
     out = []
-    for _ in range(span[1]):
+    for _ in range(n):
         name, off = read_cstring(raw, off, end)
         (k,) = I32.unpack_from(raw, off)
         positions, off = _xyz_list(raw, off + 4, end, k, "marker-set marker")
@@ -146,23 +152,23 @@ def marker_sets(raw: bytes, span: Span | None, lay: Layout) -> tuple[MarkerSet, 
 
 
 @_guarded
-def other_markers(raw: bytes, span: Span | None, lay: Layout) -> tuple[Vec3, ...]:
-    if span is None:
+def other_markers(raw: bytes, at: int | None, lay: Layout) -> tuple[Vec3, ...]:
+    if at is None:
         return ()
-    off, end = _bounds(raw, span)
-    positions, off = _xyz_list(raw, off, end, span[1], "other marker")
+    span = off, n, end, _ = _span(raw, at, lay)
+    positions, off = _xyz_list(raw, off, end, n, "other marker")
     _done(off, span, "other markers")
     return positions
 
 
 @_guarded
-def skeletons(raw: bytes, span: Span | None, lay: Layout) -> tuple[Skeleton, ...]:
-    if span is None:
+def skeletons(raw: bytes, at: int | None, lay: Layout) -> tuple[Skeleton, ...]:
+    if at is None:
         return ()
-    off, end = _bounds(raw, span)
-    check_count(span[1], off, end, 8, "skeleton")
+    span = off, count, end, _ = _span(raw, at, lay)
+    check_count(count, off, end, 8, "skeleton")
     out = []
-    for _ in range(span[1]):
+    for _ in range(count):
         sid, n = I32X2.unpack_from(raw, off)
         off += 8
         bones = []
@@ -181,13 +187,13 @@ def skeletons(raw: bytes, span: Span | None, lay: Layout) -> tuple[Skeleton, ...
 
 
 @_guarded
-def assets(raw: bytes, span: Span | None, lay: Layout) -> tuple[Asset, ...]:
-    if span is None:
+def assets(raw: bytes, at: int | None, lay: Layout) -> tuple[Asset, ...]:
+    if at is None:
         return ()
-    off, end = _bounds(raw, span)
-    check_count(span[1], off, end, 12, "asset")
+    span = off, count, end, _ = _span(raw, at, lay)
+    check_count(count, off, end, 12, "asset")
     out = []
-    for _ in range(span[1]):
+    for _ in range(count):
         aid, n = I32X2.unpack_from(raw, off)
         off += 8
         check_count(n, off, end, 38, "asset rigid body")
@@ -210,30 +216,30 @@ def assets(raw: bytes, span: Span | None, lay: Layout) -> tuple[Asset, ...]:
 
 
 @_guarded
-def labeled_markers(raw: bytes, span: Span | None, lay: Layout) -> tuple[LabeledMarker, ...]:
-    if span is None:
+def labeled_markers(raw: bytes, at: int | None, lay: Layout) -> tuple[LabeledMarker, ...]:
+    if at is None:
         return ()
-    off, end = _bounds(raw, span)
-    size = lay.lm_struct.size
-    check_count(span[1], off, end, size, "labeled marker")
+    span = off, n, end, _ = _span(raw, at, lay)
+    size = lay.lm_size
+    check_count(n, off, end, size, "labeled marker")
     out = []
-    for t in lay.lm_struct.iter_unpack(memoryview(raw)[off:off + size * span[1]]):
+    for t in lay.lm_struct.iter_unpack(memoryview(raw)[off:off + size * n]):
         params = t[5] & 0xFFFF if lay.lm_params else None
         residual = t[-1] if lay.lm_residual else None
         out.append(LabeledMarker(t[0], t[1:4], t[4], params, residual))
-    _done(off + size * span[1], span, "labeled markers")
+    _done(off + size * n, span, "labeled markers")
     return tuple(out)
 
 
 @_guarded
-def analog(raw: bytes, span: Span | None, what: str) -> tuple[AnalogData, ...]:
+def analog(raw: bytes, at: int | None, lay: Layout, what: str) -> tuple[AnalogData, ...]:
     """Force plates or devices (the same structure; float32 values)."""
-    if span is None:
+    if at is None:
         return ()
-    off, end = _bounds(raw, span)
-    check_count(span[1], off, end, 8, what)
+    span = off, count, end, _ = _span(raw, at, lay)
+    check_count(count, off, end, 8, what)
     out = []
-    for _ in range(span[1]):
+    for _ in range(count):
         did, channels = I32X2.unpack_from(raw, off)
         off += 8
         check_count(channels, off, end, 4, "channel")
