@@ -216,18 +216,22 @@ def bench_natnet(quick: bool) -> None:
     from fleetctl_adapters.natnet import decode_frame
     from fleetctl_adapters.natnet.layout import layout_for
 
-    repeat = 3 if quick else 7
+    rounds = 11 if quick else 41
     lay = layout_for((3, 0))
+
+    def ours(p: bytes):
+        return decode_frame(p, lay)
+
     real = [(bn.DATA / name).read_bytes() for name in bn.REAL]
-    ours = bn.per_frame_us(lambda p: decode_frame(p, lay), real, repeat)
-    peer = bn.per_frame_us(bn.peer_decode, real, repeat)
-    row("natnet", "real 3.0 captures", ours, peer, "µs/frame", "≥ 25×", peer / ours >= 25, "natnet 0.3.0")
+    r = bn.compare_us({"ours": ours, "peer": bn.peer_decode}, real, rounds)
+    o, t = r["ours"][0], r["peer"][0]
+    row("natnet", "real 3.0 captures", o, t, "µs/frame", "≥ 25×", t / o >= 25, "natnet 0.3.0",
+        note="medians")
     for n in (8, 100):
-        packet = [bn.synthetic_frame(n)]
-        o = bn.per_frame_us(lambda p: decode_frame(p, lay), packet, repeat)
-        t = bn.per_frame_us(bn.peer_decode, packet, repeat)
-        row("natnet", f"{n:3d} bodies", o, t, "µs/frame", "≥ 20×" if n == 100 else "",
-            (t / o >= 20) if n == 100 else None, "natnet 0.3.0")
+        r = bn.compare_us({"ours": ours, "peer": bn.peer_decode}, [bn.synthetic_frame(n)], rounds)
+        o, t = r["ours"][0], r["peer"][0]
+        row("natnet", f"{n:3d} bodies", o, t, "µs/frame", "≥ 20×", t / o >= 20, "natnet 0.3.0",
+            note="medians")
 
 
 # ------------------------------------------------------------------ latency

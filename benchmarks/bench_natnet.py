@@ -1,13 +1,16 @@
 """NatNet decoder benchmark: ours against the PyPI peer natnet 0.3.0, same bytes, one run.
 
-    .venv/bin/python benchmarks/bench_natnet.py [--repeat 7]
+    .venv/bin/python benchmarks/bench_natnet.py [--rounds 41]
 
 1. The real NatNet 3.0 frames of ../shared/data/natnet (Motive 2.1): µs per frame for
-   our decoder and for natnet 0.3.0, and the ratio (target: ours >= 10x faster).
+   our decoder and for natnet 0.3.0, and the ratio (target: ours >= 25x faster).
 2. NatNet 3.0 frames of 8 and of 100 rigid bodies (built by the streamer's encoder):
-   µs per frame for both, and for our whole receive path (decode, planar mapping of
-   every body, PoseFrame).
-Each figure is the best of ``--repeat`` runs.
+   µs per frame for both (target: >= 20x at both), and for our whole receive path
+   (decode, planar mapping of every body, PoseFrame).
+
+The decoders take turns, one batch of about 10 ms each per round, so a load that comes
+and goes on a shared machine weighs on both alike. Each figure is the median over
+``--rounds`` rounds of the CPU time per frame (the fastest round is printed beside it).
 """
 
 from __future__ import annotations
@@ -15,8 +18,10 @@ from __future__ import annotations
 import argparse
 import math
 import os
+import statistics
 import sys
-import timeit
+import time
+from collections.abc import Callable
 from pathlib import Path
 
 import natnet
@@ -45,15 +50,23 @@ def peer_decode(packet: bytes):
     return natnet.DataFrame.read_from_buffer(buf, PEER_VERSION)
 
 
-def per_frame_us(fn, packets: list[bytes], repeat: int) -> float:
-    """Best-of-``repeat`` µs per frame of ``fn`` over ``packets``."""
-    def run():
-        for p in packets:
-            fn(p)
-    once = timeit.timeit(run, number=1)
-    number = max(1, int(0.2 / max(once, 1e-7)))
-    best = min(timeit.repeat(run, number=number, repeat=repeat))
-    return best / number / len(packets) * 1e6
+def compare_us(decoders: dict[str, Callable], packets: list[bytes], rounds: int
+               ) -> dict[str, tuple[float, float]]:
+    """Per decoder: (median, fastest) CPU µs per frame over ``rounds`` interleaved rounds."""
+    def batch(fn, number: int) -> float:
+        t0 = time.process_time_ns()
+        for _ in range(number):
+            for p in packets:
+                fn(p)
+        return (time.process_time_ns() - t0) / number / len(packets) / 1e3
+
+    numbers = {name: max(1, int(10_000 / max(batch(fn, 1) * len(packets), 0.01)))
+               for name, fn in decoders.items()}  # about 10 ms a batch
+    samples: dict[str, list[float]] = {name: [] for name in decoders}
+    for _ in range(rounds):
+        for name, fn in decoders.items():
+            samples[name].append(batch(fn, numbers[name]))
+    return {name: (statistics.median(v), min(v)) for name, v in samples.items()}
 
 
 def synthetic_frame(n_bodies: int) -> bytes:
@@ -88,28 +101,34 @@ def receive_path(n_bodies: int):
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeat", type=int, default=7)
+    parser.add_argument("--rounds", type=int, default=41)
     args = parser.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(40))
     real = [(DATA / name).read_bytes() for name in REAL]
     lay = layout_for((3, 0))
 
-    ours = per_frame_us(lambda p: decode_frame(p, lay), real, args.repeat)
-    peer = per_frame_us(peer_decode, real, args.repeat)
-    print(f"NatNet decoder benchmark (CPython {sys.version.split()[0]}, best of {args.repeat})")
+    def ours(p: bytes):
+        return decode_frame(p, lay)
+
+    r = compare_us({"ours": ours, "peer": peer_decode}, real, args.rounds)
+    (o, o_min), (t, t_min) = r["ours"], r["peer"]
+    print(f"NatNet decoder benchmark (CPython {sys.version.split()[0]}, CPU time per frame, "
+          f"median [fastest] of {args.rounds} interleaved rounds)")
     print(f"real NatNet 3.0 frames ({len(real)} captures, {', '.join(str(len(p)) for p in real)} B):")
-    print(f"  ours          {ours:8.2f} us/frame")
-    print(f"  natnet 0.3.0  {peer:8.2f} us/frame")
-    print(f"  ratio         {peer / ours:8.1f}x faster (target >= 10x)")
-    print("synthetic NatNet 3.0 frames:")
+    print(f"  ours          {o:8.2f} us/frame  [{o_min:.2f}]")
+    print(f"  natnet 0.3.0  {t:8.2f} us/frame  [{t_min:.2f}]")
+    print(f"  ratio         {t / o:8.1f}x faster (target >= 25x)")
+    ok = t / o >= 25
+    print("synthetic NatNet 3.0 frames (target >= 20x):")
     print(f"  {'bodies':>6} {'bytes':>6} {'ours':>10} {'natnet':>10} {'ratio':>7} {'receive path':>13}")
     for n in (8, 100):
         packet = [synthetic_frame(n)]
-        o = per_frame_us(lambda p: decode_frame(p, lay), packet, args.repeat)
-        t = per_frame_us(peer_decode, packet, args.repeat)
-        r = per_frame_us(receive_path(n), packet, args.repeat)
-        print(f"  {n:>6} {len(packet[0]):>6} {o:>7.2f} us {t:>7.1f} us {t / o:>6.1f}x {r:>10.1f} us")
-    return 0 if peer / ours >= 10 else 1
+        r = compare_us({"ours": ours, "peer": peer_decode, "path": receive_path(n)}, packet,
+                       max(5, args.rounds // 2))
+        o, t, path = r["ours"][0], r["peer"][0], r["path"][0]
+        print(f"  {n:>6} {len(packet[0]):>6} {o:>7.2f} us {t:>7.1f} us {t / o:>6.1f}x {path:>10.1f} us")
+        ok = ok and t / o >= 20
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
