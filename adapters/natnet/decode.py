@@ -1,9 +1,12 @@
 """Decode NAT_FRAMEOFDATA (natnet.md §3) for NatNet 2.0 through 4.x.
 
-The fast path reads only what a pose source needs (frame number, rigid bodies,
+The walk reads only what a pose source needs (frame number, rigid bodies,
 suffix) and walks every other section just far enough to skip it, remembering
-where it starts. Those sections are decoded on demand from the kept datagram
-(the ``FrameOfData`` properties, :mod:`.sections`).
+where its count is. Those sections are decoded on demand from the kept datagram
+(the ``FrameOfData`` properties, :mod:`.sections`). Reads are few and wide, as
+each call costs more than the bytes it reads: the header with the first counts,
+a 3.0+ run of rigid bodies, and (3.0-4.0) empty force plates and devices with
+the suffix are one read each.
 
 Every read is bounds-checked against the datagram: a count is checked against
 the bytes left before its items are touched, and the walk must end exactly at
@@ -242,16 +245,15 @@ def _decode_counted(d: bytes, lay: Layout, frame_number: int) -> FrameOfData:
     end = len(d)
     off = 8
     spans: list[int] = []
-    bodies: tuple = ()
     for what, size, fixed in lay.counted_sections:
         n, nb = I32X2.unpack_from(d, off)
-        if n < 0 or nb < 0 or nb > end - off - 8 or (nb != n * size if fixed else n * size > nb):
+        if (n or nb) and (n < 0 or nb < 0 or nb > end - off - 8
+                          or (nb != n * size if fixed else n * size > nb)):
             _reject(n, nb, off + 8, end, size, what, fixed)
-        if what == "rigid body":
-            bodies = body_run(n).unpack_from(d, off + 8)
-        else:
-            spans.append(off)
+        spans.append(off)
         off += 8 + nb
+    rb = spans.pop(2)  # the rigid bodies are read now, the other sections on demand
+    bodies = body_run(I32.unpack_from(d, rb)[0]).unpack_from(d, rb + 8)
     values = lay.suffix.unpack_from(d, off)
     _check_end(d, off, lay)
     return _finish(lay, frame_number, bodies, values, d, tuple(spans))

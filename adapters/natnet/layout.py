@@ -70,8 +70,8 @@ class Layout:
         #: when both sections are empty (the usual case).
         self.tail = struct.Struct("<ii" + self.suffix.format[1:]) \
             if self.ticks and not self.byte_counts else None
-        #: 4.1+: (name, item size, fixed size?) of each section in wire order; a
-        #: variable section needs at least ``item size`` bytes per item.
+        #: 4.1+: (name, item size, fixed size?) of each section in wire order (the
+        #: rigid bodies third); a variable section needs at least ``item size`` B per item.
         self.counted_sections = (
             ("marker set", 5, False), ("other marker", 12, True),
             ("rigid body", RIGID_BODY.size, True), ("skeleton", 8, False),

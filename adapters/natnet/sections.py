@@ -2,8 +2,9 @@
 (natnet.md §3.2): marker sets, other markers, skeletons, assets, labeled
 markers, force plates and devices.
 
-Each takes the datagram, the section's span recorded by the frame walk and the
-layout. In 4.1+ a section must consume exactly its byte count.
+Each takes the datagram, the offset of the section's count recorded by the
+frame walk (None if the version has no such section) and the layout. In 4.1+
+a section must consume exactly its byte count.
 """
 
 from __future__ import annotations
