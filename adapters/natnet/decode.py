@@ -25,7 +25,6 @@ from fleetctl_adapters.natnet.layout import (
     HEAD,
     I32,
     I32X2,
-    I32X3,
     Layout,
     body_run,
     check_bytes,
@@ -209,7 +208,7 @@ def _decode_plain(d: bytes, lay: Layout, frame_number: int, n: int, k: int) -> F
     tail = lay.tail
     if tail is not None and end - off == tail.size:
         nf, nd, tc, sub, ts, mid, rcv, tx, params, tag = tail.unpack_from(d, off)
-        if not (nf or nd or tag):  # no force plates, no devices, and the end tag
+        if not (nf or nd or tag):  # no force plates, no devices, a zero end tag
             # as _finish builds it, without the call
             return _new(FrameOfData, (frame_number, bodies, tc, sub, ts, mid, rcv, tx, None, None,
                                       params & 0xFFFF, None, lay.version, d,
