@@ -5,7 +5,10 @@
 - tick: the cost of one tick's work (poses, law, (v, w) mapping, safety gate, sending to
   the simulated links; sinks excluded) on a simulated clock at N = 8, 100, 1000: median
   and p99, against the same tick with an all-pairs (O(N²)) repulsion and distance rule,
-  whose commands are checked equal to ours (to 1e-9 relative: sums in another order).
+  whose commands are checked equal to ours (to 1e-9 relative: sums in another order);
+  its CPU time (the thread's, so that other jobs on the machine count less); and the
+  law's step alone (``ContainmentLaw.step`` on the very inputs the tick gave it, replayed),
+  with the tick ÷ step ratio of CPU medians.
 - pacing: the loop on the wall clock, 100, 500 and 1000 Hz at N = 8 and 100 Hz at
   N = 1000: achieved rate and lateness p50/p99/max, against a loop that sleeps one
   period after each tick's work.
@@ -66,9 +69,11 @@ class _Timing(Sink):
     needs_distances = False  # what a tick costs without a sink that asks for all n² distances
 
     def __init__(self):
-        self.compute, self.late, self.now_ns, self.v, self.w = [], [], [], [], []
+        self.compute, self.late, self.now_ns, self.v, self.w, self.cpu = [], [], [], [], [], []
+        self.cpu_start = 0
 
     def on_tick(self, rec):
+        self.cpu.append(time.thread_time_ns() - self.cpu_start)
         self.compute.append(rec.compute_s)
         self.late.append(rec.lateness_s)
         self.now_ns.append(rec.now_ns)
@@ -126,20 +131,65 @@ def all_pairs():
         _Timing.needs_distances = False
 
 
-def tick_cost(n: int, seconds: float) -> tuple[np.ndarray, list, list]:
+def _cpu_timed(loop, timing) -> None:
+    """Stamp the thread's CPU clock as each tick starts (``_Timing.on_tick`` reads it as the
+    tick ends, before the sinks)."""
+    tick = loop._tick
+
+    def timed(deadline_ns):
+        timing.cpu_start = time.thread_time_ns()
+        tick(deadline_ns)
+
+    loop._tick = timed
+
+
+def tick_cost(n: int, seconds: float) -> tuple[np.ndarray, np.ndarray, list, list]:
+    """Per tick after the first (which builds caches): wall µs, CPU µs, and the commands."""
     loop, timing, source = _loop(_fleet(n), SimClock())
+    _cpu_timed(loop, timing)
     loop.run(seconds)
     source.close()
-    return np.array(timing.compute[1:]) * 1e6, timing.v, timing.w  # the first tick builds caches
+    return np.array(timing.compute[1:]) * 1e6, np.array(timing.cpu[1:]) * 1e-3, timing.v, timing.w
+
+
+def law_inputs(n: int, seconds: float) -> tuple:
+    """The law and the inputs the tick fed its step, tick by tick (copied: the loop reuses
+    its pose arrays), from a run like ``tick_cost``'s."""
+    loop, _, source = _loop(_fleet(n), SimClock(), keep_commands=False)
+    law, step, inputs = loop.law, loop.law.step, []
+
+    def capture(t, heard, sensed=None, rows=None):
+        inputs.append((t, type(heard)(*(a.copy() for a in (heard.z, heard.nu, heard.theta, heard.w))),
+                       None if sensed is None else sensed.copy(), rows))
+        return step(t, heard, sensed, rows)
+
+    law.step = capture
+    loop.run(seconds)
+    source.close()
+    del law.step
+    return law, inputs[1:]
+
+
+def step_cost(law, inputs) -> tuple[np.ndarray, np.ndarray]:
+    """The law's step alone on each input: wall µs and CPU µs."""
+    wall, cpu = [], []
+    for args in inputs:
+        c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
+        law.step(*args)
+        w1, c1 = time.perf_counter_ns(), time.thread_time_ns()
+        wall.append(w1 - w0)
+        cpu.append(c1 - c0)
+    return np.array(wall) * 1e-3, np.array(cpu) * 1e-3
 
 
 def bench_tick(quick: bool) -> None:
     targets = {8: 100.0, 1000: 2000.0}
     for n in (8, 100, 1000):
         seconds = (1.0 if n == 1000 else 3.0) if quick else (5.0 if n == 1000 else 20.0)
-        ours, v, w = tick_cost(n, seconds)
+        ours, cpu, v, w = tick_cost(n, seconds)
+        law_wall, law_cpu = step_cost(*law_inputs(n, seconds))
         with all_pairs():
-            base, vb, wb = tick_cost(n, seconds if n < 1000 else seconds / 2)
+            base, base_cpu, vb, wb = tick_cost(n, seconds if n < 1000 else seconds / 2)
         k = min(len(v), len(vb))
         same = all(np.allclose(a, b, rtol=1e-9, atol=1e-12) for a, b in zip(v[:k] + w[:k], vb[:k] + wb[:k]))
         med, p99 = float(np.median(ours)), float(np.percentile(ours, 99))
@@ -149,6 +199,13 @@ def bench_tick(quick: bool) -> None:
             None if t is None else med <= t and (n != 1000 or np.median(base) / med >= 20), "all-pairs tick",
             "same commands" if same else "COMMANDS DIFFER")
         row("tick", f"N = {n:4d} p99", p99, float(np.percentile(base, 99)), "µs", base_name="all-pairs tick")
+        row("tick", f"N = {n:4d} CPU median", float(np.median(cpu)), float(np.median(base_cpu)), "µs",
+            base_name="all-pairs tick")
+        row("tick", f"N = {n:4d} law step alone median", float(np.median(law_wall)), None, "µs",
+            note=f"CPU {np.median(law_cpu):.1f} µs")
+        if n == 8:
+            ratio = float(np.median(cpu) / np.median(law_cpu))
+            row("tick", f"N = {n:4d} tick ÷ law step (CPU)", ratio, None, "×", "≤ 2×", ratio <= 2.0)
 
 
 # ------------------------------------------------------------------ pacing
@@ -266,7 +323,8 @@ def table(rows: list[dict]) -> str:
     for r in rows:
         ratio = "" if r["ratio"] is None else f"{r['ratio']:.1f}×"
         ok = "" if r["ok"] is None else ("yes" if r["ok"] else "NO")
-        note = f"  ({r['baseline_name']}{'; ' + r['note'] if r['note'] else ''})" if r["baseline_name"] else ""
+        names = [x for x in (r["baseline_name"], r["note"]) if x]
+        note = f"  ({'; '.join(names)})" if names else ""
         out.append(f"{r['section']:8} {r['case']:32} {_fmt(r['ours']):>10} {_fmt(r['baseline']):>10} "
                    f"{r['unit']:9} {ratio:>7}  {r['target']:28} {ok}{note}")
     return "\n".join(out)
