@@ -121,12 +121,14 @@ class SimWorld:
         if expired is not None:  # those move only until their command runs out
             dt = np.where(expired, np.maximum(self.cmd_until_ns - self.t_ns, 0) * 1e-9, dt)
         x, y, th = integrate_arc(self.pose[:, 0], self.pose[:, 1], self.pose[:, 2], self.cmd[:, 0], self.cmd[:, 1], dt)
-        self.pose = np.stack([x, y, th], axis=-1)
+        # a new array each advance, never written after: the snapshot and the links' statuses share it
+        pose = self.pose = np.empty_like(self.pose)
+        pose[:, 0], pose[:, 1], pose[:, 2] = x, y, th
         if expired is not None:
             self.cmd[expired] = 0.0
             self.timeouts += expired
         self.t_ns = now
-        self.history.append(_Snapshot(now, self.pose.copy()))
+        self.history.append(_Snapshot(now, pose))
 
     def _expiring(self, now: int) -> np.ndarray | None:
         """Which moving robots' commands run out before ``now`` (None: none, the usual case)."""
@@ -216,6 +218,9 @@ class SimFleetLinks:
         self.opened = np.zeros(n, dtype=bool)  # connect() was called
         self.closed = np.zeros(n, dtype=bool)
         self._members: dict[str, SimRobotLink] = {}
+        # what no simulated link ever reports otherwise, shared by every statuses() (read-only)
+        self._never = _read_only(np.zeros(n, dtype=bool))
+        self._no_battery = _read_only(np.full(n, np.nan))
 
     def member(self, robot_id: str) -> SimRobotLink | None:
         return self._members.get(robot_id)
@@ -235,11 +240,10 @@ class SimFleetLinks:
 
     def statuses(self) -> dict[str, np.ndarray]:
         up = self.opened & ~self.closed
-        n = len(self.ids)
         return {
-            "connected": up, "lost": np.zeros(n, dtype=bool), "link_age_s": np.where(self.opened, 0.0, np.inf),
-            "battery_v": np.full(n, np.nan), "stalled": np.zeros(n, dtype=bool), "motors_enabled": up,
-            "odometry": self.world.pose.copy(), "known": self.opened.copy(),
+            "connected": up, "lost": self._never, "link_age_s": np.where(self.opened, 0.0, np.inf),
+            "battery_v": self._no_battery, "stalled": self._never, "motors_enabled": up,
+            "odometry": self.world.pose, "known": self.opened.copy(),
             "command_timeouts": self.world.timeouts.copy(),
         }
 
@@ -252,6 +256,11 @@ class SimFleetLinks:
         up = bool(arrays["connected"][k])
         return RobotStatus(connected=up, link_age_s=0.0, odometry=(float(x), float(y), float(th)),
                            motors_enabled=up, detail=_detail(int(arrays["command_timeouts"][k])))
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
 
 
 def _detail(timeouts: int) -> str:

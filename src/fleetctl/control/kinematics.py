@@ -11,7 +11,10 @@ import numpy as np
 
 def front_point(x: np.ndarray, y: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
     """z = [x + l cos θ, y + l sin θ], m."""
-    return np.stack([x + l * np.cos(theta), y + l * np.sin(theta)], axis=-1)
+    z = np.empty(np.broadcast(x, y, theta, l).shape + (2,))
+    z[..., 0] = x + l * np.cos(theta)
+    z[..., 1] = y + l * np.sin(theta)
+    return z
 
 
 def front_velocity(v: np.ndarray, w: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
@@ -32,6 +35,9 @@ def unicycle_command(
     c, s = np.cos(theta), np.sin(theta)
     v = c * u[:, 0] + s * u[:, 1]
     w = (-s * u[:, 0] + c * u[:, 1]) / l
+    over = (np.abs(v) > v_max) | (np.abs(w) > w_max)
+    if not over.any():  # the usual tick: the scaling below would be k = 1, exactly
+        return v, w, u, over
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.minimum(1.0, np.minimum(v_max / np.abs(v), w_max / np.abs(w)))
     k = np.nan_to_num(k, nan=1.0, posinf=1.0)
@@ -46,18 +52,25 @@ def integrate_arc(
     """Exact unicycle motion over dt at constant (v, w): a circular arc (a segment if w = 0)."""
     th1 = theta + w * dt
     small = np.abs(w * dt) < 1e-9
-    w_safe = np.where(small, 1.0, w)
-    dx_arc = v / w_safe * (np.sin(th1) - np.sin(theta))
-    dy_arc = -v / w_safe * (np.cos(th1) - np.cos(theta))
-    # Second-order series near w = 0 (avoids 0/0, keeps the arc's curvature).
+    if not small.any():  # every robot turning: arcs only
+        dx, dy = _arc(theta, th1, v, w)
+    elif small.all():  # every robot straight, or still
+        dx, dy = _segment(theta, v, w, dt)
+    else:
+        dx_arc, dy_arc = _arc(theta, th1, v, np.where(small, 1.0, w))
+        dx_line, dy_line = _segment(theta, v, w, dt)
+        dx, dy = np.where(small, dx_line, dx_arc), np.where(small, dy_line, dy_arc)
+    return x + dx, y + dy, th1
+
+
+def _arc(theta: np.ndarray, th1: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return v / w * (np.sin(th1) - np.sin(theta)), -v / w * (np.cos(th1) - np.cos(theta))
+
+
+def _segment(theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The second-order series near w = 0 (avoids 0/0, keeps the arc's curvature)."""
     mid = theta + 0.5 * w * dt
-    dx_line = v * dt * np.cos(mid)
-    dy_line = v * dt * np.sin(mid)
-    return (
-        x + np.where(small, dx_line, dx_arc),
-        y + np.where(small, dy_line, dy_arc),
-        th1,
-    )
+    return v * dt * np.cos(mid), v * dt * np.sin(mid)
 
 
 def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:

@@ -143,11 +143,20 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
     return psi
 
 
-def _sum_by(dst: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """Row sums of ``values`` (E×2) grouped by ``dst`` into an (n×2) array."""
-    return np.stack(
-        [np.bincount(dst, values[:, 0], minlength=n), np.bincount(dst, values[:, 1], minlength=n)], axis=-1
-    )
+class _Sums:
+    """Row sums of per-edge values (E×2) grouped by the edges' destinations ``dst``, which are
+    all among ``rows``, as (k×2) rows in the order of ``rows``. One bincount over both
+    columns (bin 2·row + column) adds each bin's terms in edge order, as a bincount per
+    column does, so the sums are the same bits."""
+
+    def __init__(self, dst: np.ndarray, rows: np.ndarray, n: int):
+        where = np.full(n, -1, dtype=np.intp)
+        where[rows] = np.arange(len(rows))
+        self._k = len(rows)
+        self._bins = np.ravel(2 * where[dst][:, None] + np.arange(2))
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        return np.bincount(self._bins, values.ravel(), minlength=2 * self._k).reshape(self._k, 2)
 
 
 def _mask(n: int, rows: Sequence[int] | None) -> np.ndarray:
@@ -167,8 +176,15 @@ class ContainmentLaw:
         g = self.graph
         self.W = g.containment_matrix()
         self._lf, self._lfl = g.containment_laplacian()
-        self._leader_deg = np.bincount(g.leader_dst, minlength=g.n).astype(float)
-        self._follower_deg = np.bincount(g.follower_dst, weights=g.follower_a, minlength=g.n)
+        # what every tick reads of the graph, built once
+        self._main = np.array([g.main])
+        self._secondary = g.secondary
+        leader_deg = np.bincount(g.leader_dst, minlength=g.n).astype(float)[:, None]
+        self._leader_div = np.where(leader_deg > 0, leader_deg, 1)[self._secondary]
+        self._follower_deg = np.bincount(g.follower_dst, weights=g.follower_a, minlength=g.n)[g.followers, None]
+        self._follower_a = g.follower_a[:, None]
+        self._leader_sums = _Sums(g.leader_dst, self._secondary, g.n)
+        self._follower_sums = _Sums(g.follower_dst, g.followers, g.n)
 
     def formation_at(self, t: float, ref: TrajectoryPoint, theta_n: float = 0.0, w_n: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """c_ji(t), ċ_ji(t) for every leader edge (E×2), given the main leader's heading θ_n
@@ -195,53 +211,54 @@ class ContainmentLaw:
         psi = repulsion(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
         nu, target = np.zeros_like(z), np.zeros_like(z)
         sent = heard.nu.copy()
-        mine = _mask(g.n, rows)
-        publish = (lambda k: k[mine[k]]) if rows is not None else (lambda k: k)
+        mine = None if rows is None else _mask(g.n, rows)
 
-        m = np.array([g.main])
+        m = self._main
         nu[m] = ref.v - spec.k_m * np.tanh(z[m] - ref.p)
         target[m] = ref.p
-        self._publish(sent, nu, psi, publish(m))
+        self._publish(sent, nu, psi, m, mine)
 
         if len(g.leader_dst):
-            sec = g.secondary
-            self._secondary(t, ref, heard, sent, nu, target)
-            self._publish(sent, nu, psi, publish(sec))
+            self._secondary_leaders(t, ref, heard, sent, nu, target)
+            self._publish(sent, nu, psi, self._secondary, mine)
 
         if len(g.followers):
             self._followers(z, nu, sent, mine)
             target[g.followers] = self.W @ z[g.leaders]
-            self._publish(sent, nu, psi, publish(g.followers))
+            self._publish(sent, nu, psi, g.followers, mine)
 
-        return LawOutput(ref, target, nu, psi, nu + psi), replace(heard, nu=sent)
+        return LawOutput(ref, target, nu, psi, nu + psi), Broadcast(z, sent, heard.theta, heard.w)
 
-    def _publish(self, sent: np.ndarray, nu: np.ndarray, psi: np.ndarray, k: np.ndarray) -> None:
-        """Rows ``k`` broadcast ν (or u = ν + ψ with measured feed-forward)."""
+    def _publish(self, sent: np.ndarray, nu: np.ndarray, psi: np.ndarray, k: np.ndarray,
+                 mine: np.ndarray | None) -> None:
+        """Rows ``k`` that this step computes (``mine``; None: all) broadcast ν (or u = ν + ψ
+        with measured feed-forward)."""
+        if mine is not None:
+            k = k[mine[k]]
         sent[k] = nu[k] + (psi[k] if self.spec.measured else 0.0)
 
-    def _secondary(self, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray,
-                   nu: np.ndarray, target: np.ndarray) -> None:
+    def _secondary_leaders(self, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray,
+                           nu: np.ndarray, target: np.ndarray) -> None:
         g, k_f, z = self.graph, self.spec.k_f, heard.z
         m = g.main
         c, c_dot = self.formation_at(t, ref, float(heard.theta[m]), float(heard.w[m]))
         dst, src = g.leader_dst, g.leader_src
         goal = z[src] + c
         terms = sent[src] + c_dot - k_f * np.tanh(z[dst] - goal)
-        deg = self._leader_deg[:, None]
-        sec = g.secondary
-        nu[sec] = (_sum_by(dst, terms, g.n) / np.where(deg > 0, deg, 1))[sec]
-        target[sec] = (_sum_by(dst, goal, g.n) / np.where(deg > 0, deg, 1))[sec]
+        sec = self._secondary
+        nu[sec] = self._leader_sums(terms) / self._leader_div
+        target[sec] = self._leader_sums(goal) / self._leader_div
 
-    def _followers(self, z: np.ndarray, nu: np.ndarray, sent: np.ndarray, mine: np.ndarray) -> None:
+    def _followers(self, z: np.ndarray, nu: np.ndarray, sent: np.ndarray, mine: np.ndarray | None) -> None:
         g, k_c = self.graph, self.spec.k_c
-        dst, src, a = g.follower_dst, g.follower_src, g.follower_a[:, None]
-        e = _sum_by(dst, a * (z[dst] - z[src]), g.n)[g.followers]
+        dst, src, a = g.follower_dst, g.follower_src, self._follower_a
+        e = self._follower_sums(a * (z[dst] - z[src]))
         if self.spec.exact:
-            if not mine[g.followers].all():
+            if mine is not None and not mine[g.followers].all():
                 raise ValueError("followers: exact couples every follower; it cannot run for one robot")
             # (L_F ⊗ I) ν_F = −(L_FL ⊗ I) b_L − k_c tanh(e_F), all at this tick.
             rhs = -self._lfl @ sent[g.leaders] - k_c * np.tanh(e)
             nu[g.followers] = np.linalg.solve(self._lf, rhs)
         else:
-            fed = _sum_by(dst, a * sent[src], g.n)[g.followers]
-            nu[g.followers] = (fed - k_c * np.tanh(e)) / self._follower_deg[g.followers, None]
+            fed = self._follower_sums(a * sent[src])
+            nu[g.followers] = (fed - k_c * np.tanh(e)) / self._follower_deg
