@@ -12,6 +12,11 @@ loop over robots: the links' statuses arrive as arrays (:class:`LinkStatuses`) a
 pairs are found by the fleet's one neighbour search (``geometry.close_pairs``, the law's
 too), not among all n² pairs of a large fleet.
 
+A tick in which nothing changes costs little: a rule whose inputs are all healthy and that
+holds no robot returns at once (the rule's "settled" state), and counts of a few booleans
+use ``np.count_nonzero`` (a reduction such as ``.any()`` costs several times more on a
+small fleet).
+
 A link that reports error counters (``RobotStatus.counters``) raises a ``link_errors``
 warning when they grow by more than :data:`LINK_ERRORS_MAX` within
 :data:`LINK_ERRORS_WINDOW_S`, at most once per robot per window: an early sign of a bad
@@ -134,6 +139,9 @@ class SafetyGate:
         self._errors_slot = -1
         self._errors_warned = np.full(n, -math.inf)  # t of each robot's last link_errors event
         self._holds = NO_HOLDS
+        # rules whose last tick saw every input healthy and left no robot held: while their
+        # inputs stay healthy, they would change nothing
+        self._poses_settled = self._motors_settled = False
 
     def confirm_resume(self, robot_id: str) -> None:
         """The operator's confirmation that a reconnected robot may move again (from any
@@ -170,7 +178,7 @@ class SafetyGate:
             k = self._pending_confirmations.pop(0)
             events.append(Event(inp.t, EventKind.OPERATOR_RESUME, "the operator confirmed the robot may resume",
                                 (self.ids[k],)))
-        before, holds_before = self.active.copy(), set(self.holds)
+        before, holds_before = self.active.tobytes(), set(self.holds)
         status = inp.statuses if isinstance(inp.statuses, LinkStatuses) else LinkStatuses.of(inp.statuses)
         self._poses(inp)
         self._neighbours(inp)
@@ -183,7 +191,8 @@ class SafetyGate:
         self._overrun(inp)
         ending = self._policies(inp)
         stopped = _any_row(self.active) | bool(self.holds)
-        events += self._changes(inp.t, before, holds_before)
+        if self.active.tobytes() != before or self.holds != holds_before:
+            events += self._changes(inp.t, np.frombuffer(before, bool).reshape(self.active.shape), holds_before)
         if events:
             self._holds = self.hold_state()
         if ending:
@@ -193,10 +202,14 @@ class SafetyGate:
     def _poses(self, inp: GateInput) -> None:
         """Stale or untracked → stopped at once; resumes after pose_resume_s of fresh poses."""
         since, fresh = self._fresh_since, inp.fresh
+        every = np.count_nonzero(fresh) == len(fresh)
+        if every and self._poses_settled:
+            return
         since[~fresh] = math.nan
         since[fresh & np.isnan(since)] = inp.t
         col = _COL[Hold.STALE_POSE]
         self.active[:, col] = ~fresh | (self.active[:, col] & ~(inp.t - since >= self.cfg.pose_resume_s))
+        self._poses_settled = every and not np.count_nonzero(self.active[:, col])
 
     def _neighbours(self, inp: GateInput) -> None:
         """An agent whose neighbours' broadcasts are stale holds its robot until they are fresh."""
@@ -206,10 +219,12 @@ class SafetyGate:
     def _links(self, inp: GateInput, status: LinkStatuses) -> None:
         """Lost links stop their robot; a recovered one resumes by the configured rule."""
         lost, since = status.lost | inp.send_failed | ~status.connected, self._healthy_since
-        since[lost] = math.nan
-        self._confirmed[lost] = False
         col = _COL[Hold.LINK_LOST]
         was = self.active[:, col]
+        if not np.count_nonzero(lost) and not np.count_nonzero(was):
+            return  # none lost, none recovering
+        since[lost] = math.nan
+        self._confirmed[lost] = False
         recovering = ~lost & was
         since[recovering & np.isnan(since)] = inp.t
         if self.cfg.link_resume == "operator":
@@ -223,14 +238,14 @@ class SafetyGate:
         warn, stop = self.cfg.battery_warn_v, self.cfg.battery_stop_v
         b = status.battery_v
         events = []
-        if warn is not None:
-            low = (b < warn) & ~self._battery_warned
+        if warn is not None and np.count_nonzero(low := b < warn):
+            low &= ~self._battery_warned
             self._battery_warned |= low
             events = [Event(inp.t, EventKind.BATTERY_LOW, f"battery {b[k]:.2f} V < {warn:g} V", (self.ids[k],),
                             "warning", cause=Hold.BATTERY) for k in np.flatnonzero(low)]
-        if stop is not None:
-            self.active[:, _COL[Hold.BATTERY]] |= b < stop  # a flat battery does not recover
-        if self.cfg.stop_on_stall:
+        if stop is not None and np.count_nonzero(flat := b < stop):
+            self.active[:, _COL[Hold.BATTERY]] |= flat  # a flat battery does not recover
+        if self.cfg.stop_on_stall and np.count_nonzero(status.stalled):
             self.active[:, _COL[Hold.STALL]] |= status.stalled  # the flag clears once it stops pushing
         self._motors(inp.t, status)
         return events
@@ -241,12 +256,16 @@ class SafetyGate:
         link is the link rule's."""
         up = status.connected & ~status.lost
         on, since = up & status.motors, self._motors_since
+        every = np.count_nonzero(on) == len(on)
+        if every and self._motors_settled:
+            return
         off = up & ~status.motors & self._motors_seen
         self._motors_seen |= on
         since[on & np.isnan(since)] = t
         since[off] = math.nan
         col = _COL[Hold.MOTORS_OFF]
         self.active[:, col] = (self.active[:, col] & ~(on & (t - since >= self.cfg.pose_resume_s))) | off
+        self._motors_settled = every and not np.count_nonzero(self.active[:, col])
 
     def _link_errors(self, t: float, counters: Sequence[Mapping[str, int] | None]) -> list[Event]:
         """A warning when a link's error counters grew by more than LINK_ERRORS_MAX over the
@@ -324,15 +343,15 @@ class SafetyGate:
 
     def _policies(self, inp: GateInput) -> Ending | None:
         for hold, policy in ((Hold.STALE_POSE, self.cfg.on_stale_pose), (Hold.LINK_LOST, self.cfg.on_link_lost)):
-            held = self.held(hold)
+            held = np.count_nonzero(self.held(hold))
             if policy == "hold_all":
-                (self.holds.add if held.any() else self.holds.discard)(hold)
-            elif policy == "stop_all" and held.any():
-                affected = ", ".join(self.ids[k] for k in np.flatnonzero(held))
+                (self.holds.add if held else self.holds.discard)(hold)
+            elif policy == "stop_all" and held:
+                affected = ", ".join(self.ids[k] for k in np.flatnonzero(self.held(hold)))
                 return Ending(End.SAFETY, f"{hold.value} ({affected}) with policy stop_all")
         # a pose source that delivers nothing has every robot stale: all are stopped already
-        (self.holds.add if not inp.fresh.any() else self.holds.discard)(Hold.NO_POSES)
-        if self.cfg.on_hard_distance == "all" and self.held(Hold.ESTOP).any():
+        (self.holds.discard if np.count_nonzero(inp.fresh) else self.holds.add)(Hold.NO_POSES)
+        if self.cfg.on_hard_distance == "all" and np.count_nonzero(self.held(Hold.ESTOP)):
             return Ending(End.SAFETY, "hard distance e-stop with policy all")
         return None
 
