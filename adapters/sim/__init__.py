@@ -133,10 +133,10 @@ class SimWorld:
     def _expiring(self, now: int) -> np.ndarray | None:
         """Which moving robots' commands run out before ``now`` (None: none, the usual case)."""
         late = self.cmd_until_ns < now
-        if not late.any():
+        if not np.count_nonzero(late):
             return None
         late &= self.cmd.any(axis=1)
-        return late if late.any() else None
+        return late if np.count_nonzero(late) else None
 
     def command(self, robot_id: str, v: float, w: float) -> None:
         self.advance()
@@ -221,6 +221,7 @@ class SimFleetLinks:
         # what no simulated link ever reports otherwise, shared by every statuses() (read-only)
         self._never = _read_only(np.zeros(n, dtype=bool))
         self._no_battery = _read_only(np.full(n, np.nan))
+        self._link_age = np.full(n, np.inf)  # 0 once opened (the loopback answers at once)
 
     def member(self, robot_id: str) -> SimRobotLink | None:
         return self._members.get(robot_id)
@@ -234,14 +235,16 @@ class SimFleetLinks:
 
     def send(self, rows: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
         failed = self.closed[rows]
-        ok = ~failed
-        self.world.command_many(rows[ok], v[ok], w[ok])
+        if np.count_nonzero(failed):
+            ok = ~failed
+            rows, v, w = rows[ok], v[ok], w[ok]
+        self.world.command_many(rows, v, w)
         return failed
 
     def statuses(self) -> dict[str, np.ndarray]:
         up = self.opened & ~self.closed
         return {
-            "connected": up, "lost": self._never, "link_age_s": np.where(self.opened, 0.0, np.inf),
+            "connected": up, "lost": self._never, "link_age_s": self._link_age.copy(),
             "battery_v": self._no_battery, "stalled": self._never, "motors_enabled": up,
             "odometry": self.world.pose, "known": self.opened.copy(),
             "command_timeouts": self.world.timeouts.copy(),
@@ -286,7 +289,9 @@ class SimRobotLink(RobotLinkBase):
         # one setting for the fleet's links, so whichever connects sets the world's timeout
         self._world.timeout_ns = round(self.settings.timeout_s(self._context.fleet.rate_hz) * 1e9)
         self._fleet = SimFleetLinks.of(self._world)
-        self._fleet.opened[self._world.index[self.robot_id]] = True
+        k = self._world.index[self.robot_id]
+        self._fleet.opened[k] = True
+        self._fleet._link_age[k] = 0.0
         self._fleet._members[self.robot_id] = self
 
     def describe(self) -> LinkDescription:

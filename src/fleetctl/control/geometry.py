@@ -94,7 +94,7 @@ def close_pairs(z: np.ndarray, radius: float, known: np.ndarray | None = None) -
     Up to DENSE_PAIRS_MAX points, among all pairs; above, with a KD-tree (O(k log k), not
     O(k²)), in the order of its ``query_pairs``.
     """
-    if known is not None and not known.all():
+    if known is not None and np.count_nonzero(known) < len(known):
         idx = np.flatnonzero(known)
         r, s = _close_pairs(z[idx], radius)
         return idx[r], idx[s]
@@ -104,8 +104,9 @@ def close_pairs(z: np.ndarray, radius: float, known: np.ndarray | None = None) -
 def _close_pairs(z: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
     if len(z) <= DENSE_PAIRS_MAX:
         r, s = pair_indices(len(z))
-        d = z[r] - z[s]
-        keep = (d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= radius * radius).nonzero()[0]
+        x, y = z[:, 0], z[:, 1]  # a column's elements, picked: cheaper than rows of z
+        dx, dy = x[r] - x[s], y[r] - y[s]
+        keep = (dx * dx + dy * dy <= radius * radius).nonzero()[0]
         return r[keep], s[keep]
     pairs = cKDTree(z).query_pairs(radius, output_type="ndarray")
     return pairs[:, 0], pairs[:, 1]

@@ -50,16 +50,20 @@ def integrate_arc(
     x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact unicycle motion over dt at constant (v, w): a circular arc (a segment if w = 0)."""
-    th1 = theta + w * dt
-    small = np.abs(w * dt) < 1e-9
-    if not small.any():  # every robot turning: arcs only
+    turn = w * dt
+    th1 = theta + turn
+    small = np.abs(turn) < 1e-9
+    straight = np.count_nonzero(small)
+    if not straight:  # every robot turning: arcs only
         dx, dy = _arc(theta, th1, v, w)
-    elif small.all():  # every robot straight, or still
+    elif straight == np.size(small):  # every robot straight, or still
         dx, dy = _segment(theta, v, w, dt)
-    else:
-        dx_arc, dy_arc = _arc(theta, th1, v, np.where(small, 1.0, w))
-        dx_line, dy_line = _segment(theta, v, w, dt)
-        dx, dy = np.where(small, dx_line, dx_arc), np.where(small, dy_line, dy_arc)
+    else:  # arcs, then the straight robots' segments in their place (picking them costs less than np.where)
+        k = small.nonzero()[0]
+        w_safe = w.copy()
+        w_safe[k] = 1.0
+        dx, dy = _arc(theta, th1, v, w_safe)
+        dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt if np.ndim(dt) == 0 else dt[k])
     return x + dx, y + dy, th1
 
 
@@ -70,7 +74,8 @@ def _arc(theta: np.ndarray, th1: np.ndarray, v: np.ndarray, w: np.ndarray) -> tu
 def _segment(theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """The second-order series near w = 0 (avoids 0/0, keeps the arc's curvature)."""
     mid = theta + 0.5 * w * dt
-    return v * dt * np.cos(mid), v * dt * np.sin(mid)
+    step = v * dt
+    return step * np.cos(mid), step * np.sin(mid)
 
 
 def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:

@@ -15,7 +15,7 @@ broadcasts it heard, and the same code computes its row alone.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -93,7 +93,7 @@ class Broadcast:
 
     def heard(self, z: np.ndarray, theta: np.ndarray) -> Broadcast:
         """This broadcast with the positions and headings of the current tick."""
-        return replace(self, z=z, theta=theta)
+        return Broadcast(z, self.nu, theta, self.w)
 
 
 @dataclass(frozen=True, slots=True)
@@ -126,7 +126,7 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
     ``active`` marks the robots whose position is sensed; the others neither feel nor exert it.
     Neighbours are found by the fleet's one search, ``geometry.close_pairs``.
     """
-    psi = np.zeros_like(z)
+    psi = np.zeros(z.shape)
     if not field.enabled or len(z) < 2:
         return psi
     r, s = close_pairs(z, field.radius, active)
@@ -209,7 +209,7 @@ class ContainmentLaw:
         ref = trajectory_point(spec.trajectory, t)
         sensed = z if sensed is None else sensed
         psi = repulsion(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
-        nu, target = np.zeros_like(z), np.zeros_like(z)
+        nu, target = np.zeros(z.shape), np.zeros(z.shape)
         sent = heard.nu.copy()
         mine = None if rows is None else _mask(g.n, rows)
 

@@ -142,6 +142,7 @@ class SafetyGate:
         # rules whose last tick saw every input healthy and left no robot held: while their
         # inputs stay healthy, they would change nothing
         self._poses_settled = self._motors_settled = False
+        self._held_words = _row_words(self.active)  # a view: a robot's reasons as one word, 0 if none
 
     def confirm_resume(self, robot_id: str) -> None:
         """The operator's confirmation that a reconnected robot may move again (from any
@@ -190,7 +191,7 @@ class SafetyGate:
         self._fence(inp)
         self._overrun(inp)
         ending = self._policies(inp)
-        stopped = _any_row(self.active) | bool(self.holds)
+        stopped = (self._held_words != 0 if self._held_words is not None else _any_row(self.active)) | bool(self.holds)
         if self.active.tobytes() != before or self.holds != holds_before:
             events += self._changes(inp.t, np.frombuffer(before, bool).reshape(self.active.shape), holds_before)
         if events:
@@ -372,9 +373,14 @@ class SafetyGate:
         return out
 
 
+def _row_words(a: np.ndarray) -> np.ndarray | None:
+    """A C-contiguous boolean matrix of 8 columns viewed as one 64-bit word per row (None
+    for another shape): numpy's boolean reduction over short rows costs more than the rest
+    of a rule."""
+    return a.view(np.uint64)[:, 0] if a.shape[1] == 8 and a.flags.c_contiguous else None
+
+
 def _any_row(a: np.ndarray) -> np.ndarray:
-    """``a.any(axis=1)`` of a C-contiguous boolean matrix; 8 columns read as one 64-bit word
-    (numpy's boolean reduction over short rows costs more than the rest of a rule)."""
-    if a.shape[1] == 8 and a.flags.c_contiguous:
-        return a.view(np.uint64)[:, 0] != 0
-    return a.any(axis=1)
+    """``a.any(axis=1)`` of a boolean matrix."""
+    words = _row_words(a)
+    return a.any(axis=1) if words is None else words != 0

@@ -70,6 +70,7 @@ class FleetPoses:
         self._index = {body: k for k, body in enumerate(self.bodies)}
         self._names: tuple | None = None  # the body names of the last array frame, and where they go
         self._rows = self._cols = np.zeros(0, dtype=np.intp)
+        self._in_order = False  # the frame's bodies are the fleet's, in fleet order
 
     def update(self, frame: PoseFrame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(fresh, age s) per robot. Fresh: tracked and younger than the timeout; a body the
@@ -78,7 +79,9 @@ class FleetPoses:
             self._frame_ns = frame.capture_ns
             arrays = getattr(frame.bodies, "arrays", None)
             if arrays is not None:
-                self._update_arrays(*arrays(), frame.capture_ns)
+                if self._update_arrays(*arrays(), frame.capture_ns):  # every pose from this frame
+                    age_s = (now_ns - frame.capture_ns) * 1e-9
+                    return np.full(len(self.bodies), age_s <= self.timeout_s), np.full(len(self.bodies), age_s)
                 age = (now_ns - self.pose_ns) * 1e-9
                 return self.seen & self.tracked & (age <= self.timeout_s), age
             for k, body in enumerate(self.bodies):
@@ -93,13 +96,21 @@ class FleetPoses:
         age = (now_ns - self.pose_ns) * 1e-9
         return self.seen & self.tracked & (age <= self.timeout_s), age
 
-    def _update_arrays(self, names: tuple, pose: np.ndarray, valid: np.ndarray, capture_ns: int) -> None:
-        """The body-by-body update above, for a frame given as arrays (same values)."""
+    def _update_arrays(self, names: tuple, pose: np.ndarray, valid: np.ndarray, capture_ns: int) -> bool:
+        """The body-by-body update above, for a frame given as arrays (same values); whether
+        it gave every robot a tracked pose."""
         if names is not self._names:
             found = [(self._index[name], j) for j, name in enumerate(names) if name in self._index]
             self._rows = np.array([k for k, _ in found], dtype=np.intp)
             self._cols = np.array([j for _, j in found], dtype=np.intp)
             self._names = names
+            self._in_order = list(names) == self.bodies
+        if self._in_order and np.count_nonzero(valid) == len(valid):  # the usual frame: every body, tracked
+            self.tracked.fill(True)
+            self.pose[:] = pose
+            self.pose_ns.fill(capture_ns)
+            self.seen.fill(True)
+            return True
         rows, cols = self._rows, self._cols
         ok = valid[cols]
         self.tracked[rows] = ok
@@ -107,16 +118,18 @@ class FleetPoses:
         self.pose[rows] = pose[cols]
         self.pose_ns[rows] = capture_ns
         self.seen[rows] = True
+        return False
 
 
 class _LinkGroup:
     """Robots whose links share one fleet-level link object: rows (the loop's order) and
     their indices in the object's ``ids``."""
 
-    def __init__(self, fleet_links, rows: list[int], local: list[int]):
+    def __init__(self, fleet_links, rows: list[int], local: list[int], n: int):
         self.links = fleet_links
         self.rows = np.array(rows, dtype=np.intp)
         self.local = np.array(local, dtype=np.intp)
+        self.whole = rows == local == list(range(n))  # every robot, in the loop's order
 
 
 class ControlLoop:
@@ -234,12 +247,14 @@ class ControlLoop:
         lateness_s = (start_ns - deadline_ns) * 1e-9
         frame = self.source.latest()
         fresh, age = self.poses.update(frame, start_ns)
-        x, y, th = self.poses.pose.T
-        z = front_point(x, y, th, self.limits.l)
+        pose = self.poses.pose
+        th = pose[:, 2]
+        z = front_point(pose[:, 0], pose[:, 1], th, self.limits.l)
         if self._groups is None:
             self._group_links()
         statuses, link_status = self._statuses()
-        sensed = np.where(self.poses.seen[:, None], z, np.nan)
+        seen = self.poses.seen
+        sensed = z if np.count_nonzero(seen) == len(seen) else np.where(seen[:, None], z, np.nan)
         done = run_tick(self.law, self.safety, self.limits, TickInput(
             t, self.broadcast.heard(z, th), sensed, fresh, statuses, self._send_failed, lateness_s))
         self.broadcast = done.broadcast
@@ -268,7 +283,8 @@ class ControlLoop:
             repulsive=out.repulsive, u=done.u, v=done.v, w=done.w, saturated=done.saturated, stopped=done.stopped,
             lateness_s=lateness_s, compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns,
             frame=frame, link_status=link_status, link_arrays=statuses,
-            send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)),
+            send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)) if np.count_nonzero(
+                self._send_failed) else (),
             source_status=dict(self.source.status()), holds=done.decision.holds,
         )
 
@@ -285,7 +301,7 @@ class ControlLoop:
             entry = groups.setdefault(id(fleet_links), (fleet_links, [], []))
             entry[1].append(k)
             entry[2].append(fleet_links.ids.index(rid))
-        self._groups = [_LinkGroup(*entry) for entry in groups.values()]
+        self._groups = [_LinkGroup(*entry, len(self.ids)) for entry in groups.values()]
         self._single = single
         self._owner = {int(k): (g, int(j)) for g in self._groups for k, j in zip(g.rows, g.local)}
 
@@ -295,8 +311,15 @@ class ControlLoop:
             statuses = [self.links[rid].status() for rid in self.ids]
             return LinkStatuses.of(statuses), dict(zip(self.ids, statuses))
         n = len(self.ids)
-        out = LinkStatuses.empty(n)
         objects: list[RobotStatus | None] = [None] * n
+        if len(self._groups) == 1 and self._groups[0].whole:  # one group of every robot: its arrays as they are
+            g = self._groups[0]
+            a = g.links.statuses()
+            out = LinkStatuses(np.asarray(a["lost"], bool), np.asarray(a["connected"], bool),
+                               np.asarray(a["battery_v"], float), np.asarray(a["stalled"], bool),
+                               np.asarray(a["motors_enabled"], bool))
+            return out, StatusView(self.ids, self._index, objects, self._owner, {g: a})
+        out = LinkStatuses.empty(n)
         arrays = {}
         for g in self._groups:
             a = arrays[g] = g.links.statuses()
@@ -331,13 +354,15 @@ class ControlLoop:
                     log.warning("e-stop failed", robot=self.ids[k], error=str(exc))
         for g in self._groups or ():
             try:
-                failed = np.asarray(g.links.send(g.local, v[g.rows], w[g.rows]), dtype=bool)
+                mine = (v, w) if g.whole else (v[g.rows], w[g.rows])
+                failed = np.asarray(g.links.send(g.local, *mine), dtype=bool)
             except FleetError as exc:
                 log.warning("send failed", robots=[self.ids[k] for k in g.rows], error=str(exc))
                 failed = np.ones(len(g.rows), dtype=bool)
-            for k in g.rows[failed & ~self._send_failed[g.rows]]:
-                log.warning("send failed", robot=self.ids[k], error="link closed")
-            self._send_failed[g.rows] = failed
+            if np.count_nonzero(failed) or np.count_nonzero(self._send_failed[g.rows]):
+                for k in g.rows[failed & ~self._send_failed[g.rows]]:
+                    log.warning("send failed", robot=self.ids[k], error="link closed")
+                self._send_failed[g.rows] = failed
         stops = set(estop)
         for k in (range(len(self.ids)) if self._groups is None else self._single):
             self._send_one(k, v, w, estop=k in stops)

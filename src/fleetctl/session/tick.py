@@ -121,9 +121,9 @@ def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: LimitArrays, inp: Ti
     v, w, u, saturated = unicycle_command(u, theta, lim.l, lim.v_max, lim.w_max)
     decision = gate.check(_gate_input(inp, rows, theta, v, w))
     stopped = decision.stopped if rows is None else decision.stopped[rows]
-    v, w = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w)
-    return TickOutput(out, v, w, u, saturated & ~stopped, stopped, _broadcast(sent, decision.stopped, w, rows),
-                      decision)
+    if np.count_nonzero(stopped):
+        v, w, saturated = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w), saturated & ~stopped
+    return TickOutput(out, v, w, u, saturated, stopped, _broadcast(sent, decision.stopped, w, rows), decision)
 
 
 def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequence[int] | None) -> Broadcast:
@@ -133,7 +133,8 @@ def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequen
         w_all = sent.w.copy()
         w_all[rows] = w
         w = w_all
-    return Broadcast(sent.z, np.where(stopped[:, None], 0.0, sent.nu), sent.theta, w)
+    nu = np.where(stopped[:, None], 0.0, sent.nu) if np.count_nonzero(stopped) else sent.nu
+    return Broadcast(sent.z, nu, sent.theta, w)
 
 
 def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v: np.ndarray,
