@@ -102,6 +102,8 @@ class LawOutput:
 
     target: a leader's desired front point; a follower's containment point (W z_L)_i.
     nominal: ν (attractive plus feed-forward); repulsive: ψ; u = ν + ψ.
+    apart: every two sensed robots are farther apart than this, m, by the field's search
+    (``geometry.close_pairs``), which found no pair within it; 0: not known.
     """
 
     reference: TrajectoryPoint
@@ -109,6 +111,7 @@ class LawOutput:
     nominal: np.ndarray
     repulsive: np.ndarray
     u: np.ndarray
+    apart: float = 0.0
 
 
 def rho(beta: np.ndarray, d: float, width: float, rho_max: float) -> np.ndarray:
@@ -126,12 +129,18 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
     ``active`` marks the robots whose position is sensed; the others neither feel nor exert it.
     Neighbours are found by the fleet's one search, ``geometry.close_pairs``.
     """
+    return repulsion_apart(z, field, active)[0]
+
+
+def repulsion_apart(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+    """:func:`repulsion`, and ``LawOutput.apart``: the field's radius if its search found
+    no pair (then no rule needs to search a smaller radius again), else 0."""
     psi = np.zeros(z.shape)
     if not field.enabled or len(z) < 2:
-        return psi
+        return psi, 0.0
     r, s = close_pairs(z, field.radius, active)
     if len(r) == 0:
-        return psi
+        return psi, field.radius
     diff = z[r] - z[s]
     beta = np.hypot(diff[:, 0], diff[:, 1])
     gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)
@@ -140,7 +149,7 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
     push = (gain[:, None] * unit) @ P_FOCUS.T  # field on r from s; on s from r it is −push
     np.add.at(psi, r, push)
     np.add.at(psi, s, -push)
-    return psi
+    return psi, 0.0
 
 
 class _Sums:
@@ -208,7 +217,7 @@ class ContainmentLaw:
         z = heard.z
         ref = trajectory_point(spec.trajectory, t)
         sensed = z if sensed is None else sensed
-        psi = repulsion(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
+        psi, apart = repulsion_apart(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
         nu, target = np.zeros(z.shape), np.zeros(z.shape)
         sent = heard.nu.copy()
         mine = None if rows is None else _mask(g.n, rows)
@@ -227,7 +236,7 @@ class ContainmentLaw:
             target[g.followers] = self.W @ z[g.leaders]
             self._publish(sent, nu, psi, g.followers, mine)
 
-        return LawOutput(ref, target, nu, psi, nu + psi), Broadcast(z, sent, heard.theta, heard.w)
+        return LawOutput(ref, target, nu, psi, nu + psi, apart), Broadcast(z, sent, heard.theta, heard.w)
 
     def _publish(self, sent: np.ndarray, nu: np.ndarray, psi: np.ndarray, k: np.ndarray,
                  mine: np.ndarray | None) -> None:

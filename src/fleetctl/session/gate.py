@@ -55,8 +55,9 @@ _ERROR_SLOTS = 10  # the window is tracked in slots of WINDOW / SLOTS
 class GateInput:
     """One tick's facts: t (s), front points z (n×2, m; NaN for a robot never seen), headings
     θ (rad), the commanded (v, w), which poses are fresh, link statuses, links whose send
-    failed, the tick's lateness (s), and for an agent whether its neighbours' broadcasts
-    are fresh."""
+    failed, the tick's lateness (s), for an agent whether its neighbours' broadcasts
+    are fresh, and a distance every two robots of z are known to be apart by (m; 0: none
+    known): the law's search of a radius at least the distance rule's spares it its own."""
 
     t: float
     z: np.ndarray
@@ -68,6 +69,7 @@ class GateInput:
     send_failed: np.ndarray
     lateness_s: float
     heard_fresh: np.ndarray | None = None
+    apart: float = 0.0
 
 
 @dataclass
@@ -142,6 +144,8 @@ class SafetyGate:
         # rules whose last tick saw every input healthy and left no robot held: while their
         # inputs stay healthy, they would change nothing
         self._poses_settled = self._motors_settled = False
+        self._battery_alarm_v = max((v for v in (self.cfg.battery_warn_v, self.cfg.battery_stop_v) if v is not None),
+                                    default=-math.inf)  # below this, a battery rule may fire
         self._held_words = _row_words(self.active)  # a view: a robot's reasons as one word, 0 if none
 
     def confirm_resume(self, robot_id: str) -> None:
@@ -239,6 +243,8 @@ class SafetyGate:
         warn, stop = self.cfg.battery_warn_v, self.cfg.battery_stop_v
         b = status.battery_v
         events = []
+        if not np.count_nonzero(b < self._battery_alarm_v):  # no battery low (NaN: not reported)
+            warn = stop = None
         if warn is not None and np.count_nonzero(low := b < warn):
             low &= ~self._battery_warned
             self._battery_warned |= low
@@ -307,7 +313,10 @@ class SafetyGate:
         the law itself keeps the pair apart; a straight-line prediction there would only
         cry wolf during the avoidance manoeuvres.)"""
         # both rules need the pair this close now; a robot never seen is in no pair
-        r, s = close_pairs(inp.z, max(self.hard, self.d), ~np.isnan(inp.z[:, 0]))
+        radius = max(self.hard, self.d)
+        if radius <= inp.apart:
+            return []
+        r, s = close_pairs(inp.z, radius, ~np.isnan(inp.z[:, 0]))
         if len(r) == 0:
             return []
         now = pair_distances(inp.z, r, s)
@@ -344,6 +353,8 @@ class SafetyGate:
 
     def _policies(self, inp: GateInput) -> Ending | None:
         for hold, policy in ((Hold.STALE_POSE, self.cfg.on_stale_pose), (Hold.LINK_LOST, self.cfg.on_link_lost)):
+            if policy == "continue":
+                continue
             held = np.count_nonzero(self.held(hold))
             if policy == "hold_all":
                 (self.holds.add if held else self.holds.discard)(hold)
