@@ -34,7 +34,7 @@ def unicycle_command(
     """
     c, s = np.cos(theta), np.sin(theta)
     v = c * u[:, 0] + s * u[:, 1]
-    w = (-s * u[:, 0] + c * u[:, 1]) / l
+    w = (c * u[:, 1] - s * u[:, 0]) / l  # = (−s u_x + c u_y) / l, bit for bit: negation is exact
     over = (np.abs(v) > v_max) | (np.abs(w) > w_max)
     if not over.any():  # the usual tick: the scaling below would be k = 1, exactly
         return v, w, u, over
@@ -63,7 +63,7 @@ def integrate_arc(
         w_safe = w.copy()
         w_safe[k] = 1.0
         dx, dy = _arc(theta, th1, v, w_safe)
-        dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt if np.ndim(dt) == 0 else dt[k])
+        dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt[k] if isinstance(dt, np.ndarray) else dt)
     return x + dx, y + dy, th1
 
 
