@@ -168,9 +168,7 @@ class _Sums:
         return np.bincount(self._bins, values.ravel(), minlength=2 * self._k).reshape(self._k, 2)
 
 
-def _mask(n: int, rows: Sequence[int] | None) -> np.ndarray:
-    if rows is None:
-        return np.ones(n, dtype=bool)
+def _mask(n: int, rows: Sequence[int]) -> np.ndarray:
     out = np.zeros(n, dtype=bool)
     out[list(rows)] = True
     return out

@@ -247,9 +247,8 @@ class ControlLoop:
         lateness_s = (start_ns - deadline_ns) * 1e-9
         frame = self.source.latest()
         fresh, age = self.poses.update(frame, start_ns)
-        pose = self.poses.pose
-        th = pose[:, 2]
-        z = front_point(pose[:, 0], pose[:, 1], th, self.limits.l)
+        x, y, th = self.poses.pose.T
+        z = front_point(x, y, th, self.limits.l)
         if self._groups is None:
             self._group_links()
         statuses, link_status = self._statuses()
@@ -283,8 +282,7 @@ class ControlLoop:
             repulsive=out.repulsive, u=done.u, v=done.v, w=done.w, saturated=done.saturated, stopped=done.stopped,
             lateness_s=lateness_s, compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns,
             frame=frame, link_status=link_status, link_arrays=statuses,
-            send_failed=tuple(self.ids[k] for k in np.flatnonzero(self._send_failed)) if np.count_nonzero(
-                self._send_failed) else (),
+            send_failed=tuple(self.ids[k] for k in self._send_failed.nonzero()[0]),
             source_status=dict(self.source.status()), holds=done.decision.holds,
         )
 
