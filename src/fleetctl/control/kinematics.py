@@ -11,7 +11,10 @@ import numpy as np
 
 def front_point(x: np.ndarray, y: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
     """z = [x + l cos θ, y + l sin θ], m."""
-    return np.stack([x + l * np.cos(theta), y + l * np.sin(theta)], axis=-1)
+    z = np.empty(np.broadcast(x, y, theta, l).shape + (2,))
+    z[..., 0] = x + l * np.cos(theta)
+    z[..., 1] = y + l * np.sin(theta)
+    return z
 
 
 def front_velocity(v: np.ndarray, w: np.ndarray, theta: np.ndarray, l: np.ndarray) -> np.ndarray:
@@ -31,7 +34,10 @@ def unicycle_command(
     """
     c, s = np.cos(theta), np.sin(theta)
     v = c * u[:, 0] + s * u[:, 1]
-    w = (-s * u[:, 0] + c * u[:, 1]) / l
+    w = (c * u[:, 1] - s * u[:, 0]) / l  # = (−s u_x + c u_y) / l, bit for bit: negation is exact
+    over = (np.abs(v) > v_max) | (np.abs(w) > w_max)
+    if not over.any():  # the usual tick: the scaling below would be k = 1, exactly
+        return v, w, u, over
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.minimum(1.0, np.minimum(v_max / np.abs(v), w_max / np.abs(w)))
     k = np.nan_to_num(k, nan=1.0, posinf=1.0)
@@ -44,20 +50,32 @@ def integrate_arc(
     x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact unicycle motion over dt at constant (v, w): a circular arc (a segment if w = 0)."""
-    th1 = theta + w * dt
-    small = np.abs(w * dt) < 1e-9
-    w_safe = np.where(small, 1.0, w)
-    dx_arc = v / w_safe * (np.sin(th1) - np.sin(theta))
-    dy_arc = -v / w_safe * (np.cos(th1) - np.cos(theta))
-    # Second-order series near w = 0 (avoids 0/0, keeps the arc's curvature).
+    turn = w * dt
+    th1 = theta + turn
+    small = np.abs(turn) < 1e-9
+    straight = np.count_nonzero(small)
+    if not straight:  # every robot turning: arcs only
+        dx, dy = _arc(theta, th1, v, w)
+    elif straight == np.size(small):  # every robot straight, or still
+        dx, dy = _segment(theta, v, w, dt)
+    else:  # arcs, then the straight robots' segments in their place (picking them costs less than np.where)
+        k = small.nonzero()[0]
+        w_safe = w.copy()
+        w_safe[k] = 1.0
+        dx, dy = _arc(theta, th1, v, w_safe)
+        dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt[k] if isinstance(dt, np.ndarray) else dt)
+    return x + dx, y + dy, th1
+
+
+def _arc(theta: np.ndarray, th1: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return v / w * (np.sin(th1) - np.sin(theta)), -v / w * (np.cos(th1) - np.cos(theta))
+
+
+def _segment(theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """The second-order series near w = 0 (avoids 0/0, keeps the arc's curvature)."""
     mid = theta + 0.5 * w * dt
-    dx_line = v * dt * np.cos(mid)
-    dy_line = v * dt * np.sin(mid)
-    return (
-        x + np.where(small, dx_line, dx_arc),
-        y + np.where(small, dy_line, dy_arc),
-        th1,
-    )
+    step = v * dt
+    return step * np.cos(mid), step * np.sin(mid)
 
 
 def wrap_angle(theta: np.ndarray | float) -> np.ndarray | float:

@@ -119,11 +119,11 @@ def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: LimitArrays, inp: Ti
     else:
         theta, u, lim = inp.heard.theta[rows], _finite(out.u[rows]), limits.rows(rows)
     v, w, u, saturated = unicycle_command(u, theta, lim.l, lim.v_max, lim.w_max)
-    decision = gate.check(_gate_input(inp, rows, theta, v, w))
+    decision = gate.check(_gate_input(inp, rows, theta, v, w, out.apart))
     stopped = decision.stopped if rows is None else decision.stopped[rows]
-    v, w = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w)
-    return TickOutput(out, v, w, u, saturated & ~stopped, stopped, _broadcast(sent, decision.stopped, w, rows),
-                      decision)
+    if np.count_nonzero(stopped):
+        v, w, saturated = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w), saturated & ~stopped
+    return TickOutput(out, v, w, u, saturated, stopped, _broadcast(sent, decision.stopped, w, rows), decision)
 
 
 def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequence[int] | None) -> Broadcast:
@@ -133,16 +133,18 @@ def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequen
         w_all = sent.w.copy()
         w_all[rows] = w
         w = w_all
-    return Broadcast(sent.z, np.where(stopped[:, None], 0.0, sent.nu), sent.theta, w)
+    nu = np.where(stopped[:, None], 0.0, sent.nu) if np.count_nonzero(stopped) else sent.nu
+    return Broadcast(sent.z, nu, sent.theta, w)
 
 
 def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v: np.ndarray,
-                w: np.ndarray) -> GateInput:
+                w: np.ndarray, apart: float) -> GateInput:
     """The gate's input; with only ``rows`` computed, the other robots stand in as healthy
-    and still (fresh, linked, heading 0, commanded zero)."""
+    and still (fresh, linked, heading 0, commanded zero). ``apart``: the law's, found among
+    the same sensed positions."""
     if rows is None:
         return GateInput(inp.t, inp.sensed, theta, v, w, inp.fresh, inp.statuses, inp.send_failed, inp.lateness_s,
-                         inp.heard_fresh)
+                         inp.heard_fresh, apart)
     n = len(inp.sensed)
     v_all, w_all, theta_all = np.zeros(n), np.zeros(n), np.zeros(n)
     v_all[rows], w_all[rows], theta_all[rows] = v, w, theta
@@ -156,7 +158,7 @@ def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v
     for k, status in zip(rows, inp.statuses):
         statuses[k] = status
     return GateInput(inp.t, inp.sensed, theta_all, v_all, w_all, fresh, statuses, failed, inp.lateness_s,
-                     heard_fresh)
+                     heard_fresh, apart)
 
 
 def _finite(u: np.ndarray) -> np.ndarray:
