@@ -18,9 +18,9 @@ def test_the_all_pairs_repulsion_is_the_laws():
 
 
 def test_the_all_pairs_tick_commands_what_ours_commands():
-    _, v, w = tick_cost(30, 0.5)
+    _, _, v, w = tick_cost(30, 0.5)
     with all_pairs():
-        _, vb, wb = tick_cost(30, 0.5)
+        _, _, vb, wb = tick_cost(30, 0.5)
     assert len(v) == len(vb) == 51
     for a, b in zip(v + w, vb + wb):
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
