@@ -146,7 +146,6 @@ class SafetyGate:
         self._poses_settled = self._motors_settled = False
         self._battery_alarm_v = max((v for v in (self.cfg.battery_warn_v, self.cfg.battery_stop_v) if v is not None),
                                     default=-math.inf)  # below this, a battery rule may fire
-        self._held_words = _row_words(self.active)  # a view: a robot's reasons as one word, 0 if none
 
     def confirm_resume(self, robot_id: str) -> None:
         """The operator's confirmation that a reconnected robot may move again (from any
@@ -162,14 +161,15 @@ class SafetyGate:
 
     def reasons(self, robot_id: str) -> set[Hold]:
         """Why a robot is stopped now (empty: it may move, unless the fleet is held)."""
-        row = self.active[self.ids.index(robot_id)]
-        return {h for h, on in zip(ROBOT_HOLDS, row) if on}
+        return set(self._reasons(self.ids.index(robot_id)))
 
     def hold_state(self) -> HoldState:
         """Who is held now, and why."""
-        robot = {self.ids[k]: frozenset(h for h, on in zip(ROBOT_HOLDS, self.active[k]) if on)
-                 for k in np.flatnonzero(_any_row(self.active))}
+        robot = {self.ids[k]: self._reasons(k) for k in np.flatnonzero(_any_row(self.active))}
         return HoldState(robot, frozenset(self.holds))
+
+    def _reasons(self, k: int) -> frozenset[Hold]:
+        return frozenset(h for h, on in zip(ROBOT_HOLDS, self.active[k]) if on)
 
     def held(self, hold: Hold) -> np.ndarray:
         """Which robots ``hold`` stops now."""
@@ -195,7 +195,7 @@ class SafetyGate:
         self._fence(inp)
         self._overrun(inp)
         ending = self._policies(inp)
-        stopped = (self._held_words != 0 if self._held_words is not None else _any_row(self.active)) | bool(self.holds)
+        stopped = _any_row(self.active) | bool(self.holds)
         if self.active.tobytes() != before or self.holds != holds_before:
             events += self._changes(inp.t, np.frombuffer(before, bool).reshape(self.active.shape), holds_before)
         if events:
