@@ -13,18 +13,27 @@ Larger fleets than sim8 add followers listening to the three secondary leaders.
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
 import resource
+import subprocess
+import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import yaml
+import zenoh
 
 from fleetctl.agents.launch import run_agents
 from fleetctl.sinks.reading import read_recording
 from fleetctl.audit.recording import series
 from fleetctl.config import parse_fleet
+from fleetctl.agents.net import config_for
+from fleetctl.sinks.telemetry import fleet_prefix
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -85,6 +94,179 @@ def run_size(size: int, duration: float, folder: Path) -> dict:
         "delay_ms_p99": float(np.max(p99)) if p99 else float("nan"),
         "lateness_ms_p99": lat99, "cpu_cores": cpu / wall, "holds": skipped == 0 and lat99 < 10.0,
     }
+
+
+# ------------------------------------------------------------------ process CPU per tick
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def _stat(pid: int) -> list[str] | None:
+    """Fields of /proc/<pid>/stat after the command name (state first), or None once gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    return text[text.rindex(")") + 2:].split()
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU of one process (every thread), s; 0 once it is gone."""
+    f = _stat(pid)
+    return 0.0 if f is None else (int(f[11]) + int(f[12])) / CLK_TCK
+
+
+def children_of(pid: int) -> list[int]:
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            f = _stat(int(entry.name))
+            if f is not None and int(f[1]) == pid:
+                out.append(int(entry.name))
+    return out
+
+
+def tree_cpu_s(pid: int) -> float:
+    """A process's CPU and its live descendants' (the recorder's writer process), s."""
+    return process_cpu_s(pid) + sum(tree_cpu_s(c) for c in children_of(pid))
+
+
+def cmdline(pid: int) -> list[str]:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().decode().split("\0")
+    except OSError:
+        return []
+
+
+def role_of(argv: list[str]) -> str | None:
+    """``agent/<id>``, ``world`` or ``recorder`` for a child of ``run --agents``."""
+    if "agent" in argv and "--robot" in argv:
+        return f"agent/{argv[argv.index('--robot') + 1]}"
+    return "world" if "world" in argv else "recorder" if "record" in argv else None
+
+
+def _children(launcher: subprocess.Popen, size: int, give_up_s: float = 60.0) -> dict[str, int]:
+    """Role → pid of the launcher's children, once all ``size + 2`` are spawned."""
+    deadline = time.monotonic() + give_up_s
+    while time.monotonic() < deadline and launcher.poll() is None:
+        roles = {role_of(cmdline(c)): c for c in children_of(launcher.pid)}
+        roles.pop(None, None)
+        if len(roles) == size + 2:
+            return roles
+        time.sleep(0.02)
+    raise RuntimeError("the run's children did not come up")
+
+
+class _Counter:
+    """Messages and bytes per key (robot ids folded into ``*``), counted while subscribed."""
+
+    def __init__(self, prefix: str, ids):
+        self.prefix, self.ids = prefix, set(ids)
+        self.messages: dict[str, int] = {}
+        self.bytes = 0
+
+    def __call__(self, sample) -> None:
+        parts = str(sample.key_expr)[len(self.prefix) + 1:].split("/")
+        key = "/".join("*" if p in self.ids else p for p in parts)
+        self.messages[key] = self.messages.get(key, 0) + 1
+        self.bytes += len(sample.payload.to_bytes())
+
+
+def agents_cpu(size: int, warm_s: float, window_s: float, count_s: float, folder: Path) -> dict:
+    """One real-time ``run --dry-run --agents`` of ``size`` robots: each process's CPU per
+    tick over ``window_s`` after ``warm_s`` (so start-up and the end are left out), then
+    the messages put per tick over ``count_s`` (a subscriber of its own, so that its
+    deliveries do not weigh on the CPU window)."""
+    path, fleet = limited_fleet(size, folder)
+    rate = fleet.rate_hz
+    duration = warm_s + window_s + count_s + 1.0
+    out = folder / f"agents{size}.mcap"
+    launcher = subprocess.Popen([sys.executable, "-m", "fleetctl", "run", "--fleet", str(path), "--dry-run", "--agents",
+                                 "--realtime", "--duration", str(duration), "--record", str(out)],
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        roles = _children(launcher, size)
+        argv = cmdline(roles["world"])
+        endpoint = argv[argv.index("--connect") + 1]
+        prefix = fleet_prefix(fleet.telemetry, fleet.name)
+        session = zenoh.open(config_for(fleet.telemetry, [endpoint]))
+        try:
+            t0 = _wait_start(session, prefix)
+            _sleep_until_wall(t0 + warm_s)
+            before = {role: tree_cpu_s(pid) for role, pid in roles.items()} | {"router": process_cpu_s(launcher.pid)}
+            _sleep_until_wall(t0 + warm_s + window_s)
+            after = {role: tree_cpu_s(pid) for role, pid in roles.items()} | {"router": process_cpu_s(launcher.pid)}
+            counter = _Counter(prefix, [r.id for r in fleet.robots])
+            sub = session.declare_subscriber(f"{prefix}/**", counter)
+            _sleep_until_wall(t0 + warm_s + window_s + count_s)
+            sub.undeclare()
+        finally:
+            session.close()
+        launcher.wait(timeout=300)
+    finally:
+        if launcher.poll() is None:
+            launcher.terminate()
+            launcher.wait(timeout=30)
+    ticks = window_s * rate
+    cpu_ms = {role: (after[role] - before[role]) / ticks * 1e3 for role in after}
+    return {"cpu_ms_per_tick": cpu_ms, "cores": sum(after[r] - before[r] for r in after) / window_s,
+            "messages_per_tick": {k: v / (count_s * rate) for k, v in sorted(counter.messages.items())},
+            "bytes_per_tick": counter.bytes / (count_s * rate), **_held(out)}
+
+
+def _wait_start(session, prefix: str, give_up_s: float = 120.0) -> float:
+    """The run's start instant (wall s), from its ``<prefix>/start``."""
+    got, started = [], threading.Event()
+
+    def on_start(sample):
+        got.append(json.loads(sample.payload.to_bytes())["t0_ns"] * 1e-9)
+        started.set()
+
+    sub = session.declare_subscriber(f"{prefix}/start", on_start)
+    try:
+        if not started.wait(give_up_s):
+            raise RuntimeError("no start")
+    finally:
+        sub.undeclare()
+    return got[0]
+
+
+def _sleep_until_wall(t_s: float) -> None:
+    time.sleep(max(0.0, t_s - time.time()))
+
+
+def _held(record: Path) -> dict:
+    """Whether the run held its rate: ticks the agents skipped, and lateness p99 (ms)."""
+    rec = read_recording(record)
+    stops = [e["data"] for e in rec.events if e["kind"] == "stop" and e.get("data", {}).get("by", "").startswith("agent/")]
+    late = series(rec).lateness_s
+    return {"skipped": sum(d.get("skipped", 0) for d in stops), "agent_ticks": sum(d.get("ticks", 0) for d in stops),
+            "lateness_ms_p99": float(np.quantile(late, 0.99)) * 1e3 if len(late) else math.nan}
+
+
+def central_cpu(size: int, short_s: float, long_s: float, folder: Path) -> dict:
+    """The central ``run --dry-run --realtime`` (loop and recorder) on the same fleet: its
+    process CPU (with its writer process) per tick, a long run less a short one."""
+    path, fleet = limited_fleet(size, folder)
+    cpu = []
+    for seconds in (short_s, long_s):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        subprocess.run([sys.executable, "-m", "fleetctl", "run", "--fleet", str(path), "--dry-run", "--realtime",
+                        "--duration", str(seconds), "--record", str(folder / f"central{size}.mcap")],
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, check=False, timeout=300)
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
+    ticks = (long_s - short_s) * fleet.rate_hz
+    return {"cpu_ms_per_tick": (cpu[1] - cpu[0]) / ticks * 1e3, "cores": (cpu[1] - cpu[0]) / (long_s - short_s)}
+
+
+def limited_fleet(size: int, folder: Path):
+    """The benchmark's fleet of ``size`` robots with the article's limits (a real-time run drives it)."""
+    data = fleet_of(size)
+    data["limits"] = {**data.get("limits", {}), "v_max": 0.5, "w_max": 2.0}
+    path = folder / f"bench{size}-limited.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path, parse_fleet(path.read_text(), str(path))[0]
 
 
 def main() -> None:
