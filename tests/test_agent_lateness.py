@@ -7,6 +7,7 @@ import json
 import math
 import threading
 
+import numpy as np
 import pytest
 import yaml
 import zenoh
@@ -15,7 +16,7 @@ from conftest import CONFIG
 from fleetctl.agents.agent import Agent
 from fleetctl.agents.links import position_error_m
 from fleetctl.agents.net import config_for, free_loopback_port
-from fleetctl.agents.wire import FrameMsg
+from fleetctl.agents.wire import FrameMsg, decode_row
 from fleetctl.config import parse_fleet
 
 V_MAX, W_MAX, L = 0.5, 2.0, 0.15
@@ -36,15 +37,17 @@ def main_leader(fleet):
     session = zenoh.open(config_for(fleet.telemetry.model_copy(update={"listen": [f"tcp/127.0.0.1:{free_loopback_port()}"]})))
     rows, events, got = [], [], threading.Condition()
 
-    def collect(into):
+    ids = [r.id for r in fleet.robots]
+
+    def collect(into, decode):
         def take(sample):
             with got:
-                into.append(json.loads(sample.payload.to_bytes()))
+                into.append(decode(sample.payload.to_bytes()))
                 got.notify_all()
         return take
 
-    subs = [session.declare_subscriber("fleetctl/sim8/agent/R8/tick", collect(rows)),
-            session.declare_subscriber("fleetctl/sim8/events", collect(events))]
+    subs = [session.declare_subscriber("fleetctl/sim8/agent/R8", collect(rows, lambda b: decode_row(b, ids))),
+            session.declare_subscriber("fleetctl/sim8/events", collect(events, json.loads))]
     agent = Agent(fleet, "R8", session)
     agent.link.connect()
     agent._t0_mono = 0
@@ -58,8 +61,8 @@ def _tick(agent, rows, got, k: int, late_s: float = 0.0, frame_age_s: float = 0.
     """Tick k with its frame ``frame_age_s`` old and its start ``late_s`` after its deadline."""
     deadline = k * PERIOD_NS
     start = deadline + round(late_s * 1e9)
-    poses = {rid: (*agent.fleet.start_pose(rid), True) for rid in agent.ids}
-    agent.inbox.newest_frame = (FrameMsg(k, frame_age_s, 0, poses), start)
+    pose = np.array([agent.fleet.start_pose(rid) for rid in agent.file_ids], dtype=float)
+    agent.inbox.newest_frame = (FrameMsg(k, frame_age_s, 0, pose, np.ones(len(pose), bool)), start)
     agent._tick(k, deadline, start)
     with got:
         assert got.wait_for(lambda: any(r["tick"] == k for r in rows), timeout=60.0)

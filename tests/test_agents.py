@@ -21,6 +21,7 @@ import zenoh
 from conftest import CONFIG, ROOT
 from fleetctl.agents.launch import AgentsResult, _spawn_all, _wind_down, run_agents
 from fleetctl.agents.net import config_for, free_loopback_port, hub_config
+from fleetctl.agents.wire import decode_row
 from fleetctl.agents.world import COMMAND_TIMEOUT_TICKS
 from fleetctl.sinks.reading import read_recording
 from fleetctl.audit.recording import series
@@ -207,8 +208,9 @@ def _when_ticking(fleet, endpoint, robot: str, tick: int, then) -> threading.Thr
     def watch():
         s = zenoh.open(config_for(fleet.telemetry, [endpoint]))
         seen = threading.Event()
-        sub = s.declare_subscriber(f"fleetctl/sim8/agent/{robot}/tick",
-                                   lambda sample: json.loads(sample.payload.to_bytes())["tick"] >= tick and seen.set())
+        ids = [r.id for r in fleet.robots]
+        sub = s.declare_subscriber(f"fleetctl/sim8/agent/{robot}",
+                                   lambda sample: decode_row(sample.payload.to_bytes(), ids)["tick"] >= tick and seen.set())
         try:
             if seen.wait(CEILING_S):
                 then()

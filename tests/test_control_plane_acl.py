@@ -14,6 +14,7 @@ import zenoh
 from conftest import CEILING_S
 
 from fleetctl.agents.net import free_loopback_port
+from fleetctl.agents.wire import decode_row
 
 USERS = {"operator": "op-secret", "agent": "agent-secret", "viewer": "view-secret"}
 
@@ -73,7 +74,7 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
             changed.notify_all()
 
     def on_tick(sample):
-        row = json.loads(sample.payload.to_bytes())
+        row = decode_row(sample.payload.to_bytes(), ids)
         with changed:
             ticks[row["id"]] = row["tick"]
             changed.notify_all()
@@ -86,7 +87,7 @@ def test_only_the_authorised_operator_stops_the_agents(lab4_path, tmp_path):
                 changed.notify_all()
 
     subs = [operator.liveliness().declare_subscriber(f"{prefix}/alive/**", on_token, history=True),
-            operator.declare_subscriber(f"{prefix}/agent/*/tick", on_tick),
+            operator.declare_subscriber(f"{prefix}/agent/*", on_tick),
             operator.declare_subscriber(f"{prefix}/events", on_event)]
 
     def wait_for(predicate, timeout_s=CEILING_S):

@@ -39,10 +39,11 @@ import zenoh
 
 from fleetctl.agents.hearing import HearingRule
 from fleetctl.agents.inbox import Inbox
-from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, link_row,
-                                   position_error_m, stage_of, wall_to_mono_ns)
+from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, position_error_m,
+                                   stage_of, wall_to_mono_ns)
 from fleetctl.agents.net import publisher
-from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
+from fleetctl.agents.wire import (LINK_CONNECTED, LINK_LOST, MOTORS_ENABLED, POSE_VALID, SATURATED, SEND_FAILED,
+                                  STOPPED, BroadcastMsg, FrameMsg, Keys, agent_payload, loads)
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point
 from fleetctl.control.law import ContainmentLaw
@@ -58,6 +59,8 @@ from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix
 
 log = structlog.get_logger(__name__)
 
+#: The row of a message that is not a tick's (the announcement before the start).
+_UNKNOWN_ROW = (math.nan,) * 24
 #: A stage's tick runs this fraction of a period after the previous stage's (1.5 ms at 100 Hz), real time.
 STAGE_OFFSET = 0.15
 
@@ -81,6 +84,11 @@ class Agent:
             raise ConfigError([f"robot {robot_id!r} is not in the fleet (robots: {', '.join(self.ids)})"])
         self.robot_id, self.i = robot_id, self.ids.index(robot_id)
         n = len(self.ids)
+        # the binary wire names robots by their index in the fleet file
+        self.file_ids = tuple(r.id for r in fleet.robots)
+        self.wire_index = self.file_ids.index(robot_id)
+        self._from_file = np.array([self.file_ids.index(rid) for rid in self.ids])
+        self._to_file = {rid: self.file_ids.index(rid) for rid in self.ids}
         self.limits = LimitArrays.of(fleet, self.ids)
         self.bodies = [fleet.robot(r).body_key for r in self.ids]
         self.radius = fleet.avoidance.d + fleet.avoidance.width
@@ -117,9 +125,8 @@ class Agent:
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
         self._send_failed = False  # the last send raised: the gate holds the robot (link_lost)
-        self._pub_bc = FaultyPublisher(publisher(session, self.keys.broadcast(robot_id), lossless=lockstep),
-                                       faults, self.period_ns)
-        self._pub_tick = publisher(session, self.keys.tick(robot_id), lossless=True)  # the record
+        # one message a tick, its broadcast and its row: lossless, for it is the record
+        self._pub = FaultyPublisher(publisher(session, self.keys.agent(robot_id), lossless=True), faults, self.period_ns)
         self._pub_events = publisher(session, self.keys.events, lossless=True)
 
     # ------------------------------------------------------------------ wiring
@@ -132,7 +139,7 @@ class Agent:
         else:
             self.source.start()
         for j in self.neighbours:
-            self._subs.append(s.declare_subscriber(k.broadcast(self.ids[j]), self._on_broadcast))
+            self._subs.append(s.declare_subscriber(k.agent(self.ids[j]), self._on_broadcast))
         self._subs.append(s.liveliness().declare_subscriber(k.alive_agents, self._on_agent, history=True))
         self._subs.append(s.declare_subscriber(k.start, self._on_start))
         self._plane = CommandPlane(s, k.prefix, self.commands)
@@ -148,18 +155,18 @@ class Agent:
         if self._token is not None:
             self._token.undeclare()
             self._token = None
-        for pub in (self._pub_bc, self._pub_tick, self._pub_events):
+        for pub in (self._pub, self._pub_events):
             pub.undeclare()
         if self.source is not None:
             self.source.close()
 
     def _on_frame(self, sample) -> None:
-        msg = FrameMsg.decode(sample.payload.to_bytes())
+        msg = FrameMsg.decode(sample.payload.to_bytes(), len(self.file_ids))
         if msg is not None:
             self.inbox.frame(msg, self.clock.now_ns())
 
     def _on_broadcast(self, sample) -> None:
-        msg = BroadcastMsg.decode(sample.payload.to_bytes())
+        msg = BroadcastMsg.decode(sample.payload.to_bytes(), self.file_ids)
         if msg is not None:
             self.delays.append((time.time_ns() - msg.stamp_ns) * 1e-9)  # publish to arrival (wall clocks)
             self.inbox.broadcast(msg, self.clock.now_ns())
@@ -256,13 +263,15 @@ class Agent:
         return None
 
     def _announce(self) -> None:
-        """Before the start: the robot's front point and heading, nothing fed forward (tick −1)."""
-        pose, ok, _, _ = self._frame(self.clock.now_ns(), None)
+        """Before the start: the robot's front point and heading, nothing fed forward (tick −1,
+        a row of unknowns that no recorder keeps)."""
+        pose, ok, _, frame = self._frame(self.clock.now_ns(), None)
         if ok[self.i]:
             x, y, th = pose[self.i]
             z = front_point(x, y, th, self.limits.l[self.i])
-            self._pub_bc.put(BroadcastMsg(self.robot_id, -1, 0.0, time.time_ns(), tuple(map(float, z)), (0.0, 0.0),
-                                          float(th), 0.0, True).encode(), self.clock.now_ns())
+            self._pub.put(agent_payload(self.wire_index, -1, frame, time.time_ns(), 0.0, STOPPED,
+                                        (float(z[0]), float(z[1]), 0.0, 0.0, float(th), 0.0), _UNKNOWN_ROW, (), "", ""),
+                          self.clock.now_ns())
 
     def _finish(self, ending: Ending) -> None:
         for what, action in (("stop", self.link.stop), ("close", self.link.close)):
@@ -273,7 +282,7 @@ class Agent:
         level = "info" if ending.end in (End.DURATION, End.OPERATOR) else "error"
         self._emit(Event(self._t(), EventKind.STOP, str(ending), (self.robot_id,), level, cause=ending.end,
                          data={"by": f"agent/{self.robot_id}", "ticks": self.ticks, "skipped": self.skipped,
-                               "broadcasts_sent": self._pub_bc.sent, "broadcasts_dropped": self._pub_bc.dropped,
+                               "broadcasts_sent": self._pub.sent, "broadcasts_dropped": self._pub.dropped,
                                **delay_summary(self.delays)}))
 
     def _t(self) -> float:
@@ -302,9 +311,8 @@ class Agent:
         if entry is None:
             return np.full((n, 3), np.nan), np.zeros(n, dtype=bool), math.inf, -1
         msg, rx = entry
-        got = [msg.poses.get(rid, (np.nan, np.nan, np.nan, False)) for rid in self.ids]
-        pose = np.array([g[:3] for g in got], dtype=float)
-        ok = np.array([g[3] for g in got], dtype=bool) & np.isfinite(pose).all(axis=1)
+        pose = msg.pose[self._from_file]
+        ok = msg.valid[self._from_file] & np.isfinite(pose).all(axis=1)
         age = msg.age_s if self.lockstep else msg.age_s + (now_ns - rx) * 1e-9
         return pose, ok, age, msg.frame
 
@@ -326,29 +334,36 @@ class Agent:
                         TickInput(t, heard, sensed, np.array([fresh]), [status], np.array([self._send_failed]),
                                   lateness, np.array([not hearing.stale])), rows=[i])
         command = (float(done.v[0]), float(done.w[0]))
-        self._publish(k, t, start, done)  # before the command: the world moves on once it has every command
-        self._send_failed = self._send(k, done.decision, command)
+        seen = (pose, z, fresh, age, lateness, status, hearing)
+        if isinstance(self.link, WorldLink):  # the message first: the world moves on once it has every command
+            self._publish(k, t, frame, done, seen, work)
+            self._send_failed = self._send(k, done.decision, command)
+        else:  # the robot first, then what it was told
+            self._send_failed = self._send(k, done.decision, command)
+            self._publish(k, t, frame, done, seen, work)
         self._report(done.decision, hearing.stale)
-        row = {
-            "tick": k, "t": t, "stamp_ns": time.time_ns(), "frame": frame, "pose": pose[i].tolist(), "pose_valid": fresh,
-            "pose_age_s": float(age), "front": z[i].tolist(), "target": done.law.target[i].tolist(),
-            "nominal": done.law.nominal[i].tolist(), "repulsive": done.law.repulsive[i].tolist(),
-            "u": done.u[0].tolist(), "v": command[0], "w": command[1], "saturated": bool(done.saturated[0]),
-            "stopped": bool(done.stopped[0]), "holds": self._holds(done.decision.holds),
-            "lateness_s": lateness, "compute_s": (time.perf_counter_ns() - work) * 1e-9,
-            "ref": [*map(float, done.law.reference.p), *map(float, done.law.reference.v)],
-            "heard_age_s": hearing.age_s, "heard_lag_ticks": hearing.lag_ticks, "send_failed": self._send_failed,
-            "link": link_row(status),
-        }
-        self._pub_tick.put(tick_payload(self.robot_id, row))
         self.ticks += 1
 
-    def _publish(self, k: int, t: float, now_ns: int, done: TickOutput) -> None:
-        """This robot's broadcast of tick k, as the tick made it (ν = 0 while held)."""
-        b, i = done.broadcast, self.i
-        self._pub_bc.put(BroadcastMsg(self.robot_id, k, t, time.time_ns(), tuple(map(float, b.z[i])),
-                                      tuple(map(float, b.nu[i])), float(b.theta[i]), float(b.w[i]),
-                                      bool(done.stopped[0])).encode(), now_ns)
+    def _publish(self, k: int, t: float, frame: int, done: TickOutput, seen: tuple, work_ns: int) -> None:
+        """This robot's one message of tick k: its broadcast as the tick made it (ν = 0 while
+        held), then its row. send_failed: this tick's send failed (a dry run's commands to
+        the world go after the message: there, the previous tick's)."""
+        pose, z, fresh, age, lateness, status, hearing = seen
+        b, i, law = done.broadcast, self.i, done.law
+        flags = ((STOPPED if done.stopped[0] else 0) | (POSE_VALID if fresh else 0)
+                 | (SATURATED if done.saturated[0] else 0) | (SEND_FAILED if self._send_failed else 0)
+                 | (LINK_CONNECTED if status.connected else 0) | (LINK_LOST if status.lost else 0)
+                 | (MOTORS_ENABLED if status.motors_enabled else 0))
+        ref = law.reference
+        row = (*pose[i], *z[i], *law.target[i], *law.nominal[i], *law.repulsive[i], *done.u[0], done.v[0], done.w[0],
+               age, lateness, (time.perf_counter_ns() - work_ns) * 1e-9, *ref.p, *ref.v,
+               status.link_age_s if math.isfinite(status.link_age_s) else math.nan,
+               math.nan if status.battery_v is None else status.battery_v)
+        heard = [(self._to_file[rid], age_s, hearing.lag_ticks[rid]) for rid, age_s in hearing.age_s.items()]
+        self._pub.put(agent_payload(self.wire_index, k, frame, time.time_ns(), t, flags,
+                                    (*b.z[i], *b.nu[i], b.theta[i], b.w[i]), row, heard,
+                                    ",".join(self._holds(done.decision.holds)), status.detail),
+                      self.clock.now_ns())
 
     def _send(self, k: int, decision: Decision, command: tuple[float, float]) -> bool:
         """Command the robot (an e-stop first if the gate says so); whether the link failed."""

@@ -1,6 +1,6 @@
 """Reassembles a distributed run into the central loop's ticks, for any sink (the recorder).
 
-Every agent publishes its row of tick k on ``<prefix>/agent/<id>/tick``. A tick is handed
+Every agent publishes its row of tick k in its message on ``<prefix>/agent/<id>``. A tick is handed
 to the sinks once every robot's row has arrived, or once a row ``LATE_TICKS`` ticks newer
 has. A row that never came is recorded as missing: its command unknown (NaN), its agent
 ``{"missing": true}``, and its pose the world's of that very tick in a dry run, unknown
@@ -22,7 +22,7 @@ import time
 import numpy as np
 import structlog
 
-from fleetctl.agents.wire import FrameMsg, Keys, loads, num
+from fleetctl.agents.wire import FrameMsg, Keys, decode_row, loads, num
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
@@ -76,7 +76,7 @@ class Collector:
     def open(self) -> None:
         s, k = self.session, self.keys
         self._subs = [
-            s.declare_subscriber(k.all_ticks, self._on_tick),
+            s.declare_subscriber(k.all_agents, self._on_tick),
             s.declare_subscriber(k.events, self._on_event),
             s.declare_subscriber(k.poses, self._on_frame),
             s.declare_subscriber(k.start, self._on_start),
@@ -99,7 +99,7 @@ class Collector:
     def _on_frame(self, sample) -> None:
         if not self.truth:
             return
-        msg = FrameMsg.decode(sample.payload.to_bytes())
+        msg = FrameMsg.decode(sample.payload.to_bytes(), len(self.ids))
         if msg is not None and msg.frame >= 0:
             with self._lock:  # the world's poses of tick msg.frame, until that tick is recorded
                 if msg.frame > self._emitted:
@@ -108,8 +108,8 @@ class Collector:
                     del self._truth[min(self._truth)]
 
     def _on_tick(self, sample) -> None:
-        row = loads(sample.payload.to_bytes())
-        if row is None or row.get("id") not in self.index or not isinstance(row.get("tick"), int):
+        row = decode_row(sample.payload.to_bytes(), self.ids)
+        if row is None or row["tick"] < 0:  # tick −1: an announcement before the start
             return
         self._row_rx = time.monotonic()
         self._items.put(("row", row))
@@ -204,10 +204,9 @@ class Collector:
                 c.missing(j, rid)
         seen_front = c.front.copy()
         if truth is not None:  # where the robots were, not where their agents saw them
+            c.pose[:] = truth.pose
+            c.front[:] = front_point(truth.pose[:, 0], truth.pose[:, 1], truth.pose[:, 2], self.l)
             for j, rid in enumerate(self.ids):
-                x, y, th, _ = truth.poses.get(rid, (math.nan,) * 3 + (False,))
-                c.pose[j] = (x, y, th)
-                c.front[j] = front_point(x, y, th, self.l[j])
                 if rid in rows:
                     c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j])))
         elif self.truth:  # the world's frame of this tick never came: only a row that saw it knows

@@ -1,7 +1,7 @@
 """``fleetctl watch``: a live terminal view of a run, central or distributed.
 
-It listens to ``<prefix>/state`` (a central run's FleetState), ``<prefix>/agent/*/tick``
-(each agent's row) and ``<prefix>/events``, keeps the newest view of every robot and
+It listens to ``<prefix>/state`` (a central run's FleetState), ``<prefix>/agent/*``
+(each agent's message, binary: its row of the tick) and ``<prefix>/events``, keeps the newest view of every robot and
 renders it with rich: pose, front point, command, pose age, held / stopped / lost and
 why, and the loop's lateness. :func:`render` is a pure function of a :class:`View`.
 """
@@ -18,7 +18,7 @@ from rich.console import Group
 from rich.table import Table
 from rich.text import Text
 
-from fleetctl.agents.wire import Keys, loads
+from fleetctl.agents.wire import Keys, decode_row, loads
 from fleetctl.config import Fleet
 from fleetctl.reasons import Hold
 from fleetctl.sinks.telemetry import fleet_prefix
@@ -80,7 +80,7 @@ def update_from_state(view: View, state: dict, now_s: float) -> None:
 
 
 def update_from_row(view: View, row: dict, now_s: float) -> None:
-    """A distributed run's agent row (``<prefix>/agent/<id>/tick``)."""
+    """A distributed run's agent row (``<prefix>/agent/<id>``, decoded)."""
     view.source = "agents"
     rv = view.robots.get(row.get("id"))
     if rv is None:
@@ -141,13 +141,14 @@ class Watcher:
 
     def __init__(self, fleet: Fleet, session):
         self.keys = Keys(fleet_prefix(fleet.telemetry, fleet.name))
-        self.view = View(fleet.name, {r.id: RobotView(r.id) for r in fleet.robots})
+        self.ids = tuple(r.id for r in fleet.robots)
+        self.view = View(fleet.name, {rid: RobotView(rid) for rid in self.ids})
         self.session = session
         self.lock = threading.Lock()
 
     def open(self) -> None:
         s, k = self.session, self.keys
-        self._subs = [s.declare_subscriber(k.state, self._state), s.declare_subscriber(k.all_ticks, self._row),
+        self._subs = [s.declare_subscriber(k.state, self._state), s.declare_subscriber(k.all_agents, self._row),
                       s.declare_subscriber(k.events, self._event)]
 
     def close(self) -> None:
@@ -161,7 +162,7 @@ class Watcher:
                 update_from_state(self.view, o, time.monotonic())
 
     def _row(self, sample) -> None:
-        o = loads(sample.payload.to_bytes())
+        o = decode_row(sample.payload.to_bytes(), self.ids)
         if o is not None:
             with self.lock:
                 update_from_row(self.view, o, time.monotonic())

@@ -1,6 +1,11 @@
 """Key expressions and payloads of a distributed run (docs/distributed.md).
 
-Every payload is one JSON object, UTF-8. Times: ``stamp_ns`` is the sender's wall clock
+What goes out every tick is binary, a fixed little-endian layout that starts with a
+version byte (:data:`VERSION`): the pose frame, each agent's one message (its broadcast
+and its row of the tick) and a command to the world; the layouts are documented byte by
+byte in docs/distributed.md. The rare messages (start, events, stop, resume) are one JSON
+object each, UTF-8. Robots are named on the binary wire by their index in the fleet file,
+which every process reads. Times: ``stamp_ns`` is the sender's wall clock
 (``time.time_ns()``), used only to measure delays (exact on one machine; across machines
 as good as their clock sync); freshness is judged on the receiver's monotonic clock from
 the moment a message arrived plus the age the sender declared, so it needs no clock sync.
@@ -10,9 +15,11 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
+
+import numpy as np
 
 
 class Keys:
@@ -25,17 +32,14 @@ class Keys:
         self.events = f"{prefix}/events"
         self.state = f"{prefix}/state"
         self.poses = f"{prefix}/poses"
-        self.all_broadcasts = f"{prefix}/agent/*/broadcast"
-        self.all_ticks = f"{prefix}/agent/*/tick"
+        self.all_agents = f"{prefix}/agent/*"
         self.all_cmd_vel = f"{prefix}/cmd_vel/*"
         self.alive = f"{prefix}/alive/**"
         self.alive_agents = f"{prefix}/alive/agent/*"
 
-    def broadcast(self, robot: str) -> str:
-        return f"{self.prefix}/agent/{robot}/broadcast"
-
-    def tick(self, robot: str) -> str:
-        return f"{self.prefix}/agent/{robot}/tick"
+    def agent(self, robot: str) -> str:
+        """An agent's one message a tick: its broadcast and its row (:func:`agent_payload`)."""
+        return f"{self.prefix}/agent/{robot}"
 
     def cmd_vel(self, robot: str) -> str:
         return f"{self.prefix}/cmd_vel/{robot}"
@@ -44,7 +48,7 @@ class Keys:
         return f"{self.prefix}/alive/{role}/{name}"
 
     def robot_of(self, key: str) -> str:
-        """The robot id in ``…/cmd_vel/<id>`` or ``…/agent/<id>/<what>``."""
+        """The robot id in ``…/cmd_vel/<id>`` or ``…/agent/<id>``."""
         return str(key)[len(self.prefix) + 1:].split("/")[1]
 
 
@@ -75,39 +79,58 @@ def loads(data: bytes) -> dict | None:
     return obj if isinstance(obj, dict) else None
 
 
-@dataclass(frozen=True)
-class FrameMsg:
+#: The binary layouts' version: the first byte of every binary payload.
+VERSION = 1
+
+_FRAME_HEAD = struct.Struct("<BqdqH")  # version, frame, age_s, stamp_ns, robots
+_CMD = struct.Struct("<Bddqq")  # version, v, w, tick, stamp_ns
+#: An agent's message: the broadcast (what its listeners decode), then its row of the tick.
+_BROADCAST = struct.Struct("<BBHqqqd6d")  # version, flags, robot, tick, frame, stamp_ns, t; z, nu, theta, w
+_ROW = struct.Struct("<24d")  # pose, front, target, nominal, repulsive, u, v, w, ages, ref, link
+_HEARD = struct.Struct("<Hdi")  # neighbour, age_s, lag_ticks
+_AGENT_FIXED = _BROADCAST.size + _ROW.size
+
+#: The flags byte of an agent's message, bit by bit.
+STOPPED, POSE_VALID, SATURATED, SEND_FAILED, LINK_CONNECTED, LINK_LOST, MOTORS_ENABLED = (1 << b for b in range(7))
+
+
+class FrameMsg(NamedTuple):
     """``<prefix>/poses``: one pose frame of the whole fleet, published once per frame.
 
     frame: the grid tick in a dry run (−1 before the start), the source's frame number in
     the lab; age_s: age of the capture when published, s; stamp_ns: publish time (sender's
-    wall ns); poses: {robot id: (x, y, theta, valid)}, wheel-axis pose, m and rad, control
-    frame. Every agent takes its own pose, its neighbours' positions and what it senses
-    within d + w from it, as it would from the mocap itself.
+    wall ns); pose: n×3 (x, y, theta), wheel-axis pose, m and rad, control frame, robots in
+    fleet-file order; valid: n flags (tracked). Every agent takes its own pose, its
+    neighbours' positions and what it senses within d + w from it, as it would from the
+    mocap itself.
     """
 
     frame: int
     age_s: float
     stamp_ns: int
-    poses: dict[str, tuple[float, float, float, bool]]
+    pose: np.ndarray
+    valid: np.ndarray
 
     def encode(self) -> bytes:
-        return dumps({"frame": self.frame, "age_s": self.age_s, "stamp_ns": self.stamp_ns,
-                      "poses": {k: [jnum(x), jnum(y), jnum(th), bool(ok)] for k, (x, y, th, ok) in self.poses.items()}})
+        n = len(self.valid)
+        return (_FRAME_HEAD.pack(VERSION, self.frame, self.age_s, self.stamp_ns, n)
+                + np.ascontiguousarray(self.pose, dtype="<f8").tobytes() + np.asarray(self.valid, np.uint8).tobytes())
 
     @classmethod
-    def decode(cls, data: bytes) -> FrameMsg | None:
-        o = loads(data)
-        try:
-            poses = {str(k): (num(v[0]), num(v[1]), num(v[2]), bool(v[3])) for k, v in o["poses"].items()}
-            return cls(int(o["frame"]), float(o["age_s"]), int(o["stamp_ns"]), poses)
-        except (TypeError, KeyError, ValueError, IndexError, AttributeError):
+    def decode(cls, data: bytes, n: int) -> FrameMsg | None:
+        """A frame of a fleet of ``n`` robots, or None (another version, size or fleet)."""
+        if len(data) != _FRAME_HEAD.size + 25 * n or data[0] != VERSION:
             return None
+        _, frame, age_s, stamp_ns, count = _FRAME_HEAD.unpack_from(data)
+        if count != n:
+            return None
+        pose = np.frombuffer(data, "<f8", 3 * n, _FRAME_HEAD.size).reshape(n, 3)
+        valid = np.frombuffer(data, np.uint8, n, _FRAME_HEAD.size + 24 * n) != 0
+        return cls(frame, age_s, stamp_ns, pose, valid)
 
 
-@dataclass(frozen=True)
-class BroadcastMsg:
-    """``<prefix>/agent/<id>/broadcast``: what one agent publishes every tick.
+class BroadcastMsg(NamedTuple):
+    """The head of an agent's message: what its listeners need each tick.
 
     z: front point, m; nu: the velocity it feeds forward (ν, or u with measured
     feed-forward; 0 while held), m/s; theta: heading, rad; w: commanded turn rate, rad/s;
@@ -125,29 +148,86 @@ class BroadcastMsg:
     w: float
     held: bool
 
-    def encode(self) -> bytes:
-        return dumps({"id": self.robot, "tick": self.tick, "t": self.t, "stamp_ns": self.stamp_ns,
-                      "z": jvec(self.z), "nu": jvec(self.nu), "theta": jnum(self.theta), "w": jnum(self.w),
-                      "held": self.held})
-
     @classmethod
-    def decode(cls, data: bytes) -> BroadcastMsg | None:
-        o = loads(data)
-        try:
-            return cls(str(o["id"]), int(o["tick"]), float(o["t"]), int(o["stamp_ns"]),
-                       (num(o["z"][0]), num(o["z"][1])), (num(o["nu"][0]), num(o["nu"][1])),
-                       num(o["theta"]), num(o["w"]), bool(o["held"]))
-        except (TypeError, KeyError, ValueError, IndexError, AttributeError):
+    def decode(cls, data: bytes, ids: Sequence[str]) -> BroadcastMsg | None:
+        """The broadcast of an agent's message (the row after it is not read), or None."""
+        if len(data) < _AGENT_FIXED or data[0] != VERSION:
             return None
+        _, flags, j, tick, _, stamp_ns, t, zx, zy, nx, ny, theta, w = _BROADCAST.unpack_from(data)
+        if j >= len(ids):
+            return None
+        return cls(ids[j], tick, t, stamp_ns, (zx, zy), (nx, ny), theta, w, bool(flags & STOPPED))
+
+
+def agent_payload(robot: int, tick: int, frame: int, stamp_ns: int, t: float, flags: int, broadcast: Sequence[float],
+                  row: Sequence[float], heard: Sequence[tuple[int, float, int]], holds: str, detail: str) -> bytes:
+    """``<prefix>/agent/<id>``: an agent's one message of tick ``tick`` (docs/distributed.md).
+
+    robot: its index in the fleet file; broadcast: z, nu, theta, w (6 numbers); row: the 24
+    numbers of the row in their documented order (NaN: unknown); heard: (neighbour's index,
+    age s, lag ticks); holds: comma-separated hold names; detail: the link's."""
+    out = [_BROADCAST.pack(VERSION, flags, robot, tick, frame, stamp_ns, t, *broadcast), _ROW.pack(*row),
+           bytes((len(heard),))]
+    out += [_HEARD.pack(*h) for h in heard]
+    return b"".join((*out, _short_text(holds), _short_text(detail)))
+
+
+def _short_text(text: str) -> bytes:
+    """One length byte, then at most 255 bytes of UTF-8 (cut at a character's start)."""
+    raw = text.encode()
+    if len(raw) > 255:
+        raw = raw[:255].decode(errors="ignore").encode()
+    return bytes((len(raw),)) + raw
+
+
+def decode_row(data: bytes, ids: Sequence[str]) -> dict | None:
+    """An agent's message as its row of the tick (the recorder's and the watch's view), or None."""
+    try:
+        head = _BROADCAST.unpack_from(data)
+        r = _ROW.unpack_from(data, _BROADCAST.size)
+        if head[0] != VERSION or head[2] >= len(ids):
+            return None
+        flags, at = head[1], _AGENT_FIXED + 1
+        heard = [_HEARD.unpack_from(data, at + _HEARD.size * m) for m in range(data[_AGENT_FIXED])]
+        at += _HEARD.size * len(heard)
+        holds, at = _read_text(data, at)
+        detail, at = _read_text(data, at)
+        if at != len(data) or any(h[0] >= len(ids) for h in heard):
+            return None
+    except (struct.error, IndexError, UnicodeDecodeError):
+        return None
+    return {
+        "id": ids[head[2]], "tick": head[3], "frame": head[4], "stamp_ns": head[5], "t": head[6],
+        "broadcast": {"z": list(head[7:9]), "nu": list(head[9:11]), "theta": head[11], "w": head[12]},
+        "pose": list(r[0:3]), "front": list(r[3:5]), "target": list(r[5:7]), "nominal": list(r[7:9]),
+        "repulsive": list(r[9:11]), "u": list(r[11:13]), "v": r[13], "w": r[14], "pose_age_s": r[15],
+        "lateness_s": r[16], "compute_s": r[17], "ref": list(r[18:22]),
+        "pose_valid": bool(flags & POSE_VALID), "saturated": bool(flags & SATURATED),
+        "stopped": bool(flags & STOPPED), "send_failed": bool(flags & SEND_FAILED),
+        "holds": holds.split(",") if holds else [],
+        "heard_age_s": {ids[j]: age for j, age, _ in heard}, "heard_lag_ticks": {ids[j]: lag for j, _, lag in heard},
+        "link": {"connected": bool(flags & LINK_CONNECTED), "lost": bool(flags & LINK_LOST),
+                 "motors_enabled": bool(flags & MOTORS_ENABLED), "link_age_s": _or_none(r[22]),
+                 "battery_v": _or_none(r[23]), "detail": detail},
+    }
+
+
+def _read_text(data: bytes, at: int) -> tuple[str, int]:
+    size = data[at]
+    return data[at + 1:at + 1 + size].decode(), at + 1 + size
+
+
+def _or_none(x: float) -> float | None:
+    return x if math.isfinite(x) else None
 
 
 def cmd_vel(v: float, w: float, tick: int, stamp_ns: int) -> bytes:
     """``<prefix>/cmd_vel/<id>``: a robot's command, m/s and rad/s (the world's loopback link)."""
-    return dumps({"v": float(v), "w": float(w), "tick": tick, "stamp_ns": stamp_ns})
+    return _CMD.pack(VERSION, v, w, tick, stamp_ns)
 
 
-def tick_payload(robot: str, row: Mapping[str, Any]) -> bytes:
-    """``<prefix>/agent/<id>/tick``: one agent's row of the tick (for the recorder and the
-    watch). Its numbers are plain floats; an unknown one is written ``NaN`` (as Python's
-    json and JSON5 read it), which keeps the agent's tick cheap."""
-    return json.dumps({"id": robot, **row}, separators=(",", ":")).encode()
+def decode_cmd_vel(data: bytes) -> tuple[float, float, int, int] | None:
+    """(v, w, tick, stamp_ns) of a command, or None."""
+    if len(data) != _CMD.size or data[0] != VERSION:
+        return None
+    return _CMD.unpack(data)[1:]

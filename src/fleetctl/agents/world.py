@@ -31,7 +31,9 @@ import zenoh
 
 from fleetctl.agents.links import event_payload, wall_to_mono_ns
 from fleetctl.agents.net import publisher
-from fleetctl.agents.wire import FrameMsg, Keys, loads
+import numpy as np
+
+from fleetctl.agents.wire import FrameMsg, Keys, decode_cmd_vel, loads
 from fleetctl.config import Fleet
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.adapters import open_adapters
@@ -48,10 +50,12 @@ POSE_LEAD_S = 0.003
 COMMAND_TIMEOUT_TICKS = 3
 #: A robot's stops are logged at most this often (each is an event in the record), ns.
 LOG_EVERY_NS = 1_000_000_000
+#: The pose of a body the frame does not have.
+_UNKNOWN = (math.nan, math.nan, math.nan)
 
 
 class PosePublisher:
-    """Publishes a frame as one ``<prefix>/poses`` message, robots by id."""
+    """Publishes a frame as one ``<prefix>/poses`` message, robots in fleet-file order."""
 
     def __init__(self, fleet: Fleet, session, keys: Keys, lossless: bool = False):
         self.ids = [r.id for r in fleet.robots]
@@ -61,12 +65,11 @@ class PosePublisher:
 
     def publish(self, frame: PoseFrame, now_ns: int, number: int | None = None) -> None:
         """``number``: the frame's number on the wire (default: the source's)."""
-        poses = {}
-        for rid, body in zip(self.ids, self.bodies):
-            b = frame.bodies.get(body)
-            poses[rid] = (math.nan, math.nan, math.nan, False) if b is None else (b.x, b.y, b.theta, b.valid)
+        got = [frame.bodies.get(body) for body in self.bodies]
+        pose = np.array([_UNKNOWN if b is None else (b.x, b.y, b.theta) for b in got], dtype=float)
+        valid = np.array([b is not None and b.valid for b in got], dtype=bool)
         number = frame.frame_number if number is None else number
-        self._pub.put(FrameMsg(number, (now_ns - frame.capture_ns) * 1e-9, time.time_ns(), poses).encode())
+        self._pub.put(FrameMsg(number, (now_ns - frame.capture_ns) * 1e-9, time.time_ns(), pose, valid).encode())
         self.published += 1
 
     def close(self) -> None:
@@ -137,13 +140,10 @@ class World:
     # Zenoh's threads.
     def _on_cmd(self, sample) -> None:
         rid = self.keys.robot_of(sample.key_expr)
-        o = loads(sample.payload.to_bytes())
-        if rid not in self.links or o is None:
+        got = decode_cmd_vel(sample.payload.to_bytes())
+        if rid not in self.links or got is None:
             return
-        try:
-            v, w, tick = float(o["v"]), float(o["w"]), int(o.get("tick", -1))
-        except (KeyError, TypeError, ValueError):
-            return
+        v, w, tick, _ = got
         if not (math.isfinite(v) and math.isfinite(w)):
             v = w = 0.0
         with self._cv:
