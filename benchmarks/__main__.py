@@ -310,9 +310,40 @@ def bench_latency(quick: bool) -> None:
         row("latency", f"  transit+decode+tick+write {q}", result["own_" + q], None, "ms")
 
 
+# ------------------------------------------------------------------ agents
+
+
+def bench_agents(quick: bool) -> None:
+    import os
+
+    from benchmarks.bench_agents import fleet_cost
+
+    got = fleet_cost(8, quick)
+    n, a, central = got["size"], got["agents"], got["central"]["cpu_ms_per_tick"]
+    cpu = a["cpu_ms_per_tick"]
+    per_agent = {k: v for k, v in cpu.items() if k.startswith("agent/")}
+    worst, mean = max(per_agent.values()), sum(per_agent.values()) / len(per_agent)
+    row("agents", f"N = {n} agent CPU/tick, worst", worst, central, "ms", "≤ ½ central", worst <= central / 2,
+        "central run, whole fleet", note=max(per_agent, key=per_agent.get))
+    row("agents", f"N = {n} agent CPU/tick, mean", mean, central, "ms", base_name="central run, whole fleet")
+    for role in ("world", "recorder", "router"):
+        row("agents", f"N = {n} {role} CPU/tick", cpu[role], central, "ms", base_name="central run, whole fleet")
+    puts = sum(a["messages_per_tick"].values())
+    row("agents", f"N = {n} messages/tick", puts, None, "msgs", f"≤ 2N + 1 = {2 * n + 1}", puts <= 2 * n + 1,
+        note=", ".join(f"{k} {v:.2f}" for k, v in a["messages_per_tick"].items()))
+    row("agents", f"N = {n} CPU per message", sum(cpu.values()) / puts if puts else math.nan, None, "ms",
+        note=f"{a['bytes_per_tick'] / puts if puts else math.nan:.0f} bytes each")
+    cores = os.cpu_count() or 1
+    row("agents", f"N = {n} total cores", a["cores"], got["central"]["cores"], "cores", f"≤ ⅔ of {cores} cores",
+        a["cores"] <= 2 * cores / 3, "central run")
+    row("agents", f"N = {n} ticks skipped", a["skipped"], None, "ticks", "0 (holds 100 Hz)", a["skipped"] == 0,
+        note=f"of {a['agent_ticks']}; lateness p99 {a['lateness_ms_p99']:.2f} ms")
+
+
 # ------------------------------------------------------------------ the table
 
-SECTIONS = {"tick": bench_tick, "pacing": bench_pacing, "natnet": bench_natnet, "latency": bench_latency}
+SECTIONS = {"tick": bench_tick, "pacing": bench_pacing, "natnet": bench_natnet, "latency": bench_latency,
+            "agents": bench_agents}
 
 
 def _fmt(x) -> str:

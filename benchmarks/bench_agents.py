@@ -1,13 +1,24 @@
-"""Agents on loopback: agent-to-agent delay, and how many agents at 100 Hz this machine holds.
+"""Agents on loopback: agent-to-agent delay, how many agents at 100 Hz this machine holds,
+and what each process of a distributed run costs.
 
     .venv/bin/python -m benchmarks.bench_agents                # sim8, then 2..12 agents
     .venv/bin/python -m benchmarks.bench_agents --sizes 4 8 --duration 10
+    .venv/bin/python -m benchmarks --only agents               # the cost (:func:`fleet_cost`)
 
 Each size runs ``run --dry-run --agents`` (world, agents, recorder as processes around one
 Zenoh router). Delay: a neighbour's broadcast from its publication to its arrival (both
 stamped on this host's wall clock), as every agent measured it. An agent "holds" 100 Hz
 when it skipped no tick and its lateness stayed below a period at the 99th percentile.
 Larger fleets than sim8 add followers listening to the three secondary leaders.
+
+Cost: ``run --dry-run --agents --realtime`` as a child process; every process's CPU (user +
+system, all threads, from /proc, the recorder's writer process included) over a window
+that starts a second after the start message and ends before the last tick, so start-up
+and the end cancel; per tick of the grid (window × rate). The launcher's share is the Zenoh
+router. Then, over another window, the messages put per tick, counted by a subscriber to
+every key (a window of its own: its deliveries would weigh on the router's CPU). Beside
+it, the central ``run --dry-run --realtime`` on the same fleet: its process CPU (loop,
+recorder and writer) per tick, a long run less a short one.
 """
 
 from __future__ import annotations
@@ -158,18 +169,30 @@ def _children(launcher: subprocess.Popen, size: int, give_up_s: float = 60.0) ->
 
 
 class _Counter:
-    """Messages and bytes per key (robot ids folded into ``*``), counted while subscribed."""
+    """Messages and bytes per key (robot ids folded into ``*``) while subscribed, and the
+    span of grid ticks the agents' messages covered (delivery may lag on a busy host)."""
 
     def __init__(self, prefix: str, ids):
         self.prefix, self.ids = prefix, set(ids)
         self.messages: dict[str, int] = {}
         self.bytes = 0
+        self.ticks: set[int] = set()
 
     def __call__(self, sample) -> None:
         parts = str(sample.key_expr)[len(self.prefix) + 1:].split("/")
         key = "/".join("*" if p in self.ids else p for p in parts)
+        data = sample.payload.to_bytes()
         self.messages[key] = self.messages.get(key, 0) + 1
-        self.bytes += len(sample.payload.to_bytes())
+        self.bytes += len(data)
+        if key == "agent/*" and len(data) >= _TICK_AT + 8:
+            self.ticks.add(int.from_bytes(data[_TICK_AT:_TICK_AT + 8], "little", signed=True))
+
+    def span(self) -> int:
+        return max(self.ticks) - min(self.ticks) + 1 if self.ticks else 0
+
+
+#: Where an agent's message holds its tick (docs/distributed.md): after version, flags, robot.
+_TICK_AT = 4
 
 
 def agents_cpu(size: int, warm_s: float, window_s: float, count_s: float, folder: Path) -> dict:
@@ -210,8 +233,8 @@ def agents_cpu(size: int, warm_s: float, window_s: float, count_s: float, folder
     ticks = window_s * rate
     cpu_ms = {role: (after[role] - before[role]) / ticks * 1e3 for role in after}
     return {"cpu_ms_per_tick": cpu_ms, "cores": sum(after[r] - before[r] for r in after) / window_s,
-            "messages_per_tick": {k: v / (count_s * rate) for k, v in sorted(counter.messages.items())},
-            "bytes_per_tick": counter.bytes / (count_s * rate), **_held(out)}
+            "messages_per_tick": {k: v / max(1, counter.span()) for k, v in sorted(counter.messages.items())},
+            "bytes_per_tick": counter.bytes / max(1, counter.span()), **_held(out)}
 
 
 def _wait_start(session, prefix: str, give_up_s: float = 120.0) -> float:
@@ -267,6 +290,16 @@ def limited_fleet(size: int, folder: Path):
     path = folder / f"bench{size}-limited.yaml"
     path.write_text(yaml.safe_dump(data))
     return path, parse_fleet(path.read_text(), str(path))[0]
+
+
+def fleet_cost(size: int = 8, quick: bool = False) -> dict:
+    """The distributed run's cost beside the central run's at the same N (the ``agents``
+    section of ``python -m benchmarks``)."""
+    window = 3.0 if quick else 8.0
+    with tempfile.TemporaryDirectory() as tmp:
+        agents = agents_cpu(size, 1.0, window, 1.0 if quick else 2.0, Path(tmp))
+        central = central_cpu(size, 2.0, 2.0 + window, Path(tmp))
+    return {"size": size, "agents": agents, "central": central}
 
 
 def main() -> None:

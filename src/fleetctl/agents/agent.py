@@ -124,6 +124,7 @@ class Agent:
         self.commands = CommandPort(self.ids, self.request_stop, drives=(robot_id,))
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
+        self._row = np.empty(24)  # the row's numbers on the wire, refilled every tick
         self._send_failed = False  # the last send raised: the gate holds the robot (link_lost)
         # one message a tick, its broadcast and its row: lossless, for it is the record
         self._pub = FaultyPublisher(publisher(session, self.keys.agent(robot_id), lossless=True), faults, self.period_ns)
@@ -354,14 +355,16 @@ class Agent:
                  | (SATURATED if done.saturated[0] else 0) | (SEND_FAILED if self._send_failed else 0)
                  | (LINK_CONNECTED if status.connected else 0) | (LINK_LOST if status.lost else 0)
                  | (MOTORS_ENABLED if status.motors_enabled else 0))
-        ref = law.reference
-        row = (*pose[i], *z[i], *law.target[i], *law.nominal[i], *law.repulsive[i], *done.u[0], done.v[0], done.w[0],
-               age, lateness, (time.perf_counter_ns() - work_ns) * 1e-9, *ref.p, *ref.v,
-               status.link_age_s if math.isfinite(status.link_age_s) else math.nan,
-               math.nan if status.battery_v is None else status.battery_v)
+        row, ref = self._row, law.reference
+        row[0:3], row[3:5], row[5:7], row[7:9] = pose[i], z[i], law.target[i], law.nominal[i]
+        row[9:11], row[11:13], row[13], row[14] = law.repulsive[i], done.u[0], done.v[0], done.w[0]
+        row[15], row[16], row[17] = age, lateness, (time.perf_counter_ns() - work_ns) * 1e-9
+        row[18:20], row[20:22] = ref.p, ref.v
+        row[22] = status.link_age_s if math.isfinite(status.link_age_s) else math.nan
+        row[23] = math.nan if status.battery_v is None else status.battery_v
         heard = [(self._to_file[rid], age_s, hearing.lag_ticks[rid]) for rid, age_s in hearing.age_s.items()]
         self._pub.put(agent_payload(self.wire_index, k, frame, time.time_ns(), t, flags,
-                                    (*b.z[i], *b.nu[i], b.theta[i], b.w[i]), row, heard,
+                                    (*b.z[i].tolist(), *b.nu[i].tolist(), float(b.theta[i]), float(b.w[i])), row, heard,
                                     ",".join(self._holds(done.decision.holds)), status.detail),
                       self.clock.now_ns())
 

@@ -166,8 +166,10 @@ def agent_payload(robot: int, tick: int, frame: int, stamp_ns: int, t: float, fl
     robot: its index in the fleet file; broadcast: z, nu, theta, w (6 numbers); row: the 24
     numbers of the row in their documented order (NaN: unknown); heard: (neighbour's index,
     age s, lag ticks); holds: comma-separated hold names; detail: the link's."""
-    out = [_BROADCAST.pack(VERSION, flags, robot, tick, frame, stamp_ns, t, *broadcast), _ROW.pack(*row),
-           bytes((len(heard),))]
+    numbers = row.astype("<f8").tobytes() if isinstance(row, np.ndarray) else _ROW.pack(*row)
+    if len(numbers) != _ROW.size:
+        raise ValueError(f"a row has {_ROW.size // 8} numbers, not {len(numbers) // 8}")
+    out = [_BROADCAST.pack(VERSION, flags, robot, tick, frame, stamp_ns, t, *broadcast), numbers, bytes((len(heard),))]
     out += [_HEARD.pack(*h) for h in heard]
     return b"".join((*out, _short_text(holds), _short_text(detail)))
 
