@@ -4,7 +4,7 @@ Each tick k:
 
     own pose, neighbours' positions, front points within d + w  (one pose frame) ─┐
     neighbours' broadcasts (graph only): fed-forward velocity ν, turn rate w ─────┼─▶ ContainmentLaw.step(rows=[i])
-        → (v, w) within limits → SafetyGate (own robot) → own link → broadcast + tick row
+        → (v, w) within limits → SafetyGate (own robot) → own link → one message: broadcast and row
 
 The agent knows nothing else about the fleet: the other rows of the law's input are NaN.
 What each tick hears is the central loop's rule (``agents/hearing.py``).

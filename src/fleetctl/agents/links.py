@@ -3,7 +3,6 @@ the world's link for a dry run, the faults a rehearsal injects, and the fleet's 
 
 from __future__ import annotations
 
-import math
 import random
 import time
 from collections import deque
@@ -139,8 +138,3 @@ def open_pose_source(fleet: Fleet, clock) -> object:
     cls = load_adapter(POSE_SOURCE_GROUP, fleet.pose_source.kind)
     return cls(validate_settings(cls, fleet.pose_source.settings), AdapterContext(fleet=fleet, clock=clock))
 
-
-def link_row(status: RobotStatus) -> dict:
-    return {"connected": status.connected, "lost": status.lost, "motors_enabled": status.motors_enabled,
-            "link_age_s": status.link_age_s if math.isfinite(status.link_age_s) else None,
-            "battery_v": status.battery_v, "detail": status.detail}

@@ -57,15 +57,6 @@ def num(x: Any) -> float:
     return math.nan if x is None else float(x)
 
 
-def jnum(x: float) -> float | None:
-    x = float(x)
-    return x if math.isfinite(x) else None
-
-
-def jvec(v: Sequence[float]) -> list[float | None]:
-    return [jnum(c) for c in v]
-
-
 def dumps(obj: Mapping) -> bytes:
     return json.dumps(obj, separators=(",", ":")).encode()
 
