@@ -57,7 +57,8 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, lockstep
     if lockstep and (broadcast_delay_ms or broadcast_loss):
         raise click.UsageError("broadcast delay and loss are faults of the wall clock: a lock-step agent has none")
     fleet, _ = load(fleet_path, limits)
-    sys.setswitchinterval(0.0005)  # Zenoh's threads share the GIL with the tick
+    # CPython's default GIL switch interval: the agent's other threads are Zenoh's callbacks,
+    # each a short binary decode, so forcing a switch every 0.5 ms would cost CPU, not lateness.
     clock = MonotonicClock()
     session = open_session(fleet.telemetry, connect)
     try:
