@@ -22,7 +22,7 @@ import time
 import numpy as np
 import structlog
 
-from fleetctl.agents.wire import FrameMsg, Keys, decode_row, loads, num
+from fleetctl.agents.wire import FrameMsg, Keys, decode_row, loads
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
@@ -38,11 +38,6 @@ log = structlog.get_logger(__name__)
 LATE_TICKS = 25
 #: The world's frames kept for ticks not yet recorded (a recorder this far behind drops the oldest).
 KEEP_FRAMES = 100_000
-
-
-def _vec(row: dict, key: str, size: int = 2) -> list[float]:
-    v = row.get(key)
-    return [num(c) for c in v] if isinstance(v, list) and len(v) == size else [math.nan] * size
 
 
 class Collector:
@@ -270,25 +265,21 @@ class _Columns:
         self.agents[rid] = {"missing": True}
 
     def take(self, j: int, rid: str, row: dict) -> None:
-        self.pose[j] = _vec(row, "pose", 3)
-        self.front[j], self.target[j] = _vec(row, "front"), _vec(row, "target")
-        self.nominal[j], self.repulsive[j], self.u[j] = _vec(row, "nominal"), _vec(row, "repulsive"), _vec(row, "u")
-        self.v[j], self.w[j] = num(row.get("v")), num(row.get("w"))
-        self.valid[j], self.saturated[j] = bool(row.get("pose_valid")), bool(row.get("saturated"))
-        self.stopped[j] = bool(row.get("stopped"))
-        self.age[j] = num(row.get("pose_age_s"))
+        """An agent's row as ``wire.decode_row`` gives it: every field there, numbers as floats."""
+        self.pose[j], self.front[j], self.target[j] = row["pose"], row["front"], row["target"]
+        self.nominal[j], self.repulsive[j], self.u[j] = row["nominal"], row["repulsive"], row["u"]
+        self.v[j], self.w[j], self.age[j] = row["v"], row["w"], row["pose_age_s"]
+        self.valid[j], self.saturated[j], self.stopped[j] = row["pose_valid"], row["saturated"], row["stopped"]
         if not math.isfinite(self.ref[0]):
-            self.ref = _vec(row, "ref", 4)
-        self.lateness = max(self.lateness, num(row.get("lateness_s")) or 0.0)
-        self.compute = max(self.compute, num(row.get("compute_s")) or 0.0)
-        link = row.get("link") or {}
-        age = num(link.get("link_age_s")) if link.get("link_age_s") is not None else math.inf
-        self.statuses[rid] = RobotStatus(connected=bool(link.get("connected")), lost=bool(link.get("lost")),
-                                         link_age_s=age, battery_v=link.get("battery_v"),
-                                         motors_enabled=bool(link.get("motors_enabled")),
-                                         detail=str(link.get("detail", "")))
-        if row.get("send_failed"):
+            self.ref = row["ref"]
+        self.lateness = max(self.lateness, row["lateness_s"])
+        self.compute = max(self.compute, row["compute_s"])
+        link = row["link"]
+        self.statuses[rid] = RobotStatus(connected=link["connected"], lost=link["lost"],
+                                         link_age_s=math.inf if link["link_age_s"] is None else link["link_age_s"],
+                                         battery_v=link["battery_v"], motors_enabled=link["motors_enabled"],
+                                         detail=link["detail"])
+        if row["send_failed"]:
             self.failed.append(rid)
-        self.agents[rid] = {"heard_age_s": row.get("heard_age_s", {}), "heard_lag_ticks": row.get("heard_lag_ticks", {}),
-                            "pose_age_s": row.get("pose_age_s"), "holds": row.get("holds", []),
-                            "lateness_s": row.get("lateness_s")}
+        self.agents[rid] = {"heard_age_s": row["heard_age_s"], "heard_lag_ticks": row["heard_lag_ticks"],
+                            "pose_age_s": row["pose_age_s"], "holds": row["holds"], "lateness_s": row["lateness_s"]}

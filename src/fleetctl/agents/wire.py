@@ -17,7 +17,7 @@ import json
 import math
 import struct
 from collections.abc import Mapping, Sequence
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 import numpy as np
 
@@ -50,11 +50,6 @@ class Keys:
     def robot_of(self, key: str) -> str:
         """The robot id in ``…/cmd_vel/<id>`` or ``…/agent/<id>``."""
         return str(key)[len(self.prefix) + 1:].split("/")[1]
-
-
-def num(x: Any) -> float:
-    """A JSON number (None for NaN) back to a float."""
-    return math.nan if x is None else float(x)
 
 
 def dumps(obj: Mapping) -> bytes:
