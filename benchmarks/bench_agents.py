@@ -298,7 +298,8 @@ def fleet_cost(size: int = 8, quick: bool = False) -> dict:
     window = 3.0 if quick else 8.0
     with tempfile.TemporaryDirectory() as tmp:
         agents = agents_cpu(size, 1.0, window, 1.0 if quick else 2.0, Path(tmp))
-        central = central_cpu(size, 2.0, 2.0 + window, Path(tmp))
+        # twice the window: a difference of two start-ups is noisier than one window
+        central = central_cpu(size, 2.0, 2.0 + 2 * window, Path(tmp))
     return {"size": size, "agents": agents, "central": central}
 
 
