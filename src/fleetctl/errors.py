@@ -8,6 +8,7 @@
     │   │   └── LinkTimeout    ... by not answering in time (also a TimeoutError)
     │   ├── PoseSourceError    a pose source failed
     │   └── ClosedError        an adapter was used after close()
+    ├── LawError               a control law failed at run time (carries the law's name)
     ├── RunAborted             a run stopped before its first tick (carries its Ending)
     └── PreflightRefused       the preflight predicts an unsafe run (carries its verdict)
 
@@ -44,6 +45,14 @@ class ConfigError(FleetError):
     def __init__(self, problems: list[ConfigProblem]):
         self.problems = problems
         super().__init__("\n".join(str(p) for p in problems))
+
+
+class LawError(FleetError):
+    """A control law failed at run time (a NaN, a wrong shape, an exception in its step)."""
+
+    def __init__(self, law: str, message: str):
+        super().__init__(f"law {law!r}: {message}")
+        self.law = law
 
 
 class AdapterError(FleetError):

@@ -1,4 +1,5 @@
-"""Adapters by name: the entry-point groups a pose source or a robot link registers in.
+"""Adapters and laws by name: the entry-point groups a pose source, a robot link or a
+control law registers in.
 
 Like python-can's interface table: an adapter is imported only when a fleet names it, an
 unknown name lists the known ones, and a failed import names the adapter and its cause.
@@ -13,6 +14,7 @@ from fleetctl.errors import AdapterError, AdapterNotFound
 
 POSE_SOURCE_GROUP = "fleetctl.pose_sources"
 ROBOT_LINK_GROUP = "fleetctl.robot_links"
+LAW_GROUP = "fleetctl.laws"
 
 
 def available(group: str) -> list[str]:
@@ -39,3 +41,26 @@ def validate_settings(adapter_cls: type, settings: Any) -> Any:
     if model is None or isinstance(settings, model):
         return settings
     return model.model_validate(settings or {})
+
+
+def load_law(name: str) -> type:
+    """The law class registered as ``name`` in ``fleetctl.laws``; imported only now."""
+    matches = [ep for ep in entry_points(group=LAW_GROUP) if ep.name == name]
+    if not matches:
+        known = ", ".join(available(LAW_GROUP)) or "none"
+        raise AdapterNotFound(f"no law {name!r} in {LAW_GROUP} (known: {known})")
+    ep = matches[0]
+    try:
+        return ep.load()
+    except Exception as exc:  # a law's import error must name the law
+        raise AdapterError(f"law {name!r} ({ep.value}) failed to import: {exc}") from exc
+
+
+def law_settings(law_cls: type, settings: Any) -> Any:
+    """A law's settings as its own ``Settings`` model; a law without one takes none."""
+    model = getattr(law_cls, "Settings", None)
+    if model is None:
+        if settings:
+            raise AdapterError(f"law {getattr(law_cls, 'name', law_cls.__name__)!r} takes no law.settings")
+        return None
+    return settings if isinstance(settings, model) else model.model_validate(settings or {})

@@ -45,7 +45,6 @@ from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import BroadcastMsg, FrameMsg, Keys, loads, tick_payload
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point
-from fleetctl.control.law import ContainmentLaw
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.clock import MonotonicClock
@@ -75,8 +74,8 @@ class Agent:
             raise ConfigError([("followers: exact couples every follower in one computation; "
                                 "an agent computes one robot (use followers: decentralized)")])
         self.fleet, self.session, self.lockstep = fleet, session, lockstep
-        self.law = ContainmentLaw(fleet.law_spec())
-        self.ids = tuple(self.law.graph.ids)
+        self.law = fleet.build_law()
+        self.ids = tuple(self.law.ids)
         if robot_id not in self.ids:
             raise ConfigError([f"robot {robot_id!r} is not in the fleet (robots: {', '.join(self.ids)})"])
         self.robot_id, self.i = robot_id, self.ids.index(robot_id)

@@ -56,9 +56,7 @@ class Collector:
         self.l = np.array([fleet.limit(r, "l") for r in fleet.robots])
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.fleet_text, self.dry_run = fleet_text, dry_run
-        graph = fleet.compiled_graph()
-        self._w, self._followers, self._leaders = graph.containment_matrix(), graph.followers, graph.leaders
-        self._trajectory = fleet.law_spec().trajectory
+        self._law, self._trajectory = fleet.build_law(), fleet.trajectory
         self._rows: dict[int, dict[str, dict]] = {}
         self.truth = dry_run  # frames come from `fleetctl world`, numbered by tick
         self._truth: dict[int, FrameMsg] = {}
@@ -214,10 +212,10 @@ class Collector:
             for j, rid in enumerate(self.ids):
                 if rows.get(rid, {}).get("frame") != k:
                     c.pose[j], c.front[j] = math.nan, math.nan
-        # A follower's agent knows only its neighbours' positions; its containment point
-        # W z_L (all leaders) is computed here, from the recorded leaders.
-        c.target[self._followers] = self._w @ c.front[self._leaders]
-        if not math.isfinite(c.ref[0]):  # no row: m(t) is the fleet's, whoever computes it
+        # An agent knows only its neighbours' positions; a target that needs the whole
+        # fleet (a follower's W z_L) is the law's, from the recorded front points.
+        c.target = self._law.complete_target(c.front, c.target)
+        if not math.isfinite(c.ref[0]) and self._trajectory is not None:  # no row: m(t) is the fleet's, whoever computes it
             ref = trajectory_point(self._trajectory, k * self.period_ns * 1e-9)
             c.ref = [*map(float, ref.p), *map(float, ref.v)]
         t_ns = (self.t0_mono or 0) + k * self.period_ns

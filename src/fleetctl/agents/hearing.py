@@ -33,7 +33,7 @@ class HearingRule:
     """Robot i's neighbours and the broadcasts each of its ticks hears from them."""
 
     def __init__(self, law: ContainmentLaw, i: int, period_ns: int, timeout_s: float, lockstep: bool):
-        self.ids, self.i, self.n = tuple(law.graph.ids), i, law.graph.n
+        self.ids, self.i, self.n = tuple(law.ids), i, len(law.ids)
         self.period_s, self.timeout_s, self.lockstep = period_ns * 1e-9, timeout_s, lockstep
         self.neighbours = listens_to(law, i)
         stage = stage_of(law, i)

@@ -14,7 +14,7 @@ import numpy as np
 from fleetctl.agents.net import publisher
 from fleetctl.agents.wire import Keys, cmd_vel, dumps
 from fleetctl.config import Fleet
-from fleetctl.control.law import ContainmentLaw
+from fleetctl.control.laws.base import Law
 from fleetctl.registry import (
     POSE_SOURCE_GROUP,
     ROBOT_LINK_GROUP,
@@ -76,19 +76,13 @@ def position_error_m(fleet: Fleet) -> float:
     return 0.5 * (d - (fleet.safety.hard_distance_m or 0.75 * d))
 
 
-def stage_of(law: ContainmentLaw, i: int) -> int:
-    g = law.graph
-    return 0 if i == g.main else 1 if i in set(g.secondary.tolist()) else 2
+def stage_of(law: Law, i: int) -> int:
+    return law.stage(i)
 
 
-def listens_to(law: ContainmentLaw, i: int) -> list[int]:
-    """Whose broadcasts robot i needs: its graph neighbours (and the main leader's heading
-    for a secondary leader)."""
-    g = law.graph
-    out = set(g.leader_src[g.leader_dst == i].tolist()) | set(g.follower_src[g.follower_dst == i].tolist())
-    if i in set(g.secondary.tolist()):
-        out.add(int(g.main))
-    return sorted(out)
+def listens_to(law: Law, i: int) -> list[int]:
+    """Whose broadcasts robot i needs: the law's (its graph neighbours)."""
+    return law.listens_to(i)
 
 
 class WorldLink(RobotLinkBase):

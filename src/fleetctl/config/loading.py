@@ -22,12 +22,14 @@ from fleetctl.config.models import (
     Line,
     PiecewiseLinearScale,
 )
-from fleetctl.control.graph import graph_problems
+from fleetctl.control.graph import Role, graph_problems
 from fleetctl.errors import AdapterError, ConfigError, ConfigProblem
 from fleetctl.registry import (
     POSE_SOURCE_GROUP,
     ROBOT_LINK_GROUP,
+    law_settings,
     load_adapter,
+    load_law,
     validate_settings,
 )
 
@@ -115,8 +117,8 @@ def _key(loc: tuple) -> str:
 
 
 def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
-    """Problems pydantic cannot see: the graph, and each adapter's own settings."""
-    problems = graph_problems(fleet.ids, [r.role for r in fleet.robots], fleet.graph)
+    """Problems pydantic cannot see: the law's settings, and each adapter's own."""
+    problems = _law_problems(fleet)
     problems += [(("sim", "initial", rid), f"unknown robot {rid!r}") for rid in fleet.sim.initial if rid not in fleet.ids]
     problems += _shared_problems(fleet)
     hard = fleet.safety.hard_distance_m
@@ -132,6 +134,31 @@ def _semantic_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
             for err in exc.errors(include_url=False):
                 problems.append(((section, "settings", *err["loc"]), err["msg"]))
     return problems
+
+
+def _law_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
+    """The law's own settings: the containment sections, or ``law.settings`` by the law's model."""
+    if fleet.law.kind == "containment":
+        return _containment_problems(fleet)
+    try:
+        law_cls = load_law(fleet.law.kind)
+        settings = law_settings(law_cls, fleet.law.settings)
+    except AdapterError as exc:
+        return [(("law", "kind" if "settings" not in str(exc) else "settings"), str(exc))]
+    except ValidationError as exc:
+        return [(("law", "settings", *err["loc"]), f"law {fleet.law.kind!r}: {err['msg']}")
+                for err in exc.errors(include_url=False)]
+    return [(("law", "settings", *loc), f"law {fleet.law.kind!r}: {msg}") for loc, msg in law_cls.problems(fleet, settings)]
+
+
+def _containment_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
+    """The containment law needs its sections, a role for every robot and a sound graph."""
+    if fleet.law.settings:
+        return [(("law", "settings"), "law 'containment': its settings are the fleet file's own sections "
+                                      "(graph, trajectory, formation, gains, avoidance), not law.settings")]
+    missing = [((key,), "Field required") for key in ("graph", "trajectory", "gains") if key not in fleet.model_fields_set]
+    missing += [(("robots", k, "role"), "Field required") for k, r in enumerate(fleet.robots) if r.role is Role.agent]
+    return missing or graph_problems(fleet.ids, [r.role for r in fleet.robots], fleet.graph)
 
 
 def _shared_problems(fleet: Fleet) -> list[tuple[tuple, str]]:

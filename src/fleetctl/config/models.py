@@ -33,7 +33,7 @@ class Robot(_Model):
     """One robot of the fleet."""
 
     id: str = Field(description="Unique name, e.g. R1.")
-    role: Role
+    role: Role = Field(Role.agent, description="The containment law's role; other laws may leave it out (agent).")
     body: str | None = Field(None, description="Pose-source body (name or id); defaults to id.")
     link: str = Field("loop://", description="Robot-link URL: /dev/ttyUSB0, socket://host:8101, loop://.")
     l: PositiveFloat | None = Field(None, description="Front-point distance, m (default: fleet's).")
@@ -256,6 +256,14 @@ class Claims(_Model):
         "after it ends, s (none: a hold's errors count; the hold is in the event table either way).")
 
 
+class LawChoice(_Model):
+    """Which law runs (entry-point group ``fleetctl.laws``) and its own settings, validated
+    by the law's model. The containment law's settings are the fleet's own sections."""
+
+    kind: str = "containment"
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
 class Adapter(_Model):
     """Which adapter to use and its own settings (validated by the adapter's model)."""
 
@@ -297,14 +305,17 @@ class Fleet(_Model):
     duration_s: PositiveFloat | None = Field(None, description="Default run length, s.")
     limits: Limits = Limits()
     robots: list[Robot] = Field(min_length=1)
+    law: LawChoice = LawChoice()
+    # the containment law's settings (required by it, unused by other laws)
     graph: dict[str, list[str] | dict[str, Vec2 | PositiveFloat]] = Field(
+        default_factory=dict,
         description="Per robot, the neighbours it listens to: a leader maps its neighbour to "
         "the formation vector c_ji (m, trajectory frame); a follower lists its neighbours "
         "(weight 1) or maps them to weights."
     )
-    trajectory: Trajectory
+    trajectory: Trajectory | None = None
     formation: Formation = Formation()
-    gains: Gains
+    gains: Gains | None = None
     avoidance: Avoidance = Avoidance()
     safety: Safety = Safety()
     telemetry: Telemetry = Telemetry()
@@ -344,7 +355,27 @@ class Fleet(_Model):
         push = math.sqrt(2.0) * a.epsilon * a.rho_max * (len(robots) - 1) if a.enabled else 0.0
         return np.minimum(np.stack([v_max, np.hypot(v_max, l * w_max)]), np.array([law[rid] for rid in ids]) + push)
 
+    def build_law(self):
+        """This fleet's law, found by name in ``fleetctl.laws``, its outputs checked each tick."""
+        from fleetctl.config.laws import GuardedLaw
+        from fleetctl.registry import law_settings, load_law
+
+        law_cls = load_law(self.law.kind)
+        return GuardedLaw(law_cls.from_fleet(self, law_settings(law_cls, self.law.settings)))
+
     def plan(self) -> Plan:
+        """The law's plan: for containment W, δ_min, the bounds U and C1–C5; another law's own
+        (by default its a-priori bounds alone)."""
+        if self.law.kind == "containment":
+            return self.containment_plan()
+        law = self.build_law()
+        own = law.plan(self)
+        if own is not None:
+            return own
+        bounds = law.speed_bounds() or {rid: math.inf for rid in self.ids}
+        return Plan(np.zeros((0, 0)), np.zeros(0), math.nan, math.nan, 0.0, dict(bounds))
+
+    def containment_plan(self) -> Plan:
         """W, δ_min, the velocity bounds and C1–C5 over the run's horizon (one lap at least)."""
         periods = [getattr(self.trajectory, "period", 0.0), getattr(self.formation.scaling, "period", 0.0)]
         horizon = max([self.duration_s or 0.0, *periods]) or 60.0

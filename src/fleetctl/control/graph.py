@@ -15,9 +15,12 @@ import numpy as np
 
 
 class Role(str, Enum):
+    """A robot's part in the containment law; ``agent``: a robot of a law without roles."""
+
     main_leader = "main_leader"
     leader = "leader"
     follower = "follower"
+    agent = "agent"
 
 
 #: Per robot, whom it listens to: a leader maps a neighbour to its formation vector c_ji

@@ -22,6 +22,7 @@ import numpy as np
 
 from fleetctl.control.geometry import close_pairs
 from fleetctl.control.graph import Graph
+from fleetctl.control.laws.base import Law
 from fleetctl.control.reference import (
     Rotation,
     TrajectoryPoint,
@@ -174,13 +175,16 @@ def _mask(n: int, rows: Sequence[int]) -> np.ndarray:
     return out
 
 
-class ContainmentLaw:
+class ContainmentLaw(Law):
     """The law of one fleet. Stateless: every input is an argument of :meth:`step`."""
+
+    name = "containment"
 
     def __init__(self, spec: LawSpec):
         self.spec = spec
         self.graph: Graph = spec.graph
         g = self.graph
+        self.ids = tuple(g.ids)
         self.W = g.containment_matrix()
         self._lf, self._lfl = g.containment_laplacian()
         # what every tick reads of the graph, built once
@@ -192,6 +196,29 @@ class ContainmentLaw:
         self._follower_a = g.follower_a[:, None]
         self._leader_sums = _Sums(g.leader_dst, self._secondary, g.n)
         self._follower_sums = _Sums(g.follower_dst, g.followers, g.n)
+
+    @property
+    def radius(self) -> float:
+        return self.spec.repulsion.radius
+
+    def stage(self, i: int) -> int:
+        """Main leader 0, secondary leaders 1, followers 2: the order of :meth:`step`."""
+        g = self.graph
+        return 0 if i == g.main else 1 if i in set(g.secondary.tolist()) else 2
+
+    def listens_to(self, i: int) -> list[int]:
+        """Robot i's graph neighbours (and the main leader's heading for a secondary leader)."""
+        g = self.graph
+        out = set(g.leader_src[g.leader_dst == i].tolist()) | set(g.follower_src[g.follower_dst == i].tolist())
+        if i in set(g.secondary.tolist()):
+            out.add(int(g.main))
+        return sorted(out)
+
+    def complete_target(self, front: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """A follower's containment point W z_L needs every leader: from the recorded leaders."""
+        g = self.graph
+        target[g.followers] = self.W @ front[g.leaders]
+        return target
 
     def formation_at(self, t: float, ref: TrajectoryPoint, theta_n: float = 0.0, w_n: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """c_ji(t), ċ_ji(t) for every leader edge (E×2), given the main leader's heading θ_n

@@ -33,7 +33,7 @@ import structlog
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
-from fleetctl.control.law import Broadcast, ContainmentLaw
+from fleetctl.control.law import Broadcast
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.clock import Clock
@@ -143,8 +143,8 @@ class ControlLoop:
         self.links = links
         self.clock = clock
         self.sinks = list(sinks)
-        self.law = ContainmentLaw(fleet.law_spec())
-        self.ids = self.law.graph.ids
+        self.law = fleet.build_law()
+        self.ids = self.law.ids
         self.limits = LimitArrays.of(fleet, self.ids)
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.poses = FleetPoses([fleet.robot(rid).body_key for rid in self.ids], fleet.safety.pose_timeout_s)

@@ -222,6 +222,8 @@ class FleetChannels:
 
 def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> np.ndarray:
     """m(t) sampled over the run (its duration, else one lap, else 60 s), k×2 in m."""
+    if fleet.trajectory is None:  # a law that tracks no trajectory
+        return np.zeros((0, 2))
     horizon = fleet.duration_s or getattr(fleet.trajectory, "period", None) or 60.0
     ts = np.linspace(0.0, horizon, min(max_points, int(horizon / step_s) + 1))
     return np.array([trajectory_point(fleet.trajectory, float(t)).p for t in ts])

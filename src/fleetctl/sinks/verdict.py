@@ -2,6 +2,9 @@
 
 :class:`Metrics` is a loop sink; it keeps the per-tick errors and distances and turns
 them into a :class:`Verdict`. ``fleetctl replay`` builds the same from a recording.
+The law judges its own claims (``Law.claims``) from the verdict's figures; safety
+(distance ≥ d) and bounded controls (where the law gives bounds) are judged here, for
+every law.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from fleetctl.control.geometry import inside_hull, pair_indices
+from fleetctl.control.laws.base import Claim, ClaimContext
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
 
@@ -51,13 +55,6 @@ class Quantiles:
         if k == 0:
             return 0.0
         return min(self.max, self._LO * self._RATIO ** (k - 0.5))
-
-
-@dataclass
-class Claim:
-    name: str
-    holds: bool
-    detail: str
 
 
 @dataclass
@@ -121,9 +118,11 @@ class Metrics(Sink):
     def on_start(self, info: RunInfo) -> None:
         self.info = info
         self.ids = info.ids
-        self.main = info.roles.index("main_leader")
-        self.leaders = [k for k, r in enumerate(info.roles) if r != "follower"]
-        self.secondary = [k for k in self.leaders if k != self.main]
+        # without a main leader (a law without roles) every robot's error is a formation error
+        self.main = info.roles.index("main_leader") if "main_leader" in info.roles else None
+        self.leaders = [k for k, r in enumerate(info.roles) if r in ("main_leader", "leader")]
+        self.secondary = [k for k, r in enumerate(info.roles) if r in ("leader", "agent")]
+        self.law = info.fleet.build_law()
         self.followers = [k for k, r in enumerate(info.roles) if r == "follower"]
         self.pairs = np.array(pair_indices(len(info.ids))).T
         self.d = info.fleet.avoidance.d
@@ -203,8 +202,8 @@ class Metrics(Sink):
         v = Verdict(
             duration_s=float(self.t_last),
             ticks=self.ticks,
-            tracking_final=float(err_last[self.main]),
-            tracking_max_after=float(after[self.main]),
+            tracking_final=float(err_last[self.main]) if self.main is not None else math.nan,
+            tracking_max_after=float(after[self.main]) if self.main is not None else math.nan,
             formation_final={ids[i]: float(err_last[i]) for i in self.secondary},
             formation_max_after={ids[i]: float(after[i]) for i in self.secondary},
             containment_final=float(err_last[fl].max()) if fl else 0.0,
@@ -232,62 +231,17 @@ class Metrics(Sink):
         return v
 
     def _claims(self, v: Verdict, nu_ok: bool) -> list[Claim]:
-        c, tr = self.claims, self.transient_s
         excused = (f" (outside {self.excused_s:.1f} s of recovery after {self.holds} hold"
                    f"{'s' if self.holds != 1 else ''}, claims.recovery_s = {self.recovery_s:g} s)"
                    if self.excused_s > 0 else "")
-        form_after = max(v.formation_max_after.values(), default=0.0)
-        form_final = max(v.formation_final.values(), default=0.0)
-        since = [s for s in v.followers_inside_since.values()]
-        entered = max((s for s in since if s is not None), default=0.0)
-        contained = all(v.followers_inside_at_end.values()) and all(s is not None and s < tr for s in since)
-        # a run that ends while recovering from a hold: its final errors are shown, not judged
-        def judged(final_error: float) -> float:  # a final error not judged counts as none (even inf or NaN)
-            return 0.0 if v.final_in_recovery else final_error
-
-        final = " final (in recovery from a hold: not judged)" if v.final_in_recovery else " final"
-        cont_tol = c.containment_m
-        cont_err = max(v.containment_max_after, judged(v.containment_final))
-        close = cont_tol is None or not v.followers_inside_since or cont_err < cont_tol
-        error_note = "" if cont_tol is None or not v.followers_inside_since else (
-            f"; error {v.containment_max_after:.2e} m max for t ≥ {tr:g} s, {v.containment_final:.2e} m{final}"
-            f" ({'<' if close else '≥'} {cont_tol:g} m)")
-        track_ok = v.tracking_max_after < c.tracking_m and judged(v.tracking_final) < c.tracking_m
-        form_ok = form_after < c.formation_m and judged(form_final) < c.formation_m
-        out = [
-            Claim(
-                "tracking",
-                track_ok,
-                f"main leader error {v.tracking_max_after:.2e} m max for t ≥ {tr:g} s{excused}, "
-                f"{v.tracking_final:.2e} m{final} " + _tolerance(track_ok, c.tracking_m, "tracking_m"),
-            ),
-            Claim(
-                "formation",
-                form_ok,
-                f"leader error {form_after:.2e} m max for t ≥ {tr:g} s{excused}, {form_final:.2e} m{final} "
-                + _tolerance(form_ok, c.formation_m, "formation_m"),
-            ),
-            Claim(
-                "containment",
-                contained and close,
-                ("every follower inside the leaders' hull at the end, continuously since "
-                f"{entered:.2f} s (< {tr:g} s)"
-                if contained
-                else "a follower is outside the hull at the end or entered it too late: "
-                + ", ".join(f"{k} since {s}" for k, s in v.followers_inside_since.items())) + error_note,
-            ),
-            Claim(
-                "safety",
-                v.min_distance >= self.d,
-                f"minimum front-point distance {v.min_distance:.4f} m ({'≥' if v.min_distance >= self.d else '<'}"
-                f" d = {self.d:g} m) at t = {v.min_distance_t:.2f} s, {v.min_distance_pair[0]}–{v.min_distance_pair[1]}",
-            ),
-        ]
-        if self.U is not None:
+        ctx = ClaimContext(v, self.transient_s, self.claims, excused, v.final_in_recovery)
+        out = list(self.law.claims(ctx))
+        out.append(Claim(
+            "safety",
+            v.min_distance >= self.d,
+            f"minimum front-point distance {v.min_distance:.4f} m ({'≥' if v.min_distance >= self.d else '<'}"
+            f" d = {self.d:g} m) at t = {v.min_distance_t:.2f} s, {v.min_distance_pair[0]}–{v.min_distance_pair[1]}",
+        ))
+        if self.U is not None and np.isfinite(self.U).any():  # a law without bounds claims none
             out.append(Claim("bounded controls", nu_ok, "‖ν_i‖ ≤ U_i at every tick" + ("" if nu_ok else ": violated")))
         return out
-
-
-def _tolerance(holds: bool, tol: float, key: str) -> str:
-    """What a claim was held to; a failure names the fleet-file key that sets it."""
-    return f"(< {tol:g} m)" if holds else f"(not < {tol:g} m, the fleet file's claims.{key})"
