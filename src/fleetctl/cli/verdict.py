@@ -12,8 +12,9 @@ def format_verdict(fleet: Fleet, v: Verdict, reason: str, partial: bool = False)
     lines = [
         f"{fleet.name}: {v.duration_s:.2f} s, {v.ticks} ticks ({reason})"
         + ("; PARTIAL run: the figures below cover only what ran" if partial else ""),
-        f"  tracking error (main leader)   final {v.tracking_final:.2e} m, max after transient {v.tracking_max_after:.2e} m",
     ]
+    if any(r.role.value == "main_leader" for r in fleet.robots):  # a law without leaders tracks nothing
+        lines.append(f"  tracking error (main leader)   final {v.tracking_final:.2e} m, max after transient {v.tracking_max_after:.2e} m")
     for rid in v.formation_final:
         lines.append(
             f"  formation error {rid:<14} final {v.formation_final[rid]:.2e} m, max after transient {v.formation_max_after[rid]:.2e} m"
