@@ -34,8 +34,9 @@ def check(fleet_path: str, limits, simulate: bool, duration) -> None:
 
 def format_plan(fleet: Fleet, p: Plan) -> str:
     lines = [f"fleet {fleet.name}: {len(fleet.robots)} robots at {fleet.rate_hz:g} Hz", "", "robots:"]
-    for r in fleet.robots:
-        neighbours = fleet.graph.get(r.id, {})
+    law = fleet.build_law() if fleet.law.kind != "containment" else None  # another law: its own graph
+    for k, r in enumerate(fleet.robots):
+        neighbours = fleet.graph.get(r.id, {}) if law is None else [law.ids[j] for j in law.listens_to(k)]
         if isinstance(neighbours, dict):
             edges = ", ".join(f"{j} c={list(c)}" if isinstance(c, tuple) else f"{j} a={c:g}" for j, c in neighbours.items())
         else:

@@ -28,6 +28,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from fleetctl.control.analysis import Condition, Plan
+from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.law import Broadcast, LawOutput, Repulsion, repulsion_apart
 from fleetctl.control.laws.base import Claim, ClaimContext, Law
 from fleetctl.control.reference import TrajectoryPoint
@@ -90,6 +92,28 @@ class ConsensusFormation(Law):
     def speed_bounds(self) -> dict[str, float]:
         """‖ν_i‖ ≤ √2 k: each component of tanh is below 1."""
         return {rid: math.sqrt(2.0) * self.k for rid in self.ids}
+
+    def plan(self, fleet: object) -> Plan:
+        """The desired configuration's closest pair and the conditions of the claim: a
+        connected graph, and every desired distance beyond the field's annulus (C1)."""
+        n = len(self.ids)
+        delta = float(pairwise_distances(self.offsets).min()) if n > 1 else math.inf
+        p = Plan(np.zeros((0, 0)), np.zeros(0), delta, 0.0, 0.0, self.speed_bounds())
+        outer = self.field.d + self.field.width
+        p.conditions.append(Condition("C1 convergence", outer < delta,
+                                      f"d + w = {outer:.4f} m {'<' if outer < delta else '≥'} δ_min = {delta:.4f} m"
+                                      " (closest pair of the offsets)"))
+        lam2 = float(np.sort(np.linalg.eigvalsh(self._laplacian()))[1]) if n > 1 else 0.0
+        p.conditions.append(Condition("connected graph", lam2 > 1e-9,
+                                      f"λ₂(L) = {lam2:.4f}: the error decays at least like e^(−k λ₂ t) near the formation"))
+        return p
+
+    def _laplacian(self) -> np.ndarray:
+        n = len(self.ids)
+        lap = np.zeros((n, n))
+        np.add.at(lap, (self._dst, self._src), -1.0)
+        lap[np.diag_indices(n)] = np.bincount(self._dst, minlength=n)
+        return lap
 
     def claims(self, ctx: ClaimContext) -> list[Claim]:
         """Formation: every robot's error below ``tolerance_m`` after the transient and at the end."""
