@@ -83,7 +83,7 @@ def _errors(s: Series, claims: Any) -> Figure:
     claimed = (None, None, None) if claims is None else (claims.tracking_m, claims.formation_m, claims.containment_m)
     for ax, (role, title), tolerance in zip(axes, groups, claimed):
         for i, (rid, r) in enumerate(zip(s.ids, s.roles)):
-            if r == role:
+            if r == role or (role == "leader" and r == "agent"):  # a law without roles: its formation error
                 ax.semilogy(s.t, np.maximum(err[:, i], 1e-12), lw=0.9, label=rid)
         if tolerance is not None:  # the fleet's own claim (none: only the hull is judged)
             ax.axhline(tolerance, color="k", ls=":", lw=0.8, label=f"claim {tolerance:g} m")
