@@ -20,6 +20,16 @@ from fleetctl.control.laws.consensus import ConsensusFormation
 from fleetctl.errors import LawError
 
 
+class LawChoice(BaseModel):
+    """The fleet file's ``law``: which law runs (entry-point group ``fleetctl.laws``) and its
+    own settings, validated by the law's model. Containment's are the fleet's own sections."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: str = "containment"
+    settings: dict[str, Any] = Field(default_factory=dict)
+
+
 class Containment(ContainmentLaw):
     """control-law.md's containment law; its settings are the fleet file's own sections."""
 
@@ -164,4 +174,4 @@ class GuardedLaw:
         for i in (range(self._n) if rows is None else rows):
             if not np.isfinite(out.u[i]).all() and np.isfinite(heard.z[self._needs[i]]).all():
                 raise LawError(self.law.name, f"step returned a non-finite u for {self.law.ids[i]} at t = {t:.3f} s "
-                                              "from known positions; no robot was commanded")
+                                              "from known positions; nothing of this tick was sent, every robot is stopped")

@@ -157,7 +157,8 @@ def _containment_problems(fleet: Fleet) -> list[tuple[tuple, str]]:
         return [(("law", "settings"), "law 'containment': its settings are the fleet file's own sections "
                                       "(graph, trajectory, formation, gains, avoidance), not law.settings")]
     missing = [((key,), "Field required") for key in ("graph", "trajectory", "gains") if key not in fleet.model_fields_set]
-    missing += [(("robots", k, "role"), "Field required") for k, r in enumerate(fleet.robots) if r.role is Role.agent]
+    missing += [(("robots", k, "role"), "Field required (the containment law's: main_leader, leader or follower)")
+                for k, r in enumerate(fleet.robots) if r.role is Role.agent]
     return missing or graph_problems(fleet.ids, [r.role for r in fleet.robots], fleet.graph)
 
 

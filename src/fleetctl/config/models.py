@@ -15,11 +15,13 @@ from pydantic import (
     model_validator,
 )
 
+from fleetctl.config.laws import GuardedLaw, LawChoice
 from fleetctl.control.analysis import Plan, PlanInputs, plan
 from fleetctl.control.graph import Graph, Role, compile_graph
 from fleetctl.control.kinematics import front_point
 from fleetctl.control.law import LawSpec, Repulsion
 from fleetctl.control.reference import Rotation
+from fleetctl.registry import law_settings, load_law
 
 Vec2 = tuple[float, float]
 NonNegFloat = Annotated[float, Field(ge=0)]
@@ -256,14 +258,6 @@ class Claims(_Model):
         "after it ends, s (none: a hold's errors count; the hold is in the event table either way).")
 
 
-class LawChoice(_Model):
-    """Which law runs (entry-point group ``fleetctl.laws``) and its own settings, validated
-    by the law's model. The containment law's settings are the fleet's own sections."""
-
-    kind: str = "containment"
-    settings: dict[str, Any] = Field(default_factory=dict)
-
-
 class Adapter(_Model):
     """Which adapter to use and its own settings (validated by the adapter's model)."""
 
@@ -357,9 +351,6 @@ class Fleet(_Model):
 
     def build_law(self):
         """This fleet's law, found by name in ``fleetctl.laws``, its outputs checked each tick."""
-        from fleetctl.config.laws import GuardedLaw
-        from fleetctl.registry import law_settings, load_law
-
         law_cls = load_law(self.law.kind)
         return GuardedLaw(law_cls.from_fleet(self, law_settings(law_cls, self.law.settings)))
 
