@@ -135,6 +135,7 @@ def test_consensus_claim_holds_in_a_dry_run_and_replay(tmp_path):
     v = result.verdict
     assert [c.name for c in v.claims] == ["formation", "safety", "bounded controls"]
     assert v.ok and max(v.formation_max_after.values()) < 1e-3 and v.min_distance >= 0.2
+    assert v.to_dict()["tracking_final"] is None  # no main leader: nothing tracked, strict JSON
     rec = read_recording(path)
     again = verdict(rec)
     assert [(c.name, c.holds) for c in again.claims] == [(c.name, c.holds) for c in v.claims]

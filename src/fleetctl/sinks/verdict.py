@@ -97,6 +97,9 @@ class Verdict:
     def to_dict(self) -> dict:
         out = asdict(self)
         out["ok"] = self.ok
+        for key in ("tracking_final", "tracking_max_after"):  # NaN: a law without a main leader
+            if math.isnan(out[key]):
+                out[key] = None
         return out
 
 
