@@ -122,7 +122,8 @@ def _initial_error(fleet) -> float:
     return float(np.hypot(*((z - z.mean(0)) - (c - c.mean(0))).T).max())
 
 
-def test_consensus_claim_holds_in_a_dry_run_and_replay(tmp_path):
+def test_consensus_claim_holds_in_a_dry_run_replay_recompute_and_compare_sim(tmp_path):
+    from fleetctl.audit.compare import compare_sim
     from fleetctl.audit.recompute import recompute
     from fleetctl.audit.report import verdict
     from fleetctl.sinks.reading import read_recording
@@ -140,6 +141,8 @@ def test_consensus_claim_holds_in_a_dry_run_and_replay(tmp_path):
     again = verdict(rec)
     assert [(c.name, c.holds) for c in again.claims] == [(c.name, c.holds) for c in v.claims]
     assert recompute(rec).identical
+    twin = compare_sim(rec)  # a dry run is its own simulation: the twin from its first poses is itself
+    assert twin.largest_m < 1e-9 and twin.min_distance_sim == pytest.approx(v.min_distance, abs=1e-9)
 
 
 def test_consensus_claim_holds_as_agents(fleetctl):
