@@ -173,5 +173,6 @@ class GuardedLaw:
             return
         for i in (range(self._n) if rows is None else rows):
             if not np.isfinite(out.u[i]).all() and np.isfinite(heard.z[self._needs[i]]).all():
-                raise LawError(self.law.name, f"step returned a non-finite u for {self.law.ids[i]} at t = {t:.3f} s "
-                                              "from known positions; no command of this tick was sent, and the robots it computes are stopped")
+                raise LawError(self.law.name,
+                               f"step returned a non-finite u for {self.law.ids[i]} at t = {t:.3f} s from known "
+                               "positions; no command of this tick was sent, and the robots it computes are stopped")
