@@ -11,9 +11,9 @@ runtime maps it to (v, w), limits it, gates it and sends it, whatever the law.
 
 Beyond ``step`` a law says who it listens to (:meth:`Law.listens_to`, for an agent's
 hearing), in which order robots publish (:meth:`Law.stage`), its sensing radius, which
-broadcast fields it reads, and optionally its a-priori speed bounds (for the gate, the
-staleness rule and the verdict's bounded-controls claim), its claims (for the verdict) and
-its plan (for ``fleetctl check``). The runtime wraps every law it builds in
+broadcast fields it reads, and optionally its a-priori speed bounds (for the agents' and
+the replay's staleness and jump checks, and the bounded-controls claim), its claims (for
+the verdict) and its plan (for ``fleetctl check``). The runtime wraps every law it builds in
 ``fleetctl.config.laws.GuardedLaw``, which checks each step's outputs.
 """
 
