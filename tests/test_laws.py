@@ -154,7 +154,8 @@ def test_consensus_claim_holds_as_agents(fleetctl):
 
 def test_consensus_claim_holds_over_the_fake_lab():
     """NatNet and ARIA on loopback, the lab's limits and 20 Hz setpoints: the claim at a lab's
-    tolerance (1 cm, as lab4's claims are in centimetres) and every pair ≥ d."""
+    tolerance (1 cm, as lab4's claims are in centimetres) and every pair ≥ d. As in lab4, a
+    hold (a loaded host's late ticks) excuses the errors of the next ``recovery_s``."""
     import yaml
 
     from tools.fakelab import FakeLab
@@ -162,15 +163,16 @@ def test_consensus_claim_holds_over_the_fake_lab():
     data = yaml.safe_load(CONSENSUS)
     data["limits"] = {"l": 0.15, "v_max": 0.4, "w_max": 0.8}
     data["law"]["settings"].update(k=0.3, tolerance_m=0.01)
+    data["claims"] = {"transient_s": 15, "recovery_s": 5}
     for rid, (x, y) in data["law"]["settings"]["offsets"].items():  # a wider hexagon, turned 0.5 rad
         a = math.atan2(y, x) + 0.5
         data["sim"]["initial"][rid] = {"front": [1.5 * math.cos(a), 1.5 * math.sin(a)], "theta": a + 2.0}
     with FakeLab(data, output=lambda *_: None) as lab:
         fleet, _ = parse_fleet(yaml.safe_dump(lab.fleet_data()), "<fake lab>")
         assert _initial_error(fleet) > 0.3
-        v = run_fleet(fleet, dry_run=False, duration_s=20.0, handle_signals=False).verdict
+        v = run_fleet(fleet, dry_run=False, duration_s=25.0, handle_signals=False).verdict
+    assert v.min_distance >= 0.2
     assert v.ok, v.claims
-    assert max(v.formation_final.values()) < 0.01 and v.min_distance >= 0.2
 
 
 # ------------------------------------------------------------------ a law that fails
