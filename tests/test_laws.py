@@ -116,6 +116,18 @@ def test_consensus_bound_and_plan():
     assert p.delta_min == pytest.approx(0.6, abs=1e-3) and all(c.holds for c in p.conditions)
 
 
+def test_check_prints_the_consensus_graph_and_conditions():
+    from click.testing import CliRunner
+
+    from fleetctl.cli import main
+
+    result = CliRunner().invoke(main, ["check", "--fleet", str(CONFIG / "consensus6.yaml")])
+    assert result.exit_code == 0, result.output
+    assert "R1     agent" in result.output and "listens to: R2, R4, R6" in result.output
+    assert "[ok] C1 convergence: d + w = 0.3000 m < δ_min = 0.6000 m" in result.output
+    assert "[ok] connected graph" in result.output
+
+
 def _initial_error(fleet) -> float:
     z = np.array([fleet.sim.initial[rid].front for rid in fleet.ids])
     c = np.array([fleet.law.settings["offsets"][rid] for rid in fleet.ids])
