@@ -1,6 +1,7 @@
 """examples/virtual_structure (docs/laws.md): a lab's own law from outside the repository,
 installed from its folder into a folder of this test's environment, runs ``fleetctl run
---dry-run`` and ``--agents`` with its own law, and its claim is the verdict's."""
+--dry-run`` and ``--agents`` with its own law, its claim is the verdict's, and its
+recording recomputes bit for bit."""
 
 from __future__ import annotations
 
@@ -36,10 +37,15 @@ def test_without_the_package_the_law_is_unknown(fleetctl):
     assert code != 0 and "law.kind: no law 'virtual_structure' in fleetctl.laws" in out
 
 
-def test_the_example_runs_dry_with_its_own_claim(fleetctl, installed):
-    code, out = _fleetctl(fleetctl, installed, "run", "--dry-run", "--no-record")
+def test_the_example_runs_dry_with_its_own_claim_and_recomputes(fleetctl, installed, tmp_path):
+    record = tmp_path / "square4.mcap"
+    code, out = _fleetctl(fleetctl, installed, "run", "--dry-run", "--record", record)
     assert code == 0, out
     assert "[ok] slots: every slot error" in out and "[ok] safety" in out and "[ok] bounded controls" in out
+    env = {**os.environ, "PYTHONPATH": installed}
+    code, out = fleetctl("replay", "--recompute", record, env=env).finish()
+    assert code == 0, out
+    assert "[ok] slots" in out and "identical to the recorded ones, bit for bit" in out
 
 
 def test_the_example_runs_as_agents(fleetctl, installed):
