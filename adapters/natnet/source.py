@@ -2,8 +2,9 @@
 
 start() does the handshake on the caller's thread (server info, model
 definitions), then a receive thread turns every new frame into a
-:class:`fleetctl.PoseFrame` and publishes it by replacing one reference, which
-``latest()`` reads without blocking or locking.
+:class:`fleetctl.PoseFrame` and puts it in a one-frame mailbox, which ``latest()``
+reads without waiting and ``wait_frame()`` waits on (``pacing: frames``: a tick
+as each frame arrives, no polling).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from fleetctl_adapters.natnet.clock_sync import ClockSync, ticks_to_ns
 from fleetctl_adapters.natnet.decode import FrameOfData
 from fleetctl_adapters.natnet.diagnosis import diagnose
 from fleetctl_adapters.natnet.dispatch import PacketDecoder
+from fleetctl_adapters.natnet.mailbox import FrameMailbox
 from fleetctl_adapters.natnet.messages import ServerInfo
 from fleetctl_adapters.natnet.modeldef import ModelDefinitions
 from fleetctl_adapters.natnet.planar import PlanarMapping
@@ -71,7 +73,7 @@ class NatNetPoseSource(PoseSourceBase):
         self._sync = ClockSync(window_ns=int(settings.clock_window_s * 1e9))
         self._sequence = FrameSequence()
         self._client: NatNetClient | None = None
-        self._frame: PoseFrame = EMPTY_FRAME
+        self._mailbox = FrameMailbox(EMPTY_FRAME)
         self._listeners: list[Callable[[PoseFrame], None]] = []
         self.server_info: ServerInfo | None = None
         self.model_definitions: ModelDefinitions | None = None
@@ -173,7 +175,17 @@ class NatNetPoseSource(PoseSourceBase):
                          s.receive_buffer_bytes, s.keepalive_interval_s)
 
     def _latest(self) -> PoseFrame:
-        return self._frame
+        return self._mailbox.take()
+
+    def wait_frame(self, deadline_ns: int) -> bool:
+        """Block until a frame newer than the last ``latest()`` arrives (True) or until
+        ``deadline_ns`` on the run's clock (False)."""
+        self._check_open()
+        return self._mailbox.wait((deadline_ns - self._now_ns()) * 1e-9)
+
+    def wake(self) -> None:
+        """End a pending ``wait_frame`` (the run is stopping)."""
+        self._mailbox.wake()
 
     def _close(self) -> None:
         if self._client is not None:
@@ -211,7 +223,7 @@ class NatNetPoseSource(PoseSourceBase):
         if not self._sequence.accept(frame.frame_number, capture_ns, order_ns):
             return
         out = PoseFrame(self._bodies(frame), capture_ns, receive_ns, frame.frame_number, latency)
-        self._frame = out  # one reference swap: the loop's latest() never waits
+        self._mailbox.put(out)  # the loop's latest() takes it, a waiting loop wakes
         self._last_frame_ns = receive_ns
         self.frames_delivered += 1
         if frame.tracked_models_changed and self._client is not None:

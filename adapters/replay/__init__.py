@@ -6,8 +6,8 @@ reads the recording's ``/fleet/poses`` channel (the frames the recorded loop use
 pose source delivered them) and hands out, at each ``latest()``, the newest frame whose
 recorded receive time, relative to the recording's first tick, has been reached by the
 run's clock relative to this source's first ``latest()`` (the run's first tick). Capture
-and receive times are shifted by the same offset, so pose ages are as recorded. The loop
-is open: the robots' motion does not change the poses. After the last frame the source
+and receive times are shifted by the same offset, so pose ages are as recorded. With ``pacing: frames`` a tick
+follows each recorded frame's receive time. The loop is open: the robots' motion does not change the poses. After the last frame the source
 keeps returning it, so its poses go stale and the safety gate stops the robots.
 
 A recording cut short (a killed run) is read up to its last complete chunk.
@@ -62,6 +62,7 @@ class ReplayPoseSource(PoseSourceBase):
         self._origin_ns: int | None = None  # the run's clock at the first latest()
         self._delivered = 0
         self._torn: str | None = None
+        self._woken = False
 
     def _start(self) -> None:
         path = Path(self.settings.path)
@@ -92,15 +93,35 @@ class ReplayPoseSource(PoseSourceBase):
         first = max(0, bisect.bisect_right(self._due_ns, 0) - 1)  # start_s: the newest frame by then
         del self._due_ns[:first], self._frames[:first]
 
-    def _latest(self) -> PoseFrame:
-        now = self._clock.now_ns()
+    def _origin(self) -> int:
+        """The run's clock at this source's first use (the run's first tick)."""
         if self._origin_ns is None:
-            self._origin_ns = now
-        k = bisect.bisect_right(self._due_ns, now - self._origin_ns) - 1
+            self._origin_ns = self._clock.now_ns()
+        return self._origin_ns
+
+    def _latest(self) -> PoseFrame:
+        origin = self._origin()
+        k = bisect.bisect_right(self._due_ns, self._clock.now_ns() - origin) - 1
         if k < 0:
             return EMPTY_FRAME
         self._delivered = max(self._delivered, k + 1)
-        return _shifted(self._frames[k], self._origin_ns)
+        return _shifted(self._frames[k], origin)
+
+    def wait_frame(self, deadline_ns: int) -> bool:
+        """``pacing: frames``: wait for the next recorded frame's receive time (True), or
+        until ``deadline_ns`` (False; always, after the last frame)."""
+        self._check_open()
+        origin = self._origin()
+        k = self._delivered  # the first frame not yet handed out
+        if k < len(self._due_ns) and not self._woken and origin + self._due_ns[k] <= deadline_ns:
+            self._clock.sleep_until(origin + self._due_ns[k])
+            return True
+        self._clock.sleep_until(deadline_ns)
+        return False
+
+    def wake(self) -> None:
+        self._woken = True
+        self._clock.interrupt()
 
     def status(self) -> dict:
         return {

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from fleetctl import (
     INITIAL_POSES_KEY,
     AdapterContext,
+    EMPTY_FRAME,
     BodyArrays,
     LinkDescription,
     PoseFrame,
@@ -112,8 +113,9 @@ class SimWorld:
             world = context.shared[_WORLD_KEY] = cls(context)
         return world
 
-    def advance(self) -> None:
-        now = self.clock.now_ns()
+    def advance(self, until_ns: int | None = None) -> None:
+        """Move every robot on to the clock's time (or to ``until_ns``, not past it)."""
+        now = self.clock.now_ns() if until_ns is None else min(until_ns, self.clock.now_ns())
         if now <= self.t_ns:
             return
         dt = (now - self.t_ns) * 1e-9
@@ -160,7 +162,14 @@ class SimWorld:
 
 
 class SimPoseSource(PoseSourceBase):
-    """Mocap-like poses of the simulated robots: ``fleet.sim`` sets noise, latency, loss."""
+    """Mocap-like poses of the simulated robots: ``fleet.sim`` sets noise, latency, loss.
+
+    With ``pacing: fixed`` each ``latest()`` samples the world now. With ``pacing: frames``
+    the source streams at the fleet's ``rate_hz``, the rate the lab's mocap is expected at:
+    frame k arrives at start + k/rate_hz on the run's clock (the world sampled then, less
+    the latency), and ``wait_frame`` waits for the next one, so a dry run on a simulated
+    clock is frame-paced and deterministic.
+    """
 
     def __init__(self, settings, context: AdapterContext):
         super().__init__()
@@ -174,17 +183,30 @@ class SimPoseSource(PoseSourceBase):
         self._last: PoseFrame | None = None
         self._frames = 0
         self._lost = 0
+        self._streams = getattr(context.fleet, "pacing", "fixed") == "frames"
+        self._frame_ns = round(1e9 / context.fleet.rate_hz)
+        self._grid0_ns = 0
+        self._next_k = 0  # the next frame of the grid not yet delivered
+        self._woken = False
 
     def _start(self) -> None:
         self._world = SimWorld.of(self._context)
+        self._grid0_ns = self._world.clock.now_ns()
 
     def _latest(self) -> PoseFrame:
+        if self._streams:
+            return self._last if self._last is not None else EMPTY_FRAME
         world = self._world
         world.advance()
         now = world.clock.now_ns()
         if self._last is not None and self._rng.random() < self._sim.loss:
             self._lost += 1
             return self._last
+        return self._sample(now, self._frames + 1)
+
+    def _sample(self, now: int, number: int) -> PoseFrame:
+        """The world as the mocap sees it at ``now`` (latency, noise), frame ``number``."""
+        world = self._world
         snap = world.snapshot_at(now - int(self._sim.latency_s * 1e9))
         pose = snap.pose
         if self._sim.noise_m or self._sim.noise_rad:
@@ -193,8 +215,34 @@ class SimPoseSource(PoseSourceBase):
         # a snapshot's array is never written after it is taken, so the frame may share it
         bodies = BodyArrays(self._names, pose, self._valid, self._name_index)
         self._frames += 1
-        self._last = PoseFrame(bodies, snap.t_ns, now, self._frames, {"simulated": self._sim.latency_s})
+        self._last = PoseFrame(bodies, snap.t_ns, now, number, {"simulated": self._sim.latency_s})
         return self._last
+
+    def wait_frame(self, deadline_ns: int) -> bool:
+        """Wait for the next frame of the grid (the newest arrived, if any: coalesced) until
+        ``deadline_ns``; a lost frame is waited past."""
+        self._check_open()
+        clock = self._world.clock
+        while not self._woken:
+            arrived = (clock.now_ns() - self._grid0_ns) // self._frame_ns
+            k = max(self._next_k, arrived)
+            due = self._grid0_ns + k * self._frame_ns
+            if due > deadline_ns:
+                clock.sleep_until(deadline_ns)
+                return False
+            clock.sleep_until(due)
+            self._next_k = k + 1
+            self._world.advance(due)  # a coalesced frame's time may be past: the world as it was then
+            if self._last is not None and self._rng.random() < self._sim.loss:
+                self._lost += 1
+                continue
+            self._sample(due, k + 1)
+            return True
+        return False
+
+    def wake(self) -> None:
+        self._woken = True
+        self._world.clock.interrupt()
 
     def status(self) -> dict:
         return {"frames": self._frames, "lost": self._lost}

@@ -1,6 +1,7 @@
 """The two adapter interfaces and the base classes that hold their shared behaviour.
 
     PoseSource  (NatNet, simulated, replay):  start() / latest() / close()
+                                              and, to pace the loop by frames, wait_frame() / wake()
     RobotLink   (ARIA, simulated):            connect() / send(v, w) / stop() / status() / close()
                                               and describe(): what the link does to a command
 
@@ -75,6 +76,27 @@ class PoseSource(Protocol):
     def latest(self) -> PoseFrame: ...
     def status(self) -> Mapping[str, Any]: ...
     def close(self) -> None: ...
+
+
+class FramePaced(Protocol):
+    """A pose source that can pace the loop by its frames (``pacing: frames``): the loop
+    waits in ``wait_frame`` instead of polling ``latest()``.
+
+    ``wait_frame(deadline_ns)`` blocks until a frame newer than the one ``latest()`` last
+    returned has arrived (True), or until ``deadline_ns`` on the loop's clock (False); a
+    frame that arrived before the call counts at once. ``wake()`` ends a pending wait early
+    (an operator stop), and every later one. Frames that arrive between two ``latest()``
+    calls are coalesced: ``latest()`` gives the newest.
+    """
+
+    def wait_frame(self, deadline_ns: int) -> bool: ...
+    def wake(self) -> None: ...
+
+
+def frame_paced(source: PoseSource) -> FramePaced | None:
+    """The source as a :class:`FramePaced` one, or None if it cannot pace the loop."""
+    ok = callable(getattr(source, "wait_frame", None)) and callable(getattr(source, "wake", None))
+    return source if ok else None  # type: ignore[return-value]
 
 
 @runtime_checkable

@@ -135,7 +135,7 @@ def recompute(rec: Recording, listed: int = 20) -> Recompute:
         raise RecordingError(f"the recorded config orders robots {loop.ids}, the recording {ids}")
     statuses = _status_by_tick(rec, ids)
     confirmed = _operator_resumes(rec)
-    loop.t0_ns = rec.timing[ticks[0]]["t_ns"] if ticks else 0
+    loop.t0_ns = _start_ns(rec, ticks[0]) if ticks else 0
     try:
         for k in ticks:
             timing = rec.timing[k]
@@ -150,6 +150,13 @@ def recompute(rec: Recording, listed: int = 20) -> Recompute:
         for link in links.values():
             link.close()
     return _compare(rec, ticks, capture, listed, incomplete)
+
+
+def _start_ns(rec: Recording, first: int) -> int:
+    """The recorded loop's t0 (clock ns), from its first tick: t_ns less t. A fixed-rate
+    run's first tick is due at t0 (t = 0); a frame-paced run's, at its first frame's arrival.
+    t was computed as an integer ns count times 1e-9, so rounding it back is exact."""
+    return int(rec.timing[first]["t_ns"]) - round(float(rec.states[first]["t"]) * 1e9)
 
 
 def _replayable_ticks(rec: Recording) -> tuple[list[int], str | None]:

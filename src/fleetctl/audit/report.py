@@ -78,7 +78,8 @@ def report(rec: Recording, s: Series | None = None, v: Verdict | None = None, ju
     missing = (last - first + 1) - len(s.tick)
     span_s = (int(s.now_ns[-1]) - int(s.now_ns[0])) * 1e-9
     late_ms, comp_ms = s.lateness_s * 1e3, s.compute_s * 1e3
-    period_s = 1.0 / rec.fleet.rate_hz
+    period_s = 1.0 / rec.fleet.rate_hz  # frame-paced: the frame period rate_hz expects
+    paced = rec.fleet.pacing == "frames"
     return {
         "file": str(rec.path),
         "size_bytes": rec.size_bytes,
@@ -98,7 +99,10 @@ def report(rec: Recording, s: Series | None = None, v: Verdict | None = None, ju
         "ticks": {"recorded": len(s.tick), "first": first, "last": last, "missing": missing,
                   "recorder_dropped": _recorder_dropped(rec)},
         "duration_s": float(s.t[-1] - s.t[0]),
-        "rate_hz": {"nominal": rec.fleet.rate_hz, "achieved": (last - first) / span_s if span_s > 0 else None},
+        "pacing": rec.fleet.pacing,
+        "rate_hz": {"nominal": rec.fleet.rate_hz, "achieved": (last - first) / span_s if span_s > 0 else None,
+                    **({"max": rec.fleet.max_rate_hz} if paced else {})},
+        "interval_ms": _percentiles(np.diff(s.t) * 1e3) if paced and len(s.t) > 1 else None,
         "overruns": int(np.sum(s.lateness_s > period_s)),
         "lateness_ms": _percentiles(late_ms),
         "compute_ms": _percentiles(comp_ms),

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
+from fleetctl.cli.options import duration_option, fixed_rate_only, fleet_option, limits_option, load
 from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, Ending
 from fleetctl.session.run import operator_stop
 
@@ -57,6 +57,7 @@ def agent(fleet_path, robot_id, connect, duration, poses_from, dry_run, lockstep
     if lockstep and (broadcast_delay_ms or broadcast_loss):
         raise click.UsageError("broadcast delay and loss are faults of the wall clock: a lock-step agent has none")
     fleet, _ = load(fleet_path, limits)
+    fixed_rate_only(fleet, "fleetctl agent")
     sys.setswitchinterval(0.0005)  # Zenoh's threads share the GIL with the tick
     clock = MonotonicClock()
     session = open_session(fleet.telemetry, connect)

@@ -33,7 +33,9 @@ def check(fleet_path: str, limits, simulate: bool, duration) -> None:
 
 
 def format_plan(fleet: Fleet, p: Plan) -> str:
-    lines = [f"fleet {fleet.name}: {len(fleet.robots)} robots at {fleet.rate_hz:g} Hz", "", "robots:"]
+    rate = (f"{fleet.rate_hz:g} Hz" if fleet.pacing == "fixed" else
+            f"the mocap's frames (expected at {fleet.rate_hz:g} Hz, at most {fleet.max_rate_hz:g} Hz)")
+    lines = [f"fleet {fleet.name}: {len(fleet.robots)} robots at {rate}", "", "robots:"]
     for r in fleet.robots:
         neighbours = fleet.graph.get(r.id, {})
         if isinstance(neighbours, dict):

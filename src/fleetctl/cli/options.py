@@ -35,3 +35,11 @@ def load(path: str, limits: tuple[float, float] | None) -> tuple[Fleet, str]:
 
     fleet, text = load_fleet_with_source(path)
     return (with_limits(fleet, *limits) if limits else fleet), text
+
+
+def fixed_rate_only(fleet: Fleet, what: str) -> None:
+    """Refuse ``pacing: frames`` where ticks keep a fixed grid: distributed agents tick in
+    lock-step or on a shared wall-clock schedule, every one at the fleet's rate_hz."""
+    if fleet.pacing == "frames":
+        raise click.UsageError(f"{what} ticks at a fixed rate (agents share one tick grid); pacing: frames "
+                               "is for central runs: set pacing: fixed (and rate_hz) in the fleet file")

@@ -111,6 +111,16 @@ def format_report(rec, out: dict, v, again, jumps) -> str:
     return "\n".join(lines)
 
 
+def _nominal(out: dict) -> str:
+    """The rate asked for: fixed, or paced by the frames (with the ticks' intervals)."""
+    rate = out["rate_hz"]
+    if out.get("pacing") != "frames":
+        return f"nominal {rate['nominal']:g} Hz"
+    gaps = out.get("interval_ms")
+    spread = f"; interval p50/p99/max {gaps['p50']:.2f} / {gaps['p99']:.2f} / {gaps['max']:.2f} ms" if gaps else ""
+    return f"paced by the frames, expected at {rate['nominal']:g} Hz, at most {rate['max']:g} Hz{spread}"
+
+
 def _header(out: dict, jumps) -> list[str]:
     ses, ticks = out["session"], out["ticks"]
     state = "complete" if out["complete"] else f"TRUNCATED: {out['truncation']}; every whole chunk was read"
@@ -126,7 +136,7 @@ def _header(out: dict, jumps) -> list[str]:
         "robots: " + ", ".join(f"{r['id']} ({r['role']})" for r in out["robots"]),
         f"ticks: {ticks['recorded']} ({ticks['first']}–{ticks['last']}), {gaps}; "
         f"recorder dropped {ticks['recorder_dropped']}",
-        f"duration {out['duration_s']:.2f} s; rate {achieved} achieved (nominal {rate['nominal']:g} Hz), "
+        f"duration {out['duration_s']:.2f} s; rate {achieved} achieved ({_nominal(out)}), "
         f"{out['overruns']} ticks later than a period",
         f"lateness p50/p90/p99/max {late['p50']:.3f} / {late['p90']:.3f} / {late['p99']:.3f} / {late['max']:.3f} ms; "
         f"compute p50/p99/max {comp['p50']:.3f} / {comp['p99']:.3f} / {comp['max']:.3f} ms",

@@ -12,7 +12,7 @@ import click
 import structlog
 
 from fleetctl.cli.console import Console
-from fleetctl.cli.options import duration_option, fleet_option, limits_option, load
+from fleetctl.cli.options import duration_option, fixed_rate_only, fleet_option, limits_option, load
 from fleetctl.cli.progress import EventTable, Progress
 from fleetctl.cli.verdict import format_verdict
 from fleetctl.config import Adapter, Fleet
@@ -64,6 +64,7 @@ def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_f
 
         if not dry_run:
             raise click.UsageError("--agents runs a distributed dry run: it needs --dry-run (in the lab, start `fleetctl agent` per robot)")
+        fixed_rate_only(fleet, "--agents")
         if realtime:
             with _naming_the_fix(fleet_path, ["--dry-run", "--realtime", "--agents"], simulated=True):
                 forced = check_limits(fleet, force)

@@ -293,7 +293,18 @@ class Fleet(_Model):
 
     version: Literal[1] = 1
     name: str
-    rate_hz: PositiveFloat = Field(100.0, description="Control loop rate, Hz.")
+    rate_hz: PositiveFloat = Field(
+        100.0, description="Control loop rate, Hz. With pacing: frames, the frame rate the mocap is expected to "
+        "stream at (Motive's setting): the simulated mocap of a dry run and of the preflight streams at it, and "
+        "what is sized before the run (command timeouts, the recording's decimation) takes it as the tick rate.")
+    pacing: Literal["fixed", "frames"] = Field(
+        "fixed", description="fixed: a tick every 1/rate_hz s. frames: a tick as each new pose frame arrives, "
+        "timed from its arrival (the newest frame, when several came since the last tick); at most max_rate_hz "
+        "ticks a second, and a tick at least every safety.pose_timeout_s without a frame (it holds the robots on "
+        "stale poses). Central runs only: distributed agents keep a fixed rate.")
+    max_rate_hz: PositiveFloat = Field(
+        360.0, description="With pacing: frames, the most ticks a second, Hz; frames that come faster are "
+        "coalesced into the newest.")
     duration_s: PositiveFloat | None = Field(None, description="Default run length, s.")
     limits: Limits = Limits()
     robots: list[Robot] = Field(min_length=1)

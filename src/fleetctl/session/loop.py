@@ -1,11 +1,13 @@
-"""The fixed-rate control loop: one tick, one pipeline.
+"""The control loop, at a fixed rate or paced by the pose frames: one tick, one pipeline.
 
     poses (PoseSource.latest) → the tick (``session/tick.py``: law, (v, w) within limits,
     safety gate; every row) → links (RobotLink.send) → sinks
 
 Deadlines advance by one period from the previous deadline on the loop's clock (never
 ``sleep(period)``), so compute time does not accumulate as drift; lateness and compute
-time are measured every tick. Whatever ends the loop (duration, operator stop, an error),
+time are measured every tick. With ``pacing: frames`` a tick is due when a new frame
+arrives (the source's ``wait_frame``, no polling), within ``max_rate_hz`` and the pose
+timeout; its t and lateness are measured from that arrival. Whatever ends the loop (duration, operator stop, an error),
 every link is told to stop and is closed.
 
 A tick's cost is arrays over the fleet, not a loop over robots, wherever the adapters
@@ -37,14 +39,17 @@ from fleetctl.control.law import Broadcast, ContainmentLaw
 from fleetctl.errors import FleetError
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.clock import Clock
-from fleetctl.interfaces import ESTOP, PoseSource, RobotLink
+from fleetctl.interfaces import ESTOP, FramePaced, PoseSource, RobotLink, frame_paced
 from fleetctl.session.commands import CommandPort
 from fleetctl.session.gate import LinkStatuses, SafetyGate
+from fleetctl.session.poses import FleetPoses
 from fleetctl.session.statuses import StatusView
 from fleetctl.session.tick import LimitArrays, TickInput, TickOutput, run_tick
 from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame, RobotStatus
+
+__all__ = ["CLOSE_TIMEOUT_S", "FLEET_LINKS", "ControlLoop", "FleetPoses", "pacing_source"]
 
 log = structlog.get_logger(__name__)
 
@@ -53,72 +58,6 @@ CLOSE_TIMEOUT_S = 3.0
 
 #: The capability of a link that belongs to a fleet-level link object (``fleet_links()``).
 FLEET_LINKS = "fleet_links"
-
-
-class FleetPoses:
-    """The newest usable pose of every robot, from the frames a pose source delivers."""
-
-    def __init__(self, bodies: Sequence[str], timeout_s: float):
-        n = len(bodies)
-        self.bodies = list(bodies)
-        self.timeout_s = timeout_s
-        self.pose = np.zeros((n, 3))  # x, y (m), θ (rad) of the wheel axis, control frame
-        self.pose_ns = np.full(n, -(2**62), dtype=np.int64)
-        self.seen = np.zeros(n, dtype=bool)  # ever tracked
-        self.tracked = np.zeros(n, dtype=bool)  # tracked in the newest frame
-        self._frame_ns = -(2**62)
-        self._index = {body: k for k, body in enumerate(self.bodies)}
-        self._names: tuple | None = None  # the body names of the last array frame, and where they go
-        self._rows = self._cols = np.zeros(0, dtype=np.intp)
-        self._in_order = False  # the frame's bodies are the fleet's, in fleet order
-
-    def update(self, frame: PoseFrame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """(fresh, age s) per robot. Fresh: tracked and younger than the timeout; a body the
-        newest frame marks untracked is stale at once, not after the timeout."""
-        if frame.capture_ns > self._frame_ns:
-            self._frame_ns = frame.capture_ns
-            arrays = getattr(frame.bodies, "arrays", None)
-            if arrays is not None:
-                if self._update_arrays(*arrays(), frame.capture_ns):  # every pose from this frame
-                    age_s = (now_ns - frame.capture_ns) * 1e-9
-                    return np.full(len(self.bodies), age_s <= self.timeout_s), np.full(len(self.bodies), age_s)
-                age = (now_ns - self.pose_ns) * 1e-9
-                return self.seen & self.tracked & (age <= self.timeout_s), age
-            for k, body in enumerate(self.bodies):
-                pose = frame.bodies.get(body)
-                if pose is None:
-                    continue
-                self.tracked[k] = pose.valid
-                if pose.valid:
-                    self.pose[k] = (pose.x, pose.y, pose.theta)
-                    self.pose_ns[k] = frame.capture_ns
-                    self.seen[k] = True
-        age = (now_ns - self.pose_ns) * 1e-9
-        return self.seen & self.tracked & (age <= self.timeout_s), age
-
-    def _update_arrays(self, names: tuple, pose: np.ndarray, valid: np.ndarray, capture_ns: int) -> bool:
-        """The body-by-body update above, for a frame given as arrays (same values); whether
-        it gave every robot a tracked pose."""
-        if names is not self._names:
-            found = [(self._index[name], j) for j, name in enumerate(names) if name in self._index]
-            self._rows = np.array([k for k, _ in found], dtype=np.intp)
-            self._cols = np.array([j for _, j in found], dtype=np.intp)
-            self._names = names
-            self._in_order = list(names) == self.bodies
-        if self._in_order and np.count_nonzero(valid) == len(valid):  # the usual frame: every body, tracked
-            self.tracked.fill(True)
-            self.pose[:] = pose
-            self.pose_ns.fill(capture_ns)
-            self.seen.fill(True)
-            return True
-        rows, cols = self._rows, self._cols
-        ok = valid[cols]
-        self.tracked[rows] = ok
-        rows, cols = rows[ok], cols[ok]
-        self.pose[rows] = pose[cols]
-        self.pose_ns[rows] = capture_ns
-        self.seen[rows] = True
-        return False
 
 
 class _LinkGroup:
@@ -133,7 +72,8 @@ class _LinkGroup:
 
 
 class ControlLoop:
-    """Runs one fleet on one pose source and one link per robot, at ``fleet.rate_hz``."""
+    """Runs one fleet on one pose source and one link per robot, at ``fleet.rate_hz`` or
+    paced by the frames (``fleet.pacing``)."""
 
     def __init__(self, fleet: Fleet, source: PoseSource, links: Mapping[str, RobotLink], clock: Clock,
                  sinks: Sequence[Sink] = (), log_events: bool = True):
@@ -147,6 +87,10 @@ class ControlLoop:
         self.ids = self.law.graph.ids
         self.limits = LimitArrays.of(fleet, self.ids)
         self.period_ns = round(1e9 / fleet.rate_hz)
+        # pacing: frames: the shortest time between ticks, and the longest (the pose timeout)
+        self.min_period_ns = round(1e9 / fleet.max_rate_hz)
+        self.floor_ns = round(fleet.safety.pose_timeout_s * 1e9)
+        self._paced: FramePaced | None = None  # the source pacing the ticks, while it does
         self.poses = FleetPoses([fleet.robot(rid).body_key for rid in self.ids], fleet.safety.pose_timeout_s)
         self.broadcast = Broadcast.silent(len(self.ids))  # what every robot published last tick
         self.safety = SafetyGate(fleet, self.ids, self.limits.l)
@@ -169,6 +113,8 @@ class ControlLoop:
         if self._stop_request is None:
             self._stop_request = ending
         self.clock.interrupt()
+        if self._paced is not None:
+            self._paced.wake()
 
     @property
     def stop_requested(self) -> Ending | None:
@@ -177,18 +123,11 @@ class ControlLoop:
 
     def run(self, duration_s: float | None) -> Ending:
         """Run until ``duration_s`` (None: until stopped); returns why it stopped."""
-        last_tick = None if duration_s is None else round(duration_s * self.fleet.rate_hz)
-        self.t0_ns = deadline = self.clock.now_ns()
+        self.t0_ns = self.clock.now_ns()
         ending = Ending(End.DURATION)
         try:
-            while last_tick is None or self.ticks <= last_tick:
-                if self._stop_request:
-                    ending = self._stop_request
-                    break
-                self._apply_commands(deadline)
-                self._tick(deadline)
-                deadline += self.period_ns
-                self.clock.sleep_until(deadline)
+            paced = self.fleet.pacing == "frames"
+            ending = (self._frame_ticks(duration_s) if paced else self._fixed_ticks(duration_s)) or ending
         except KeyboardInterrupt:
             ending = Ending(End.OPERATOR, "interrupted")
         except BaseException as exc:
@@ -197,6 +136,40 @@ class ControlLoop:
         finally:
             self.stop_all(ending)
         return ending
+
+    def _fixed_ticks(self, duration_s: float | None) -> Ending | None:
+        """A tick every period, due on a grid from t0; a requested stop, or None at the end."""
+        last_tick = None if duration_s is None else round(duration_s * self.fleet.rate_hz)
+        deadline = self.t0_ns
+        while last_tick is None or self.ticks <= last_tick:
+            if self._stop_request:
+                return self._stop_request
+            self._apply_commands(deadline)
+            self._tick(deadline)
+            deadline += self.period_ns
+            self.clock.sleep_until(deadline)
+        return None
+
+    def _frame_ticks(self, duration_s: float | None) -> Ending | None:
+        """A tick as each new frame arrives, due at its arrival: no sooner than ``max_rate_hz``
+        allows after the previous tick (frames meanwhile are coalesced into the newest), and
+        no later than the pose timeout after it, frame or not (then the poses are stale and
+        the gate holds the robots)."""
+        source = self._paced = pacing_source(self.source)
+        end_ns = None if duration_s is None else self.t0_ns + round(duration_s * 1e9)
+        earliest, floor = self.t0_ns, self.t0_ns + self.floor_ns
+        while True:
+            self.clock.sleep_until(earliest)
+            arrived = source.wait_frame(floor)
+            if self._stop_request:
+                return self._stop_request
+            frame = self.source.latest()
+            due = max(frame.receive_ns, earliest) if arrived else floor
+            if end_ns is not None and due > end_ns:
+                return None
+            self._apply_commands(due)
+            self._tick(due, frame)
+            earliest, floor = due + self.min_period_ns, due + self.floor_ns
 
     def _apply_commands(self, deadline_ns: int) -> None:
         """The operator's commands since the last tick, at the time of the tick due now."""
@@ -240,12 +213,15 @@ class ControlLoop:
     def _t(self) -> float:
         return (self.clock.now_ns() - self.t0_ns) * 1e-9
 
-    def _tick(self, deadline_ns: int) -> None:
+    def _tick(self, deadline_ns: int, frame: PoseFrame | None = None) -> None:
+        """One tick due at ``deadline_ns``: a fixed tick's slot, a frame-paced tick's frame
+        arrival (``frame``, already read); t and lateness are measured from it."""
         start_ns = self.clock.now_ns()
         work_start = time.perf_counter_ns()  # compute time is real time, even on a sim clock
         t = (deadline_ns - self.t0_ns) * 1e-9
         lateness_s = (start_ns - deadline_ns) * 1e-9
-        frame = self.source.latest()
+        if frame is None:
+            frame = self.source.latest()
         fresh, age = self.poses.update(frame, start_ns)
         x, y, th = self.poses.pose.T
         z = front_point(x, y, th, self.limits.l)
@@ -384,6 +360,15 @@ class ControlLoop:
             log.info(event.kind.value, reason=event.reason, robots=list(event.robots), t=round(event.t, 3))
         for sink in self.sinks:
             sink.on_event(event)
+
+
+def pacing_source(source: PoseSource) -> FramePaced:
+    """The pose source as one that paces the loop (``pacing: frames``), or a FleetError."""
+    paced = frame_paced(source)
+    if paced is None:
+        raise FleetError(f"pacing: frames needs a pose source that signals its frames; "
+                         f"{type(source).__name__} does not (set pacing: fixed)")
+    return paced
 
 
 def _stop_and_close_all(batch: list[tuple[str, RobotLink]]) -> None:

@@ -136,7 +136,9 @@ def simulate(fleet: Fleet, initial: dict[str, tuple[float, float, float]] | None
     for e in estops[:5]:
         findings.append(f"distance e-stop predicted: {', '.join(e['robots'])} at t = {e['t']:.2f} s")
     start = "poses measured at start" if initial else "fleet file's sim.initial"
-    return PreflightVerdict(not findings, findings, v, duration, start, unlimited=unlimited)
+    notes = [f"ticks paced by the frames: simulated with the mocap at rate_hz = {fleet.rate_hz:g} frames/s "
+             f"(at most max_rate_hz = {fleet.max_rate_hz:g} ticks/s)"] if fleet.pacing == "frames" else []
+    return PreflightVerdict(not findings, findings, v, duration, start, notes=notes, unlimited=unlimited)
 
 
 def unlimited_robots(fleet: Fleet) -> list[str]:

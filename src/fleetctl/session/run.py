@@ -24,7 +24,7 @@ from fleetctl.operator import By, OperatorStop
 from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.session.adapters import open_adapters
 from fleetctl.clock import Clock, MonotonicClock, SimClock
-from fleetctl.session.loop import ControlLoop
+from fleetctl.session.loop import ControlLoop, pacing_source
 from fleetctl.session.preflight import check_limits, preflight
 from fleetctl.records import Event, RunInfo
 from fleetctl.sinks.base import Sink
@@ -109,6 +109,8 @@ def run_fleet(
     the_plan = fleet.plan()
     metrics = Metrics(bounds=the_plan.bounds)
     source, links, _, kinds = open_adapters(fleet, clock, dry_run, shared, poses)
+    if fleet.pacing == "frames":
+        pacing_source(source)  # refused before anything starts
     loop = _observed_loop(fleet, source, links, clock, [metrics, *sinks])
     info = RunInfo.of(fleet, fleet_text, kinds, dry_run, clock.now_ns(), realtime=not isinstance(clock, SimClock))
     duration = duration_s if duration_s is not None else fleet.duration_s
@@ -238,6 +240,10 @@ def device_lines(fleet: Fleet, source, links, clock: Clock, started: tuple[int, 
             if rate > capacity:
                 line += " (lower robot_link.settings.command_rate_hz)"
         lines.append(line)
+    if fleet.pacing == "frames":
+        lines.append(f"pacing: a tick as each frame arrives, at most {fleet.max_rate_hz:g} Hz, at least every "
+                     f"{fleet.safety.pose_timeout_s:g} s (the preflight simulated frames at rate_hz = "
+                     f"{fleet.rate_hz:g} Hz; set it to the mocap's rate)")
     rates = {link.describe().command_rate_hz for link in links.values()} - {None}
     if rates and fleet.rate_hz > max(rates):
         lines.append(f"note: the loop computes {fleet.rate_hz:g} commands/s and each link writes its newest at "

@@ -144,9 +144,12 @@ class Metrics(Sink):
         self.inside_since: list[float | None] = [None] * nf
         self.dmin, self.dmin_t, self.dmin_pair = math.inf, math.nan, 0
         self.max_u = self.max_v = self.max_w = -math.inf
-        self.sat_ticks = np.zeros(n, dtype=np.int64)
-        self.sat_run = np.zeros(n, dtype=np.int64)
-        self.sat_longest = np.zeros(n, dtype=np.int64)
+        # frame-paced ticks stand for unequal times: counted in periods, as fractions
+        self.paced = getattr(info.fleet, "pacing", "fixed") == "frames"
+        count = float if self.paced else np.int64
+        self.sat_ticks = np.zeros(n, dtype=count)
+        self.sat_run = np.zeros(n, dtype=count)
+        self.sat_longest = np.zeros(n, dtype=count)
         self.late, self.compute = Quantiles(), Quantiles()
         self.nu_ok = True
 
@@ -156,6 +159,8 @@ class Metrics(Sink):
         z, err = rec.front, np.hypot(*(rec.front - rec.target).T)
         dist = rec.distances if len(z) > 1 else np.array([math.inf])
         self.ticks += 1
+        # the periods this tick stands for: 1, or a frame-paced tick's time since the last
+        w = (rec.t - self.t_last) / self.info.period_s if self.paced and self.ticks > 1 else 1
         self.t_last = rec.t
         self.err_last = np.where(np.isnan(err), self.err_last, err)
         stopped = bool(np.any(rec.stopped))
@@ -168,7 +173,7 @@ class Metrics(Sink):
             self.any_after = True
             np.fmax(self.err_max_after, err, out=self.err_max_after)
         elif rec.t >= self.transient_s:
-            self.excused_s += self.info.period_s
+            self.excused_s += self.info.period_s * w
         if self.followers and np.isfinite(z).all():
             inside = inside_hull(z[self.followers], z[self.leaders])
             for j, now_inside in enumerate(inside):
@@ -184,8 +189,8 @@ class Metrics(Sink):
         self.max_v = max(self.max_v, float(np.abs(rec.v).max()))
         self.max_w = max(self.max_w, float(np.abs(rec.w).max()))
         sat = np.asarray(rec.saturated, dtype=bool)
-        self.sat_ticks += sat
-        self.sat_run = np.where(sat, self.sat_run + 1, 0)
+        self.sat_ticks += sat * w
+        self.sat_run = np.where(sat, self.sat_run + w, 0)
         np.maximum(self.sat_longest, self.sat_run, out=self.sat_longest)
         self.late.add(rec.lateness_s * 1e3)
         self.compute.add(rec.compute_s * 1e3)
