@@ -297,17 +297,20 @@ def bench_natnet(quick: bool) -> None:
 
 
 def bench_latency(quick: bool) -> None:
-    from benchmarks.latency import frame_to_command
+    from benchmarks.latency import side_by_side
 
     seconds = 3.0 if quick else 8.0
-    result = frame_to_command(seconds)
-    for q in ("p50", "p99"):
-        row("latency", f"frame → command {q}", result["added_" + q], result["total_" + q], "ms",
-            "p99 < 1 ms" if q == "p99" else "", result["added_p99"] < 1.0 if q == "p99" else None,
-            "end to end, rate limit included", note=f"{result['samples']} frames")
-    for q in ("p50", "p99"):  # the two parts of the above: the wait for a tick, and the code's own
-        row("latency", f"  wait for the tick {q}", result["wait_" + q], None, "ms")
-        row("latency", f"  transit+decode+tick+write {q}", result["own_" + q], None, "ms")
+    both = side_by_side(seconds)
+    fixed, paced = both["fixed"], both["frames"]
+    base = f"fixed {fixed['rate_hz']:g} Hz ticks, same run"
+    for q in ("p50", "p99"):  # added: transit, decode, tick, write, less the ARIA rate limit's wait
+        row("latency", f"frame → command {q}, frame-paced", paced["added_" + q], fixed["added_" + q], "ms",
+            "p99 ≤ 1 ms" if q == "p99" else "", paced["added_p99"] <= 1.0 if q == "p99" else None, base,
+            note=f"{paced['samples']} / {fixed['samples']} frames; less the rate limit's wait")
+    for q in ("p50", "p99"):  # the parts of the above, and the figure with the rate limit's wait
+        row("latency", f"  with the ARIA rate limit's wait {q}", paced["total_" + q], fixed["total_" + q], "ms")
+        row("latency", f"  wait for the tick {q}", paced["wait_" + q], fixed["wait_" + q], "ms")
+        row("latency", f"  transit+decode+tick+write {q}", paced["own_" + q], fixed["own_" + q], "ms")
 
 
 # ------------------------------------------------------------------ the table

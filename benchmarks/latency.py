@@ -14,10 +14,12 @@ process, on the wall clock. For every frame the loop used, in the first tick tha
 second within the serial byte budget, so ``cmd − done`` is mostly the rate limit's wait;
 its smallest value over the run is the write itself (loopback and the emulator). So the
 latency fleetctl adds, less the rate limit, is ``added`` = (done − sent) + min(cmd − done).
-``done − sent`` still holds the wait for the next tick (up to one period): reported too,
-as ``wait``, and ``added − wait`` is what fleetctl's code costs on the way.
+``done − sent`` still holds the wait for the tick: up to one period at a fixed rate, the
+loop's wake-up when the ticks are paced by the frames (``pacing: frames``). It is reported
+too, as ``wait``, and ``added − wait`` is what fleetctl's code costs on the way. One run
+measures both pacings, one after the other, on fresh fake labs.
 
-    .venv/bin/python -m benchmarks.latency [--seconds 5] [--rate 100]
+    .venv/bin/python -m benchmarks.latency [--seconds 5] [--rate 100] [--mocap 120]
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from fleetctl.config import parse_fleet  # noqa: E402
 from fleetctl.session.adapters import open_adapters  # noqa: E402
 from fleetctl.clock import MonotonicClock  # noqa: E402
 from fleetctl.session.loop import ControlLoop  # noqa: E402
+from fleetctl.session.run import REALTIME_SWITCH_INTERVAL_S  # noqa: E402
 from fleetctl.sinks.base import Sink  # noqa: E402
 
 
@@ -55,30 +58,54 @@ class _Ticks(Sink):
                               rec.now_ns + round(rec.compute_s * 1e9)))
 
 
-def frame_to_command(seconds: float = 5.0, rate_hz: float | None = None, mocap_hz: float = 120.0) -> dict:
-    """Run lab4 on the fake lab for ``seconds``; latency percentiles in ms (see the module)."""
+def frame_to_command(seconds: float = 5.0, rate_hz: float | None = None, mocap_hz: float = 120.0,
+                     pacing: str = "fixed") -> dict:
+    """Run lab4 on the fake lab for ``seconds``; latency percentiles in ms (see the module).
+    ``pacing: frames`` ticks as each frame arrives, expecting ``mocap_hz`` frames a second."""
     from tools.fakelab import FakeLab
 
     data = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
-    if rate_hz:
+    if pacing == "frames":
+        data.update(pacing="frames", rate_hz=mocap_hz)
+    elif rate_hz:
         data["rate_hz"] = rate_hz
     lab = FakeLab(data, mocap_hz=mocap_hz).start()
     try:
         fleet = parse_fleet(yaml.safe_dump(lab.fleet_data()), "<fake lab>")[0]
-        clock = MonotonicClock()
-        source, links, _, _ = open_adapters(fleet, clock, dry_run=False)
-        source.start()
-        for link in links.values():
-            link.connect()
-        ticks = _Ticks()
-        loop = ControlLoop(fleet, source, links, clock, [ticks], log_events=False)
-        loop.run(seconds)
-        source.close()
+        ticks = _run_loop(fleet, seconds)
         sent = {f.frame_number: f.send_ns for f in lab.streamer.sent}
         commands = sorted(round(c.t * 1e9) for robot in lab.robots.values() for c in robot.core.log
                           if c.name in ("VEL", "RVEL", "VEL2"))
     finally:
         lab.close()
+    return {"pacing": pacing, "rate_hz": fleet.rate_hz, **_figures(ticks, sent, commands)}
+
+
+def side_by_side(seconds: float = 5.0, rate_hz: float | None = None, mocap_hz: float = 120.0) -> dict:
+    """The same measurement at the fleet's fixed rate, then paced by the frames."""
+    return {"fixed": frame_to_command(seconds, rate_hz, mocap_hz),
+            "frames": frame_to_command(seconds, None, mocap_hz, pacing="frames")}
+
+
+def _run_loop(fleet, seconds: float) -> _Ticks:
+    """The fleet's loop on its real adapters (NatNet, ARIA) for ``seconds`` of wall time,
+    with the GIL switch interval of a real run (``fleetctl run`` sets it)."""
+    sys.setswitchinterval(REALTIME_SWITCH_INTERVAL_S)
+    clock = MonotonicClock()
+    source, links, _, _ = open_adapters(fleet, clock, dry_run=False)
+    source.start()
+    try:
+        for link in links.values():
+            link.connect()
+        ticks = _Ticks()
+        ControlLoop(fleet, source, links, clock, [ticks], log_events=False).run(seconds)
+    finally:
+        source.close()
+    return ticks
+
+
+def _figures(ticks: _Ticks, sent: dict[int, int], commands: list[int]) -> dict:
+    """Percentiles of each stretch, from the ticks, the frames' send times and the commands."""
     first: dict[int, tuple] = {}
     for row in ticks.rows:
         first.setdefault(row[0], row)
@@ -102,20 +129,30 @@ def frame_to_command(seconds: float = 5.0, rate_hz: float | None = None, mocap_h
     return out
 
 
+_ROWS = (("total", "frame sent → first command at the robot"),
+         ("added", "the same, less the ARIA rate limit's wait"),
+         ("wait", "  of which: waiting for the tick"),
+         ("own", "  of which: NatNet transit, decode, compute, send, write"),
+         ("transit", "  (streamer → NatNet client)"), ("compute", "  (tick start → commands handed over)"))
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seconds", type=float, default=5.0)
-    parser.add_argument("--rate", type=float, default=None, help="loop rate, Hz (default: lab4's)")
+    parser.add_argument("--seconds", type=float, default=5.0, help="each pacing's run, s")
+    parser.add_argument("--rate", type=float, default=None, help="fixed loop rate, Hz (default: lab4's)")
+    parser.add_argument("--mocap", type=float, default=120.0, help="mocap frames a second (120)")
     args = parser.parse_args(argv)
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.ERROR))
-    r = frame_to_command(args.seconds, args.rate)
-    print(f"{r['samples']} frames; ms p50 / p99")
-    for name, what in (("total", "frame sent → first command at the robot"),
-                       ("added", "the same, less the ARIA rate limit's wait"),
-                       ("wait", "  of which: waiting for the next tick"),
-                       ("own", "  of which: NatNet transit, decode, compute, send, write"),
-                       ("transit", "  (streamer → NatNet client)"), ("compute", "  (tick start → commands handed over)")):
-        print(f"  {what:58} {r[name + '_p50']:8.3f} / {r[name + '_p99']:8.3f}")
+    both = side_by_side(args.seconds, args.rate, args.mocap)
+    fixed, paced = both["fixed"], both["frames"]
+    print(f"{args.mocap:g} frames/s; ms p50 / p99; fixed {fixed['rate_hz']:g} Hz ({fixed['samples']} frames) "
+          f"and frame-paced ({paced['samples']} frames)")
+    print(f"  {'':58} {'fixed':>19}   {'frame-paced':>19}")
+    for name, what in _ROWS:
+        cells = [f"{r[name + '_p50']:8.3f} / {r[name + '_p99']:8.3f}" for r in (fixed, paced)]
+        print(f"  {what:58} {cells[0]}   {cells[1]}")
+    met = "met" if paced["added_p99"] <= 1.0 else "MISSED"
+    print(f"target: frame-paced added latency p99 ≤ 1 ms: {met} ({paced['added_p99']:.3f} ms)")
     return 0
 
 
