@@ -7,7 +7,7 @@ process, on the wall clock. For every frame the loop used, in the first tick tha
     sent   the streamer sent the frame (its send time, host monotonic)
     recv   fleetctl's NatNet client received it (PoseFrame.receive_ns)
     tick   the tick that first used it started (TickRecord.now_ns)
-    done   that tick handed its commands to the links (tick start + compute time)
+    done   that tick handed its last command to its link (the link's send returned)
     cmd    the robot received its first command after ``done`` (emulator's log)
 
 ``total`` = cmd − sent. The ARIA link writes setpoints at most ``command_rate_hz`` times a
@@ -27,7 +27,9 @@ from __future__ import annotations
 import argparse
 import bisect
 import logging
+import multiprocessing
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -46,39 +48,74 @@ from fleetctl.session.run import REALTIME_SWITCH_INTERVAL_S  # noqa: E402
 from fleetctl.sinks.base import Sink  # noqa: E402
 
 
+class _Stamped:
+    """A robot link that notes when its newest command was handed over (``send`` returned)."""
+
+    def __init__(self, link):
+        self.link, self.sent_ns = link, 0
+
+    def send(self, v: float, w: float) -> None:
+        self.link.send(v, w)
+        self.sent_ns = time.monotonic_ns()
+
+    def __getattr__(self, name: str):
+        return getattr(self.link, name)
+
+
 class _Ticks(Sink):
     needs_distances = False
 
-    def __init__(self):
+    def __init__(self, links: list[_Stamped]):
+        self.links = links
         self.rows: list[tuple[int, int, int, int]] = []  # frame number, receive ns, tick ns, done ns
 
-    def on_tick(self, rec):
+    def on_tick(self, rec):  # after the tick's sends: the last one is its commands' hand-over
         if rec.frame is not None and rec.frame.frame_number > 0:
             self.rows.append((rec.frame.frame_number, rec.frame.receive_ns, rec.now_ns,
-                              rec.now_ns + round(rec.compute_s * 1e9)))
+                              max(link.sent_ns for link in self.links)))
 
 
 def frame_to_command(seconds: float = 5.0, rate_hz: float | None = None, mocap_hz: float = 120.0,
                      pacing: str = "fixed") -> dict:
     """Run lab4 on the fake lab for ``seconds``; latency percentiles in ms (see the module).
-    ``pacing: frames`` ticks as each frame arrives, expecting ``mocap_hz`` frames a second."""
-    from tools.fakelab import FakeLab
-
+    ``pacing: frames`` ticks as each frame arrives, expecting ``mocap_hz`` frames a second.
+    The fake lab runs in a process of its own, as Motive and the robots are other hosts."""
     data = yaml.safe_load((ROOT / "config" / "lab4.yaml").read_text())
     if pacing == "frames":
         data.update(pacing="frames", rate_hz=mocap_hz)
     elif rate_hz:
         data["rate_hz"] = rate_hz
+    here, there = multiprocessing.get_context("spawn").Pipe()
+    lab = multiprocessing.get_context("spawn").Process(target=_fake_lab, args=(data, mocap_hz, there),
+                                                       name="fakelab", daemon=True)
+    lab.start()
+    try:
+        fleet = parse_fleet(yaml.safe_dump(here.recv()), "<fake lab>")[0]
+        ticks = _run_loop(fleet, seconds)
+        here.send("done")
+        sent, commands = here.recv()
+    finally:
+        lab.join(60.0)
+        if lab.is_alive():
+            lab.kill()
+    return {"pacing": pacing, "rate_hz": fleet.rate_hz, **_figures(ticks, sent, sorted(commands))}
+
+
+def _fake_lab(data: dict, mocap_hz: float, conn) -> None:
+    """The fake lab's process: its fleet file out, then (once told) what it sent and received:
+    each frame's send time and every command's arrival at a robot (host monotonic ns)."""
+    from tools.fakelab import FakeLab
+
     lab = FakeLab(data, mocap_hz=mocap_hz).start()
     try:
-        fleet = parse_fleet(yaml.safe_dump(lab.fleet_data()), "<fake lab>")[0]
-        ticks = _run_loop(fleet, seconds)
+        conn.send(lab.fleet_data())
+        conn.recv()
         sent = {f.frame_number: f.send_ns for f in lab.streamer.sent}
-        commands = sorted(round(c.t * 1e9) for robot in lab.robots.values() for c in robot.core.log
-                          if c.name in ("VEL", "RVEL", "VEL2"))
+        commands = [round(c.t * 1e9) for robot in lab.robots.values() for c in robot.core.log
+                    if c.name in ("VEL", "RVEL", "VEL2")]
     finally:
         lab.close()
-    return {"pacing": pacing, "rate_hz": fleet.rate_hz, **_figures(ticks, sent, commands)}
+    conn.send((sent, commands))
 
 
 def side_by_side(seconds: float = 5.0, rate_hz: float | None = None, mocap_hz: float = 120.0) -> dict:
@@ -97,8 +134,9 @@ def _run_loop(fleet, seconds: float) -> _Ticks:
     try:
         for link in links.values():
             link.connect()
-        ticks = _Ticks()
-        ControlLoop(fleet, source, links, clock, [ticks], log_events=False).run(seconds)
+        stamped = {rid: _Stamped(link) for rid, link in links.items()}
+        ticks = _Ticks(list(stamped.values()))
+        ControlLoop(fleet, source, stamped, clock, [ticks], log_events=False).run(seconds)
     finally:
         source.close()
     return ticks

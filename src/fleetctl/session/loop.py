@@ -154,12 +154,15 @@ class ControlLoop:
         """A tick as each new frame arrives, due at its arrival: no sooner than ``max_rate_hz``
         allows after the previous tick (frames meanwhile are coalesced into the newest), and
         no later than the pose timeout after it, frame or not (then the poses are stale and
-        the gate holds the robots)."""
+        the gate holds the robots). The links' statuses are read just before the wait, so
+        the frame meets a tick with only its own work left (they are at most one frame
+        interval older than the frame; the tick records them as used)."""
         source = self._paced = pacing_source(self.source)
         end_ns = None if duration_s is None else self.t0_ns + round(duration_s * 1e9)
         earliest, floor = self.t0_ns, self.t0_ns + self.floor_ns
         while True:
             self.clock.sleep_until(earliest)
+            links_read = self._read_links()  # needs no frame: read while the frame is on its way
             arrived = source.wait_frame(floor)
             if self._stop_request:
                 return self._stop_request
@@ -168,7 +171,7 @@ class ControlLoop:
             if end_ns is not None and due > end_ns:
                 return None
             self._apply_commands(due)
-            self._tick(due, frame)
+            self._tick(due, frame, links_read)
             earliest, floor = due + self.min_period_ns, due + self.floor_ns
 
     def _apply_commands(self, deadline_ns: int) -> None:
@@ -213,9 +216,10 @@ class ControlLoop:
     def _t(self) -> float:
         return (self.clock.now_ns() - self.t0_ns) * 1e-9
 
-    def _tick(self, deadline_ns: int, frame: PoseFrame | None = None) -> None:
+    def _tick(self, deadline_ns: int, frame: PoseFrame | None = None,
+              links_read: tuple[LinkStatuses, Mapping[str, RobotStatus]] | None = None) -> None:
         """One tick due at ``deadline_ns``: a fixed tick's slot, a frame-paced tick's frame
-        arrival (``frame``, already read); t and lateness are measured from it."""
+        arrival (``frame`` and ``links_read``, read before it); t and lateness from it."""
         start_ns = self.clock.now_ns()
         work_start = time.perf_counter_ns()  # compute time is real time, even on a sim clock
         t = (deadline_ns - self.t0_ns) * 1e-9
@@ -225,9 +229,7 @@ class ControlLoop:
         fresh, age = self.poses.update(frame, start_ns)
         x, y, th = self.poses.pose.T
         z = front_point(x, y, th, self.limits.l)
-        if self._groups is None:
-            self._group_links()
-        statuses, link_status = self._statuses()
+        statuses, link_status = links_read or self._read_links()
         seen = self.poses.seen
         sensed = z if np.count_nonzero(seen) == len(seen) else np.where(seen[:, None], z, np.nan)
         done = run_tick(self.law, self.safety, self.limits, TickInput(
@@ -261,6 +263,12 @@ class ControlLoop:
             send_failed=tuple(self.ids[k] for k in self._send_failed.nonzero()[0]),
             source_status=dict(self.source.status()), holds=done.decision.holds,
         )
+
+    def _read_links(self) -> tuple[LinkStatuses, Mapping[str, RobotStatus]]:
+        """Every link's status (its groups found at the first read, once the links connected)."""
+        if self._groups is None:
+            self._group_links()
+        return self._statuses()
 
     def _group_links(self) -> None:
         """Sort the links into fleet-level groups (one call per group a tick) and the rest."""
