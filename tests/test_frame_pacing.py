@@ -273,3 +273,17 @@ def test_a_real_time_frame_paced_run_recomputes_bit_for_bit(tmp_path, sim8_path)
     rec = read_recording(path)
     again = recompute(rec)
     assert again.identical and again.ticks == len(rec.ticks) > 1
+
+
+def test_poses_from_a_recording_pace_the_ticks_at_its_frames(tmp_path, sim8_path):
+    from fleetctl.config import Adapter
+
+    fleet = paced(sim8_path, sim={"loss": 0.3})
+    path = tmp_path / "source.mcap"
+    recorded = Ticks()
+    run_fleet(fleet, duration_s=1.0, sinks=[Recorder(path), recorded], handle_signals=False)
+    replayed = Ticks()
+    run_fleet(fleet, duration_s=1.0, sinks=[replayed], poses=Adapter(kind="replay", settings={"path": str(path)}),
+              handle_signals=False)
+    assert replayed.t_ns == recorded.t_ns  # a tick at each recorded frame's arrival
+    assert replayed.number == recorded.number
