@@ -287,3 +287,40 @@ def test_poses_from_a_recording_pace_the_ticks_at_its_frames(tmp_path, sim8_path
               handle_signals=False)
     assert replayed.t_ns == recorded.t_ns  # a tick at each recorded frame's arrival
     assert replayed.number == recorded.number
+
+
+def test_an_operator_stop_ends_a_wait_for_a_frame_at_once(sim8_path):
+    from fleetctl.clock import MonotonicClock
+    from fleetctl.reasons import End, Ending
+
+    class Silent(PoseSourceBase):
+        """A mocap that sends nothing; says when the loop waits on it."""
+
+        def __init__(self):
+            super().__init__()
+            self.box, self.waiting = FrameMailbox(EMPTY_FRAME), threading.Event()
+
+        def _latest(self):
+            return self.box.take()
+
+        def wait_frame(self, deadline_ns: int) -> bool:
+            self.waiting.set()
+            return self.box.wait((deadline_ns - clock.now_ns()) * 1e-9)
+
+        def wake(self) -> None:
+            self.box.wake()
+
+    fleet = paced(sim8_path)
+    fleet = fleet.model_copy(update={"safety": fleet.safety.model_copy(update={"pose_timeout_s": 600.0})})
+    clock, source = MonotonicClock(), Silent()
+    _, links, _, _ = open_adapters(fleet, clock, dry_run=True)
+    for link in links.values():
+        link.connect()
+    loop = ControlLoop(fleet, source, links, clock, log_events=False)
+    endings: list = []
+    runner = threading.Thread(target=lambda: endings.append(loop.run(None)))
+    runner.start()
+    assert source.waiting.wait(60.0)
+    loop.request_stop(Ending(End.OPERATOR, "q"))  # the floor is 600 s away: only the wake ends it
+    runner.join(60.0)
+    assert not runner.is_alive() and endings[0].end is End.OPERATOR and loop.ticks == 0

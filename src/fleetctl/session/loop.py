@@ -160,7 +160,7 @@ class ControlLoop:
         source = self._paced = pacing_source(self.source)
         end_ns = None if duration_s is None else self.t0_ns + round(duration_s * 1e9)
         earliest, floor = self.t0_ns, self.t0_ns + self.floor_ns
-        while True:
+        while not self._stop_request:
             self.clock.sleep_until(earliest)
             links_read = self._read_links()  # needs no frame: read while the frame is on its way
             arrived = source.wait_frame(floor)
@@ -173,6 +173,7 @@ class ControlLoop:
             self._apply_commands(due)
             self._tick(due, frame, links_read)
             earliest, floor = due + self.min_period_ns, due + self.floor_ns
+        return self._stop_request
 
     def _apply_commands(self, deadline_ns: int) -> None:
         """The operator's commands since the last tick, at the time of the tick due now."""
