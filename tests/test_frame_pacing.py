@@ -324,3 +324,38 @@ def test_an_operator_stop_ends_a_wait_for_a_frame_at_once(sim8_path):
     loop.request_stop(Ending(End.OPERATOR, "q"))  # the floor is 600 s away: only the wake ends it
     runner.join(60.0)
     assert not runner.is_alive() and endings[0].end is End.OPERATOR and loop.ticks == 0
+
+
+def test_over_natnet_and_aria_each_tick_follows_a_frame_or_a_bound():
+    """The fake lab (NatNet streamer, AmigoBot emulators) on loopback, on the wall clock: every
+    tick is due at its frame's arrival, or at the ceiling after the previous tick (a frame came
+    sooner), or at the pose-timeout floor (no frame came); each uses a newer frame than the last."""
+    import yaml
+
+    from conftest import CONFIG
+    from fleetctl.clock import MonotonicClock
+    from tools.fakelab import FakeLab
+
+    data = yaml.safe_load((CONFIG / "lab4.yaml").read_text())
+    data.update(pacing="frames", rate_hz=120.0)
+    lab = FakeLab(data, command_port=0, base_port=0, mocap_hz=120.0).start()
+    try:
+        fleet = parse_fleet(yaml.safe_dump(lab.fleet_data()), "<fake lab>")[0]
+        clock, ticks, frames = MonotonicClock(), Ticks(), []
+        source, links, _, _ = open_adapters(fleet, clock, dry_run=False)
+        loop = ControlLoop(fleet, source, links, clock, [ticks], log_events=False)
+        loop.sinks.append(type("Frames", (Sink,), {"on_tick": lambda self, rec: frames.append(rec.frame)})())
+        with source:
+            for link in links.values():
+                link.connect()
+            loop.run(1.5)
+    finally:
+        lab.close()
+    assert len(ticks.t_ns) > 10
+    ceiling, floor = loop.min_period_ns, loop.floor_ns
+    for k in range(1, len(ticks.t_ns)):
+        before, due, frame = ticks.t_ns[k - 1], ticks.t_ns[k], frames[k]
+        if due == before + floor:
+            continue  # no frame within the pose timeout: a tick all the same
+        assert due == max(frame.receive_ns, before + ceiling)
+        assert frame.frame_number > frames[k - 1].frame_number
