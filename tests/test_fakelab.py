@@ -205,8 +205,9 @@ def test_mocap_options_reach_the_stream(lab, source):
     wait_for(lambda: src.status()["dropped"] > 0 and fl.streamer.frames_lost > 0, what="lost frames")
 
 
-def _read_until(proc: subprocess.Popen, needle: str, timeout: float = 10.0) -> str:
-    """Read the child's stdout until ``needle`` appears (bounded)."""
+def _read_until(proc: subprocess.Popen, needle: str, timeout: float = 300.0) -> str:
+    """Read the child's stdout until ``needle`` appears (a ceiling: a loaded host is slow,
+    not wrong; starting Python and the fake lab took over 10 s on one)."""
     out = ""
     with selectors.DefaultSelector() as sel:
         sel.register(proc.stdout, selectors.EVENT_READ)
