@@ -27,9 +27,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from fleetctl import (
+    EMPTY_FRAME,
     INITIAL_POSES_KEY,
     AdapterContext,
-    EMPTY_FRAME,
     BodyArrays,
     LinkDescription,
     PoseFrame,

@@ -7,8 +7,8 @@ Deadlines advance by one period from the previous deadline on the loop's clock (
 ``sleep(period)``), so compute time does not accumulate as drift; lateness and compute
 time are measured every tick. With ``pacing: frames`` a tick is due when a new frame
 arrives (the source's ``wait_frame``, no polling), within ``max_rate_hz`` and the pose
-timeout; its t and lateness are measured from that arrival. Whatever ends the loop (duration, operator stop, an error),
-every link is told to stop and is closed.
+timeout; its t and lateness are measured from that arrival. Whatever ends the loop
+(duration, operator stop, an error), every link is told to stop and is closed.
 
 A tick's cost is arrays over the fleet, not a loop over robots, wherever the adapters
 allow it (both are duck-typed, so an adapter needs nothing from this module):
