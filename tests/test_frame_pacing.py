@@ -359,3 +359,14 @@ def test_over_natnet_and_aria_each_tick_follows_a_frame_or_a_bound():
             continue  # no frame within the pose timeout: a tick all the same
         assert due == max(frame.receive_ns, before + ceiling)
         assert frame.frame_number > frames[k - 1].frame_number
+
+
+def test_compare_sim_sets_each_recorded_tick_beside_the_simulation_at_its_time(tmp_path, sim8_path):
+    """Lost frames make the recorded ticks uneven; the simulation's are even: compared by time,
+    not by tick number (by number, tick k of the recording is far later than the simulation's)."""
+    from fleetctl.audit.compare import compare_sim
+
+    path = tmp_path / "uneven.mcap"
+    run_fleet(paced(sim8_path, sim={"loss": 0.3}), duration_s=4.0, sinks=[Recorder(path)], handle_signals=False)
+    c = compare_sim(read_recording(path))
+    assert max(c.max_deviation_m.values()) < 0.05  # by tick number: 0.53 m

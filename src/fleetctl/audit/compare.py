@@ -130,6 +130,12 @@ def simulate_from(fleet, initial: dict, duration_s: float, link_model: bool = Fa
     return collect.arrays()
 
 
+def _at_times(sim: dict[str, np.ndarray], t: np.ndarray) -> dict[str, np.ndarray]:
+    """The simulation's newest tick at or before each of the times ``t``, s."""
+    k = np.clip(np.searchsorted(sim["t"], t, side="right") - 1, 0, len(sim["t"]) - 1)
+    return {key: rows[k] for key, rows in sim.items()}
+
+
 def compare_sim(rec: Recording, s: Series | None = None) -> Comparison:
     s = s or series(rec)
     start = first_measured_poses(rec, s)
@@ -138,6 +144,8 @@ def compare_sim(rec: Recording, s: Series | None = None) -> Comparison:
 
     lab = not run_info(rec).dry_run
     sim = simulate_from(rec.fleet, start, float(s.t[-1]), link_model=lab)
+    if rec.fleet.pacing == "frames":  # the recorded ticks' times vary: set each beside the simulation then
+        sim = _at_times(sim, s.t)
     n = min(len(s.t), len(sim["t"]))
     exp_front, sim_front = s.front[:n], sim["front"][:n]
     dev = np.hypot(*(exp_front - sim_front).transpose(2, 0, 1))  # T×N
