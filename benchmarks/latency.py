@@ -1,8 +1,10 @@
 """Frame-to-command latency over the real protocols on loopback.
 
 A fake lab (``tools.fakelab``: a NatNet streamer and one AmigoBot emulator per robot of
-config/lab4.yaml) and fleetctl's real adapters (NatNet pose source, ARIA links) in one
-process, on the wall clock. For every frame the loop used, in the first tick that used it:
+config/lab4.yaml) in a process of its own, as Motive and the robots are other hosts, and
+fleetctl's real adapters (NatNet pose source, ARIA links) in this one, on the wall clock
+(the host's monotonic clock is both processes'). For every frame the loop used, in the
+first tick that used it:
 
     sent   the streamer sent the frame (its send time, host monotonic)
     recv   fleetctl's NatNet client received it (PoseFrame.receive_ns)
