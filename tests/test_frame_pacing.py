@@ -8,6 +8,7 @@ floor, lateness from the frame's arrival, recordings that recompute bit for bit.
 from __future__ import annotations
 
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -215,13 +216,13 @@ def test_the_mailbox_coalesces_and_wakes():
     assert done == [False]
 
 
-def test_the_natnet_source_wakes_the_loop_when_a_frame_arrives():
+def test_the_natnet_source_signals_each_new_frame_once():
     streamer = NatNetStreamer({"amigo1": 1}, lambda: {"amigo1": (0.5, 0.25, 0.1)}, rate_hz=120.0).start(stream=False)
     source = NatNetPoseSource({"server": "127.0.0.1", "command_port": streamer.command_port,
                                "local_address": "127.0.0.1", "multicast": False}, fake_context("amigo1"))
     try:
         source.start()
-        now = source._now_ns
+        now = time.monotonic_ns  # the source's clock
         assert not source.wait_frame(now() + 20_000_000)  # no stream, no frame
         streamer.resume_stream()
         assert source.wait_frame(now() + 600 * 10**9)
