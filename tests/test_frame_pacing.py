@@ -70,8 +70,12 @@ def run_ticks(fleet, duration_s: float, clock=None) -> Ticks:
     return ticks
 
 
-def test_the_fleet_file_takes_frame_pacing_and_a_ceiling(sim8_path):
+def test_the_fleet_file_takes_frame_pacing_and_a_ceiling(sim8_path, tmp_path):
     text = sim8_path.read_text()
+    paced_file = tmp_path / "paced.yaml"
+    paced_file.write_text(text + "\npacing: frames\nmax_rate_hz: 240\n")
+    out = CliRunner().invoke(main, ["check", "--fleet", str(paced_file)])
+    assert "8 robots at the mocap's frames (expected at 100 Hz, at most 240 Hz)" in out.output
     assert parse_fleet(text)[0].pacing == "fixed"
     fleet = parse_fleet(text + "\npacing: frames\nmax_rate_hz: 240\n")[0]
     assert (fleet.pacing, fleet.max_rate_hz) == ("frames", 240.0)
