@@ -81,8 +81,6 @@ def test_the_fleet_file_takes_frame_pacing_and_a_ceiling(sim8_path, tmp_path):
     assert (fleet.pacing, fleet.max_rate_hz) == ("frames", 240.0)
     with pytest.raises(FleetError, match="pacing"):
         parse_fleet(text + "\npacing: every_frame\n")
-    with pytest.raises(FleetError, match="max_rate_hz bounds frame-paced ticks"):
-        parse_fleet(text + "\nmax_rate_hz: 240\n")  # a ceiling without frame pacing: a mistake
 
 
 def test_a_dry_run_ticks_at_each_simulated_frame_and_repeats_exactly(sim8_path):

@@ -326,13 +326,6 @@ class Fleet(_Model):
     sim: Sim = Sim()
     claims: Claims = Claims()
 
-    @field_validator("max_rate_hz")
-    @classmethod
-    def _frames_only(cls, value: float, info) -> float:
-        if info.data.get("pacing") != "frames":
-            raise ValueError("max_rate_hz bounds frame-paced ticks: set pacing: frames, or remove it")
-        return value
-
     @property
     def ids(self) -> tuple[str, ...]:
         return tuple(r.id for r in self.robots)
