@@ -295,18 +295,13 @@ class Fleet(_Model):
 
     version: Literal[1] = 1
     name: str
-    rate_hz: PositiveFloat = Field(
-        100.0, description="Control loop rate, Hz. With pacing: frames, the frame rate the mocap is expected to "
-        "stream at (Motive's setting): the simulated mocap of a dry run and of the preflight streams at it, and "
-        "what is sized before the run (command timeouts, the recording's decimation) takes it as the tick rate.")
+    rate_hz: PositiveFloat = Field(100.0, description="Control loop rate, Hz; with pacing: frames, the mocap's "
+                                   "frame rate (the simulated mocap streams at it; timeouts are sized by it).")
     pacing: Literal["fixed", "frames"] = Field(
-        "fixed", description="fixed: a tick every 1/rate_hz s. frames: a tick as each new pose frame arrives, "
-        "timed from its arrival (the newest frame, when several came since the last tick); at most max_rate_hz "
-        "ticks a second, and a tick at least every safety.pose_timeout_s without a frame (it holds the robots on "
-        "stale poses). Central runs only: distributed agents keep a fixed rate.")
-    max_rate_hz: PositiveFloat = Field(
-        360.0, description="With pacing: frames, the most ticks a second, Hz; frames that come faster are "
-        "coalesced into the newest.")
+        "fixed", description="fixed: a tick every 1/rate_hz s. frames: a tick as each new pose frame arrives (the "
+        "newest), at most max_rate_hz a second, and at least every safety.pose_timeout_s (holding on stale poses). "
+        "Central runs only.")
+    max_rate_hz: PositiveFloat = Field(360.0, description="With pacing: frames, the most ticks a second, Hz.")
     duration_s: PositiveFloat | None = Field(None, description="Default run length, s.")
     limits: Limits = Limits()
     robots: list[Robot] = Field(min_length=1)
@@ -371,11 +366,8 @@ class Fleet(_Model):
         if self.law.kind == "containment":
             return self.containment_plan()
         law = self.build_law()
-        own = law.plan(self)
-        if own is not None:
-            return own
         bounds = law.speed_bounds() or {rid: math.inf for rid in self.ids}
-        return Plan(np.zeros((0, 0)), np.zeros(0), math.nan, math.nan, 0.0, dict(bounds))
+        return law.plan(self) or Plan(np.zeros((0, 0)), np.zeros(0), math.nan, math.nan, 0.0, dict(bounds))
 
     def containment_plan(self) -> Plan:
         """W, δ_min, the velocity bounds and C1–C5 over the run's horizon (one lap at least)."""
