@@ -1,6 +1,6 @@
 """Reassembles a distributed run into the central loop's ticks, for any sink (the recorder).
 
-Every agent publishes its row of tick k on ``<prefix>/agent/<id>/tick``. A tick is handed
+Every agent publishes its row of tick k in its message on ``<prefix>/agent/<id>``. A tick is handed
 to the sinks once every robot's row has arrived, or once a row ``LATE_TICKS`` ticks newer
 has. A row that never came is recorded as missing: its command unknown (NaN), its agent
 ``{"missing": true}``, and its pose the world's of that very tick in a dry run, unknown
@@ -22,7 +22,7 @@ import time
 import numpy as np
 import structlog
 
-from fleetctl.agents.wire import FrameMsg, Keys, loads, num
+from fleetctl.agents.wire import FrameMsg, Keys, decode_row, loads
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
@@ -38,11 +38,6 @@ log = structlog.get_logger(__name__)
 LATE_TICKS = 25
 #: The world's frames kept for ticks not yet recorded (a recorder this far behind drops the oldest).
 KEEP_FRAMES = 100_000
-
-
-def _vec(row: dict, key: str, size: int = 2) -> list[float]:
-    v = row.get(key)
-    return [num(c) for c in v] if isinstance(v, list) and len(v) == size else [math.nan] * size
 
 
 class Collector:
@@ -74,7 +69,7 @@ class Collector:
     def open(self) -> None:
         s, k = self.session, self.keys
         self._subs = [
-            s.declare_subscriber(k.all_ticks, self._on_tick),
+            s.declare_subscriber(k.all_agents, self._on_tick),
             s.declare_subscriber(k.events, self._on_event),
             s.declare_subscriber(k.poses, self._on_frame),
             s.declare_subscriber(k.start, self._on_start),
@@ -97,7 +92,7 @@ class Collector:
     def _on_frame(self, sample) -> None:
         if not self.truth:
             return
-        msg = FrameMsg.decode(sample.payload.to_bytes())
+        msg = FrameMsg.decode(sample.payload.to_bytes(), len(self.ids))
         if msg is not None and msg.frame >= 0:
             with self._lock:  # the world's poses of tick msg.frame, until that tick is recorded
                 if msg.frame > self._emitted:
@@ -106,8 +101,8 @@ class Collector:
                     del self._truth[min(self._truth)]
 
     def _on_tick(self, sample) -> None:
-        row = loads(sample.payload.to_bytes())
-        if row is None or row.get("id") not in self.index or not isinstance(row.get("tick"), int):
+        row = decode_row(sample.payload.to_bytes(), self.ids)
+        if row is None or row["tick"] < 0:  # tick −1: an announcement before the start
             return
         self._row_rx = time.monotonic()
         self._items.put(("row", row))
@@ -202,10 +197,9 @@ class Collector:
                 c.missing(j, rid)
         seen_front = c.front.copy()
         if truth is not None:  # where the robots were, not where their agents saw them
+            c.pose[:] = truth.pose
+            c.front[:] = front_point(truth.pose[:, 0], truth.pose[:, 1], truth.pose[:, 2], self.l)
             for j, rid in enumerate(self.ids):
-                x, y, th, _ = truth.poses.get(rid, (math.nan,) * 3 + (False,))
-                c.pose[j] = (x, y, th)
-                c.front[j] = front_point(x, y, th, self.l[j])
                 if rid in rows:
                     c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j])))
         elif self.truth:  # the world's frame of this tick never came: only a row that saw it knows
@@ -269,25 +263,21 @@ class _Columns:
         self.agents[rid] = {"missing": True}
 
     def take(self, j: int, rid: str, row: dict) -> None:
-        self.pose[j] = _vec(row, "pose", 3)
-        self.front[j], self.target[j] = _vec(row, "front"), _vec(row, "target")
-        self.nominal[j], self.repulsive[j], self.u[j] = _vec(row, "nominal"), _vec(row, "repulsive"), _vec(row, "u")
-        self.v[j], self.w[j] = num(row.get("v")), num(row.get("w"))
-        self.valid[j], self.saturated[j] = bool(row.get("pose_valid")), bool(row.get("saturated"))
-        self.stopped[j] = bool(row.get("stopped"))
-        self.age[j] = num(row.get("pose_age_s"))
+        """An agent's row as ``wire.decode_row`` gives it: every field there, numbers as floats."""
+        self.pose[j], self.front[j], self.target[j] = row["pose"], row["front"], row["target"]
+        self.nominal[j], self.repulsive[j], self.u[j] = row["nominal"], row["repulsive"], row["u"]
+        self.v[j], self.w[j], self.age[j] = row["v"], row["w"], row["pose_age_s"]
+        self.valid[j], self.saturated[j], self.stopped[j] = row["pose_valid"], row["saturated"], row["stopped"]
         if not math.isfinite(self.ref[0]):
-            self.ref = _vec(row, "ref", 4)
-        self.lateness = max(self.lateness, num(row.get("lateness_s")) or 0.0)
-        self.compute = max(self.compute, num(row.get("compute_s")) or 0.0)
-        link = row.get("link") or {}
-        age = num(link.get("link_age_s")) if link.get("link_age_s") is not None else math.inf
-        self.statuses[rid] = RobotStatus(connected=bool(link.get("connected")), lost=bool(link.get("lost")),
-                                         link_age_s=age, battery_v=link.get("battery_v"),
-                                         motors_enabled=bool(link.get("motors_enabled")),
-                                         detail=str(link.get("detail", "")))
-        if row.get("send_failed"):
+            self.ref = row["ref"]
+        self.lateness = max(self.lateness, row["lateness_s"])
+        self.compute = max(self.compute, row["compute_s"])
+        link = row["link"]
+        self.statuses[rid] = RobotStatus(connected=link["connected"], lost=link["lost"],
+                                         link_age_s=math.inf if link["link_age_s"] is None else link["link_age_s"],
+                                         battery_v=link["battery_v"], motors_enabled=link["motors_enabled"],
+                                         detail=link["detail"])
+        if row["send_failed"]:
             self.failed.append(rid)
-        self.agents[rid] = {"heard_age_s": row.get("heard_age_s", {}), "heard_lag_ticks": row.get("heard_lag_ticks", {}),
-                            "pose_age_s": row.get("pose_age_s"), "holds": row.get("holds", []),
-                            "lateness_s": row.get("lateness_s")}
+        self.agents[rid] = {"heard_age_s": row["heard_age_s"], "heard_lag_ticks": row["heard_lag_ticks"],
+                            "pose_age_s": row["pose_age_s"], "holds": row["holds"], "lateness_s": row["lateness_s"]}
