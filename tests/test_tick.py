@@ -1,7 +1,6 @@
 """The one tick (session/tick.py): the central loop's rows and an agent's row are the same
 numbers, and a held robot broadcasts ν = 0 in both, whatever the law computed for it."""
 
-import json
 import threading
 from dataclasses import replace
 
@@ -164,13 +163,14 @@ def leader_agent(sim8):
     session = zenoh.open(config_for(sim8.telemetry.model_copy(
         update={"listen": [f"tcp/127.0.0.1:{free_loopback_port()}"]})))
     got, heard = threading.Condition(), []
+    ids = [r.id for r in sim8.robots]
 
     def take(sample):
         with got:
-            heard.append(json.loads(sample.payload.to_bytes()))
+            heard.append(BroadcastMsg.decode(sample.payload.to_bytes(), ids))
             got.notify_all()
 
-    sub = session.declare_subscriber("fleetctl/sim8/agent/R8/broadcast", take)
+    sub = session.declare_subscriber("fleetctl/sim8/agent/R8", take)
     agent = Agent(sim8, "R8", session, lockstep=True)
     agent.link.connect()
     agent._t0_mono = 0
@@ -187,12 +187,12 @@ def test_an_agent_broadcasts_nu_0_for_its_held_robot_as_the_central_tick_does(si
     central = _central(sim8, law, limits, 2, held_at=2)
     i = agent.i
     for k, valid in ((0, True), (1, False)):
-        poses = {rid: (*p, valid or rid != "R8") for rid, p in zip(agent.ids, _poses(sim8, agent.ids, k).tolist())}
-        agent.inbox.frame(FrameMsg(k, 0.0, 0, poses), 0)
+        tracked = np.array([valid or rid != "R8" for rid in agent.ids])
+        agent.inbox.frame(FrameMsg(k, 0.0, 0, _poses(sim8, agent.ids, k), tracked), 0)
         agent._tick(k, k * PERIOD_NS, k * PERIOD_NS)
         with got:
-            assert got.wait_for(lambda: any(m["tick"] == k for m in heard), timeout=60.0)
-    moving, held = (next(m for m in heard if m["tick"] == k) for k in (0, 1))
-    assert not moving["held"] and moving["nu"] == central[0].broadcast.nu[i].tolist()  # the law's ν, bit for bit
+            assert got.wait_for(lambda: any(m.tick == k for m in heard), timeout=60.0)
+    moving, held = (next(m for m in heard if m.tick == k) for k in (0, 1))
+    assert not moving.held and list(moving.nu) == central[0].broadcast.nu[i].tolist()  # the law's ν, bit for bit
     assert np.abs(central[1].law.nominal[i]).min() > 0  # what the law computed for it at tick 1
-    assert held["held"] and held["nu"] == [0.0, 0.0] and held["w"] == 0.0
+    assert held.held and held.nu == (0.0, 0.0) and held.w == 0.0

@@ -169,6 +169,11 @@ class _Sums:
         return np.bincount(self._bins, values.ravel(), minlength=2 * self._k).reshape(self._k, 2)
 
 
+def _computes(stage: np.ndarray, mine: np.ndarray | None) -> bool:
+    """Whether a step for ``mine`` (None: every robot) computes a robot of ``stage``."""
+    return mine is None or bool(mine[stage].any())
+
+
 def _mask(n: int, rows: Sequence[int]) -> np.ndarray:
     out = np.zeros(n, dtype=bool)
     out[list(rows)] = True
@@ -252,11 +257,13 @@ class ContainmentLaw(Law):
         target[m] = ref.p
         self._publish(sent, nu, psi, m, mine)
 
-        if len(g.leader_dst):
+        # a stage none of ``rows`` is in is skipped: it would publish nothing, and a later
+        # stage reads the broadcasts heard of its robots, not their rows of this step
+        if len(g.leader_dst) and _computes(self._secondary, mine):
             self._secondary_leaders(t, ref, heard, sent, nu, target)
             self._publish(sent, nu, psi, self._secondary, mine)
 
-        if len(g.followers):
+        if len(g.followers) and _computes(g.followers, mine):
             self._followers(z, nu, sent, mine)
             target[g.followers] = self.W @ z[g.leaders]
             self._publish(sent, nu, psi, g.followers, mine)

@@ -35,10 +35,6 @@ from fleetctl.control.law import Broadcast, ContainmentLaw, LawOutput
 from fleetctl.session.gate import Decision, GateInput, LinkStatuses, SafetyGate
 from fleetctl.types import RobotStatus
 
-#: How a robot that this tick does not compute stands in at the gate: healthy, linked.
-_STAND_IN = RobotStatus(connected=True, link_age_s=0.0, motors_enabled=True)
-
-
 @dataclass(frozen=True, slots=True)
 class LimitArrays:
     """Per robot, in fleet order: front-point distance l (m), speed (m/s) and turn-rate
@@ -154,11 +150,24 @@ def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v
     if inp.heard_fresh is not None:
         heard_fresh = np.ones(n, dtype=bool)
         heard_fresh[rows] = inp.heard_fresh
-    statuses = [_STAND_IN] * n
-    for k, status in zip(rows, inp.statuses):
-        statuses[k] = status
-    return GateInput(inp.t, inp.sensed, theta_all, v_all, w_all, fresh, statuses, failed, inp.lateness_s,
-                     heard_fresh, apart)
+    return GateInput(inp.t, inp.sensed, theta_all, v_all, w_all, fresh, _stand_in_statuses(n, rows, inp.statuses),
+                     failed, inp.lateness_s, heard_fresh, apart)
+
+
+def _stand_in_statuses(n: int, rows: Sequence[int], statuses: LinkStatuses | Sequence[RobotStatus]) -> LinkStatuses:
+    """The links' statuses of ``rows``; every other robot's is a healthy link's: connected,
+    not lost, motors on, no battery reading, not stalled, no counters."""
+    mine = statuses if isinstance(statuses, LinkStatuses) else LinkStatuses.of(statuses)
+    arrays = {"lost": np.zeros(n, dtype=bool), "connected": np.ones(n, dtype=bool), "battery_v": np.full(n, math.nan),
+              "stalled": np.zeros(n, dtype=bool), "motors": np.ones(n, dtype=bool)}
+    for name, values in arrays.items():
+        values[rows] = getattr(mine, name)
+    counters = None
+    if mine.counters is not None:
+        counters = [None] * n
+        for k, c in zip(rows, mine.counters):
+            counters[k] = c
+    return LinkStatuses(**arrays, counters=counters)
 
 
 def _finite(u: np.ndarray) -> np.ndarray:
