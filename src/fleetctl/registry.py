@@ -22,17 +22,17 @@ def available(group: str) -> list[str]:
     return sorted(ep.name for ep in entry_points(group=group))
 
 
-def load_adapter(group: str, name: str) -> type:
-    """The adapter class registered as ``name`` in ``group``; imported only now."""
+def load_adapter(group: str, name: str, what: str = "adapter") -> type:
+    """The class registered as ``name`` in ``group`` (an adapter, or a law); imported only now."""
     matches = [ep for ep in entry_points(group=group) if ep.name == name]
     if not matches:
         known = ", ".join(available(group)) or "none"
-        raise AdapterNotFound(f"no adapter {name!r} in {group} (known: {known})")
+        raise AdapterNotFound(f"no {what} {name!r} in {group} (known: {known})")
     ep = matches[0]
     try:
         return ep.load()
-    except Exception as exc:  # an adapter's import error must name the adapter
-        raise AdapterError(f"adapter {name!r} ({ep.value}) failed to import: {exc}") from exc
+    except Exception as exc:  # an import error must name what failed to import
+        raise AdapterError(f"{what} {name!r} ({ep.value}) failed to import: {exc}") from exc
 
 
 def validate_settings(adapter_cls: type, settings: Any) -> Any:
@@ -45,15 +45,7 @@ def validate_settings(adapter_cls: type, settings: Any) -> Any:
 
 def load_law(name: str) -> type:
     """The law class registered as ``name`` in ``fleetctl.laws``; imported only now."""
-    matches = [ep for ep in entry_points(group=LAW_GROUP) if ep.name == name]
-    if not matches:
-        known = ", ".join(available(LAW_GROUP)) or "none"
-        raise AdapterNotFound(f"no law {name!r} in {LAW_GROUP} (known: {known})")
-    ep = matches[0]
-    try:
-        return ep.load()
-    except Exception as exc:  # a law's import error must name the law
-        raise AdapterError(f"law {name!r} ({ep.value}) failed to import: {exc}") from exc
+    return load_adapter(LAW_GROUP, name, "law")
 
 
 def law_settings(law_cls: type, settings: Any) -> Any:
