@@ -172,7 +172,7 @@ def encoders(n: int, k: int = 25) -> dict:
     from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-    from fleetctl.sinks.foxglove import TransformLayouts
+    from fleetctl.sinks.foxglove import ViewEncoder
     from fleetctl.sinks.messages import StateEncoder
     from fleetctl.sinks.packed import TickBatch, pack
     from fleetctl.sinks.protobuf import descriptor_set
@@ -209,7 +209,7 @@ def encoders(n: int, k: int = 25) -> dict:
                                rotation=Quaternion(x=0.0, y=0.0, z=float(np.sin(h)), w=float(np.cos(h))))
                 for rid, p, h in zip(info.ids, rec.pose.tolist(), half)]).encode()
 
-    state, tf = StateEncoder(info), TransformLayouts(info.ids)
+    state, tf = StateEncoder(info), ViewEncoder(info.ids, info.roles)
     stamps, pose = batch.ints[:, 1].tolist(), batch.column("pose")
     return {"n": n, "state_layout_us": _median_us(lambda: state.many(batch)) / k,
             "state_protobuf_us": _median_us(runtime_state, inner=2) / k,

@@ -131,7 +131,7 @@ def _filled(node):
 
 
 @pytest.mark.parametrize("t_ns", [0, 999, 10**9, 123_456_789_012_345])
-def test_transforms_encoded_from_layouts_are_what_the_sdk_encodes(short_run, t_ns):
+def test_transforms_encoded_from_templates_are_what_the_sdk_encodes(short_run, t_ns):
     """Every timestamp length (its varints vary): the SDK's own message, field for field."""
     from foxglove.messages import (
         FrameTransform,
@@ -143,11 +143,11 @@ def test_transforms_encoded_from_layouts_are_what_the_sdk_encodes(short_run, t_n
         Vector3,
     )
 
-    from fleetctl.sinks.foxglove import TransformLayouts
+    from fleetctl.sinks.foxglove import ViewEncoder
 
     info, records = short_run
     rec = records[-1]
-    ours = TransformLayouts(info.ids)
+    ours = ViewEncoder(info.ids, info.roles)
     stamp = Timestamp(*divmod(t_ns, 10**9))
     half = 0.5 * rec.pose[:, 2]
     sdk_tf = FrameTransforms(transforms=[
@@ -580,7 +580,7 @@ def test_a_batch_encodes_each_tick_as_the_tick_alone(short_run):
 
 
 def test_foxglove_messages_of_mixed_timestamp_lengths_encode_together_as_alone(short_run):
-    from fleetctl.sinks.foxglove import SceneLayouts, TransformLayouts
+    from fleetctl.sinks.foxglove import ViewEncoder
 
     info, records = short_run
     recs = records[:5]
@@ -593,17 +593,17 @@ def test_foxglove_messages_of_mixed_timestamp_lengths_encode_together_as_alone(s
         "front": lambda layouts, rows: layouts.poses_in_frame([stamps[i] for i in rows], front[rows], pose[rows, :, 2]),
     }
     for name, how in encode.items():
-        together = how(TransformLayouts(info.ids), list(range(5)))
-        assert together == [how(TransformLayouts(info.ids), [i])[0] for i in range(5)], name
-    scenes = SceneLayouts(info.roles)
+        together = how(ViewEncoder(info.ids, info.roles), list(range(5)))
+        assert together == [how(ViewEncoder(info.ids, info.roles), [i])[0] for i in range(5)], name
+    scenes = ViewEncoder(info.ids, info.roles)
     together = scenes.scene_updates(stamps, front, target, ref)
-    assert together == [SceneLayouts(info.roles).scene_updates([stamps[i]], front[i:i + 1], target[i:i + 1],
+    assert together == [ViewEncoder(info.ids, info.roles).scene_updates([stamps[i]], front[i:i + 1], target[i:i + 1],
                                                                ref[i:i + 1])[0] for i in range(5)]
     assert len(set(together)) == 5
 
 
 @pytest.mark.parametrize("t_ns", [0, 999, 10**9, 123_456_789_012_345])
-def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns):
+def test_the_scene_encoded_from_templates_is_what_the_sdk_encodes(short_run, t_ns):
     """The hull, the targets and m(t), against the SDK's own message: every timestamp
     length, a polygon hull, and leaders on a line (drawn as a strip through them)."""
     from foxglove.messages import (
@@ -620,7 +620,7 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
         Vector3,
     )
 
-    from fleetctl.sinks.foxglove import ROLE_COLORS, SceneLayouts, leaders_outline
+    from fleetctl.sinks.foxglove import ROLE_COLORS, ViewEncoder, leaders_outline
 
     info, records = short_run
     rec = records[-1]
@@ -645,7 +645,7 @@ def test_the_scene_encoded_from_layouts_is_what_the_sdk_encodes(short_run, t_ns)
         return SceneUpdate(entities=[SceneEntity(timestamp=stamp, frame_id="world", id=i, **kw) for i, kw in (
             ("leaders_hull", {"lines": [line]}), ("targets", {"spheres": spheres}), ("reference", {"spheres": [ref]}))])
 
-    schema, ours = SceneUpdate.get_schema(), SceneLayouts(info.roles)
+    schema, ours = SceneUpdate.get_schema(), ViewEncoder(info.ids, info.roles)
     strict, decode = Schema(schema.data), reader(schema.name, schema.data)  # decode: every field, defaults too
     for front, kind in ((rec.front, 1), (on_a_line, 0)):
         (mine,) = ours.scene_updates([t_ns], front[None], rec.target[None], rec.ref_p[None])

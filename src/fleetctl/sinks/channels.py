@@ -23,16 +23,15 @@ topic                      schema (encoding)             rate
 =========================  ============================  ===========================================
 
 Encoding cost decides the encodings (measured by benchmarks/bench_recorder.py). The
-per-tick channels are protobuf from fixed layouts (:mod:`fleetctl.sinks.protobuf`): one
-numpy scatter of a whole batch of ticks' numbers (:class:`~fleetctl.sinks.packed.TickBatch`),
-20× (N = 8) to 100× (N = 100) cheaper than the protobuf runtime's messages, no float
-formatted, every double carried exactly (NaN included), so a replay reads back the very
-doubles the loop used. The rarer fleetctl channels are JSON with JSON schemas (orjson; a
-number that is not finite is written ``null``). The transforms, front points and scene are
-Foxglove's own schemas encoded from layouts the same way (5× to 14× cheaper than the SDK's
-typed messages); the robots, reference and log, rare, are the SDK's typed messages
-(:data:`SDK_TYPES`). Foxglove decodes all of them with the schemas in the file and plots
-any field (``/fleet/state.robots[:]{id=="R1"}.v``).
+per-tick channels and the transforms, front points and scene are protobuf from templates
+(:class:`~fleetctl.sinks.protobuf.Template`): each message is built once by the protobuf
+runtime or the SDK's typed messages, and a batch of ticks (:class:`~fleetctl.sinks.packed.TickBatch`)
+is encoded in one numpy scatter, no float formatted, every double carried exactly (NaN
+included), so a replay reads back the very doubles the loop used. The rarer fleetctl
+channels are JSON with JSON schemas (orjson; a number that is not finite is written
+``null``); the robots, reference and log, rare, are the SDK's typed messages. Foxglove
+decodes all of them with the schemas in the file and plots any field
+(``/fleet/state.robots[:]{id=="R1"}.v``).
 """
 
 from __future__ import annotations
@@ -68,15 +67,25 @@ from fleetctl.sinks.schemas import (
 )
 from fleetctl.sinks.state import dumps
 
-#: The SDK's message type of each Foxglove schema: its schema goes in the file. The
-#: transforms, front points and scene are encoded here from fixed layouts
-#: (fox.TransformLayouts, fox.SceneLayouts), the rest by the SDK.
+#: The SDK's message type of each Foxglove schema: its schema goes in the file.
 SDK_TYPES = {cls.get_schema().name: cls for cls in (FrameTransforms, Log, PosesInFrame, SceneUpdate)}
 
 
-def _every(rate_hz: float, target_hz: float) -> int:
-    """Decimation: one tick in this many gives about ``target_hz`` (0: never)."""
-    return max(1, round(rate_hz / target_hz)) if target_hz > 0 else 0
+class Decimation:
+    """Which ticks a channel of ``rate_hz`` takes, by their clock time (ticks may come at a
+    varying rate): one at least ``1/rate_hz`` after the last taken, less half the loop's
+    nominal period, so that at a fixed rate it takes every round(loop rate / rate_hz)-th
+    tick, as counting ticks would. In integer ns: no float rounding drifts. 0 Hz: none."""
+
+    def __init__(self, rate_hz: float, period_s: float):
+        self.interval_ns = round(1e9 / rate_hz - 0.5e9 * period_s) if rate_hz > 0 else None
+        self.last_ns: int | None = None
+
+    def due(self, t_ns: int) -> bool:
+        return self.interval_ns is not None and (self.last_ns is None or t_ns - self.last_ns >= self.interval_ns)
+
+    def take(self, t_ns: int) -> None:
+        self.last_ns = t_ns
 
 
 class FleetChannels:
@@ -92,8 +101,7 @@ class FleetChannels:
     def __init__(self, context: foxglove.Context, info: RunInfo, *, visual_hz: float = 20.0,
                  only_subscribed: bool = False):
         self.info, self.only_subscribed = info, only_subscribed
-        rate = 1.0 / info.period_s
-        self.visual_every, self.reference_every = _every(rate, visual_hz), _every(rate, 1.0)
+        self.visual, self.reference = Decimation(visual_hz, info.period_s), Decimation(1.0, info.period_s)
         self.channels: dict[str, Any] = {}
         for topic, (_, schema) in JSON_CHANNELS.items():
             self.channels[topic] = foxglove.Channel(topic, schema=schema, context=context)
@@ -108,8 +116,7 @@ class FleetChannels:
         self.l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids])
         self.reference_path, self.arena = _reference_path(fleet), fox.arena_outline(fleet)
         self.state, self.frame, self.timing = StateEncoder(info), PoseFrameEncoder(), TimingEncoder()
-        self.metrics, self.transforms, self.scene = MetricsEncoder(info), fox.TransformLayouts(info.ids), \
-            fox.SceneLayouts(info.roles)
+        self.metrics, self.view = MetricsEncoder(info), fox.ViewEncoder(info.ids, info.roles)
         self.written = self.seen_dropped = 0
         self.stopped: tuple | None = None  # the robots as last drawn
         self.robots_msg: Any = None
@@ -150,14 +157,15 @@ class FleetChannels:
             self._log_each(POSES_TOPIC, stamps, self.frame.many(batch))
         if self._wants(TIMING_TOPIC):
             self._log_each(TIMING_TOPIC, stamps, self.timing.many(batch))
-        stopped, t_s, every, views = batch.column("stopped"), batch.column("t").tolist(), self.visual_every, []
+        stopped, t_s, views = batch.column("stopped"), batch.column("t").tolist(), []
         for i, (tick, t, dropped) in enumerate(ints[:, [0, 1, 3]].tolist()):
-            if visual[i] and every and tick % every == 0:
+            if visual[i] and self.visual.due(t):
+                self.visual.take(t)
                 views.append(i)
             if batch.statuses[i] is not None and self._wants(STATUS_TOPIC):
                 self._log(STATUS_TOPIC, t, dumps(status_message(t_s[i], tick, batch.statuses[i])))
             if visual[i]:
-                self._scene_constants(tick, t, stopped[i])
+                self._scene_constants(t, stopped[i])
             self._note_drops(t, dropped)
         if views:
             self._visual(batch.select(views))
@@ -166,21 +174,23 @@ class FleetChannels:
         """The Foxglove view and the metrics of a batch's decimated ticks."""
         stamps, pose, front = batch.ints[:, 1].tolist(), batch.column("pose"), batch.column("front")
         if self._wants(TF_TOPIC):
-            self._log_each(TF_TOPIC, stamps, self.transforms.frame_transforms(stamps, pose))
+            self._log_each(TF_TOPIC, stamps, self.view.frame_transforms(stamps, pose))
         if self._wants(FRONT_TOPIC):
-            self._log_each(FRONT_TOPIC, stamps, self.transforms.poses_in_frame(stamps, front, pose[..., 2]))
+            self._log_each(FRONT_TOPIC, stamps, self.view.poses_in_frame(stamps, front, pose[..., 2]))
         if self._wants(SCENE_TOPIC):
-            scenes = self.scene.scene_updates(stamps, front, batch.column("target"), batch.column("ref_p"))
+            scenes = self.view.scene_updates(stamps, front, batch.column("target"), batch.column("ref_p"))
             self._log_each(SCENE_TOPIC, stamps, scenes)
         if self._wants(METRICS_TOPIC):
             self._log_each(METRICS_TOPIC, stamps, self.metrics.many(batch))
 
-    def _scene_constants(self, tick: int, t: int, stopped: np.ndarray) -> None:
+    def _scene_constants(self, t: int, stopped: np.ndarray) -> None:
         """The robots (frame-locked: redrawn when one stops or resumes) and the planned
         reference path, sent again every second so that a seek or a late viewer finds them."""
         info = self.info
         stopped = tuple(stopped.tolist())
-        scheduled = self.reference_every and tick % self.reference_every == 0
+        scheduled = self.reference.due(t)
+        if scheduled:
+            self.reference.take(t)
         if stopped != self.stopped:
             self.stopped = stopped
             self.robots_msg = fox.robots_update(t, info.ids, info.roles, self.l, stopped)

@@ -16,6 +16,8 @@ from foxglove.messages import (
     ArrowPrimitive,
     Color,
     CylinderPrimitive,
+    FrameTransform,
+    FrameTransforms,
     KeyValuePair,
     LinePrimitive,
     LinePrimitiveLineType,
@@ -23,16 +25,18 @@ from foxglove.messages import (
     LogLevel,
     Point3,
     Pose,
+    PosesInFrame,
     Quaternion,
     SceneEntity,
     SceneUpdate,
+    SpherePrimitive,
     TextPrimitive,
     Timestamp,
     Vector3,
 )
 
 from fleetctl.control.geometry import hull_outline
-from fleetctl.sinks.protobuf import Layout, timestamp_body
+from fleetctl.sinks.protobuf import Template, stamp_body
 
 #: The fixed frame every message is expressed in.
 WORLD_FRAME = "world"
@@ -141,116 +145,95 @@ def arena_outline(fleet: Any) -> np.ndarray | None:
     return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=float)
 
 
-# ------------------------------------------------------------------ the per-robot messages, encoded
+# ------------------------------------------------------------------ the per-tick view
 
 
-class TransformLayouts:
-    """``foxglove.FrameTransforms`` and ``foxglove.PosesInFrame`` of a fleet, encoded from
-    fixed layouts (:mod:`fleetctl.sinks.protobuf`) with the SDK's own schemas: their shape
-    is constant for a run but for the timestamp's length, so a message is one scatter of
-    its doubles, a fraction of building the SDK's objects robot by robot."""
+def sphere(at: Sequence[float], size: float, rgb: Sequence[float], a: float) -> SpherePrimitive:
+    """A sphere of diameter ``size`` (m) at a point (x, y) of the plane."""
+    return SpherePrimitive(pose=pose(at[0], at[1]), size=Vector3(x=size, y=size, z=size), color=color(rgb, a))
 
-    def __init__(self, ids: Sequence[str]):
-        self.ids = tuple(ids)
-        self._tf: dict[int, Any] = {}
-        self._front: dict[int, Any] = {}
 
-    @staticmethod
-    def _vector(k: int) -> Layout:
-        return Layout().doubles(*(None,) * k)
+def frame_transforms(t_ns: int, ids: Sequence[str], values: np.ndarray) -> FrameTransforms:
+    """world → each robot's frame; ``values``: n×4, its wheel-axis point (x, y, m) and the
+    (z, w) of its heading's quaternion."""
+    return FrameTransforms(transforms=[
+        FrameTransform(timestamp=timestamp(t_ns), parent_frame_id=WORLD_FRAME, child_frame_id=rid,
+                       translation=Vector3(x=x, y=y, z=0.0), rotation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
+        for rid, (x, y, qz, qw) in zip(ids, values.reshape(-1, 4))])
 
-    def _tf_encoder(self, width: int):
-        out = Layout()
-        for rid in self.ids:
-            out.message(1, Layout().message(1, Layout().raw(width)).string(2, WORLD_FRAME).string(3, rid)
-                        .message(4, self._vector(3)).message(5, self._vector(4)))
-        return out.encoder()
 
-    def _front_encoder(self, width: int):
-        out = Layout().message(1, Layout().raw(width)).string(2, WORLD_FRAME)
-        for _ in self.ids:
-            out.message(3, Layout().message(1, self._vector(3)).message(2, self._vector(4)))
-        return out.encoder()
+def poses_in_frame(t_ns: int, values: np.ndarray) -> PosesInFrame:
+    """Every robot's front point with its heading, fleet order (``values`` as for
+    :func:`frame_transforms`)."""
+    return PosesInFrame(timestamp=timestamp(t_ns), frame_id=WORLD_FRAME,
+                        poses=[pose(x, y, zw=(qz, qw)) for x, y, qz, qw in values.reshape(-1, 4)])
+
+
+def scene_update(t_ns: int, roles: Sequence[str], hull: np.ndarray, loop: bool, target: np.ndarray,
+                 ref_p: Sequence[float]) -> SceneUpdate:
+    """The leaders' hull (a line through its vertices, closed if ``loop``), every robot's
+    target (a small sphere) and the reference point m(t), all m."""
+    targets = [sphere(p, _TARGET_SIZE_M, ROLE_COLORS.get(role, ROLE_COLORS["follower"]), 0.8)
+               for p, role in zip(target, roles)]
+    return SceneUpdate(entities=[
+        entity(t_ns, "leaders_hull", lines=[line(hull, ROLE_COLORS["leader"], loop=loop)]),
+        entity(t_ns, "targets", spheres=targets),
+        entity(t_ns, "reference", spheres=[sphere(ref_p, 0.08, (0.1, 0.8, 0.2), 1.0)])])
+
+
+class ViewEncoder:
+    """The per-tick Foxglove view of a fleet, encoded from templates of the messages above
+    (:class:`~fleetctl.sinks.protobuf.Template`): one per timestamp length and, for the
+    scene, hull shape (its vertex count varies with the formation)."""
+
+    def __init__(self, ids: Sequence[str], roles: Sequence[str]):
+        self.ids, self.roles = tuple(ids), tuple(roles)
+        self.leaders = [k for k, r in enumerate(roles) if r != "follower"]
+        self.templates: dict[tuple, Template] = {}
 
     def frame_transforms(self, t_ns: Sequence[int], poses: np.ndarray) -> list[bytes]:
-        """world → one frame per robot (wheel-axis point, heading), for each tick of
-        ``t_ns`` (``poses``: k×n×3)."""
-        v = np.zeros((len(t_ns), len(self.ids), 7))  # translation x, y, z; rotation x, y, z, w
-        v[..., 0:2], v[..., 5], v[..., 6] = poses[..., :2], np.sin(0.5 * poses[..., 2]), np.cos(0.5 * poses[..., 2])
-        return self._encode(self._tf, self._tf_encoder, t_ns, v)
+        """world → one frame per robot, for each tick of ``t_ns`` (``poses``: k×n×3)."""
+        values = _planar(poses[..., :2], poses[..., 2])
+        return self._encode("tf", t_ns, [()] * len(t_ns), values,
+                            lambda: lambda d, t: frame_transforms(t, self.ids, d))
 
     def poses_in_frame(self, t_ns: Sequence[int], front: np.ndarray, theta: np.ndarray) -> list[bytes]:
-        """Every robot's front point (m) with its heading, fleet order, for each tick of
-        ``t_ns`` (``front``: k×n×2, ``theta``: k×n)."""
-        v = np.zeros((len(t_ns), len(self.ids), 7))  # position x, y, z; orientation x, y, z, w
-        v[..., 0:2], v[..., 5], v[..., 6] = front, np.sin(0.5 * theta), np.cos(0.5 * theta)
-        return self._encode(self._front, self._front_encoder, t_ns, v)
-
-    def _encode(self, encoders: dict, make: Any, t_ns: Sequence[int], values: np.ndarray) -> list[bytes]:
-        stamps = [timestamp_body(t) for t in t_ns]
-        return _grouped([(len(stamp),) for stamp in stamps], encoders, make,
-                        lambda rows: {"d": values[rows], "r": _stamp_rows(stamps, rows)})
-
-
-def _grouped(keys: list[tuple], encoders: dict, make: Any, arguments: Any) -> list[bytes]:
-    """One message per tick, the ticks of one key (timestamp length, shape) in one scatter:
-    ``make(*key)`` builds a key's encoder once, ``arguments(rows)`` gives its rows' numbers."""
-    out: list[bytes] = [b""] * len(keys)
-    for key in dict.fromkeys(keys):
-        rows = [i for i, k in enumerate(keys) if k == key]
-        if key not in encoders:
-            encoders[key] = make(*key)
-        for i, row in zip(rows, encoders[key].rows(len(rows), **arguments(rows))):
-            out[i] = row.tobytes()
-    return out
-
-
-def _stamp_rows(stamps: list[bytes], rows: list[int]) -> np.ndarray:
-    """The timestamps of these rows (all of one length), one per row."""
-    return np.frombuffer(b"".join(stamps[i] for i in rows), dtype=np.uint8).reshape(len(rows), -1)
-
-
-class SceneLayouts:
-    """``foxglove.SceneUpdate`` of a tick, encoded from fixed layouts with the SDK's
-    schema: the leaders' hull (a closed line through their front points), every robot's
-    target (a small sphere) and the reference point m(t). A layout per timestamp length
-    and hull shape (the hull's vertex count varies with the formation)."""
-
-    def __init__(self, roles: Sequence[str]):
-        self.roles = tuple(roles)
-        self.leaders = [k for k, r in enumerate(roles) if r != "follower"]
-        self._encoders: dict[tuple, Any] = {}
-
-    def _encoder(self, width: int, vertices: int, loop: bool):
-        def entity_head(entity_id: str) -> Layout:  # timestamp, frame, id
-            return Layout().message(1, Layout().raw(width)).string(2, WORLD_FRAME).string(3, entity_id)
-
-        def sphere(size: float, rgba: Sequence[float]) -> Layout:  # at a point of the plane
-            at = Layout().message(1, Layout().doubles(None, None, 0.0)).message(2, Layout().doubles(0.0, 0.0, 0.0, 1.0))
-            return Layout().message(1, at).message(2, Layout().doubles(size, size, size)).message(3, Layout().doubles(*rgba))
-
-        origin = Layout().message(1, Layout().doubles(0.0, 0.0, 0.0)).message(2, Layout().doubles(0.0, 0.0, 0.0, 1.0))
-        hull = Layout().enum(1, int(LinePrimitiveLineType.LineLoop if loop else LinePrimitiveLineType.LineStrip))
-        hull.message(2, origin).constant(3, 0.02)
-        for _ in range(vertices):
-            hull.message(5, Layout().doubles(None, None, 0.0))
-        hull.message(6, Layout().doubles(*ROLE_COLORS["leader"], 1.0))
-        targets = entity_head("targets")
-        for role in self.roles:
-            targets.message(9, sphere(_TARGET_SIZE_M, (*ROLE_COLORS.get(role, ROLE_COLORS["follower"]), 0.8)))
-        reference = entity_head("reference").message(9, sphere(0.08, (0.1, 0.8, 0.2, 1.0)))
-        scene = Layout().message(2, entity_head("leaders_hull").message(11, hull)).message(2, targets)
-        return scene.message(2, reference).encoder()
+        """Every robot's front point (k×n×2, m) with its heading (k×n), for each tick."""
+        return self._encode("front", t_ns, [()] * len(t_ns), _planar(front, theta),
+                            lambda: lambda d, t: poses_in_frame(t, d))
 
     def scene_updates(self, t_ns: Sequence[int], front: np.ndarray, target: np.ndarray,
                       ref_p: np.ndarray) -> list[bytes]:
         """Each tick's scene (front, target: k×n×2 m; ref_p: k×2, m(t))."""
         hulls = [leaders_outline(f[self.leaders]) for f in front]
-        stamps = [timestamp_body(t) for t in t_ns]
-        keys = [(len(stamp), len(hull), loop) for stamp, (hull, loop) in zip(stamps, hulls)]
+        values = [np.concatenate((np.ravel(h), np.ravel(target[i]), ref_p[i][:2])) for i, (h, _) in enumerate(hulls)]
+        n = len(self.ids)
 
-        def arguments(rows: list[int]) -> dict:
-            numbers = [np.concatenate((np.ravel(hulls[i][0]), np.ravel(target[i]), ref_p[i][:2])) for i in rows]
-            return {"d": np.stack(numbers), "r": _stamp_rows(stamps, rows)}
+        def make(vertices: int, loop: bool):
+            return lambda d, t: scene_update(t, self.roles, d[:2 * vertices].reshape(-1, 2), loop,
+                                             d[2 * vertices:2 * (vertices + n)].reshape(-1, 2), d[-2:])
 
-        return _grouped(keys, self._encoders, self._encoder, arguments)
+        return self._encode("scene", t_ns, [(len(h), loop) for h, loop in hulls], values, make)
+
+    def _encode(self, name: str, t_ns: Sequence[int], shapes: list[tuple], values: Any, make: Any) -> list[bytes]:
+        """One message per tick, the ticks of one key (timestamp length, shape) in one scatter:
+        ``make(*shape)`` gives the key's builder ``(doubles, t_ns) -> SDK message``."""
+        stamps = [stamp_body(t) for t in t_ns]
+        keys = [(name, len(stamp), *shape) for stamp, shape in zip(stamps, shapes)]
+        out: list[bytes] = [b""] * len(keys)
+        for key in dict.fromkeys(keys):
+            rows = [i for i, k in enumerate(keys) if k == key]
+            d = values[rows] if isinstance(values, np.ndarray) else np.stack([values[i] for i in rows])
+            if key not in self.templates:
+                build = make(*key[2:])
+                self.templates[key] = Template(lambda d, q, I, b, t: build(d, t).encode(),  # noqa: E741
+                                               {"d": d.shape[1]}, stamp_width=key[1])
+            for i, data in zip(rows, self.templates[key].rows(len(rows), d=d, stamps=[stamps[i] for i in rows])):
+                out[i] = data
+        return out
+
+
+def _planar(xy: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """k×(n·4): each robot's x, y and the (z, w) of the rotation by θ about +z."""
+    half = 0.5 * theta
+    return np.concatenate((xy, np.sin(half)[..., None], np.cos(half)[..., None]), axis=-1).reshape(len(xy), -1)

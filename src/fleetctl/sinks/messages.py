@@ -1,17 +1,20 @@
-"""The messages of the fleetctl channels, encoded: the per-tick ones in protobuf from fixed
-layouts (:mod:`fleetctl.sinks.protobuf`), the rarer ones in JSON by orjson."""
+"""The messages of the fleetctl channels, encoded: the per-tick ones in protobuf from
+templates (:mod:`fleetctl.sinks.protobuf`), the rarer ones in JSON by orjson."""
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
 import orjson
 
 from fleetctl.records import RunInfo
-from fleetctl.sinks.packed import TickBatch
-from fleetctl.sinks.protobuf import Layout, string_field
+from fleetctl.sinks.packed import TickBatch, row_width, unpack_row
+from fleetctl.sinks.protobuf import Template, message_class
+from fleetctl.sinks.state import fleet_state
 
 
 def _quote(text: str) -> bytes:
@@ -29,70 +32,78 @@ def _tokens(values: Any) -> list[bytes]:
 # ------------------------------------------------------------------ per-tick protobuf
 
 
-def _messages(rows: np.ndarray) -> list[bytes]:
-    return [row.tobytes() for row in rows]
+def _serialize(name: str, message: Callable[..., dict]) -> Callable[..., bytes]:
+    """A :class:`Template`'s builder: the protobuf runtime's message ``name`` of the dict
+    ``message(d, q, I, b)`` returns."""
+    cls = message_class(name)
+    return lambda d, q, I, b, _: cls(**message(d, q, I, b)).SerializeToString()  # noqa: E741
 
 
 class StateEncoder:
-    """The ``fleetctl.FleetState`` protobuf of each tick of a :class:`TickBatch`: a layout
-    built once per run (ids, roles and field keys are constant), filled for the whole batch
-    in one scatter of the batch's own doubles."""
-
-    _ROBOT = ("pose", "front", "target", "nominal", "repulsive", "u", "v", "w")  # the Robot message's doubles
+    """The ``fleetctl.FleetState`` protobuf of each tick of a :class:`TickBatch`: the
+    message :func:`~fleetctl.sinks.state.fleet_state` gives (what telemetry publishes),
+    as a template of the packed row built once per run."""
 
     def __init__(self, info: RunInfo):
-        robots = [Layout().of("Robot", {"id": i, "role": r}) for i, r in zip(info.ids, info.roles)]
-        self.encode = Layout().of("FleetState", parts={"robots": robots}).encoder()
-        self.n = len(info.ids)
-        self._take: tuple | None = None
+        n, self.info = len(info.ids), info
+        self.doubles, self.flags = row_width(n), 3 * n  # the row's own fields, then the frame's bodies
+        self.template = Template(_serialize("fleetctl.FleetState", self._message),
+                                 {"d": self.doubles, "I": 1, "b": self.flags})
+
+    def _message(self, d, q, I, b) -> dict:  # noqa: E741
+        fields = unpack_row(len(self.info.ids), d, b)
+        return fleet_state(SimpleNamespace(tick=int(I[0]), **fields), self.info)
 
     def many(self, batch: TickBatch) -> list[bytes]:
-        if self._take is None:  # where the layout's numbers are in a batch's rows
-            at = batch.index
-            cells = np.concatenate([at(k).reshape(self.n, -1) for k in self._ROBOT], axis=1)
-            doubles = np.concatenate((at("t").reshape(1), at("ref_p"), at("ref_v"), cells.ravel()))
-            flags = np.stack([at(k) for k in ("pose_valid", "saturated", "stopped")], axis=1).ravel()
-            self._take = doubles, flags
-        doubles, flags = self._take
-        return _messages(self.encode.rows(batch.k, d=batch.doubles[:, doubles], I=batch.ints[:, :1],
-                                          b=batch.flags[:, flags]))
+        # the whole rows: a template takes only its own columns (the bodies' are past them)
+        return self.template.rows(batch.k, d=batch.doubles, I=batch.ints[:, :1], b=batch.flags)
 
 
 class PoseFrameEncoder:
-    """The ``fleetctl.PoseFrame`` protobuf of each tick's frame: a layout per set of body
+    """The ``fleetctl.PoseFrame`` protobuf of each tick's frame: a template per set of body
     names and latency keys (the ticks of a batch share theirs)."""
 
     def __init__(self) -> None:
         self._keys: tuple | None = None
-        self.encode: Any = None
+        self.template: Any = None
 
     def many(self, batch: TickBatch) -> list[bytes]:
         """The frames of a batch whose ticks have one."""
         heads, k = batch.heads, batch.k
         keys = (batch.names, tuple(heads[0][3]))
         if keys != self._keys:
-            self._keys = keys
-            entries = [Layout().string(1, key).number(2, "d") for key in keys[1]]
-            parts = [Layout().of("Body", {"name": name}) for name in keys[0]]
-            self.encode = Layout().of("PoseFrame", parts={"latency": entries, "bodies": parts}).encoder()
+            self._keys, (names, latency) = keys, keys
+
+            def message(d, q, I, b) -> dict:  # noqa: E741
+                bodies = [{"name": name, "x": x, "y": y, "theta": theta, "valid": valid}
+                          for name, (x, y, theta), valid in zip(names, d[len(latency):].reshape(-1, 3), b)]
+                return {"tick": I[0], "capture_ns": q[0], "receive_ns": q[1], "frame_number": q[2],
+                        "latency": dict(zip(latency, d)), "bodies": bodies}
+
+            self.template = Template(_serialize("fleetctl.PoseFrame", message),
+                                     {"d": len(latency) + 3 * len(names), "q": 3, "I": 1, "b": len(names)})
         latency = np.array([list(h[3].values()) for h in heads], dtype=float).reshape(k, -1)
         doubles = np.concatenate((latency, batch.column("bodies").reshape(k, -1)), axis=1)
-        return _messages(self.encode.rows(k, I=batch.ints[:, :1], q=[h[:3] for h in heads], d=doubles,
-                                          b=batch.column("bodies_valid")))
+        return self.template.rows(k, d=doubles, q=[h[:3] for h in heads], I=batch.ints[:, :1],
+                                  b=batch.column("bodies_valid"))
 
 
 class TimingEncoder:
-    """The ``fleetctl.LoopTiming`` protobuf of each tick (robots whose send failed appended)."""
+    """The ``fleetctl.LoopTiming`` protobuf of each tick (robots whose send failed appended:
+    a repeated field may come in pieces)."""
 
     def __init__(self) -> None:
-        self.encode = Layout().of("LoopTiming").encoder()
+        self.cls = message_class("fleetctl.LoopTiming")
+        self.template = Template(_serialize("fleetctl.LoopTiming", lambda d, q, I, b: {  # noqa: E741
+            "tick": I[0], "t_ns": q[0], "now_ns": q[1], "lateness_s": d[0], "compute_s": d[1], "dropped": I[1]}),
+            {"d": 2, "q": 2, "I": 2})
 
     def many(self, batch: TickBatch) -> list[bytes]:
         ints = batch.ints
-        out = _messages(self.encode.rows(batch.k, I=ints[:, [0, 3]], q=ints[:, 1:3], d=batch.doubles[:, 1:3]))
+        out = self.template.rows(batch.k, d=batch.doubles[:, 1:3], q=ints[:, 1:3], I=ints[:, [0, 3]])
         for i, failed in enumerate(batch.send_failed):
             if failed:
-                out[i] += b"".join(string_field(7, rid) for rid in failed)
+                out[i] += self.cls(send_failed=failed).SerializeToString()
         return out
 
 

@@ -110,10 +110,20 @@ class TickBatch:
         is_flag, start, stop, shape = self.at[name]
         return (self.flags if is_flag else self.doubles)[:, start:stop].reshape(self.k, *shape)
 
-    def index(self, name: str) -> np.ndarray:
-        """The positions of field ``name`` in a row (its doubles or flags), shaped as the field."""
-        _, start, stop, shape = self.at[name]
-        return np.arange(start, stop).reshape(shape)
+
+def row_width(n: int) -> int:
+    """The doubles of a row before the frame's bodies (the tick's own fields)."""
+    return _offsets(n, 0)["bodies"][1]
+
+
+def unpack_row(n: int, doubles: np.ndarray, flags: np.ndarray) -> dict[str, Any]:
+    """The tick's own fields of one row (its doubles and flags before the bodies'), by name."""
+    out = {}
+    for name, (is_flag, start, stop, shape) in _offsets(n, 0).items():
+        if not name.startswith("bodies"):
+            value = (flags if is_flag else doubles)[start:stop].reshape(shape)
+            out[name] = value[()] if shape == () else value
+    return out
 
 
 @cache

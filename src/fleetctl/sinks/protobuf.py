@@ -1,25 +1,30 @@
-"""The per-tick channels in protobuf: their schema and an encoder from fixed layouts.
+"""The per-tick channels in protobuf: their schema, and templates that encode a run of
+messages of one shape in one numpy scatter.
 
-``/fleet/state``, ``/fleet/poses`` and ``/fleet/timing`` carry a message every tick. Their
-strings (ids, roles, body names) are constant for a run and every number is fixed-width
-(``double``, ``fixed32``, ``sfixed64``, a ``bool`` as one byte), so a message's bytes are
-the same every tick but for its numbers: the layout is built once and a tick's encoding is
-one numpy scatter of its numbers into a copy. No float is formatted, NaN and infinities
-are carried as they are, and a reader gets back the very doubles the loop used.
+``/fleet/state``, ``/fleet/poses`` and ``/fleet/timing`` carry a message every tick, the
+Foxglove view one every few. Their strings (ids, roles, body names) are constant for a run
+and every number that varies is fixed-width (``double``, ``fixed32``, ``sfixed64``, a
+``bool`` as one byte), so a message's bytes are the same every tick but for its numbers. A
+:class:`Template` has the message built once, by the protobuf runtime or the Foxglove
+SDK, with a distinct marker in every varying slot, and finds each marker in the bytes: a
+tick's encoding is then a copy of those bytes with its numbers scattered in. No float is
+formatted, NaN and infinities are carried as they are, and a reader gets back the very
+doubles the loop used. A timestamp's varints vary in length: a template per length.
 
-The schema is a ``FileDescriptorSet`` (package ``fleetctl``) built here from
-:data:`MESSAGES`; Foxglove and any protobuf reader decode the channels with it and nothing
-else; :mod:`fleetctl.sinks.reading` decodes them with the ``protobuf`` library.
+The schema is a ``FileDescriptorSet`` (package ``fleetctl``, proto2: every field set is
+written, a false bool and a zero too, so a message's shape never depends on its values)
+built here from :data:`MESSAGES`; Foxglove and any protobuf reader decode the channels
+with it and nothing else.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable
 from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
-from google.protobuf import descriptor_pb2
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
 
 PACKAGE = "fleetctl"
 
@@ -52,7 +57,7 @@ _SCALARS = {"double": _F.TYPE_DOUBLE, "fixed32": _F.TYPE_FIXED32, "sfixed64": _F
 @cache
 def descriptor_set() -> bytes:
     """The schema of every message of :data:`MESSAGES`, a serialized FileDescriptorSet."""
-    file = descriptor_pb2.FileDescriptorProto(name="fleetctl.proto", package=PACKAGE, syntax="proto3")
+    file = descriptor_pb2.FileDescriptorProto(name="fleetctl.proto", package=PACKAGE, syntax="proto2")
     for name, fields in MESSAGES.items():
         message = file.message_type.add(name=name)
         for field_name, kind, number in fields:
@@ -87,136 +92,141 @@ def json_schema(message: str) -> dict:
     return {"type": "object", "required": list(properties), "properties": properties}
 
 
-# ------------------------------------------------------------------ fixed layouts
-
-_WIDTH = {"d": 8, "I": 4, "q": 8, "?": 1}
-_WIRE = {"d": 1, "q": 1, "I": 5, "?": 0}
-_KIND = {"double": "d", "fixed32": "I", "sfixed64": "q", "bool": "?"}
 
 
-def _varint(n: int) -> bytes:
-    out = bytearray()
-    while True:
-        low, n = n & 0x7F, n >> 7
-        out.append(low | (0x80 if n else 0))
-        if not n:
-            return bytes(out)
+@cache
+def _pool(schema: bytes) -> descriptor_pool.DescriptorPool:
+    pool = descriptor_pool.DescriptorPool()
+    for file in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
+        pool.Add(file)
+    return pool
 
 
-def _key(number: int, wire: int) -> bytes:
-    return _varint(number << 3 | wire)
+def message_class(name: str, schema: bytes | None = None) -> Any:
+    """The protobuf runtime's class of message ``name`` (``fleetctl.FleetState``) declared
+    in ``schema`` (a FileDescriptorSet; None: this package's)."""
+    return message_factory.GetMessageClass(_pool(schema or descriptor_set()).FindMessageTypeByName(name))
+
+
+# ------------------------------------------------------------------ templates
+
+#: Each kind of slot: its dtype and the marker of its j-th slot, bytes that occur nowhere
+#: else (a double: a quiet NaN with payload j; the integers: values no tick holds).
+_DTYPES = {"d": "<f8", "q": "<i8", "I": "<u4"}
+_MARKER_BASE = {"d": 0x7FFDA5A5 << 32, "q": 0x3C3CA5A5 << 32, "I": 0xA5C30000}
+
+
+def _markers(kind: str, count: int, shift: int = 0) -> np.ndarray:
+    base = np.uint64(_MARKER_BASE[kind] + shift)
+    bits = base + np.arange(count, dtype=np.uint64)
+    return bits.view(np.float64) if kind == "d" else bits.astype(_DTYPES[kind])
 
 
 @lru_cache(maxsize=256)  # a tick's stamp serves several of its messages
-def timestamp_body(t_ns: int) -> bytes:
-    """The fields of a ``google.protobuf.Timestamp`` at ``t_ns`` (clamped at 0)."""
+def stamp_body(t_ns: int) -> bytes:
+    """The fields of a ``google.protobuf.Timestamp`` at ``t_ns`` (clamped at 0), as the
+    SDK encodes them (a zero field left out)."""
     sec, nsec = divmod(max(0, int(t_ns)), 1_000_000_000)
-    return _key(1, 0) + _varint(sec) + _key(2, 0) + _varint(nsec)
+    return timestamp_pb2.Timestamp(seconds=sec, nanos=nsec).SerializeToString()
 
 
-def string_field(number: int, text: str) -> bytes:
-    """A length-delimited field holding ``text``."""
-    data = text.encode()
-    return _key(number, 2) + _varint(len(data)) + data
+@cache
+def stamp_marker(width: int, seed: int = 0x35) -> int:
+    """A clock time in ns whose timestamp is ``width`` bytes long, unlike any tick's."""
+    for sec in (0, seed, seed << 7, seed << 14, seed << 21, seed << 28):
+        for nsec in (0, seed, seed << 7, seed << 14, seed << 21):
+            if len(stamp_body(sec * 1_000_000_000 + nsec)) == width:
+                return sec * 1_000_000_000 + nsec
+    raise ValueError(f"no timestamp is {width} bytes long")
 
 
-class Layout:
-    """A message's bytes with a slot for each fixed-width number, in the order written."""
+class Template:
+    """Messages of one shape: ``build(d, q, I, b, t_ns)`` encodes one from its doubles,
+    sfixed64 and fixed32 integers, bools (1-D arrays of ``counts``) and clock time (with
+    ``stamp_width``: its timestamp is that long); :meth:`rows` encodes a run of them.
 
-    def __init__(self) -> None:
-        self.data = bytearray()
-        self.slots: list[tuple[str, int]] = []  # (kind, offset)
+    The slots are found by building the message with markers: every double and integer a
+    marker of its own; the bools with each bool's (index + 1) spelt in binary over a few
+    builds; the timestamp a marker time. A last build with other markers checks the result.
 
-    def number(self, field: int, kind: str) -> Layout:
-        """A ``d`` (double), ``I`` (fixed32), ``q`` (sfixed64) or ``?`` (bool) slot."""
-        self.data += _key(field, _WIRE[kind])
-        self.slots.append((kind, len(self.data)))
-        self.data += bytes(_WIDTH[kind])
-        return self
+    :raises ValueError: a marker found twice, or the check failing.
+    """
 
-    def constant(self, field: int, value: float) -> Layout:
-        """A double that is the same in every message."""
-        self.data += _key(field, 1) + np.float64(value).astype("<f8").tobytes()
-        return self
+    def __init__(self, build: Callable[..., bytes], counts: dict[str, int], stamp_width: int | None = None):
+        self.build, self.counts, self.stamp_width = build, dict.fromkeys("dqIb", 0) | counts, stamp_width
+        numbers = {k: _markers(k, self.counts[k]) for k in _DTYPES}
+        bools = np.zeros(self.counts["b"], dtype=bool)
+        data = self._build(numbers, bools)
+        self.template = np.frombuffer(data, dtype=np.uint8)
+        self.slots = {k: self._find(data, k, numbers[k]) for k in _DTYPES}
+        self.slots["b"] = self._find_bools(numbers, data)
+        self.slots["r"] = self._find_stamps(data)
+        other = {k: _markers(k, self.counts[k], 1 << 16) for k in _DTYPES}
+        flags = np.arange(self.counts["b"]) % 3 == 1
+        check = self._build(other, flags, seed=0x36)
+        stamps = None if stamp_width is None else [stamp_body(stamp_marker(stamp_width, 0x36))]
+        if self.rows(1, **{k: v[None] for k, v in other.items()}, b=flags[None], stamps=stamps)[0] != check:
+            raise ValueError("a template does not reproduce its message (a marker clashes with a constant)")
 
-    def enum(self, field: int, value: int) -> Layout:
-        """An enum (or other varint) that is the same in every message."""
-        self.data += _key(field, 0) + _varint(value)
-        return self
+    def _build(self, numbers: dict, bools: np.ndarray, seed: int = 0x35) -> bytes:
+        stamp = None if self.stamp_width is None else stamp_marker(self.stamp_width, seed)
+        return self.build(numbers["d"], numbers["q"], numbers["I"], bools, stamp)
 
-    def doubles(self, *values: float | None) -> Layout:
-        """Fields 1, 2, … of a message of doubles (a Vector3, a Color): a slot for each
-        None, the others constant."""
-        for field, value in enumerate(values, 1):
-            self.number(field, "d") if value is None else self.constant(field, value)
-        return self
+    @staticmethod
+    def _find(data: bytes, kind: str, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(byte offsets in the message, the index of each slot's value in a row of
+        ``kind``) of the markers present: a value the message does not hold is no slot."""
+        width, found, src = np.dtype(_DTYPES[kind]).itemsize, [], []
+        for j, marker in enumerate(markers.tobytes()[i:i + width] for i in range(0, markers.nbytes, width)):
+            at = data.find(marker)
+            if at < 0:
+                continue
+            if data.find(marker, at + 1) >= 0:
+                raise ValueError(f"marker {kind}{j} found twice")
+            found.append(at)
+            src.append(j)
+        order = np.argsort(found)  # the message's order: the scatter writes forward
+        starts = np.array(found, dtype=np.intp)[order]
+        return (starts[:, None] + np.arange(width)).ravel(), np.array(src, dtype=np.intp)[order]
 
-    def raw(self, width: int) -> Layout:
-        """A slot of ``width`` bytes (every raw slot of a message gets the same bytes)."""
-        self.slots.append((f"r{width}", len(self.data)))
-        self.data += bytes(width)
-        return self
+    def _find_bools(self, numbers: dict, base: bytes) -> tuple[np.ndarray, np.ndarray]:
+        """Bool j is set in the builds whose bit of (j + 1) is 1: the bytes that change
+        from the all-false build, and in which builds, say where each bool is."""
+        count = self.counts["b"]
+        code = np.zeros(len(base), dtype=np.int64)
+        for bit in range(count.bit_length()):
+            bools = (np.arange(1, count + 1) >> bit & 1).astype(bool)
+            data = np.frombuffer(self._build(numbers, bools), dtype=np.uint8)
+            code |= (data != self.template).astype(np.int64) << bit
+        at = np.flatnonzero(code)
+        return at.astype(np.intp), (code[at] - 1).astype(np.intp)
 
-    def string(self, field: int, text: str) -> Layout:
-        self.data += string_field(field, text)
-        return self
+    def _find_stamps(self, data: bytes) -> np.ndarray:
+        """Every offset of the marker time's timestamp (a message may stamp several parts)."""
+        if not self.stamp_width:
+            return np.zeros(0, dtype=np.intp)
+        marker, found = stamp_body(stamp_marker(self.stamp_width)), []
+        at = data.find(marker)
+        while at >= 0:
+            found += range(at, at + len(marker))
+            at = data.find(marker, at + len(marker))
+        return np.array(found, dtype=np.intp)
 
-    def message(self, field: int, inner: Layout) -> Layout:
-        self.data += _key(field, 2) + _varint(len(inner.data))
-        self.slots += [(kind, len(self.data) + at) for kind, at in inner.slots]
-        self.data += inner.data
-        return self
-
-    def of(self, message: str, strings: Mapping[str, str] = {}, parts: Mapping[str, Any] = {}) -> Layout:
-        """Every field of ``message`` in number order: its strings from ``strings``, its
-        messages built the same way (a repeated one from the list of Layouts in ``parts``)."""
-        for name, kind, number in MESSAGES[message]:
-            name = name.lstrip("*")
-            if kind in _KIND:
-                self.number(number, _KIND[kind])
-            elif kind == "string":
-                if name in strings:
-                    self.string(number, strings[name])
-            elif isinstance(parts.get(name), list):
-                for part in parts[name]:
-                    self.message(number, part)
-            elif name in parts:
-                self.message(number, parts[name])
-            else:
-                self.message(number, Layout().of(kind))
-        return self
-
-    def encoder(self) -> Encoder:
-        return Encoder(self)
-
-
-class Encoder:
-    """Fills a :class:`Layout`'s slots for a run of messages: each argument the numbers of
-    that kind in slot order (``d`` doubles, ``I`` fixed32, ``q`` sfixed64, ``b``
-    bools, ``r`` the raw slots' bytes), one numpy scatter per kind."""
-
-    _DTYPE = {"d": "<f8", "I": "<u4", "q": "<i8"}
-
-    def __init__(self, layout: Layout):
-        self.template = np.frombuffer(bytes(layout.data), dtype=np.uint8)
-        at = {kind: np.array([o for k, o in layout.slots if k == kind], dtype=np.intp) for kind in _WIDTH}
-        self.numbers = {kind: (at[kind][:, None] + np.arange(_WIDTH[kind])).ravel()
-                        for kind in self._DTYPE if len(at[kind])}
-        self.bools = at["?"]
-        raw = [(o, int(k[1:])) for k, o in layout.slots if k.startswith("r")]
-        self.raw = np.array([o + i for o, w in raw for i in range(w)], dtype=np.intp)
-        self.raw_count = len(raw)
-
-    def rows(self, k: int, d: Any = (), I: Any = (), q: Any = (), b: Any = (), r: Any = ()) -> np.ndarray:  # noqa: E741
-        """``k`` messages, one per row of each argument (k × its slots): k × size bytes."""
+    def rows(self, k: int, d: Any = (), q: Any = (), I: Any = (), b: Any = (),  # noqa: E741
+             stamps: list[bytes] | None = None) -> list[bytes]:
+        """``k`` messages, one per row of each argument (k × its count; ``stamps``: each
+        message's :func:`stamp_body`, all ``stamp_width`` long)."""
         out = np.empty((k, len(self.template)), dtype=np.uint8)
         out[:] = self.template
-        for kind, values in (("d", d), ("I", I), ("q", q)):
-            if kind in self.numbers:
-                out[:, self.numbers[kind]] = np.ascontiguousarray(values, dtype=self._DTYPE[kind]).reshape(k, -1).view(
-                    np.uint8)
-        if len(self.bools):
-            out[:, self.bools] = np.asarray(b, dtype=bool).reshape(k, -1)
-        if self.raw_count:
-            out[:, self.raw] = np.tile(np.asarray(r, dtype=np.uint8).reshape(k, -1), self.raw_count)
-        return out
+        for kind, values in (("d", d), ("q", q), ("I", I)):
+            dst, src = self.slots[kind]
+            if len(dst):
+                taken = np.ascontiguousarray(np.asarray(values, dtype=_DTYPES[kind]).reshape(k, -1)[:, src])
+                out[:, dst] = taken.view(np.uint8)
+        dst, src = self.slots["b"]
+        if len(dst):
+            out[:, dst] = np.asarray(b, dtype=bool).reshape(k, -1)[:, src]
+        if len(self.slots["r"]):
+            raw = np.frombuffer(b"".join(stamps), dtype=np.uint8).reshape(k, -1)
+            out[:, self.slots["r"]] = np.tile(raw, len(self.slots["r"]) // raw.shape[1])
+        return [row.tobytes() for row in out]
