@@ -46,7 +46,7 @@ from fleetctl.control.reference import trajectory_point
 from fleetctl.records import RunInfo
 from fleetctl.sinks import foxglove as fox
 from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, StateEncoder, TimingEncoder, status_message
-from fleetctl.sinks.packed import TickBatch
+from fleetctl.sinks.packed import Decimation, TickBatch
 from fleetctl.sinks.protobuf import descriptor_set
 from fleetctl.sinks.schemas import (
     EVENTS_TOPIC,
@@ -69,23 +69,6 @@ from fleetctl.sinks.state import dumps
 
 #: The SDK's message type of each Foxglove schema: its schema goes in the file.
 SDK_TYPES = {cls.get_schema().name: cls for cls in (FrameTransforms, Log, PosesInFrame, SceneUpdate)}
-
-
-class Decimation:
-    """Which ticks a channel of ``rate_hz`` takes, by their clock time (ticks may come at a
-    varying rate): one at least ``1/rate_hz`` after the last taken, less half the loop's
-    nominal period, so that at a fixed rate it takes every round(loop rate / rate_hz)-th
-    tick, as counting ticks would. In integer ns: no float rounding drifts. 0 Hz: none."""
-
-    def __init__(self, rate_hz: float, period_s: float):
-        self.interval_ns = round(1e9 / rate_hz - 0.5e9 * period_s) if rate_hz > 0 else None
-        self.last_ns: int | None = None
-
-    def due(self, t_ns: int) -> bool:
-        return self.interval_ns is not None and (self.last_ns is None or t_ns - self.last_ns >= self.interval_ns)
-
-    def take(self, t_ns: int) -> None:
-        self.last_ns = t_ns
 
 
 class FleetChannels:
@@ -159,8 +142,7 @@ class FleetChannels:
             self._log_each(TIMING_TOPIC, stamps, self.timing.many(batch))
         stopped, t_s, views = batch.column("stopped"), batch.column("t").tolist(), []
         for i, (tick, t, dropped) in enumerate(ints[:, [0, 1, 3]].tolist()):
-            if visual[i] and self.visual.due(t):
-                self.visual.take(t)
+            if visual[i] and self.visual.take(t):
                 views.append(i)
             if batch.statuses[i] is not None and self._wants(STATUS_TOPIC):
                 self._log(STATUS_TOPIC, t, dumps(status_message(t_s[i], tick, batch.statuses[i])))
@@ -188,9 +170,7 @@ class FleetChannels:
         reference path, sent again every second so that a seek or a late viewer finds them."""
         info = self.info
         stopped = tuple(stopped.tolist())
-        scheduled = self.reference.due(t)
-        if scheduled:
-            self.reference.take(t)
+        scheduled = self.reference.take(t)
         if stopped != self.stopped:
             self.stopped = stopped
             self.robots_msg = fox.robots_update(t, info.ids, info.roles, self.l, stopped)

@@ -79,6 +79,24 @@ def shape_key(item: tuple) -> tuple:
     return (None,) if head is None else (head[4], tuple(head[3]))
 
 
+class Decimation:
+    """Which ticks a channel of ``rate_hz`` takes, by their clock time (ticks may come at a
+    varying rate): one at least ``1/rate_hz`` after the last taken, less half the loop's
+    nominal period, so that at a fixed rate it takes every round(loop rate / rate_hz)-th
+    tick, as counting ticks would. In integer ns: no float rounding drifts. 0 Hz: none."""
+
+    def __init__(self, rate_hz: float, period_s: float):
+        self.interval_ns = round(1e9 / rate_hz - 0.5e9 * period_s) if rate_hz > 0 else None
+        self.last_ns: int | None = None
+
+    def take(self, t_ns: int) -> bool:
+        """Whether the tick at ``t_ns`` is taken (then the next is counted from it)."""
+        if self.interval_ns is None or (self.last_ns is not None and t_ns - self.last_ns < self.interval_ns):
+            return False
+        self.last_ns = t_ns
+        return True
+
+
 class TickBatch:
     """Consecutive ticks of an ``n``-robot fleet with the same :func:`shape_key`, as arrays.
 

@@ -15,18 +15,18 @@ import math
 import struct
 from collections.abc import Collection
 from dataclasses import dataclass, field
-from functools import cache, cached_property
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import orjson
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
 from mcap.records import Attachment, Channel, DataEnd, Footer, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError
+from fleetctl.sinks.protobuf import message_class
 from fleetctl.sinks.schemas import (
     EVENTS_TOPIC,
     FLEET_RESOLVED,
@@ -226,19 +226,11 @@ def _nan(node: Any) -> Any:
     return math.nan if node is None else node
 
 
-@cache
-def _classes(schema: bytes) -> descriptor_pool.DescriptorPool:
-    pool = descriptor_pool.DescriptorPool()
-    for file in descriptor_pb2.FileDescriptorSet.FromString(schema).file:
-        pool.Add(file)
-    return pool
-
-
 def reader(schema_name: str, schema: bytes):
     """``decode(data) -> dict`` for a channel of protobuf messages ``schema_name`` declared
     with ``schema`` (its FileDescriptorSet): every field present, a map as a dict, a
     repeated field as a list."""
-    cls = message_factory.GetMessageClass(_classes(schema).FindMessageTypeByName(schema_name))
+    cls = message_class(schema_name, schema)
     convert = _converter(cls.DESCRIPTOR)
 
     def decode(data: bytes) -> dict:

@@ -39,7 +39,7 @@ from fleetctl.reasons import Ending, EventKind
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.sinks.state import dumps
-from fleetctl.sinks.packed import LENGTH, pack, pack_status
+from fleetctl.sinks.packed import LENGTH, Decimation, pack, pack_status
 
 log = structlog.get_logger(__name__)
 
@@ -68,12 +68,12 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 class StatusSchedule:
-    """When a tick's link statuses go along: every ``status_hz`` of ticks, and at once
-    when a field the safety gate reads changes, so a replay can rebuild every tick's gate
-    input from the decimated ``/fleet/status``."""
+    """When a tick's link statuses go along: at ``status_hz`` of its clock time, and at
+    once when a field the safety gate reads changes, so a replay can rebuild every tick's
+    gate input from the decimated ``/fleet/status``."""
 
-    def __init__(self, rate_hz: float, status_hz: float):
-        self.every = max(1, round(rate_hz / status_hz)) if status_hz > 0 else 0
+    def __init__(self, period_s: float, status_hz: float):
+        self.decimation = Decimation(status_hz, period_s)
         self.flags: tuple | None = None
 
     def due(self, rec: TickRecord) -> bool:
@@ -85,7 +85,7 @@ class StatusSchedule:
             flags = tuple(np.ascontiguousarray(x).tobytes() for x in (a.connected, a.lost, a.battery_v, a.stalled,
                                                                       a.motors))
         changed, self.flags = flags != self.flags, flags
-        return changed or bool(self.every and rec.tick % self.every == 0)
+        return changed or self.decimation.take(rec.t_ns)
 
 
 class Recorder(Sink):
@@ -135,7 +135,7 @@ class Recorder(Sink):
     def on_start(self, info: RunInfo) -> None:
         """Start the writer process and wait until its file and server are open (it fails
         here, before any robot moves), then record the start."""
-        self._schedule = StatusSchedule(1.0 / info.period_s, self.status_hz)
+        self._schedule = StatusSchedule(info.period_s, self.status_hz)
         self._wait = self.when_full == "wait" or (self.when_full == "auto" and not info.realtime)
         port = self._spawn((self.path, self.live, info, self.options))
         if self.live is not None:

@@ -9,41 +9,21 @@ import numpy as np
 import orjson
 
 from fleetctl.records import RunInfo, TickRecord
-from fleetctl.sinks.protobuf import json_schema
+from fleetctl.sinks.protobuf import MESSAGES, json_schema
 
 
 def fleet_state(record: TickRecord, info: RunInfo) -> dict:
-    """The ``fleetctl.FleetState`` message of a tick (the recording contract)."""
-    robots = []
-    for k, rid in enumerate(info.ids):
-        robots.append(
-            {
-                "id": rid,
-                "role": info.roles[k],
-                "pose": {"x": float(record.pose[k, 0]), "y": float(record.pose[k, 1]), "theta": float(record.pose[k, 2])},
-                "pose_valid": bool(record.pose_valid[k]),
-                "front": _xy(record.front[k]),
-                "target": _xy(record.target[k]),
-                "nominal": _xy(record.nominal[k]),
-                "repulsive": _xy(record.repulsive[k]),
-                "u": _xy(record.u[k]),
-                "v": float(record.v[k]),
-                "w": float(record.w[k]),
-                "saturated": bool(record.saturated[k]),
-                "stopped": bool(record.stopped[k]),
-            }
-        )
-    return {
-        "t": record.t,
-        "tick": record.tick,
-        "reference": {
-            "x": float(record.ref_p[0]),
-            "y": float(record.ref_p[1]),
-            "vx": float(record.ref_v[0]),
-            "vy": float(record.ref_v[1]),
-        },
-        "robots": robots,
-    }
+    """The ``fleetctl.FleetState`` message of a tick (the recording contract): each robot's
+    fields named, ordered and shaped as :data:`~fleetctl.sinks.protobuf.MESSAGES` declares
+    them, read from the record's arrays of the same names."""
+    robots = [{"id": rid, "role": role} for rid, role in zip(info.ids, info.roles)]
+    for name, kind, _ in MESSAGES["Robot"][2:]:
+        parts = [part for part, _, _ in MESSAGES.get(kind, ())]
+        for robot, value in zip(robots, np.asarray(getattr(record, name)).tolist()):
+            robot[name] = dict(zip(parts, value)) if parts else value
+    reference = [*np.asarray(record.ref_p[:2]).tolist(), *np.asarray(record.ref_v[:2]).tolist()]
+    return {"t": record.t, "tick": record.tick, "reference": dict(zip(("x", "y", "vx", "vy"), reference)),
+            "robots": robots}
 
 
 def json_value(obj: Any) -> Any:
@@ -63,10 +43,6 @@ def dumps(message: Any) -> bytes:
     numpy values, sets and other objects through :func:`json_value`, so a float32 is
     written as the double it is, as ``json.dumps`` did)."""
     return orjson.dumps(message, default=json_value, option=orjson.OPT_NON_STR_KEYS)
-
-
-def _xy(a: np.ndarray) -> dict:
-    return {"x": float(a[0]), "y": float(a[1])}
 
 
 #: JSON schema of ``/fleet/state`` messages, from the protobuf message they are recorded as

@@ -1,0 +1,72 @@
+"""The recording's template encoder (slots found from markers, checked against a second
+build) and the decimation of the view by log time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fleetctl.sinks.packed import Decimation
+from fleetctl.sinks.protobuf import Template, message_class, stamp_body, stamp_marker
+
+
+def _taken(decimation: Decimation, times_ns) -> list[int]:
+    return [k for k, t in enumerate(times_ns) if decimation.take(t)]
+
+
+@pytest.mark.parametrize("rate_hz, hz, every", [(100.0, 20.0, 5), (100.0, 1.0, 100), (300.0, 20.0, 15),
+                                                (144.0, 20.0, 7), (500.0, 10.0, 50), (10.0, 20.0, 1)])
+def test_at_a_fixed_rate_the_view_takes_the_ticks_counting_would(rate_hz, hz, every):
+    period_ns = round(1e9 / rate_hz)  # the loop's deadlines, in integer ns
+    times = [123_456_789 + k * period_ns for k in range(2000)]
+    assert _taken(Decimation(hz, 1.0 / rate_hz), times) == list(range(0, 2000, every))
+
+
+def test_at_a_varying_rate_the_view_follows_the_clock_not_the_tick_count():
+    rng = np.random.default_rng(3)
+    times = np.cumsum(rng.integers(2_000_000, 30_000_000, size=3000)).tolist()  # 2–30 ms apart
+    taken = [times[k] for k in _taken(Decimation(20.0, 0.01), times)]
+    gaps = np.diff(taken)
+    assert gaps.min() >= 45_000_000  # 1/20 s less half the nominal 10 ms period
+    assert gaps.max() < 50_000_000 + 30_000_000  # the first tick once it is due
+    assert _taken(Decimation(0.0, 0.01), times) == []
+
+
+def _vec2(d, q, I, b, t):  # noqa: E741
+    return message_class("fleetctl.Vec2")(x=d[0], y=d[1]).SerializeToString()
+
+
+def test_a_template_encodes_what_the_runtime_encodes_every_bit():
+    robot = message_class("fleetctl.Robot")
+
+    def build(d, q, I, b, t):  # noqa: E741
+        return robot(id="R1", role="leader", pose={"x": d[0], "y": d[1], "theta": d[2]}, pose_valid=b[0],
+                     v=d[3], w=d[4], saturated=b[1], stopped=b[2]).SerializeToString()
+
+    template = Template(build, {"d": 5, "b": 3})
+    rng = np.random.default_rng(1)
+    d = rng.standard_normal((40, 5)) * 10.0 ** rng.uniform(-300, 300, (40, 5))
+    d[3, 1], d[4, 2], d[5, 0] = np.nan, -np.inf, 0.0
+    b = rng.random((40, 3)) < 0.5
+    assert template.rows(40, d=d, b=b) == [build(row, (), (), flags, None) for row, flags in zip(d, b)]
+
+
+def test_a_marker_that_clashes_with_a_constant_is_refused():
+    marker = stamp_body(stamp_marker(2))  # a constant string holding the marker time's timestamp
+
+    def build(d, q, I, b, t):  # noqa: E741
+        return _vec2(d, q, I, b, t) + stamp_body(t) + marker
+
+    with pytest.raises(ValueError, match="reproduce"):
+        Template(build, {"d": 2}, stamp_width=2)
+    with pytest.raises(ValueError, match="twice"):
+        Template(lambda d, q, I, b, t: _vec2(d, q, I, b, t) * 2, {"d": 2})  # noqa: E741
+
+
+@pytest.mark.parametrize("t_ns", [0, 999, 10**9, 10**9 + 1, 123_456_789_012_345])
+def test_every_timestamp_length_has_a_marker_of_that_length(t_ns):
+    width = len(stamp_body(t_ns))
+    assert len(stamp_body(stamp_marker(width))) == len(stamp_body(stamp_marker(width, 0x36))) == width
+    template = Template(lambda d, q, I, b, t: _vec2(d, q, I, b, t) + stamp_body(t), {"d": 2}, stamp_width=width)  # noqa: E741
+    assert template.rows(1, d=[[1.5, -2.0]], stamps=[stamp_body(t_ns)]) == [_vec2([1.5, -2.0], 0, 0, 0, 0)
+                                                                           + stamp_body(t_ns)]
