@@ -51,7 +51,14 @@ def test_a_template_encodes_what_the_runtime_encodes_every_bit():
     assert template.rows(40, d=d, b=b) == [build(row, (), (), flags, None) for row, flags in zip(d, b)]
 
 
-def test_a_marker_that_clashes_with_a_constant_is_refused():
+def test_a_value_written_twice_fills_both_places_and_a_varint_is_refused():
+    twice = Template(lambda d, q, I, b, t: _vec2(d, q, I, b, t) * 2, {"d": 2})  # noqa: E741
+    assert twice.rows(1, d=[[np.nan, 7.0]]) == [_vec2([np.nan, 7.0], 0, 0, 0, 0) * 2]
+    with pytest.raises(ValueError, match="fixed-width"):  # a message whose length depends on a value
+        Template(lambda d, q, I, b, t: _vec2(d, q, I, b, t) * (1 + int(b[0])), {"d": 2, "b": 1})  # noqa: E741
+
+
+def test_a_timestamp_marker_that_clashes_with_a_constant_is_refused():
     marker = stamp_body(stamp_marker(2))  # a constant string holding the marker time's timestamp
 
     def build(d, q, I, b, t):  # noqa: E741
@@ -59,8 +66,6 @@ def test_a_marker_that_clashes_with_a_constant_is_refused():
 
     with pytest.raises(ValueError, match="reproduce"):
         Template(build, {"d": 2}, stamp_width=2)
-    with pytest.raises(ValueError, match="twice"):
-        Template(lambda d, q, I, b, t: _vec2(d, q, I, b, t) * 2, {"d": 2})  # noqa: E741
 
 
 @pytest.mark.parametrize("t_ns", [0, 999, 10**9, 10**9 + 1, 123_456_789_012_345])

@@ -110,16 +110,19 @@ def message_class(name: str, schema: bytes | None = None) -> Any:
 
 # ------------------------------------------------------------------ templates
 
-#: Each kind of slot: its dtype and the marker of its j-th slot, bytes that occur nowhere
-#: else (a double: a quiet NaN with payload j; the integers: values no tick holds).
-_DTYPES = {"d": "<f8", "q": "<i8", "I": "<u4"}
-_MARKER_BASE = {"d": 0x7FFDA5A5 << 32, "q": 0x3C3CA5A5 << 32, "I": 0xA5C30000}
+#: The kinds of slot: doubles, sfixed64 and fixed32 integers, bools.
+_DTYPES = {"d": "<f8", "q": "<i8", "I": "<u4", "b": "?"}
 
 
-def _markers(kind: str, count: int, shift: int = 0) -> np.ndarray:
-    base = np.uint64(_MARKER_BASE[kind] + shift)
-    bits = base + np.arange(count, dtype=np.uint64)
-    return bits.view(np.float64) if kind == "d" else bits.astype(_DTYPES[kind])
+def _probe(kind: str, count: int, flipped: np.ndarray, fill: int = 0x55) -> np.ndarray:
+    """``count`` values of ``kind``, each byte ``fill`` (a bool: False), the flipped ones
+    with every byte changed (a bool: True)."""
+    if kind == "b":
+        return flipped.copy()
+    size = np.dtype(_DTYPES[kind]).itemsize
+    out = np.full((count, size), fill, dtype=np.uint8)
+    out[flipped] = 0xFF ^ fill
+    return out.view(_DTYPES[kind]).ravel()
 
 
 @lru_cache(maxsize=256)  # a tick's stamp serves several of its messages
@@ -145,61 +148,56 @@ class Template:
     sfixed64 and fixed32 integers, bools (1-D arrays of ``counts``) and clock time (with
     ``stamp_width``: its timestamp is that long); :meth:`rows` encodes a run of them.
 
-    The slots are found by building the message with markers: every double and integer a
-    marker of its own; the bools with each bool's (index + 1) spelt in binary over a few
-    builds; the timestamp a marker time. A last build with other markers checks the result.
+    The slots are found by building the message a few times, value j (numbered across the
+    kinds) changed in the builds whose bit of j + 1 is set: the bytes that change, and in
+    which builds, say whose bytes they are. Only a value's own bytes can change, so no
+    constant is taken for a slot; the timestamp, a varint, is found by a marker time.
+    A last build with other values checks the result.
 
-    :raises ValueError: a marker found twice, or the check failing.
+    :raises ValueError: a slot that is not fixed-width, or the check failing.
     """
 
     def __init__(self, build: Callable[..., bytes], counts: dict[str, int], stamp_width: int | None = None):
-        self.build, self.counts, self.stamp_width = build, dict.fromkeys("dqIb", 0) | counts, stamp_width
-        numbers = {k: _markers(k, self.counts[k]) for k in _DTYPES}
-        bools = np.zeros(self.counts["b"], dtype=bool)
-        data = self._build(numbers, bools)
-        self.template = np.frombuffer(data, dtype=np.uint8)
-        self.slots = {k: self._find(data, k, numbers[k]) for k in _DTYPES}
-        self.slots["b"] = self._find_bools(numbers, data)
-        self.slots["r"] = self._find_stamps(data)
-        other = {k: _markers(k, self.counts[k], 1 << 16) for k in _DTYPES}
-        flags = np.arange(self.counts["b"]) % 3 == 1
-        check = self._build(other, flags, seed=0x36)
+        self.build, self.stamp_width = build, stamp_width
+        self.counts = dict.fromkeys(_DTYPES, 0) | counts
+        self.template = np.frombuffer(self._build(np.zeros(sum(self.counts.values()), dtype=bool)), dtype=np.uint8)
+        self.slots = self._locate()
+        self.slots["r"] = self._find_stamps(self.template.tobytes())
+        flipped = np.arange(sum(self.counts.values())) % 3 == 1
+        check = self._build(flipped, fill=0x33, seed=0x36)
         stamps = None if stamp_width is None else [stamp_body(stamp_marker(stamp_width, 0x36))]
-        if self.rows(1, **{k: v[None] for k, v in other.items()}, b=flags[None], stamps=stamps)[0] != check:
-            raise ValueError("a template does not reproduce its message (a marker clashes with a constant)")
+        if self.rows(1, **{k: v[None] for k, v in self._values(flipped, 0x33).items()}, stamps=stamps)[0] != check:
+            raise ValueError("a template does not reproduce its message")
 
-    def _build(self, numbers: dict, bools: np.ndarray, seed: int = 0x35) -> bytes:
+    def _values(self, flipped: np.ndarray, fill: int = 0x55) -> dict[str, np.ndarray]:
+        out, at = {}, 0
+        for kind, count in self.counts.items():
+            out[kind], at = _probe(kind, count, flipped[at:at + count], fill), at + count
+        return out
+
+    def _build(self, flipped: np.ndarray, fill: int = 0x55, seed: int = 0x35) -> bytes:
         stamp = None if self.stamp_width is None else stamp_marker(self.stamp_width, seed)
-        return self.build(numbers["d"], numbers["q"], numbers["I"], bools, stamp)
+        values = self._values(flipped, fill)
+        return self.build(values["d"], values["q"], values["I"], values["b"], stamp)
 
-    @staticmethod
-    def _find(data: bytes, kind: str, markers: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(byte offsets in the message, the index of each slot's value in a row of
-        ``kind``) of the markers present: a value the message does not hold is no slot."""
-        width, found, src = np.dtype(_DTYPES[kind]).itemsize, [], []
-        for j, marker in enumerate(markers.tobytes()[i:i + width] for i in range(0, markers.nbytes, width)):
-            at = data.find(marker)
-            if at < 0:
-                continue
-            if data.find(marker, at + 1) >= 0:
-                raise ValueError(f"marker {kind}{j} found twice")
-            found.append(at)
-            src.append(j)
-        order = np.argsort(found)  # the message's order: the scatter writes forward
-        starts = np.array(found, dtype=np.intp)[order]
-        return (starts[:, None] + np.arange(width)).ravel(), np.array(src, dtype=np.intp)[order]
-
-    def _find_bools(self, numbers: dict, base: bytes) -> tuple[np.ndarray, np.ndarray]:
-        """Bool j is set in the builds whose bit of (j + 1) is 1: the bytes that change
-        from the all-false build, and in which builds, say where each bool is."""
-        count = self.counts["b"]
-        code = np.zeros(len(base), dtype=np.int64)
-        for bit in range(count.bit_length()):
-            bools = (np.arange(1, count + 1) >> bit & 1).astype(bool)
-            data = np.frombuffer(self._build(numbers, bools), dtype=np.uint8)
+    def _locate(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """kind → (byte offsets in the message, the index of each slot's value in a row)."""
+        total = sum(self.counts.values())
+        code = np.zeros(len(self.template), dtype=np.int64)  # of each byte: j + 1 of its value, or 0
+        for bit in range(total.bit_length()):
+            data = np.frombuffer(self._build((np.arange(1, total + 1) >> bit & 1).astype(bool)), dtype=np.uint8)
+            if len(data) != len(self.template):
+                raise ValueError("a slot is not fixed-width: the message's length depends on its values")
             code |= (data != self.template).astype(np.int64) << bit
-        at = np.flatnonzero(code)
-        return at.astype(np.intp), (code[at] - 1).astype(np.intp)
+        slots, first = {}, 1
+        for kind, count in self.counts.items():
+            width = np.dtype(_DTYPES[kind]).itemsize
+            at = np.flatnonzero((code >= first) & (code < first + count))
+            starts, values = at[::width], code[at[::width]] - first
+            if len(at) % width or not np.array_equal(at, (starts[:, None] + np.arange(width)).ravel()):
+                raise ValueError(f"a slot of kind {kind} is not {width} bytes in a row")
+            slots[kind], first = ((starts[:, None] + np.arange(width)).ravel(), values.astype(np.intp)), first + count
+        return slots
 
     def _find_stamps(self, data: bytes) -> np.ndarray:
         """Every offset of the marker time's timestamp (a message may stamp several parts)."""
@@ -218,14 +216,11 @@ class Template:
         message's :func:`stamp_body`, all ``stamp_width`` long)."""
         out = np.empty((k, len(self.template)), dtype=np.uint8)
         out[:] = self.template
-        for kind, values in (("d", d), ("q", q), ("I", I)):
+        for kind, values in (("d", d), ("q", q), ("I", I), ("b", b)):
             dst, src = self.slots[kind]
             if len(dst):
-                taken = np.ascontiguousarray(np.asarray(values, dtype=_DTYPES[kind]).reshape(k, -1)[:, src])
+                taken = np.take(np.asarray(values, dtype=_DTYPES[kind]).reshape(k, -1), src, axis=1)  # C order
                 out[:, dst] = taken.view(np.uint8)
-        dst, src = self.slots["b"]
-        if len(dst):
-            out[:, dst] = np.asarray(b, dtype=bool).reshape(k, -1)[:, src]
         if len(self.slots["r"]):
             raw = np.frombuffer(b"".join(stamps), dtype=np.uint8).reshape(k, -1)
             out[:, self.slots["r"]] = np.tile(raw, len(self.slots["r"]) // raw.shape[1])
