@@ -13,8 +13,9 @@ the same run.
    With a viewer connected the run's process costs what it costs without one: it does
    no encoding (the writer process encodes once, for the file and the viewer together).
 3. The encoders, on one batch of 25 ticks of a real run (µs per message, medians of 3):
-   the fixed layouts the writer uses against the protobuf runtime (``fleetctl.FleetState``)
-   and against the Foxglove SDK's typed messages (``foxglove.FrameTransforms``).
+   the templates the writer uses against building each message with the protobuf runtime
+   (``fleetctl.FleetState``) and with the Foxglove SDK's typed messages
+   (``foxglove.FrameTransforms``), from which the templates are made.
 """
 
 from __future__ import annotations
@@ -166,26 +167,22 @@ def _median_us(call, repeats: int = 3, inner: int = 20) -> float:
 
 
 def encoders(n: int, k: int = 25) -> dict:
-    """µs per message: the fixed layouts against the protobuf runtime and the SDK's types."""
+    """µs per message: the templates against the protobuf runtime and the SDK's types."""
     import pickle
 
     from foxglove.messages import FrameTransform, FrameTransforms, Quaternion, Timestamp, Vector3
-    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
     from fleetctl.sinks.foxglove import ViewEncoder
     from fleetctl.sinks.messages import StateEncoder
     from fleetctl.sinks.packed import TickBatch, pack
-    from fleetctl.sinks.protobuf import descriptor_set
+    from fleetctl.sinks.protobuf import message_class
 
     probe = _Probe(keep=True)
     run_fleet(ring_fleet(n, rate_hz=100.0), dry_run=True, duration_s=(k - 1) / 100.0, sinks=[probe], force=True,
               handle_signals=False)
     info, records = probe.info, probe.records[:k]
     batch = TickBatch(n, [[*pickle.loads(pack(r, 0))[1:], None] for r in records])
-    pool = descriptor_pool.DescriptorPool()
-    for file in descriptor_pb2.FileDescriptorSet.FromString(descriptor_set()).file:
-        pool.Add(file)
-    FleetState = message_factory.GetMessageClass(pool.FindMessageTypeByName("fleetctl.FleetState"))
+    FleetState = message_class("fleetctl.FleetState")
 
     def runtime_state() -> None:
         for rec in records:
@@ -211,9 +208,9 @@ def encoders(n: int, k: int = 25) -> dict:
 
     state, tf = StateEncoder(info), ViewEncoder(info.ids, info.roles)
     stamps, pose = batch.ints[:, 1].tolist(), batch.column("pose")
-    return {"n": n, "state_layout_us": _median_us(lambda: state.many(batch)) / k,
+    return {"n": n, "state_template_us": _median_us(lambda: state.many(batch)) / k,
             "state_protobuf_us": _median_us(runtime_state, inner=2) / k,
-            "tf_layout_us": _median_us(lambda: tf.frame_transforms(stamps, pose)) / k,
+            "tf_template_us": _median_us(lambda: tf.frame_transforms(stamps, pose)) / k,
             "tf_sdk_us": _median_us(sdk_transforms, inner=2) / k}
 
 
@@ -231,10 +228,10 @@ def _print(costs: list[dict], rts: list[dict], encoded: list[dict]) -> None:
                   f"{m['late_p99_ms']:>6.2f} ms {tail}")
     print("encoders, µs per message (medians of 3, a batch of 25 ticks)")
     for e in encoded:
-        print(f"  N = {e['n']:>3}: fleetctl.FleetState layout {e['state_layout_us']:.1f}, protobuf runtime "
-              f"{e['state_protobuf_us']:.1f} ({e['state_protobuf_us'] / e['state_layout_us']:.0f}×); "
-              f"foxglove.FrameTransforms layout {e['tf_layout_us']:.1f}, SDK types {e['tf_sdk_us']:.1f} "
-              f"({e['tf_sdk_us'] / e['tf_layout_us']:.0f}×)")
+        print(f"  N = {e['n']:>3}: fleetctl.FleetState template {e['state_template_us']:.1f}, protobuf runtime "
+              f"{e['state_protobuf_us']:.1f} ({e['state_protobuf_us'] / e['state_template_us']:.0f}×); "
+              f"foxglove.FrameTransforms template {e['tf_template_us']:.1f}, SDK types {e['tf_sdk_us']:.1f} "
+              f"({e['tf_sdk_us'] / e['tf_template_us']:.0f}×)")
 
 
 def main() -> None:

@@ -110,19 +110,9 @@ def message_class(name: str, schema: bytes | None = None) -> Any:
 
 # ------------------------------------------------------------------ templates
 
-#: The kinds of slot: doubles, sfixed64 and fixed32 integers, bools.
+#: The kinds of slot: doubles, sfixed64 and fixed32 integers (the numbers), bools.
 _DTYPES = {"d": "<f8", "q": "<i8", "I": "<u4", "b": "?"}
-
-
-def _probe(kind: str, count: int, flipped: np.ndarray, fill: int = 0x55) -> np.ndarray:
-    """``count`` values of ``kind``, each byte ``fill`` (a bool: False), the flipped ones
-    with every byte changed (a bool: True)."""
-    if kind == "b":
-        return flipped.copy()
-    size = np.dtype(_DTYPES[kind]).itemsize
-    out = np.full((count, size), fill, dtype=np.uint8)
-    out[flipped] = 0xFF ^ fill
-    return out.view(_DTYPES[kind]).ravel()
+_NUMBERS = ("d", "q", "I")
 
 
 @lru_cache(maxsize=256)  # a tick's stamp serves several of its messages
@@ -148,11 +138,12 @@ class Template:
     sfixed64 and fixed32 integers, bools (1-D arrays of ``counts``) and clock time (with
     ``stamp_width``: its timestamp is that long); :meth:`rows` encodes a run of them.
 
-    The slots are found by building the message a few times, value j (numbered across the
-    kinds) changed in the builds whose bit of j + 1 is set: the bytes that change, and in
-    which builds, say whose bytes they are. Only a value's own bytes can change, so no
-    constant is taken for a slot; the timestamp, a varint, is found by a marker time.
-    A last build with other values checks the result.
+    The slots are found by building the message a few times from a base whose number
+    bytes are all 1: in build s every byte of number j is 0x80 | the s-th 7 bits of j + 1,
+    and bool j is bit s of j + 1. The bytes that differ from the base, and how, say whose
+    they are: only a value's own bytes can change, so no constant is taken for a slot (a
+    number is never 0 either, which proto3 would leave out). The timestamp, a varint, is
+    found by a marker time. A last build with other values checks the result.
 
     :raises ValueError: a slot that is not fixed-width, or the check failing.
     """
@@ -160,43 +151,51 @@ class Template:
     def __init__(self, build: Callable[..., bytes], counts: dict[str, int], stamp_width: int | None = None):
         self.build, self.stamp_width = build, stamp_width
         self.counts = dict.fromkeys(_DTYPES, 0) | counts
-        self.template = np.frombuffer(self._build(np.zeros(sum(self.counts.values()), dtype=bool)), dtype=np.uint8)
+        self.numbers = sum(self.counts[k] for k in _NUMBERS)
+        self.template = np.frombuffer(self._build(np.ones(self.numbers, np.uint8), np.zeros(self.counts["b"], bool)),
+                                      dtype=np.uint8)
         self.slots = self._locate()
         self.slots["r"] = self._find_stamps(self.template.tobytes())
-        flipped = np.arange(sum(self.counts.values())) % 3 == 1
-        check = self._build(flipped, fill=0x33, seed=0x36)
+        digits, flags = (0x40 | np.arange(self.numbers) % 61).astype(np.uint8), np.arange(self.counts["b"]) % 3 == 1
+        check = self._build(digits, flags, seed=0x36)
         stamps = None if stamp_width is None else [stamp_body(stamp_marker(stamp_width, 0x36))]
-        if self.rows(1, **{k: v[None] for k, v in self._values(flipped, 0x33).items()}, stamps=stamps)[0] != check:
+        if self.rows(1, **{k: v[None] for k, v in self._values(digits, flags).items()}, stamps=stamps)[0] != check:
             raise ValueError("a template does not reproduce its message")
 
-    def _values(self, flipped: np.ndarray, fill: int = 0x55) -> dict[str, np.ndarray]:
-        out, at = {}, 0
-        for kind, count in self.counts.items():
-            out[kind], at = _probe(kind, count, flipped[at:at + count], fill), at + count
+    def _values(self, digits: np.ndarray, flags: np.ndarray) -> dict[str, np.ndarray]:
+        """The values of each kind: number j with every byte ``digits[j]``, the bools ``flags``."""
+        out, at = {"b": flags}, 0
+        for kind in _NUMBERS:
+            size, count = np.dtype(_DTYPES[kind]).itemsize, self.counts[kind]
+            out[kind], at = np.repeat(digits[at:at + count], size).view(_DTYPES[kind]), at + count
         return out
 
-    def _build(self, flipped: np.ndarray, fill: int = 0x55, seed: int = 0x35) -> bytes:
+    def _build(self, digits: np.ndarray, flags: np.ndarray, seed: int = 0x35) -> bytes:
         stamp = None if self.stamp_width is None else stamp_marker(self.stamp_width, seed)
-        values = self._values(flipped, fill)
+        values = self._values(digits, flags)
         return self.build(values["d"], values["q"], values["I"], values["b"], stamp)
 
     def _locate(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """kind → (byte offsets in the message, the index of each slot's value in a row)."""
-        total = sum(self.counts.values())
-        code = np.zeros(len(self.template), dtype=np.int64)  # of each byte: j + 1 of its value, or 0
-        for bit in range(total.bit_length()):
-            data = np.frombuffer(self._build((np.arange(1, total + 1) >> bit & 1).astype(bool)), dtype=np.uint8)
-            if len(data) != len(self.template):
+        numbers, bools, base = np.arange(1, self.numbers + 1), np.arange(1, self.counts["b"] + 1), self.template
+        code = {"n": np.zeros(len(base), np.int64), "b": np.zeros(len(base), np.int64)}  # j + 1 of a byte's value
+        for s in range(max(-(-self.numbers.bit_length() // 7), self.counts["b"].bit_length())):
+            data = np.frombuffer(self._build((0x80 | numbers >> 7 * s & 0x7F).astype(np.uint8),
+                                             (bools >> s & 1).astype(bool)), dtype=np.uint8)
+            if len(data) != len(base):
                 raise ValueError("a slot is not fixed-width: the message's length depends on its values")
-            code |= (data != self.template).astype(np.int64) << bit
+            number = (data != base) & (data >= 0x80)
+            code["n"] |= np.where(number, (data & 0x7F).astype(np.int64) << 7 * s, 0)
+            code["b"] |= ((data != base) & ~number).astype(np.int64) << s
         slots, first = {}, 1
-        for kind, count in self.counts.items():
-            width = np.dtype(_DTYPES[kind]).itemsize
-            at = np.flatnonzero((code >= first) & (code < first + count))
-            starts, values = at[::width], code[at[::width]] - first
+        for kind in _DTYPES:
+            width, count, of = np.dtype(_DTYPES[kind]).itemsize, self.counts[kind], code["b" if kind == "b" else "n"]
+            at = np.flatnonzero((of >= first) & (of < first + count))
+            starts = at[::width]
             if len(at) % width or not np.array_equal(at, (starts[:, None] + np.arange(width)).ravel()):
                 raise ValueError(f"a slot of kind {kind} is not {width} bytes in a row")
-            slots[kind], first = ((starts[:, None] + np.arange(width)).ravel(), values.astype(np.intp)), first + count
+            slots[kind] = (at, (of[starts] - first).astype(np.intp))
+            first = 1 if kind == "I" else first + count
         return slots
 
     def _find_stamps(self, data: bytes) -> np.ndarray:
