@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 
 from fleetctl.records import TickRecord
+from fleetctl.sinks.schemas import JSON_MESSAGES
 
 #: The length of each pickled item of a batch handed over.
 LENGTH = struct.Struct("<I")
 _PLANAR = ("front", "target", "nominal", "repulsive", "u")
-#: The RobotStatus fields a ``/fleet/status`` link holds, in the order they are packed.
-LINK_FIELDS = ("connected", "lost", "link_age_s", "odometry", "wheel_velocities", "battery_v", "stalled",
-               "motors_enabled", "detail")
+#: The RobotStatus fields a ``/fleet/status`` link holds (after its id), in the order they are packed.
+LINK_FIELDS = tuple(name for name, _, _ in JSON_MESSAGES["Link"][1:])
 _LINK_VALUES = attrgetter(*LINK_FIELDS)
 
 

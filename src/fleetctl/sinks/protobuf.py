@@ -19,7 +19,7 @@ with it and nothing else.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from functools import cache, lru_cache
 from typing import Any
 
@@ -77,21 +77,26 @@ def descriptor_set() -> bytes:
     return descriptor_pb2.FileDescriptorSet(file=[file]).SerializeToString()
 
 
-_JSON = {"double": {"type": ["number", "null"]}, "fixed32": {"type": "integer", "minimum": 0},
-         "sfixed64": {"type": "integer"}, "bool": {"type": "boolean"}, "string": {"type": "string"},
+_JSON = {"double": {"type": "number"}, "fixed32": {"type": "integer", "minimum": 0},
+         "sfixed64": {"type": "integer"}, "bool": {"type": "boolean"},
          "map": {"type": "object", "additionalProperties": {"type": ["number", "null"]}}}
+_JSON |= {kind: {"type": kind} for kind in ("number", "integer", "string", "boolean", "object")}
 
 
-def json_schema(message: str) -> dict:
-    """The JSON schema of ``message`` of :data:`MESSAGES` as a dict (decoded, or in JSON
-    where a non-finite double is null): every field required."""
+def json_schema(message: str, table: Mapping[str, tuple] = MESSAGES) -> dict:
+    """The JSON schema of ``message`` of ``table`` as a dict (decoded, or in JSON where a
+    non-finite double is null): every field required. ``table``: :data:`MESSAGES`, or a
+    table of the same shape whose third items are the fields' descriptions and whose
+    types are JSON's (a trailing ``?``: null allowed)."""
     properties = {}
-    for name, kind, _ in MESSAGES[message]:
-        one = _JSON[kind] if kind in _JSON else json_schema(kind)
+    for name, kind, about in table[message]:
+        one = dict(_JSON[kind.rstrip("?")] if kind.rstrip("?") in _JSON else json_schema(kind.rstrip("?"), table))
+        if kind.endswith("?") or kind == "double":  # a double that is not finite is JSON's null
+            one["type"] = [one["type"], "null"]
+        if isinstance(about, str) and about:
+            one["description"] = about
         properties[name.lstrip("*")] = {"type": "array", "items": one} if name.startswith("*") else one
     return {"type": "object", "required": list(properties), "properties": properties}
-
-
 
 
 @cache

@@ -3,6 +3,8 @@ fleetctl channels, the attachments (the contract a recording, the live view and 
 
 from __future__ import annotations
 
+from fleetctl.sinks.protobuf import json_schema
+
 STATE_TOPIC = "/fleet/state"
 POSES_TOPIC = "/fleet/poses"
 TIMING_TOPIC = "/fleet/timing"
@@ -20,79 +22,36 @@ FRONT_TOPIC = "/fleet/front_points"
 FLEET_YAML = "fleet.yaml"
 FLEET_RESOLVED = "fleet.resolved.json"
 
-_NUM, _INT, _STR, _BOOL = {"type": "number"}, {"type": "integer"}, {"type": "string"}, {"type": "boolean"}
-
-EVENT_SCHEMA = {
-    "title": "fleetctl.Event",
-    "type": "object",
-    "required": ["t", "tick", "kind", "reason", "robots", "level"],
-    "properties": {
-        "t": {"type": "number", "description": "s since the run's first tick"},
-        "tick": {"type": "integer", "description": "the tick during which it happened (ticks run: after the last)"},
-        "kind": _STR,
-        "reason": _STR,
-        "cause": {"type": ["string", "null"], "description": "the typed reason (a hold, or why the run ended)"},
-        "robots": {"type": "array", "items": _STR},
-        "level": _STR,
-        "data": {"type": "object"},
-    },
+#: The fleetctl messages in JSON: message → its fields (name, JSON type, description; a
+#: leading ``*`` repeats it, a trailing ``?`` allows null; a type named here is a message).
+JSON_MESSAGES: dict[str, tuple[tuple[str, str, str], ...]] = {
+    "Event": (("t", "number", "s since the run's first tick"),
+              ("tick", "integer", "the tick during which it happened (ticks run: after the last)"),
+              ("kind", "string", ""), ("reason", "string", ""),
+              ("cause", "string?", "the typed reason (a hold, or why the run ended)"),
+              ("*robots", "string", ""), ("level", "string", ""), ("data", "object", "")),
+    "Metrics": (("t", "number", "s since start"), ("tick", "integer", ""),
+                ("min_distance", "number", "smallest front-point distance of any pair, m"),
+                ("min_pair", "string", "the pair at that distance, 'Ri–Rj'"), ("*robots", "RobotMetrics", "")),
+    "RobotMetrics": (("id", "string", ""),
+                     ("error", "number", "‖front − target‖, m (the main leader's: tracking)"),
+                     ("nearest", "number", "distance to the nearest other front point, m"),
+                     ("speed", "number", "‖u‖, m/s")),
+    "Status": (("t", "number", "s since start"), ("tick", "integer", ""), ("*links", "Link", ""),
+               ("source", "object", "the pose source's counters")),
+    "Link": (("id", "string", ""), ("connected", "boolean", ""), ("lost", "boolean", ""),
+             ("link_age_s", "number?", "s since the robot's last message (null: never)"),
+             ("odometry", "Odometry?", "the robot's odometry frame"), ("wheel_velocities", "Wheels?", ""),
+             ("battery_v", "number?", "V"), ("stalled", "boolean", ""), ("motors_enabled", "boolean", ""),
+             ("detail", "string", "")),
+    "Odometry": (("x", "number", "m"), ("y", "number", "m"), ("theta", "number", "rad")),
+    "Wheels": (("left", "number", "m/s"), ("right", "number", "m/s")),
 }
 
-METRICS_SCHEMA = {
-    "title": "fleetctl.Metrics",
-    "description": "What the plots of a session show, derived from the tick's state (m)",
-    "type": "object",
-    "required": ["t", "tick", "min_distance", "min_pair", "robots"],
-    "properties": {
-        "t": {"type": "number", "description": "s since start"},
-        "tick": _INT,
-        "min_distance": {"type": "number", "description": "smallest front-point distance of any pair, m"},
-        "min_pair": {"type": "string", "description": "the pair at that distance, 'Ri–Rj'"},
-        "robots": {
-            "type": "array",
-            "items": {
-                "type": "object",
-                "required": ["id", "error", "nearest", "speed"],
-                "properties": {
-                    "id": _STR,
-                    "error": {"type": "number", "description": "‖front − target‖, m (the main leader's: tracking)"},
-                    "nearest": {"type": "number", "description": "distance to the nearest other front point, m"},
-                    "speed": {"type": "number", "description": "‖u‖, m/s"},
-                },
-            },
-        },
-    },
-}
 
-_LINK = {
-    "type": "object",
-    "required": ["id", "connected", "lost", "link_age_s", "odometry", "wheel_velocities", "battery_v", "stalled",
-                 "motors_enabled", "detail"],
-    "properties": {
-        "id": _STR,
-        "connected": _BOOL,
-        "lost": _BOOL,
-        "link_age_s": {"type": ["number", "null"], "description": "s since the robot's last message (null: never)"},
-        "odometry": {"type": ["object", "null"], "description": "x, y (m), theta (rad), the robot's odometry frame"},
-        "wheel_velocities": {"type": ["object", "null"], "description": "left, right, m/s"},
-        "battery_v": {"type": ["number", "null"], "description": "V"},
-        "stalled": _BOOL,
-        "motors_enabled": _BOOL,
-        "detail": _STR,
-    },
-}
+def _json_channel(name: str) -> tuple[str, dict]:
+    return f"fleetctl.{name}", {"title": f"fleetctl.{name}", **json_schema(name, JSON_MESSAGES)}
 
-STATUS_SCHEMA = {
-    "title": "fleetctl.Status",
-    "type": "object",
-    "required": ["t", "tick", "links", "source"],
-    "properties": {
-        "t": {"type": "number", "description": "s since start"},
-        "tick": _INT,
-        "links": {"type": "array", "items": _LINK},
-        "source": {"type": "object", "description": "the pose source's counters"},
-    },
-}
 
 #: topic → protobuf message of the per-tick channels (schema: :mod:`fleetctl.sinks.protobuf`).
 PROTOBUF_CHANNELS: dict[str, str] = {
@@ -103,9 +62,7 @@ PROTOBUF_CHANNELS: dict[str, str] = {
 
 #: topic → (schema name, JSON schema) of the fleetctl channels in JSON.
 JSON_CHANNELS: dict[str, tuple[str, dict]] = {
-    METRICS_TOPIC: ("fleetctl.Metrics", METRICS_SCHEMA),
-    STATUS_TOPIC: ("fleetctl.Status", STATUS_SCHEMA),
-    EVENTS_TOPIC: ("fleetctl.Event", EVENT_SCHEMA),
+    METRICS_TOPIC: _json_channel("Metrics"), STATUS_TOPIC: _json_channel("Status"), EVENTS_TOPIC: _json_channel("Event"),
 }
 
 #: topic → Foxglove's own schema (protobuf, with the schema the SDK ships).
