@@ -22,6 +22,9 @@ topic                      schema (encoding)             rate
 ``/fleet/scene/reference`` ``foxglove.SceneUpdate``      1 Hz: the planned path and the arena
 =========================  ============================  ===========================================
 
+A decimated channel takes a tick by its clock time, not its number
+(:class:`~fleetctl.sinks.packed.Decimation`), so a varying tick rate keeps its rate.
+
 Encoding cost decides the encodings (measured by benchmarks/bench_recorder.py). The
 per-tick channels and the transforms, front points and scene are protobuf from templates
 (:class:`~fleetctl.sinks.protobuf.Template`): each message is built once by the protobuf
