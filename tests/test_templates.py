@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 from fleetctl.sinks.packed import Decimation
-from fleetctl.sinks.protobuf import Template, message_class, stamp_body, stamp_marker
+from google.protobuf import timestamp_pb2
+
+from fleetctl.sinks.protobuf import STAMP_WIDTH, Template, message_class, stamp_marker, stamps
 
 
 def _taken(decimation: Decimation, times_ns) -> list[int]:
@@ -59,19 +61,30 @@ def test_a_value_written_twice_fills_both_places_and_a_varint_is_refused():
 
 
 def test_a_timestamp_marker_that_clashes_with_a_constant_is_refused():
-    marker = stamp_body(stamp_marker(2))  # a constant string holding the marker time's timestamp
+    marker = stamps([stamp_marker()])[0].tobytes()  # a constant holding the marker time's timestamp
 
     def build(d, q, I, b, t):  # noqa: E741
-        return _vec2(d, q, I, b, t) + stamp_body(t) + marker
+        return _vec2(d, q, I, b, t) + stamps([t])[0].tobytes() + marker
 
     with pytest.raises(ValueError, match="reproduce"):
-        Template(build, {"d": 2}, stamp_width=2)
+        Template(build, {"d": 2}, stamped=True)
 
 
-@pytest.mark.parametrize("t_ns", [0, 999, 10**9, 10**9 + 1, 123_456_789_012_345])
-def test_every_timestamp_length_has_a_marker_of_that_length(t_ns):
-    width = len(stamp_body(t_ns))
-    assert len(stamp_body(stamp_marker(width))) == len(stamp_body(stamp_marker(width, 0x36))) == width
-    template = Template(lambda d, q, I, b, t: _vec2(d, q, I, b, t) + stamp_body(t), {"d": 2}, stamp_width=width)  # noqa: E741
-    assert template.rows(1, d=[[1.5, -2.0]], stamps=[stamp_body(t_ns)]) == [_vec2([1.5, -2.0], 0, 0, 0, 0)
-                                                                           + stamp_body(t_ns)]
+@pytest.mark.parametrize("t_ns", [0, 999, 10**9, 10**9 + 1, 123_456_789_012_345, -5])
+def test_every_time_has_one_timestamp_length_that_readers_decode_as_the_time(t_ns):
+    (body,) = stamps([t_ns])
+    assert len(body) == STAMP_WIDTH
+    decoded = timestamp_pb2.Timestamp.FromString(body.tobytes())
+    assert (decoded.seconds, decoded.nanos) == divmod(max(0, t_ns), 10**9)
+    sdk = timestamp_pb2.Timestamp(seconds=(1 << 28) + 0x35, nanos=(1 << 28) + 0x35).SerializeToString()
+    assert stamps([stamp_marker()])[0].tobytes() == sdk  # the marker: as the SDK writes it, no padding
+
+
+def test_a_stamped_template_fills_each_ticks_time():
+    def build(d, q, I, b, t):  # noqa: E741
+        return _vec2(d, q, I, b, t) + b"\x1a\x0c" + stamps([t])[0].tobytes()
+
+    template = Template(build, {"d": 2}, stamped=True)
+    times = [0, 999, 123_456_789_012_345]
+    assert template.rows(3, d=[[1.5, -2.0]] * 3, stamps=stamps(times)) == [build([1.5, -2.0], 0, 0, 0, t)
+                                                                          for t in times]

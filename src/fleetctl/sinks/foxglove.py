@@ -36,7 +36,7 @@ from foxglove.messages import (
 )
 
 from fleetctl.control.geometry import hull_outline
-from fleetctl.sinks.protobuf import Template, stamp_body
+from fleetctl.sinks.protobuf import Template, stamps
 
 #: The fixed frame every message is expressed in.
 WORLD_FRAME = "world"
@@ -183,8 +183,8 @@ def scene_update(t_ns: int, roles: Sequence[str], hull: np.ndarray, loop: bool, 
 
 class ViewEncoder:
     """The per-tick Foxglove view of a fleet, encoded from templates of the messages above
-    (:class:`~fleetctl.sinks.protobuf.Template`): one per timestamp length and, for the
-    scene, hull shape (its vertex count varies with the formation)."""
+    (:class:`~fleetctl.sinks.protobuf.Template`): one each, and for the scene one per hull
+    shape (its vertex count varies with the formation)."""
 
     def __init__(self, ids: Sequence[str], roles: Sequence[str]):
         self.ids, self.roles = tuple(ids), tuple(roles)
@@ -216,19 +216,18 @@ class ViewEncoder:
         return self._encode("scene", t_ns, [(len(h), loop) for h, loop in hulls], values, make)
 
     def _encode(self, name: str, t_ns: Sequence[int], shapes: list[tuple], values: Any, make: Any) -> list[bytes]:
-        """One message per tick, the ticks of one key (timestamp length, shape) in one scatter:
-        ``make(*shape)`` gives the key's builder ``(doubles, t_ns) -> SDK message``."""
-        stamps = [stamp_body(t) for t in t_ns]
-        keys = [(name, len(stamp), *shape) for stamp, shape in zip(stamps, shapes)]
+        """One message per tick, the ticks of one shape in one scatter: ``make(*shape)``
+        gives the shape's builder ``(doubles, t_ns) -> SDK message``."""
+        keys, times = [(name, *shape) for shape in shapes], stamps(t_ns)
         out: list[bytes] = [b""] * len(keys)
         for key in dict.fromkeys(keys):
             rows = [i for i, k in enumerate(keys) if k == key]
             d = values[rows] if isinstance(values, np.ndarray) else np.stack([values[i] for i in rows])
             if key not in self.templates:
-                build = make(*key[2:])
+                build = make(*key[1:])
                 self.templates[key] = Template(lambda d, q, I, b, t: build(d, t).encode(),  # noqa: E741
-                                               {"d": d.shape[1]}, stamp_width=key[1])
-            for i, data in zip(rows, self.templates[key].rows(len(rows), d=d, stamps=[stamps[i] for i in rows])):
+                                               {"d": d.shape[1]}, stamped=True)
+            for i, data in zip(rows, self.templates[key].rows(len(rows), d=d, stamps=times[rows])):
                 out[i] = data
         return out
 

@@ -9,7 +9,7 @@ and every number that varies is fixed-width (``double``, ``fixed32``, ``sfixed64
 SDK, with a distinct marker in every varying slot, and finds each marker in the bytes: a
 tick's encoding is then a copy of those bytes with its numbers scattered in. No float is
 formatted, NaN and infinities are carried as they are, and a reader gets back the very
-doubles the loop used. A timestamp's varints vary in length: a template per length.
+doubles the loop used. A timestamp's varints are written padded to one length.
 
 The schema is a ``FileDescriptorSet`` (package ``fleetctl``, proto2: every field set is
 written, a false bool and a zero too, so a message's shape never depends on its values)
@@ -20,11 +20,11 @@ with it and nothing else.
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from functools import cache, lru_cache
+from functools import cache
 from typing import Any
 
 import numpy as np
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 PACKAGE = "fleetctl"
 
@@ -120,28 +120,34 @@ _DTYPES = {"d": "<f8", "q": "<i8", "I": "<u4", "b": "?"}
 _NUMBERS = ("d", "q", "I")
 
 
-@lru_cache(maxsize=256)  # a tick's stamp serves several of its messages
-def stamp_body(t_ns: int) -> bytes:
-    """The fields of a ``google.protobuf.Timestamp`` at ``t_ns`` (clamped at 0), as the
-    SDK encodes them (a zero field left out)."""
-    sec, nsec = divmod(max(0, int(t_ns)), 1_000_000_000)
-    return timestamp_pb2.Timestamp(seconds=sec, nanos=nsec).SerializeToString()
+#: The bytes of a ``google.protobuf.Timestamp``'s fields as written here: seconds and
+#: nanoseconds each a varint of 5 bytes, padded with continuation bits as protobuf readers
+#: accept, so that every time has one length and one template serves a run's every tick.
+STAMP_WIDTH = 12
 
 
-@cache
-def stamp_marker(width: int, seed: int = 0x35) -> int:
-    """A clock time in ns whose timestamp is ``width`` bytes long, unlike any tick's."""
-    for sec in (0, seed, seed << 7, seed << 14, seed << 21, seed << 28):
-        for nsec in (0, seed, seed << 7, seed << 14, seed << 21):
-            if len(stamp_body(sec * 1_000_000_000 + nsec)) == width:
-                return sec * 1_000_000_000 + nsec
-    raise ValueError(f"no timestamp is {width} bytes long")
+def stamps(t_ns: Any) -> np.ndarray:
+    """The timestamp fields of each clock time in ns (clamped at 0): k × STAMP_WIDTH bytes."""
+    sec, nsec = np.divmod(np.maximum(np.asarray(t_ns, dtype=np.int64).reshape(-1), 0), 1_000_000_000)
+    out = np.empty((len(sec), STAMP_WIDTH), dtype=np.uint8)
+    out[:, 0], out[:, 6] = 0x08, 0x10  # the keys of fields 1 and 2, varints
+    for i in range(5):
+        more = 0x80 if i < 4 else 0
+        out[:, 1 + i], out[:, 7 + i] = (sec >> 7 * i) & 0x7F | more, (nsec >> 7 * i) & 0x7F | more
+    return out
+
+
+def stamp_marker(seed: int = 0x35) -> int:
+    """A clock time whose timestamp the SDK writes in STAMP_WIDTH bytes too (each field
+    needs its 5 bytes), unlike any tick's."""
+    return ((1 << 28) + seed) * 1_000_000_000 + (1 << 28) + seed
 
 
 class Template:
     """Messages of one shape: ``build(d, q, I, b, t_ns)`` encodes one from its doubles,
     sfixed64 and fixed32 integers, bools (1-D arrays of ``counts``) and clock time (with
-    ``stamp_width``: its timestamp is that long); :meth:`rows` encodes a run of them.
+    ``stamped``: a marker time, whose timestamps become the slots of each tick's
+    :func:`stamps`); :meth:`rows` encodes a run of them.
 
     The slots are found by building the message a few times from a base whose number
     bytes are all 1: in build s every byte of number j is 0x80 | the s-th 7 bits of j + 1,
@@ -153,8 +159,8 @@ class Template:
     :raises ValueError: a slot that is not fixed-width, or the check failing.
     """
 
-    def __init__(self, build: Callable[..., bytes], counts: dict[str, int], stamp_width: int | None = None):
-        self.build, self.stamp_width = build, stamp_width
+    def __init__(self, build: Callable[..., bytes], counts: dict[str, int], stamped: bool = False):
+        self.build, self.stamped = build, stamped
         self.counts = dict.fromkeys(_DTYPES, 0) | counts
         self.numbers = sum(self.counts[k] for k in _NUMBERS)
         self.template = np.frombuffer(self._build(np.ones(self.numbers, np.uint8), np.zeros(self.counts["b"], bool)),
@@ -163,8 +169,8 @@ class Template:
         self.slots["r"] = self._find_stamps(self.template.tobytes())
         digits, flags = (0x40 | np.arange(self.numbers) % 61).astype(np.uint8), np.arange(self.counts["b"]) % 3 == 1
         check = self._build(digits, flags, seed=0x36)
-        stamps = None if stamp_width is None else [stamp_body(stamp_marker(stamp_width, 0x36))]
-        if self.rows(1, **{k: v[None] for k, v in self._values(digits, flags).items()}, stamps=stamps)[0] != check:
+        marks = stamps([stamp_marker(0x36)])
+        if self.rows(1, **{k: v[None] for k, v in self._values(digits, flags).items()}, stamps=marks)[0] != check:
             raise ValueError("a template does not reproduce its message")
 
     def _values(self, digits: np.ndarray, flags: np.ndarray) -> dict[str, np.ndarray]:
@@ -176,7 +182,7 @@ class Template:
         return out
 
     def _build(self, digits: np.ndarray, flags: np.ndarray, seed: int = 0x35) -> bytes:
-        stamp = None if self.stamp_width is None else stamp_marker(self.stamp_width, seed)
+        stamp = stamp_marker(seed) if self.stamped else None
         values = self._values(digits, flags)
         return self.build(values["d"], values["q"], values["I"], values["b"], stamp)
 
@@ -205,9 +211,9 @@ class Template:
 
     def _find_stamps(self, data: bytes) -> np.ndarray:
         """Every offset of the marker time's timestamp (a message may stamp several parts)."""
-        if not self.stamp_width:
+        if not self.stamped:
             return np.zeros(0, dtype=np.intp)
-        marker, found = stamp_body(stamp_marker(self.stamp_width)), []
+        marker, found = stamps([stamp_marker()])[0].tobytes(), []
         at = data.find(marker)
         while at >= 0:
             found += range(at, at + len(marker))
@@ -215,9 +221,9 @@ class Template:
         return np.array(found, dtype=np.intp)
 
     def rows(self, k: int, d: Any = (), q: Any = (), I: Any = (), b: Any = (),  # noqa: E741
-             stamps: list[bytes] | None = None) -> list[bytes]:
+             stamps: np.ndarray | None = None) -> list[bytes]:
         """``k`` messages, one per row of each argument (k × its count; ``stamps``: each
-        message's :func:`stamp_body`, all ``stamp_width`` long)."""
+        message's :func:`stamps`)."""
         out = np.empty((k, len(self.template)), dtype=np.uint8)
         out[:] = self.template
         for kind, values in (("d", d), ("q", q), ("I", I), ("b", b)):
@@ -226,6 +232,5 @@ class Template:
                 taken = np.take(np.asarray(values, dtype=_DTYPES[kind]).reshape(k, -1), src, axis=1)  # C order
                 out[:, dst] = taken.view(np.uint8)
         if len(self.slots["r"]):
-            raw = np.frombuffer(b"".join(stamps), dtype=np.uint8).reshape(k, -1)
-            out[:, self.slots["r"]] = np.tile(raw, len(self.slots["r"]) // raw.shape[1])
+            out[:, self.slots["r"]] = np.tile(stamps, len(self.slots["r"]) // STAMP_WIDTH)
         return [row.tobytes() for row in out]
