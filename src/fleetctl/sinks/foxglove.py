@@ -190,6 +190,7 @@ class ViewEncoder:
         self.ids, self.roles = tuple(ids), tuple(roles)
         self.leaders = [k for k, r in enumerate(roles) if r != "follower"]
         self.templates: dict[tuple, Template] = {}
+        self._times: tuple[list, np.ndarray] = ([], stamps([]))  # the last ticks' timestamps: shared
 
     def frame_transforms(self, t_ns: Sequence[int], poses: np.ndarray) -> list[bytes]:
         """world → one frame per robot, for each tick of ``t_ns`` (``poses``: k×n×3)."""
@@ -218,7 +219,9 @@ class ViewEncoder:
     def _encode(self, name: str, t_ns: Sequence[int], shapes: list[tuple], values: Any, make: Any) -> list[bytes]:
         """One message per tick, the ticks of one shape in one scatter: ``make(*shape)``
         gives the shape's builder ``(doubles, t_ns) -> SDK message``."""
-        keys, times = [(name, *shape) for shape in shapes], stamps(t_ns)
+        if self._times[0] != list(t_ns):
+            self._times = (list(t_ns), stamps(t_ns))
+        keys, times = [(name, *shape) for shape in shapes], self._times[1]
         out: list[bytes] = [b""] * len(keys)
         for key in dict.fromkeys(keys):
             rows = [i for i, k in enumerate(keys) if k == key]

@@ -126,15 +126,18 @@ _NUMBERS = ("d", "q", "I")
 STAMP_WIDTH = 12
 
 
+_SHIFTS = np.arange(0, 35, 7)
+_MORE = np.array([0x80, 0x80, 0x80, 0x80, 0], dtype=np.int64)  # the continuation bits
+
+
 def stamps(t_ns: Any) -> np.ndarray:
     """The timestamp fields of each clock time in ns (clamped at 0): k × STAMP_WIDTH bytes."""
-    sec, nsec = np.divmod(np.maximum(np.asarray(t_ns, dtype=np.int64).reshape(-1), 0), 1_000_000_000)
-    out = np.empty((len(sec), STAMP_WIDTH), dtype=np.uint8)
-    out[:, 0], out[:, 6] = 0x08, 0x10  # the keys of fields 1 and 2, varints
-    for i in range(5):
-        more = 0x80 if i < 4 else 0
-        out[:, 1 + i], out[:, 7 + i] = (sec >> 7 * i) & 0x7F | more, (nsec >> 7 * i) & 0x7F | more
-    return out
+    t = np.maximum(np.asarray(t_ns, dtype=np.int64).reshape(-1), 0)
+    fields = np.stack(np.divmod(t, 1_000_000_000), axis=1)  # k × (seconds, nanoseconds)
+    out = np.empty((len(t), 2, 6), dtype=np.uint8)
+    out[:, :, 0] = (0x08, 0x10)  # the keys of fields 1 and 2, varints
+    out[:, :, 1:] = (fields[:, :, None] >> _SHIFTS) & 0x7F | _MORE
+    return out.reshape(len(t), STAMP_WIDTH)
 
 
 def stamp_marker(seed: int = 0x35) -> int:
