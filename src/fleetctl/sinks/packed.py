@@ -23,13 +23,13 @@ from typing import Any
 import numpy as np
 
 from fleetctl.records import TickRecord
+from fleetctl.sinks.schemas import JSON_MESSAGES
 
 #: The length of each pickled item of a batch handed over.
 LENGTH = struct.Struct("<I")
 _PLANAR = ("front", "target", "nominal", "repulsive", "u")
-#: The RobotStatus fields a ``/fleet/status`` link holds, in the order they are packed.
-LINK_FIELDS = ("connected", "lost", "link_age_s", "odometry", "wheel_velocities", "battery_v", "stalled",
-               "motors_enabled", "detail")
+#: The RobotStatus fields a ``/fleet/status`` link holds (after its id), in the order they are packed.
+LINK_FIELDS = tuple(name for name, _, _ in JSON_MESSAGES["Link"][1:])
 _LINK_VALUES = attrgetter(*LINK_FIELDS)
 
 
@@ -79,6 +79,24 @@ def shape_key(item: tuple) -> tuple:
     return (None,) if head is None else (head[4], tuple(head[3]))
 
 
+class Decimation:
+    """Which ticks a channel of ``rate_hz`` takes, by their clock time (ticks may come at a
+    varying rate): one at least ``1/rate_hz`` after the last taken, less half the loop's
+    nominal period, so that at a fixed rate it takes every round(loop rate / rate_hz)-th
+    tick, as counting ticks would. In integer ns: no float rounding drifts. 0 Hz: none."""
+
+    def __init__(self, rate_hz: float, period_s: float):
+        self.interval_ns = round(1e9 / rate_hz - 0.5e9 * period_s) if rate_hz > 0 else None
+        self.last_ns: int | None = None
+
+    def take(self, t_ns: int) -> bool:
+        """Whether the tick at ``t_ns`` is taken (then the next is counted from it)."""
+        if self.interval_ns is None or (self.last_ns is not None and t_ns - self.last_ns < self.interval_ns):
+            return False
+        self.last_ns = t_ns
+        return True
+
+
 class TickBatch:
     """Consecutive ticks of an ``n``-robot fleet with the same :func:`shape_key`, as arrays.
 
@@ -110,10 +128,20 @@ class TickBatch:
         is_flag, start, stop, shape = self.at[name]
         return (self.flags if is_flag else self.doubles)[:, start:stop].reshape(self.k, *shape)
 
-    def index(self, name: str) -> np.ndarray:
-        """The positions of field ``name`` in a row (its doubles or flags), shaped as the field."""
-        _, start, stop, shape = self.at[name]
-        return np.arange(start, stop).reshape(shape)
+
+def row_width(n: int) -> int:
+    """The doubles of a row before the frame's bodies (the tick's own fields)."""
+    return _offsets(n, 0)["bodies"][1]
+
+
+def unpack_row(n: int, doubles: np.ndarray, flags: np.ndarray) -> dict[str, Any]:
+    """The tick's own fields of one row (its doubles and flags before the bodies'), by name."""
+    out = {}
+    for name, (is_flag, start, stop, shape) in _offsets(n, 0).items():
+        if not name.startswith("bodies"):
+            value = (flags if is_flag else doubles)[start:stop].reshape(shape)
+            out[name] = value[()] if shape == () else value
+    return out
 
 
 @cache
