@@ -128,6 +128,18 @@ def test_check_prints_the_consensus_graph_and_conditions():
     assert "[ok] connected graph" in result.output
 
 
+def test_the_preflight_predicts_only_the_errors_the_law_has():
+    from click.testing import CliRunner
+
+    from fleetctl.cli import main
+
+    result = CliRunner().invoke(main, ["check", "--fleet", str(CONFIG / "consensus6.yaml"), "--simulate",
+                                       "--duration", "5"])
+    assert result.exit_code == 0, result.output
+    predicted = next(line for line in result.output.splitlines() if "predicted errors" in line)
+    assert "formation" in predicted and "tracking" not in predicted and "containment" not in predicted
+
+
 def _initial_error(fleet) -> float:
     z = np.array([fleet.sim.initial[rid].front for rid in fleet.ids])
     c = np.array([fleet.law.settings["offsets"][rid] for rid in fleet.ids])

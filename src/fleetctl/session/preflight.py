@@ -9,6 +9,7 @@ limits (:func:`check_limits`), since the run itself is the simulation.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -52,10 +53,18 @@ class PreflightVerdict:
         lines = [head, f"  closest approach {v.min_distance:.4f} m at t = {v.min_distance_t:.2f} s "
                        f"({v.min_distance_pair[0]}–{v.min_distance_pair[1]}); largest |v| {v.max_v:.2f} m/s,"
                        f" |w| {v.max_w:.2f} rad/s; longest saturation {longest[1]:.2f} s ({longest[0]})",
-                 f"  predicted errors after the transient: tracking {v.tracking_max_after * 1e3:.1f} mm, "
-                 f"formation {form * 1e3:.1f} mm, containment {v.containment_max_after * 1e3:.1f} mm"]
+                 "  predicted errors after the transient: " + _predicted(v, form)]
         lines += [f"  - {f}" for f in self.findings] + [f"  note: {n}" for n in self.notes]
         return "\n".join(lines)
+
+
+def _predicted(v: Verdict, form: float) -> str:
+    """The law's errors the verdict measured, those that apply to it (another law may have
+    no main leader to track, no followers to contain)."""
+    parts = [] if math.isnan(v.tracking_max_after) else [f"tracking {v.tracking_max_after * 1e3:.1f} mm"]
+    parts += [f"formation {form * 1e3:.1f} mm"] if v.formation_max_after else []
+    parts += [f"containment {v.containment_max_after * 1e3:.1f} mm"] if v.followers_inside_since else []
+    return ", ".join(parts) or "none measured"
 
 
 class PreflightRefused(FleetError):
