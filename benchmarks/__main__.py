@@ -1,6 +1,6 @@
 """fleetctl's benchmarks in one table, each figure beside a baseline measured in the same run.
 
-    .venv/bin/python -m benchmarks [--quick] [--json] [--only tick,pacing,natnet,latency]
+    .venv/bin/python -m benchmarks [--quick] [--json] [--only tick,pacing,natnet,latency,agents]
 
 - tick: the cost of one tick's work (poses, law, (v, w) mapping, safety gate, sending to
   the simulated links; sinks excluded) on a simulated clock at N = 8, 100, 1000: median
@@ -16,7 +16,11 @@
   against the PyPI natnet 0.3.0 on the same bytes (see bench_natnet.py).
 - latency: NatNet streamer → fleetctl → AmigoBot emulator on loopback (tools.fakelab):
   from a frame's send to the first command the robot receives from the tick that used it,
-  p50/p99, and that less the time the ARIA link held the command for its rate limit.
+  p50/p99, and that less the time the ARIA link held the command for its rate limit;
+  fixed-rate and frame-paced (``pacing: frames``) ticks side by side.
+- agents: ``run --dry-run --agents --realtime`` at N = 8: each process's CPU per tick
+  (agents, world, recorder, router) and messages per tick, beside the central real-time
+  run of the same fleet (see bench_agents.py).
 
 Exit status 0 always (figures are for reading; targets are printed beside them).
 """
