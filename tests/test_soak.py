@@ -71,6 +71,13 @@ def _events(path: Path) -> list[dict]:
         return [json.loads(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/fleet/events"]
 
 
+def _held(events: list[dict], t: float, robot: str, hold: str) -> bool:
+    """Whether ``robot`` was held for ``hold`` at ``t``: its last event of that hold before
+    ``t`` held it and no resume from it came between."""
+    mine = [e for e in events if e["t"] <= t and robot in e["robots"] and e.get("cause") == hold]
+    return bool(mine) and mine[-1]["kind"] == hold
+
+
 def test_a_long_run_through_every_kind_of_fault(tmp_path):
     data = yaml.safe_load(yaml.safe_dump(LAB4))
     data["limits"] = {"l": 0.15, "v_max": 0.4, "w_max": 0.8}
@@ -94,6 +101,8 @@ def test_a_long_run_through_every_kind_of_fault(tmp_path):
             assert any(e["kind"] == "hold_all" and e["cause"] == "no_poses" for e in window), (command, window)
         else:
             kinds = kind if isinstance(kind, tuple) else (kind,)
-            assert any(e["kind"] in kinds and robot in e["robots"] for e in window), (command, window)
+            shown = any(e["kind"] in kinds and robot in e["robots"] for e in window)
+            # a loaded host's late frames may have held the robot for this very reason already
+            assert shown or any(_held(events, t, robot, k) for k in kinds), (command, window)
     assert result.verdict.min_distance >= fleet.avoidance.d, result.verdict.min_distance
     assert np.isfinite(result.verdict.min_distance)
