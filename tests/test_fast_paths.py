@@ -16,7 +16,7 @@ from fleetctl.control.geometry import close_pairs
 from fleetctl.control.kinematics import integrate_arc, unicycle_command
 from fleetctl.control.law import _Sums
 from fleetctl.session.gate import GateInput, SafetyGate
-from fleetctl.session.loop import FleetPoses
+from fleetctl.session.poses import FleetPoses
 from fleetctl.types import BodyArrays, BodyPose, PoseFrame
 
 seeds = st.integers(0, 2**32 - 1)

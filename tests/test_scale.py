@@ -85,7 +85,7 @@ def test_fleet_links_and_array_frames_give_the_same_run_as_one_robot_at_a_time()
 
 def test_a_frame_missing_some_bodies_keeps_their_last_pose():
     from adapters.sim import BodyArrays
-    from fleetctl.session.loop import FleetPoses
+    from fleetctl.session.poses import FleetPoses
 
     poses = FleetPoses(["a", "b", "c"], timeout_s=1.0)
     names = ("c", "a", "x")

@@ -49,7 +49,7 @@ from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame, RobotStatus
 
-__all__ = ["CLOSE_TIMEOUT_S", "FLEET_LINKS", "ControlLoop", "FleetPoses", "pacing_source"]
+__all__ = ["CLOSE_TIMEOUT_S", "FLEET_LINKS", "ControlLoop", "pacing_source"]
 
 log = structlog.get_logger(__name__)
 
