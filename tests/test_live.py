@@ -26,7 +26,8 @@ from protobuf_schema import Schema
 
 from fleetctl.cli import main
 from fleetctl.reasons import End, Ending
-from fleetctl.sinks.recorder import Recorder, parse_address
+from fleetctl.cli.options import parse_address
+from fleetctl.sinks.recorder import Recorder
 from fleetctl.sinks.schemas import CHANNELS, JSON_CHANNELS, STATE_TOPIC, TF_TOPIC
 from fleetctl.sinks.state import FLEET_STATE_SCHEMA
 

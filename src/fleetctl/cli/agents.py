@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from fleetctl.cli.options import duration_option, fixed_rate_only, fleet_option, limits_option, load
+from fleetctl.cli.options import default_path, duration_option, fixed_rate_only, fleet_option, limits_option, load
 from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_INTERRUPTED, EXIT_OK, Ending
 from fleetctl.session.run import operator_stop
 
@@ -155,7 +155,7 @@ def record(fleet_path, connect, out_path, idle, dry_run, limits) -> None:
     """Record a distributed run: every agent's rows, broadcasts, delays and events, as one MCAP."""
     from fleetctl.agents.collector import Collector
     from fleetctl.agents.net import open_session
-    from fleetctl.sinks.recorder import Recorder, default_path
+    from fleetctl.sinks.recorder import Recorder
 
     fleet, text = load(fleet_path, limits)
     done = threading.Event()

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from datetime import UTC, datetime
 from pathlib import Path
 
 import click
@@ -43,3 +44,27 @@ def fixed_rate_only(fleet: Fleet, what: str) -> None:
     if fleet.pacing == "frames":
         raise click.UsageError(f"{what} ticks at a fixed rate (agents share one tick grid); pacing: frames "
                                "is for central runs: set pacing: fixed (and rate_hz) in the fleet file")
+
+
+DEFAULT_HOST = "127.0.0.1"
+
+
+def default_path(directory: str | Path = "logs") -> Path:
+    """``logs/<UTC timestamp>.mcap``."""
+    return Path(directory) / f"{datetime.now(UTC).strftime('%Y-%m-%dT%H-%M-%S')}.mcap"
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """``[HOST:]PORT`` → (host, port); the host defaults to loopback.
+
+    :raises ValueError: not a port number in 0–65535 (0: any free port).
+    """
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") if sep else DEFAULT_HOST
+    try:
+        number = int(port)
+    except ValueError:
+        raise ValueError(f"expected [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765, not {text!r}") from None
+    if not 0 <= number <= 65535:
+        raise ValueError(f"port {number} is not in 0–65535")
+    return host or DEFAULT_HOST, number

@@ -12,7 +12,15 @@ import click
 import structlog
 
 from fleetctl.cli.console import Console
-from fleetctl.cli.options import duration_option, fixed_rate_only, fleet_option, limits_option, load
+from fleetctl.cli.options import (
+    default_path,
+    duration_option,
+    fixed_rate_only,
+    fleet_option,
+    limits_option,
+    load,
+    parse_address,
+)
 from fleetctl.cli.progress import EventTable, Progress
 from fleetctl.cli.verdict import format_verdict
 from fleetctl.config import Adapter, Fleet
@@ -21,12 +29,6 @@ from fleetctl.session.preflight import PreflightRefused, check_limits
 from fleetctl.sinks.state import json_value
 
 log = structlog.get_logger(__name__)
-
-
-def _live_address(text: str) -> tuple[str, int]:
-    from fleetctl.sinks.recorder import parse_address
-
-    return parse_address(text)
 
 
 @click.command()
@@ -43,14 +45,14 @@ def _live_address(text: str) -> tuple[str, int]:
 @click.option("--force", is_flag=True, help="Run even if the preflight refuses (recorded as a warning).")
 @click.option("--agents", is_flag=True, help="With --dry-run: one agent process per robot, a world and a recorder over Zenoh, in lock-step "
                    "(with --realtime: on the wall clock).")
-@click.option("--live", metavar="[HOST:]PORT", type=_live_address, is_flag=False, flag_value="127.0.0.1:8765",
+@click.option("--live", metavar="[HOST:]PORT", type=parse_address, is_flag=False, flag_value="127.0.0.1:8765",
               expose_value=False, callback=lambda ctx, _, value: ctx.meta.update(live=value),
               help="Serve the run to Foxglove (WebSocket; default 127.0.0.1:8765, loopback only).")
 @click.option("--json", "as_json", is_flag=True, help="Print the verdict as JSON.")
 def run(fleet_path, dry_run, duration, realtime, record_path, no_record, poses_from, limits, force, as_json, agents=False) -> None:
     """Run a fleet, then print the verdict of control-law.md §7."""
     from fleetctl.session.run import run_fleet
-    from fleetctl.sinks.recorder import Recorder, default_path
+    from fleetctl.sinks.recorder import Recorder
 
     if poses_from and not dry_run:
         raise click.UsageError("--poses-from drives the law open loop from a recording: it needs --dry-run")

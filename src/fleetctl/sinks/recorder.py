@@ -27,7 +27,6 @@ import subprocess
 import sys
 import threading
 from collections import deque
-from datetime import UTC, datetime
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -42,30 +41,6 @@ from fleetctl.sinks.state import dumps
 from fleetctl.sinks.packed import LENGTH, Decimation, pack, pack_status
 
 log = structlog.get_logger(__name__)
-
-DEFAULT_HOST, DEFAULT_PORT = "127.0.0.1", 8765
-
-
-def default_path(directory: str | Path = "logs") -> Path:
-    """``logs/<UTC timestamp>.mcap``."""
-    return Path(directory) / f"{datetime.now(UTC).strftime('%Y-%m-%dT%H-%M-%S')}.mcap"
-
-
-def parse_address(text: str) -> tuple[str, int]:
-    """``[HOST:]PORT`` → (host, port); the host defaults to loopback.
-
-    :raises ValueError: not a port number in 0–65535 (0: any free port).
-    """
-    host, sep, port = text.rpartition(":")
-    host = host.strip("[]") if sep else DEFAULT_HOST
-    try:
-        number = int(port)
-    except ValueError:
-        raise ValueError(f"expected [HOST:]PORT, e.g. 8765 or 0.0.0.0:8765, not {text!r}") from None
-    if not 0 <= number <= 65535:
-        raise ValueError(f"port {number} is not in 0–65535")
-    return host or DEFAULT_HOST, number
-
 
 class StatusSchedule:
     """When a tick's link statuses go along: at ``status_hz`` of its clock time, and at
