@@ -12,7 +12,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import asdict
 from typing import Any
 
 import structlog
@@ -187,7 +186,7 @@ class AriaRobotLink(RobotLinkBase):
         ``packets`` as ``frames``: ``bad_checksum``, ``resyncs``, ``junk_bytes``,
         ``false_headers``, ``rejected``, ``timeouts``, ...), and ``bytes_written``,
         ``bytes_read``. Cheap enough to call every tick; safe from any thread."""
-        out = asdict(self.counters)
+        out = dict(vars(self.counters))  # int fields: a shallow copy (asdict deep-copies them)
         with self._state_lock:
             totals = dict(self._rx_totals)
             session = self._session

@@ -12,7 +12,7 @@ import math
 import threading
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import structlog
@@ -306,7 +306,8 @@ def close_session(session: Session) -> None:
 def session_totals(session: Session) -> dict[str, int]:
     """A session's receiver counters (``packets`` as ``frames``) and its port's byte counts."""
     stats = session.stream.receiver.stats
-    out = {"frames" if k == "packets" else k: v for k, v in asdict(stats).items()}
+    # its fields are ints: read as they are (asdict deep-copies them, tens of µs a tick per link)
+    out = {"frames" if k == "packets" else k: v for k, v in vars(stats).items()}
     out["false_headers"] = stats.false_headers
     out["bytes_written"] = session.port.bytes_written
     out["bytes_read"] = session.port.bytes_read
