@@ -8,7 +8,8 @@ import struct
 import numpy as np
 import pytest
 
-from fleetctl.agents.wire import BroadcastMsg, FrameMsg, agent_payload, cmd_vel, decode_cmd_vel, decode_row
+from fleetctl.agents.wire import (BroadcastMsg, FrameMsg, agent_payload, cmd_vel, decode_cmd_vel, decode_command,
+                                  decode_row)
 
 IDS = ("R8", "R5", "R1")
 
@@ -86,6 +87,23 @@ def test_an_agent_message_of_another_version_size_or_fleet_is_dropped(damage):
         assert BroadcastMsg.decode(data, IDS) is None
 
 
+def test_the_world_reads_the_command_at_the_documented_offsets():
+    """Robot (u16 at 2), tick (i64 at 4), v and w (f64 at 188 and 196): a dry run's command."""
+    data = bytearray(_documented_agent_message())
+    struct.pack_into("<d", data, 188, 0.25)
+    struct.pack_into("<d", data, 196, -1.5)
+    assert decode_command(bytes(data), len(IDS)) == (1, 7, 0.25, -1.5)
+    assert decode_row(bytes(data), IDS)["v"] == 0.25 and decode_row(bytes(data), IDS)["w"] == -1.5
+    shortest = agent_payload(2, 0, 0, 0, 0.0, 0, (0.0,) * 6, ROW, [], "", "")
+    assert len(shortest) == 279 and decode_command(shortest, len(IDS)) == (2, 0, 0.0, 0.0)
+
+
+@pytest.mark.parametrize("damage", [lambda b: b"\x02" + b[1:], lambda b: b[:278], lambda b: b"",
+                                    lambda b: b[:2] + struct.pack("<H", 3) + b[4:]])
+def test_a_command_of_another_version_too_short_or_of_no_robot_of_the_fleet_is_dropped(damage):
+    assert decode_command(damage(_documented_agent_message()), len(IDS)) is None
+
+
 def test_a_long_link_detail_is_cut_at_a_character_within_255_bytes():
     data = agent_payload(0, 1, 1, 0, 0.01, 0, (0.0,) * 6, ROW, [], "", "é" * 200)
     assert decode_row(data, IDS)["link"]["detail"] == "é" * 127
@@ -105,7 +123,7 @@ def test_a_pose_frame_is_laid_out_as_documented():
     assert FrameMsg.decode(bytes(expected), 4) is None  # another fleet's frame
 
 
-def test_a_command_is_laid_out_as_documented():
+def test_an_agents_stop_is_laid_out_as_documented():
     expected = struct.pack("<B", 1) + struct.pack("<d", 0.25) + struct.pack("<d", -1.5) + struct.pack("<q", 12) \
         + struct.pack("<q", 34)
     assert cmd_vel(0.25, -1.5, 12, 34) == expected

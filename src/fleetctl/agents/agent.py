@@ -335,7 +335,7 @@ class Agent:
                                   lateness, np.array([not hearing.stale])), rows=[i])
         command = (float(done.v[0]), float(done.w[0]))
         seen = (pose, z, fresh, age, lateness, status, hearing)
-        if isinstance(self.link, WorldLink):  # the message first: the world moves on once it has every command
+        if isinstance(self.link, WorldLink):  # the message is the world's command: nothing to send before it
             self._publish(k, t, frame, done, seen, work)
             self._send_failed = self._send(k, done.decision, command)
         else:  # the robot first, then what it was told

@@ -85,7 +85,9 @@ def listens_to(law: Law, i: int) -> list[int]:
 
 
 class WorldLink(RobotLinkBase):
-    """A robot link to ``fleetctl world``: commands go out on ``<prefix>/cmd_vel/<id>``."""
+    """A robot link to ``fleetctl world``. Each tick's command goes out in the agent's own
+    message (the world reads its row's (v, w)), so a send puts nothing; the stop as the
+    agent ends is put on ``<prefix>/cmd_vel/<id>``, so the world stops the robot at once."""
 
     def __init__(self, robot_id: str, session, keys: Keys, lossless: bool = False):
         super().__init__(robot_id)
@@ -97,7 +99,10 @@ class WorldLink(RobotLinkBase):
         self._connected = True
 
     def _send(self, v: float, w: float) -> None:
-        self._pub.put(cmd_vel(v, w, self.tick, time.time_ns()))
+        """Nothing to put: the agent's message of this tick carries (v, w)."""
+
+    def _stop(self) -> None:
+        self._pub.put(cmd_vel(0.0, 0.0, self.tick, time.time_ns()))
 
     def _status(self) -> RobotStatus:
         return RobotStatus(connected=self._connected and not self.closed, link_age_s=0.0,

@@ -1,8 +1,8 @@
 """Key expressions and payloads of a distributed run (docs/distributed.md).
 
 What goes out every tick is binary, a fixed little-endian layout that starts with a
-version byte (:data:`VERSION`): the pose frame, each agent's one message (its broadcast
-and its row of the tick) and a command to the world; the layouts are documented byte by
+version byte (:data:`VERSION`): the pose frame and each agent's one message (its broadcast
+and its row of the tick, whose (v, w) a dry run's world takes as the robot's command); the layouts are documented byte by
 byte in docs/distributed.md. The rare messages (start, events, stop, resume) are one JSON
 object each, UTF-8. Robots are named on the binary wire by their index in the fleet file,
 which every process reads. Times: ``stamp_ns`` is the sender's wall clock
@@ -38,7 +38,8 @@ class Keys:
         self.alive_agents = f"{prefix}/alive/agent/*"
 
     def agent(self, robot: str) -> str:
-        """An agent's one message a tick: its broadcast and its row (:func:`agent_payload`)."""
+        """An agent's one message a tick: its broadcast and its row (:func:`agent_payload`),
+        whose (v, w) is also the dry run's command to the world."""
         return f"{self.prefix}/agent/{robot}"
 
     def cmd_vel(self, robot: str) -> str:
@@ -75,6 +76,12 @@ _BROADCAST = struct.Struct("<BBHqqqd6d")  # version, flags, robot, tick, frame, 
 _ROW = struct.Struct("<24d")  # pose, front, target, nominal, repulsive, u, v, w, ages, ref, link
 _HEARD = struct.Struct("<Hdi")  # neighbour, age_s, lag_ticks
 _AGENT_FIXED = _BROADCAST.size + _ROW.size
+#: The shortest agent message: no neighbour heard, both texts empty (three length bytes).
+_AGENT_MIN = _AGENT_FIXED + 3
+#: What the world reads of an agent's message: robot and tick, then the row's (v, w).
+_ROBOT_TICK = struct.Struct("<Hq")
+_VW = struct.Struct("<dd")
+_VW_AT = _BROADCAST.size + 13 * 8  # the row's 14th number: v, then w
 
 #: The flags byte of an agent's message, bit by bit.
 STOPPED, POSE_VALID, SATURATED, SEND_FAILED, LINK_CONNECTED, LINK_LOST, MOTORS_ENABLED = (1 << b for b in range(7))
@@ -209,8 +216,21 @@ def _or_none(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
+def decode_command(data: bytes, n: int) -> tuple[int, int, float, float] | None:
+    """(robot, tick, v, w) of an agent's message, the command its row carries (what a dry
+    run's world reads of it), or None for a payload of another version, too short, or of a
+    robot beyond the fleet's ``n``. Only these fields are read: the world decodes no more."""
+    if len(data) < _AGENT_MIN or data[0] != VERSION:
+        return None
+    robot, tick = _ROBOT_TICK.unpack_from(data, 2)
+    if robot >= n:
+        return None
+    return (robot, tick, *_VW.unpack_from(data, _VW_AT))
+
+
 def cmd_vel(v: float, w: float, tick: int, stamp_ns: int) -> bytes:
-    """``<prefix>/cmd_vel/<id>``: a robot's command, m/s and rad/s (the world's loopback link)."""
+    """``<prefix>/cmd_vel/<id>``: a robot's stop when its agent ends, m/s and rad/s (the
+    world's loopback link; every tick's command rides in the agent's message)."""
     return _CMD.pack(VERSION, v, w, tick, stamp_ns)
 
 

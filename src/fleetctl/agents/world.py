@@ -1,8 +1,11 @@
 """The simulated robots of a distributed dry run, and the pose publisher of a lab run.
 
 ``World`` runs the fleet's simulated adapters (the ``sim`` pose source and links, found
-through the registry like any adapter) behind Zenoh: commands in on
-``<prefix>/cmd_vel/<id>``, one pose frame of the whole fleet out on ``<prefix>/poses``.
+through the registry like any adapter) behind Zenoh: commands in, one pose frame of the
+whole fleet out on ``<prefix>/poses``. Each tick's command is the (v, w) of the agent's one
+message, ``<prefix>/agent/<id>`` (so an agent puts one message a tick, not two); an
+agent's stop when it ends comes on ``<prefix>/cmd_vel/<id>``. A payload that is not a
+command of a robot of the fleet is counted (``rejected``) and ignored.
 
 Two ways to keep time:
 
@@ -33,7 +36,7 @@ from fleetctl.agents.links import event_payload, wall_to_mono_ns
 from fleetctl.agents.net import publisher
 import numpy as np
 
-from fleetctl.agents.wire import FrameMsg, Keys, decode_cmd_vel, loads
+from fleetctl.agents.wire import FrameMsg, Keys, decode_cmd_vel, decode_command, loads
 from fleetctl.config import Fleet
 from fleetctl.reasons import End, Ending, Hold
 from fleetctl.session.adapters import open_adapters
@@ -104,6 +107,8 @@ class World:
         self.watchdog_stops: list[str] = []
         self.commands = 0
         self.late_commands = 0
+        self.rejected = 0  # payloads that were not a command of a robot of the fleet
+        self._file_ids = [r.id for r in fleet.robots]  # robots on the wire: their index in the fleet file
 
     def open(self) -> None:
         self.source.start()
@@ -112,6 +117,7 @@ class World:
         self.poses = PosePublisher(self.fleet, self.session, self.keys, lossless=True)  # the record's truth
         self._events = publisher(self.session, self.keys.events, lossless=True)
         self._subs = [
+            self.session.declare_subscriber(self.keys.all_agents, self._on_message),
             self.session.declare_subscriber(self.keys.all_cmd_vel, self._on_cmd),
             self.session.declare_subscriber(self.keys.start, self._on_start),
             self.session.declare_subscriber(self.keys.stop, self._on_stop),
@@ -129,6 +135,8 @@ class World:
             self.source.close()
         self.poses.close()
         self._events.undeclare()
+        if self.rejected:
+            log.warning("payloads ignored: not a command of a robot of the fleet", count=self.rejected)
 
     def request_stop(self, ending: Ending) -> None:
         with self._cv:
@@ -138,12 +146,33 @@ class World:
         self.wall.interrupt()
 
     # Zenoh's threads.
+    def _on_message(self, sample) -> None:
+        """An agent's message of tick k: its row's (v, w) is the robot's command of tick k
+        (tick −1, an announcement before the start, commands nothing)."""
+        rid = self.keys.robot_of(sample.key_expr)
+        got = decode_command(sample.payload.to_bytes(), len(self._file_ids))
+        if got is None or rid not in self.links or self._file_ids[got[0]] != rid:
+            self._reject()
+            return
+        _, tick, v, w = got
+        if tick >= 0:
+            self._command(rid, v, w, tick)
+
     def _on_cmd(self, sample) -> None:
+        """An agent's stop as it ends (its link's stop): zero, for its last tick."""
         rid = self.keys.robot_of(sample.key_expr)
         got = decode_cmd_vel(sample.payload.to_bytes())
         if rid not in self.links or got is None:
+            self._reject()
             return
         v, w, tick, _ = got
+        self._command(rid, v, w, tick)
+
+    def _reject(self) -> None:
+        with self._cv:
+            self.rejected += 1
+
+    def _command(self, rid: str, v: float, w: float, tick: int) -> None:
         if not (math.isfinite(v) and math.isfinite(w)):
             v = w = 0.0
         with self._cv:
