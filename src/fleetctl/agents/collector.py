@@ -22,7 +22,8 @@ import time
 import numpy as np
 import structlog
 
-from fleetctl.agents.wire import FrameMsg, Keys, decode_row, loads
+from fleetctl.agents.wire import LINK_CONNECTED, LINK_LOST, MOTORS_ENABLED, POSE_VALID, SATURATED, SEND_FAILED, STOPPED
+from fleetctl.agents.wire import FrameMsg, Keys, RowMsg, loads
 from fleetctl.config import Fleet
 from fleetctl.control.geometry import pairwise_distances
 from fleetctl.control.kinematics import front_point
@@ -52,7 +53,9 @@ class Collector:
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.fleet_text, self.dry_run = fleet_text, dry_run
         self._law, self._trajectory = fleet.build_law(), fleet.trajectory
-        self._rows: dict[int, dict[str, dict]] = {}
+        # rows by tick, then by robot (index in the fleet file), as they arrive: filled on
+        # Zenoh's threads, handed to the collector's thread once a tick is ready (_on_tick)
+        self._rows: dict[int, dict[int, RowMsg]] = {}
         self.truth = dry_run  # frames come from `fleetctl world`, numbered by tick
         self._truth: dict[int, FrameMsg] = {}
         self._lock = threading.Lock()
@@ -101,11 +104,19 @@ class Collector:
                     del self._truth[min(self._truth)]
 
     def _on_tick(self, sample) -> None:
-        row = decode_row(sample.payload.to_bytes(), self.ids)
-        if row is None or row["tick"] < 0:  # tick −1: an announcement before the start
+        """Keep the row with its tick's; wake the collector's thread once per tick, when the
+        tick has every robot's row or a row LATE_TICKS newer has come (not once per row)."""
+        row = RowMsg.decode(sample.payload.to_bytes(), len(self.ids))
+        if row is None or row.tick < 0:  # tick −1: an announcement before the start
             return
         self._row_rx = time.monotonic()
-        self._items.put(("row", row))
+        with self._lock:
+            rows = self._rows.setdefault(row.tick, {})
+            rows[row.robot] = row
+            self._newest = max(self._newest, row.tick)
+            ready = len(rows) == len(self.ids) or self._newest - min(self._rows) >= LATE_TICKS
+        if ready:
+            self._items.put(("rows", None))
 
     def _on_event(self, sample) -> None:
         o = loads(sample.payload.to_bytes())
@@ -125,8 +136,8 @@ class Collector:
             if kind == "start" and self.t0_mono is None:
                 self.t0_mono = value
                 self._start()
-            elif kind == "row":
-                self._row(value)
+            elif kind == "rows":
+                self._ready()
             elif kind == "event":
                 self._event(value)
             idle = idle_s is not None and self._started and time.monotonic() - self._row_rx > idle_s
@@ -134,11 +145,9 @@ class Collector:
                 break
         while not self._items.empty():  # what arrived before the end
             kind, value = self._items.get_nowait()
-            if kind == "row":
-                self._row(value)
-            elif kind == "event":
+            if kind == "event":
                 self._event(value)
-        self._flush(everything=True)
+        self._ready(everything=True)
         ending = Ending(End.OPERATOR, "recorder stopped") if done.is_set() else Ending(End.DURATION)
         self._finish(ending)
         return ending
@@ -157,24 +166,34 @@ class Collector:
         for sink in self.sinks:
             sink.on_stop(ending)
 
-    def _row(self, row: dict) -> None:
+    def _ready(self, everything: bool = False) -> None:
+        with self._lock:
+            if not self._rows:
+                return
         if not self._started:
             self.t0_mono = self.t0_mono or time.monotonic_ns()
             self._start()
-        k = row["tick"]
-        if k <= self._emitted:
-            return  # a row later than its tick's completion
-        self._rows.setdefault(k, {})[row["id"]] = row
-        self._newest = max(self._newest, k)
-        self._flush()
+        self._flush(everything)
+
+    def _next(self, everything: bool) -> tuple[int, dict[int, RowMsg]] | None:
+        """The oldest tick that is ready (every row in, or LATE_TICKS behind the newest row;
+        any, at the end), taken out of the arriving rows; None if none is."""
+        with self._lock:
+            while self._rows:
+                k = min(self._rows)
+                rows = self._rows[k]
+                if k <= self._emitted:  # rows later than their tick's completion
+                    del self._rows[k]
+                    continue
+                if not (len(rows) == len(self.ids) or everything or self._newest - k >= LATE_TICKS):
+                    return None
+                del self._rows[k]
+                return k, rows
+        return None
 
     def _flush(self, everything: bool = False) -> None:
-        while self._rows:
-            k = min(self._rows)
-            rows = self._rows[k]
-            if not (len(rows) == len(self.ids) or everything or self._newest - k >= LATE_TICKS):
-                return
-            del self._rows[k]
+        while (ready := self._next(everything)) is not None:
+            k, rows = ready
             # a tick no agent sent a row of: every row missing
             gap = range(self._emitted + 1, k) if self._emitted >= 0 else range(0)
             self._emitted = k
@@ -183,28 +202,23 @@ class Collector:
                 for sink in self.sinks:
                     sink.on_tick(record)
 
-    def _record(self, k: int, rows: dict[str, dict]) -> TickRecord:
-        c = _Columns(len(self.ids))
+    def _record(self, k: int, rows: dict[int, RowMsg]) -> TickRecord:
         with self._lock:
             truth = self._truth.pop(k, None)
             for old in [f for f in self._truth if f < k]:
                 del self._truth[old]
-        for j, rid in enumerate(self.ids):
-            if rid in rows:
-                c.take(j, rid, rows[rid])
-            else:
-                self.missing += 1
-                c.missing(j, rid)
+        c = _Columns(self.ids, rows)
+        self.missing += len(self.ids) - len(rows)
         seen_front = c.front.copy()
         if truth is not None:  # where the robots were, not where their agents saw them
             c.pose[:] = truth.pose
             c.front[:] = front_point(truth.pose[:, 0], truth.pose[:, 1], truth.pose[:, 2], self.l)
             for j, rid in enumerate(self.ids):
-                if rid in rows:
+                if j in rows:
                     c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j])))
         elif self.truth:  # the world's frame of this tick never came: only a row that saw it knows
-            for j, rid in enumerate(self.ids):
-                if rows.get(rid, {}).get("frame") != k:
+            for j in range(len(self.ids)):
+                if j not in rows or rows[j].frame != k:
                     c.pose[j], c.front[j] = math.nan, math.nan
         # An agent knows only its neighbours' positions; a target that needs the whole
         # fleet (a follower's W z_L) is the law's, from the recorded front points.
@@ -240,44 +254,43 @@ class Collector:
 
 
 class _Columns:
-    """One tick of the fleet assembled from the agents' rows (a robot without a row is
-    missing: its pose and command unknown)."""
+    """One tick of the fleet from the agents' rows: their numbers straight into one n×24
+    array, in the wire's order (a robot without a row is missing: its numbers unknown)."""
 
-    def __init__(self, n: int):
-        self.pose, self.front = np.full((n, 3), np.nan), np.full((n, 2), np.nan)
-        self.target, self.nominal, self.repulsive, self.u = (np.zeros((n, 2)) for _ in range(4))
-        self.v, self.w = np.zeros(n), np.zeros(n)
-        self.valid, self.saturated, self.stopped = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
-        self.age = np.full(n, math.nan)
+    def __init__(self, ids: tuple[str, ...], rows: dict[int, RowMsg]):
+        n = len(ids)
+        num, flags = np.full((n, 24), np.nan), np.zeros(n, np.uint8)
+        for j, row in rows.items():
+            num[j], flags[j] = row.numbers, row.flags
+        self.pose, self.front, self.target = num[:, 0:3].copy(), num[:, 3:5].copy(), num[:, 5:7].copy()
+        self.nominal, self.repulsive, self.u = num[:, 7:9].copy(), num[:, 9:11].copy(), num[:, 11:13].copy()
+        self.v, self.w, self.age = num[:, 13].copy(), num[:, 14].copy(), num[:, 15].copy()
+        self.valid, self.saturated, self.stopped = (flags & POSE_VALID) != 0, (flags & SATURATED) != 0, (flags & STOPPED) != 0
         self.ref = [math.nan] * 4
         self.lateness = self.compute = 0.0
         self.statuses: dict[str, RobotStatus] = {}
         self.agents: dict[str, dict] = {}
         self.failed: list[str] = []
+        for j, rid in enumerate(ids):
+            if j in rows:
+                self._take(ids, rid, rows[j], num[j].tolist())
+            else:
+                self.statuses[rid] = RobotStatus(detail="no row from its agent")
+                self.agents[rid] = {"missing": True}
 
-    def missing(self, j: int, rid: str) -> None:
-        """A row its agent did not send: nothing about this tick is known from the agent."""
-        self.nominal[j] = self.repulsive[j] = self.u[j] = self.target[j] = math.nan
-        self.v[j] = self.w[j] = math.nan
-        self.statuses[rid] = RobotStatus(detail="no row from its agent")
-        self.agents[rid] = {"missing": True}
-
-    def take(self, j: int, rid: str, row: dict) -> None:
-        """An agent's row as ``wire.decode_row`` gives it: every field there, numbers as floats."""
-        self.pose[j], self.front[j], self.target[j] = row["pose"], row["front"], row["target"]
-        self.nominal[j], self.repulsive[j], self.u[j] = row["nominal"], row["repulsive"], row["u"]
-        self.v[j], self.w[j], self.age[j] = row["v"], row["w"], row["pose_age_s"]
-        self.valid[j], self.saturated[j], self.stopped[j] = row["pose_valid"], row["saturated"], row["stopped"]
+    def _take(self, ids: tuple[str, ...], rid: str, row: RowMsg, r: list[float]) -> None:
+        """What an agent's row says beyond its numbers: the first reference of the tick, the
+        worst lateness and compute time, its link, and whom it heard how late."""
         if not math.isfinite(self.ref[0]):
-            self.ref = row["ref"]
-        self.lateness = max(self.lateness, row["lateness_s"])
-        self.compute = max(self.compute, row["compute_s"])
-        link = row["link"]
-        self.statuses[rid] = RobotStatus(connected=link["connected"], lost=link["lost"],
-                                         link_age_s=math.inf if link["link_age_s"] is None else link["link_age_s"],
-                                         battery_v=link["battery_v"], motors_enabled=link["motors_enabled"],
-                                         detail=link["detail"])
-        if row["send_failed"]:
+            self.ref = r[18:22]
+        self.lateness, self.compute = max(self.lateness, r[16]), max(self.compute, r[17])
+        f = row.flags
+        self.statuses[rid] = RobotStatus(connected=bool(f & LINK_CONNECTED), lost=bool(f & LINK_LOST),
+                                         link_age_s=r[22] if math.isfinite(r[22]) else math.inf,
+                                         battery_v=r[23] if math.isfinite(r[23]) else None,
+                                         motors_enabled=bool(f & MOTORS_ENABLED), detail=row.detail)
+        if f & SEND_FAILED:
             self.failed.append(rid)
-        self.agents[rid] = {"heard_age_s": row["heard_age_s"], "heard_lag_ticks": row["heard_lag_ticks"],
-                            "pose_age_s": row["pose_age_s"], "holds": row["holds"], "lateness_s": row["lateness_s"]}
+        self.agents[rid] = {"heard_age_s": {ids[j]: age for j, age, _ in row.heard},
+                            "heard_lag_ticks": {ids[j]: lag for j, _, lag in row.heard},
+                            "pose_age_s": r[15], "holds": row.holds.split(",") if row.holds else [], "lateness_s": r[16]}

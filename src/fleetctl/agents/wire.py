@@ -175,35 +175,63 @@ def _short_text(text: str) -> bytes:
     return bytes((len(raw),)) + raw
 
 
+class RowMsg(NamedTuple):
+    """An agent's message as the recorder takes it: the head, the row's 24 numbers as an
+    array (in their documented order, NaN: unknown), the neighbours heard (index, age s,
+    lag ticks) and the two texts. :meth:`decode` checks the whole layout."""
+
+    robot: int
+    tick: int
+    frame: int
+    stamp_ns: int
+    t: float
+    flags: int
+    broadcast: tuple[float, ...]  # z, nu, theta, w
+    numbers: np.ndarray
+    heard: list[tuple[int, float, int]]
+    holds: str
+    detail: str
+
+    @classmethod
+    def decode(cls, data: bytes, n: int) -> RowMsg | None:
+        """The message of a fleet of ``n`` robots, or None (another version, a layout that
+        does not add up to the payload's length, a robot not in the fleet)."""
+        try:
+            head = _BROADCAST.unpack_from(data)
+            if head[0] != VERSION or head[2] >= n:
+                return None
+            at = _AGENT_FIXED + 1
+            heard = [_HEARD.unpack_from(data, at + _HEARD.size * m) for m in range(data[_AGENT_FIXED])]
+            at += _HEARD.size * len(heard)
+            holds, at = _read_text(data, at)
+            detail, at = _read_text(data, at)
+        except (struct.error, IndexError, UnicodeDecodeError):
+            return None
+        if at != len(data) or any(h[0] >= n for h in heard):
+            return None
+        numbers = np.frombuffer(data, "<f8", _ROW.size // 8, _BROADCAST.size)
+        return cls(head[2], head[3], head[4], head[5], head[6], head[1], head[7:], numbers, heard, holds, detail)
+
+
 def decode_row(data: bytes, ids: Sequence[str]) -> dict | None:
-    """An agent's message as its row of the tick (the recorder's and the watch's view), or None."""
-    try:
-        head = _BROADCAST.unpack_from(data)
-        r = _ROW.unpack_from(data, _BROADCAST.size)
-        if head[0] != VERSION or head[2] >= len(ids):
-            return None
-        flags, at = head[1], _AGENT_FIXED + 1
-        heard = [_HEARD.unpack_from(data, at + _HEARD.size * m) for m in range(data[_AGENT_FIXED])]
-        at += _HEARD.size * len(heard)
-        holds, at = _read_text(data, at)
-        detail, at = _read_text(data, at)
-        if at != len(data) or any(h[0] >= len(ids) for h in heard):
-            return None
-    except (struct.error, IndexError, UnicodeDecodeError):
+    """An agent's message as its row of the tick (the watch's view), or None."""
+    m = RowMsg.decode(data, len(ids))
+    if m is None:
         return None
+    flags, b, r = m.flags, m.broadcast, m.numbers.tolist()
     return {
-        "id": ids[head[2]], "tick": head[3], "frame": head[4], "stamp_ns": head[5], "t": head[6],
-        "broadcast": {"z": list(head[7:9]), "nu": list(head[9:11]), "theta": head[11], "w": head[12]},
-        "pose": list(r[0:3]), "front": list(r[3:5]), "target": list(r[5:7]), "nominal": list(r[7:9]),
-        "repulsive": list(r[9:11]), "u": list(r[11:13]), "v": r[13], "w": r[14], "pose_age_s": r[15],
-        "lateness_s": r[16], "compute_s": r[17], "ref": list(r[18:22]),
+        "id": ids[m.robot], "tick": m.tick, "frame": m.frame, "stamp_ns": m.stamp_ns, "t": m.t,
+        "broadcast": {"z": list(b[0:2]), "nu": list(b[2:4]), "theta": b[4], "w": b[5]},
+        "pose": r[0:3], "front": r[3:5], "target": r[5:7], "nominal": r[7:9],
+        "repulsive": r[9:11], "u": r[11:13], "v": r[13], "w": r[14], "pose_age_s": r[15],
+        "lateness_s": r[16], "compute_s": r[17], "ref": r[18:22],
         "pose_valid": bool(flags & POSE_VALID), "saturated": bool(flags & SATURATED),
         "stopped": bool(flags & STOPPED), "send_failed": bool(flags & SEND_FAILED),
-        "holds": holds.split(",") if holds else [],
-        "heard_age_s": {ids[j]: age for j, age, _ in heard}, "heard_lag_ticks": {ids[j]: lag for j, _, lag in heard},
+        "holds": m.holds.split(",") if m.holds else [],
+        "heard_age_s": {ids[j]: age for j, age, _ in m.heard}, "heard_lag_ticks": {ids[j]: lag for j, _, lag in m.heard},
         "link": {"connected": bool(flags & LINK_CONNECTED), "lost": bool(flags & LINK_LOST),
                  "motors_enabled": bool(flags & MOTORS_ENABLED), "link_age_s": _or_none(r[22]),
-                 "battery_v": _or_none(r[23]), "detail": detail},
+                 "battery_v": _or_none(r[23]), "detail": m.detail},
     }
 
 
