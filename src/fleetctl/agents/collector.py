@@ -50,6 +50,7 @@ class Collector:
         self.ids = tuple(r.id for r in fleet.robots)
         self.index = {rid: k for k, rid in enumerate(self.ids)}
         self.l = np.array([fleet.limit(r, "l") for r in fleet.robots])
+        self._bodies = [r.body_key for r in fleet.robots]
         self.period_ns = round(1e9 / fleet.rate_hz)
         self.fleet_text, self.dry_run = fleet_text, dry_run
         self._law, self._trajectory = fleet.build_law(), fleet.trajectory
@@ -227,8 +228,8 @@ class Collector:
             ref = trajectory_point(self._trajectory, k * self.period_ns * 1e-9)
             c.ref = [*map(float, ref.p), *map(float, ref.v)]
         t_ns = (self.t0_mono or 0) + k * self.period_ns
-        bodies = {self.fleet.robot(rid).body_key: BodyPose(*map(float, c.pose[j]), bool(np.isfinite(c.pose[j]).all()))
-                  for j, rid in enumerate(self.ids)}
+        known = np.isfinite(c.pose).all(axis=1).tolist()
+        bodies = {body: BodyPose(*p, ok) for body, p, ok in zip(self._bodies, c.pose.tolist(), known)}
         return TickRecord(
             tick=k, t=k * self.period_ns * 1e-9, t_ns=t_ns, ref_p=np.array(c.ref[:2]), ref_v=np.array(c.ref[2:]),
             pose=c.pose, pose_valid=c.valid, pose_age_s=c.age, front=c.front, distances=pairwise_distances(c.front),
