@@ -2,7 +2,8 @@
 
 Every agent publishes its row of tick k in its message on ``<prefix>/agent/<id>``. A tick is handed
 to the sinks once every robot's row has arrived, or once a row ``LATE_TICKS`` ticks newer
-has. A row that never came is recorded as missing: its command unknown (NaN), its agent
+has; the rows wait on Zenoh's threads, and the collector's thread is woken once per tick,
+then takes each row's numbers straight into the tick's arrays. A row that never came is recorded as missing: its command unknown (NaN), its agent
 ``{"missing": true}``, and its pose the world's of that very tick in a dry run, unknown
 (NaN) in the lab; never another tick's or another source's position.
 In a dry run (frames from ``fleetctl world``, numbered by tick) the recorded poses and front
