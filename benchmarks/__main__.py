@@ -125,15 +125,15 @@ def dense_repulsion(z, field, active=None):
 @contextlib.contextmanager
 def all_pairs():
     """The O(N²) tick: all-pairs repulsion, all-pairs distance rule, all distances computed."""
-    saved = law_module.repulsion_apart, geometry_module.DENSE_PAIRS_MAX
-    # every pair, whatever N; no distance known to the gate, which searches all pairs itself
-    law_module.repulsion_apart = lambda z, field, active=None: (dense_repulsion(z, field, active), 0.0)
+    saved = law_module.repulsion_pairs, geometry_module.DENSE_PAIRS_MAX
+    # every pair, whatever N; no distance or pair known to the gate, which searches all pairs itself
+    law_module.repulsion_pairs = lambda z, field, active=None: (dense_repulsion(z, field, active), None)
     geometry_module.DENSE_PAIRS_MAX = 10**9
     _Timing.needs_distances = True
     try:
         yield
     finally:
-        law_module.repulsion_apart, geometry_module.DENSE_PAIRS_MAX = saved
+        law_module.repulsion_pairs, geometry_module.DENSE_PAIRS_MAX = saved
         _Timing.needs_distances = False
 
 

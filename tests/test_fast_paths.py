@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from fleetctl import RobotStatus
 from fleetctl.config import parse_fleet
-from fleetctl.control.geometry import close_pairs
+from fleetctl.control.geometry import ClosePairs, close_pairs, pair_distances
 from fleetctl.control.kinematics import integrate_arc, unicycle_command
 from fleetctl.control.law import _Sums
 from fleetctl.session.gate import GateInput, SafetyGate
@@ -74,11 +74,11 @@ def test_per_edge_sums_are_a_bincount_per_column(seed, n, edges):
 
 
 class _Unsettled(SafetyGate):
-    """The gate without its shortcuts: every rule computed every tick, no distance known."""
+    """The gate without its shortcuts: every rule computed every tick, no distance or pair known."""
 
     def check(self, inp):
         self._poses_settled = self._motors_settled = False
-        return super().check(replace(inp, apart=0.0))
+        return super().check(replace(inp, apart=0.0, pairs=None))
 
 
 def _status(rng, healthy: bool) -> RobotStatus:
@@ -91,7 +91,7 @@ def _status(rng, healthy: bool) -> RobotStatus:
 
 def _gate_inputs(rng, n: int, ticks: int, radius: float):
     """Runs of healthy ticks broken by troubles (stale poses, links, batteries, motors,
-    close pairs), with the law's distance known when its search found no pair."""
+    close pairs), with the law's search known: its pairs, and its distance when it found none."""
     trouble = 0.0
     for k in range(ticks):
         if rng.random() < 0.15:
@@ -100,11 +100,12 @@ def _gate_inputs(rng, n: int, ticks: int, radius: float):
         z = rng.uniform(-2.4, 2.4, (n, 2))
         if rng.random() < 0.2:
             z[1] = z[0] + rng.uniform(-0.2, 0.2, 2)
-        r, _ = close_pairs(z, radius)
+        r, s = close_pairs(z, radius)
         yield GateInput(t=0.01 * k, z=z, theta=rng.uniform(-np.pi, np.pi, n), v=rng.normal(scale=0.3, size=n),
                         w=rng.normal(size=n), fresh=~bad | (rng.random(n) < 0.5),
                         statuses=[_status(rng, not b) for b in bad], send_failed=bad & (rng.random(n) < 0.2),
-                        lateness_s=float(rng.choice([0.0, 0.1], p=[0.9, 0.1])), apart=0.0 if len(r) else radius)
+                        lateness_s=float(rng.choice([0.0, 0.1], p=[0.9, 0.1])), apart=0.0 if len(r) else radius,
+                        pairs=ClosePairs(r, s, pair_distances(z, r, s), radius))
 
 
 def _decision(d):

@@ -1,5 +1,7 @@
 """The safety gate's rules, tick by tick: who is stopped, why, and what the others do."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import yaml
@@ -7,6 +9,7 @@ import yaml
 from fleetctl import RobotStatus
 from fleetctl.config import parse_fleet
 from fleetctl.control.geometry import inside_fence
+from fleetctl.control.law import repulsion_pairs
 from fleetctl.reasons import End, Hold
 from fleetctl.session.gate import GateInput, SafetyGate
 
@@ -246,6 +249,10 @@ def test_the_distance_rule_e_stops_the_robots_the_all_pairs_rule_stops(n):
         expected = _all_pairs_estops(z, v, w, theta, l, gate.hard, gate.d, gate.cfg.distance_lookahead_s)
         assert gate.check(inp).estop == expected
         assert trial or expected  # the first configuration has close pairs: the test bites
+        # given the pairs of the law's search (a larger radius), the rule searches no more
+        _, pairs = repulsion_pairs(z, fleet.avoidance.field(), ~np.isnan(z[:, 0]))
+        assert pairs.within(max(gate.hard, gate.d)) is not None
+        assert SafetyGate(fleet, ids, l).check(replace(inp, pairs=pairs)).estop == expected
 
 
 def test_close_pairs_are_a_kd_trees_pairs_in_its_order():

@@ -6,6 +6,7 @@ Points are rows of (n×2) arrays in metres, control frame.
 from __future__ import annotations
 
 import functools
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -97,6 +98,26 @@ def pair_distances(z: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:
     """‖z_r − z_s‖ for the given pairs, m."""
     d = z[r] - z[s]
     return np.hypot(d[:, 0], d[:, 1])
+
+
+@dataclass(frozen=True, slots=True)
+class ClosePairs:
+    """What one neighbour search found: (r, s), r < s, every pair of known points at most
+    ``radius`` apart (m), with their distances as :func:`pair_distances` computes them."""
+
+    r: np.ndarray
+    s: np.ndarray
+    distance: np.ndarray
+    radius: float
+
+    def within(self, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(r, s, distance) of the pairs closer than ``radius``, or None when this search
+        does not surely hold them all (its radius not larger, by more than the rounding of
+        a distance, whatever the search's own arithmetic)."""
+        if not radius * (1 + 1e-9) < self.radius:
+            return None
+        keep = (self.distance < radius).nonzero()[0]
+        return self.r[keep], self.s[keep], self.distance[keep]
 
 
 #: Up to this many points, close pairs are looked for among all k²/2 pairs: cheaper than a

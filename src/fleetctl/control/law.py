@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from fleetctl.control.geometry import close_pairs
+from fleetctl.control.geometry import ClosePairs, close_pairs
 from fleetctl.control.graph import Graph
 from fleetctl.control.laws.base import Law
 from fleetctl.control.reference import (
@@ -105,6 +105,8 @@ class LawOutput:
     nominal: ν (attractive plus feed-forward); repulsive: ψ; u = ν + ψ.
     apart: every two sensed robots are farther apart than this, m, by the field's search
     (``geometry.close_pairs``), which found no pair within it; 0: not known.
+    pairs: the pairs that search found among the sensed positions (None: no search), so
+    that the gate's distance rule, of a smaller radius, need not search again.
     """
 
     reference: TrajectoryPoint
@@ -113,6 +115,7 @@ class LawOutput:
     repulsive: np.ndarray
     u: np.ndarray
     apart: float = 0.0
+    pairs: ClosePairs | None = None
 
 
 def rho(beta: np.ndarray, d: float, width: float, rho_max: float) -> np.ndarray:
@@ -136,12 +139,25 @@ def repulsion(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None)
 def repulsion_apart(z: np.ndarray, field: Repulsion, active: np.ndarray | None = None) -> tuple[np.ndarray, float]:
     """:func:`repulsion`, and ``LawOutput.apart``: the field's radius if its search found
     no pair (then no rule needs to search a smaller radius again), else 0."""
+    psi, pairs = repulsion_pairs(z, field, active)
+    return psi, _apart(pairs)
+
+
+def _apart(pairs: ClosePairs | None) -> float:
+    """``LawOutput.apart`` of a search's pairs."""
+    return pairs.radius if pairs is not None and len(pairs.r) == 0 else 0.0
+
+
+def repulsion_pairs(z: np.ndarray, field: Repulsion,
+                    active: np.ndarray | None = None) -> tuple[np.ndarray, ClosePairs | None]:
+    """:func:`repulsion`, and the pairs its search found (``LawOutput.pairs``; None: the
+    field is off, or there is no pair to search)."""
     psi = np.zeros(z.shape)
     if not field.enabled or len(z) < 2:
-        return psi, 0.0
+        return psi, None
     r, s = close_pairs(z, field.radius, active)
     if len(r) == 0:
-        return psi, field.radius
+        return psi, ClosePairs(r, s, np.zeros(0), field.radius)
     diff = z[r] - z[s]
     beta = np.hypot(diff[:, 0], diff[:, 1])
     gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)
@@ -150,7 +166,7 @@ def repulsion_apart(z: np.ndarray, field: Repulsion, active: np.ndarray | None =
     push = (gain[:, None] * unit) @ P_FOCUS.T  # field on r from s; on s from r it is −push
     np.add.at(psi, r, push)
     np.add.at(psi, s, -push)
-    return psi, 0.0
+    return psi, ClosePairs(r, s, beta, field.radius)
 
 
 class _Sums:
@@ -247,7 +263,7 @@ class ContainmentLaw(Law):
         z = heard.z
         ref = trajectory_point(spec.trajectory, t)
         sensed = z if sensed is None else sensed
-        psi, apart = repulsion_apart(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
+        psi, pairs = repulsion_pairs(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
         nu, target = np.zeros(z.shape), np.zeros(z.shape)
         sent = heard.nu.copy()
         mine = None if rows is None else _mask(g.n, rows)
@@ -268,7 +284,8 @@ class ContainmentLaw(Law):
             target[g.followers] = self.W @ z[g.leaders]
             self._publish(sent, nu, psi, g.followers, mine)
 
-        return LawOutput(ref, target, nu, psi, nu + psi, apart), Broadcast(z, sent, heard.theta, heard.w)
+        return (LawOutput(ref, target, nu, psi, nu + psi, _apart(pairs), pairs),
+                Broadcast(z, sent, heard.theta, heard.w))
 
     def _publish(self, sent: np.ndarray, nu: np.ndarray, psi: np.ndarray, k: np.ndarray,
                  mine: np.ndarray | None) -> None:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetctl.config import Fleet
-from fleetctl.control.geometry import close_pairs, inside_fence, pair_distances
+from fleetctl.control.geometry import ClosePairs, close_pairs, inside_fence, pair_distances
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.records import NO_HOLDS, Event, HoldState
@@ -56,8 +56,9 @@ class GateInput:
     """One tick's facts: t (s), front points z (n×2, m; NaN for a robot never seen), headings
     θ (rad), the commanded (v, w), which poses are fresh, link statuses, links whose send
     failed, the tick's lateness (s), for an agent whether its neighbours' broadcasts
-    are fresh, and a distance every two robots of z are known to be apart by (m; 0: none
-    known): the law's search of a radius at least the distance rule's spares it its own."""
+    are fresh, and what the law's search of z found: a distance every two robots are
+    apart by (m; 0: none known) and its pairs (None: none), which spare the distance rule
+    its own search when that radius is at least, or more than, the rule's."""
 
     t: float
     z: np.ndarray
@@ -70,6 +71,7 @@ class GateInput:
     lateness_s: float
     heard_fresh: np.ndarray | None = None
     apart: float = 0.0
+    pairs: ClosePairs | None = None
 
 
 @dataclass
@@ -316,10 +318,14 @@ class SafetyGate:
         radius = max(self.hard, self.d)
         if radius <= inp.apart:
             return []
-        r, s = close_pairs(inp.z, radius, ~np.isnan(inp.z[:, 0]))
+        found = None if inp.pairs is None else inp.pairs.within(radius)
+        if found is None:
+            r, s = close_pairs(inp.z, radius, ~np.isnan(inp.z[:, 0]))
+            now = pair_distances(inp.z, r, s)
+        else:  # a pair at least ``radius`` apart now is held by neither rule
+            r, s, now = found
         if len(r) == 0:
             return []
-        now = pair_distances(inp.z, r, s)
         later = pair_distances(self._ahead(inp, self.cfg.distance_lookahead_s), r, s)
         close = np.flatnonzero((now < self.hard) | ((now < self.d) & (later < self.hard)))
         if len(close) == 0:
@@ -384,14 +390,9 @@ class SafetyGate:
         return out
 
 
-def _row_words(a: np.ndarray) -> np.ndarray | None:
-    """A C-contiguous boolean matrix of 8 columns viewed as one 64-bit word per row (None
-    for another shape): numpy's boolean reduction over short rows costs more than the rest
-    of a rule."""
-    return a.view(np.uint64)[:, 0] if a.shape[1] == 8 and a.flags.c_contiguous else None
-
-
 def _any_row(a: np.ndarray) -> np.ndarray:
-    """``a.any(axis=1)`` of a boolean matrix."""
-    words = _row_words(a)
-    return a.any(axis=1) if words is None else words != 0
+    """``a.any(axis=1)`` of a boolean matrix: one 64-bit word per row for a C-contiguous
+    one of 8 columns (numpy's boolean reduction over short rows costs more than a rule)."""
+    if a.shape[1] == 8 and a.flags.c_contiguous:
+        return a.view(np.uint64)[:, 0] != 0
+    return a.any(axis=1)

@@ -115,7 +115,7 @@ def run_tick(law: ContainmentLaw, gate: SafetyGate, limits: LimitArrays, inp: Ti
     else:
         theta, u, lim = inp.heard.theta[rows], _finite(out.u[rows]), limits.rows(rows)
     v, w, u, saturated = unicycle_command(u, theta, lim.l, lim.v_max, lim.w_max)
-    decision = gate.check(_gate_input(inp, rows, theta, v, w, out.apart))
+    decision = gate.check(_gate_input(inp, rows, theta, v, w, out))
     stopped = decision.stopped if rows is None else decision.stopped[rows]
     if np.count_nonzero(stopped):
         v, w, saturated = np.where(stopped, 0.0, v), np.where(stopped, 0.0, w), saturated & ~stopped
@@ -134,13 +134,14 @@ def _broadcast(sent: Broadcast, stopped: np.ndarray, w: np.ndarray, rows: Sequen
 
 
 def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v: np.ndarray,
-                w: np.ndarray, apart: float) -> GateInput:
+                w: np.ndarray, out: LawOutput) -> GateInput:
     """The gate's input; with only ``rows`` computed, the other robots stand in as healthy
-    and still (fresh, linked, heading 0, commanded zero). ``apart``: the law's, found among
-    the same sensed positions."""
+    and still (fresh, linked, heading 0, commanded zero). The law's ``apart`` and ``pairs``
+    were found among the same sensed positions."""
+    apart, pairs = out.apart, getattr(out, "pairs", None)
     if rows is None:
         return GateInput(inp.t, inp.sensed, theta, v, w, inp.fresh, inp.statuses, inp.send_failed, inp.lateness_s,
-                         inp.heard_fresh, apart)
+                         inp.heard_fresh, apart, pairs)
     n = len(inp.sensed)
     v_all, w_all, theta_all = np.zeros(n), np.zeros(n), np.zeros(n)
     v_all[rows], w_all[rows], theta_all[rows] = v, w, theta
@@ -151,7 +152,7 @@ def _gate_input(inp: TickInput, rows: Sequence[int] | None, theta: np.ndarray, v
         heard_fresh = np.ones(n, dtype=bool)
         heard_fresh[rows] = inp.heard_fresh
     return GateInput(inp.t, inp.sensed, theta_all, v_all, w_all, fresh, _stand_in_statuses(n, rows, inp.statuses),
-                     failed, inp.lateness_s, heard_fresh, apart)
+                     failed, inp.lateness_s, heard_fresh, apart, pairs)
 
 
 def _stand_in_statuses(n: int, rows: Sequence[int], statuses: LinkStatuses | Sequence[RobotStatus]) -> LinkStatuses:
