@@ -7,8 +7,10 @@
   and p99, against the same tick with an all-pairs (O(N²)) repulsion and distance rule,
   whose commands are checked equal to ours (to 1e-9 relative: sums in another order);
   its CPU time (the thread's, so that other jobs on the machine count less); and the
-  law's step alone (``ContainmentLaw.step`` on the very inputs the tick gave it, replayed),
-  with the tick ÷ step ratio of CPU medians.
+  law's step alone (``ContainmentLaw.step``, without the runtime's check of its outputs,
+  on the very inputs the tick gave it, replayed right after each tick, so that the tick
+  and the step alternate and a drift of the machine's speed hits both alike), with the
+  tick ÷ step ratio of CPU medians.
 - pacing: the loop on the wall clock, 100, 500 and 1000 Hz at N = 8 and 100 Hz at
   N = 1000: achieved rate and lateness p50/p99/max, against a loop that sleeps one
   period after each tick's work.
@@ -137,63 +139,51 @@ def all_pairs():
         _Timing.needs_distances = False
 
 
-def _cpu_timed(loop, timing) -> None:
+def _cpu_timed(loop, timing, steps: list | None = None) -> None:
     """Stamp the thread's CPU clock as each tick starts (``_Timing.on_tick`` reads it as the
-    tick ends, before the sinks)."""
-    tick = loop._tick
+    tick ends, before the sinks). With ``steps``, right after each tick the law's step alone
+    (the unguarded law's ``step``) is replayed on the very inputs that tick gave it, and its
+    CPU and wall ns appended: the tick and the step alternate, so a drift of the machine's
+    speed hits both alike. The inputs are kept by reference (the loop changes none of them
+    before its next tick), so the tick pays only the keeping: one call and an assignment."""
+    tick, law = loop._tick, loop.law
+    inner, guarded, given = getattr(law, "law", law), law.step, []
+
+    def keep(*args):
+        given[:] = args
+        return guarded(*args)
 
     def timed(deadline_ns):
         timing.cpu_start = time.thread_time_ns()
         tick(deadline_ns)
+        if steps is not None and given:
+            c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
+            inner.step(*given)
+            w1, c1 = time.perf_counter_ns(), time.thread_time_ns()
+            steps.append((c1 - c0, w1 - w0))
 
     loop._tick = timed
+    if steps is not None:
+        law.step = keep
 
 
-def tick_cost(n: int, seconds: float) -> tuple[np.ndarray, np.ndarray, list, list]:
-    """Per tick after the first (which builds caches): wall µs, CPU µs, and the commands."""
+def tick_cost(n: int, seconds: float, steps: list | None = None) -> tuple[np.ndarray, np.ndarray, list, list]:
+    """Per tick after the first (which builds caches): wall µs, CPU µs, and the commands;
+    with ``steps``, the law's step alone after each tick (``_cpu_timed``)."""
     loop, timing, source = _loop(_fleet(n), SimClock())
-    _cpu_timed(loop, timing)
+    _cpu_timed(loop, timing, steps)
     loop.run(seconds)
     source.close()
     return np.array(timing.compute[1:]) * 1e6, np.array(timing.cpu[1:]) * 1e-3, timing.v, timing.w
-
-
-def law_inputs(n: int, seconds: float) -> tuple:
-    """The law and the inputs the tick fed its step, tick by tick (copied: the loop reuses
-    its pose arrays), from a run like ``tick_cost``'s."""
-    loop, _, source = _loop(_fleet(n), SimClock(), keep_commands=False)
-    law, step, inputs = loop.law, loop.law.step, []
-
-    def capture(t, heard, sensed=None, rows=None):
-        inputs.append((t, type(heard)(*(a.copy() for a in (heard.z, heard.nu, heard.theta, heard.w))),
-                       None if sensed is None else sensed.copy(), rows))
-        return step(t, heard, sensed, rows)
-
-    law.step = capture
-    loop.run(seconds)
-    source.close()
-    del law.step
-    return law, inputs[1:]
-
-
-def step_cost(law, inputs) -> tuple[np.ndarray, np.ndarray]:
-    """The law's step alone on each input: wall µs and CPU µs."""
-    wall, cpu = [], []
-    for args in inputs:
-        c0, w0 = time.thread_time_ns(), time.perf_counter_ns()
-        law.step(*args)
-        w1, c1 = time.perf_counter_ns(), time.thread_time_ns()
-        wall.append(w1 - w0)
-        cpu.append(c1 - c0)
-    return np.array(wall) * 1e-3, np.array(cpu) * 1e-3
 
 
 def bench_tick(quick: bool) -> None:
     targets = {8: 100.0, 1000: 2000.0}
     for n in (8, 100, 1000):
         seconds = (1.0 if n == 1000 else 3.0) if quick else (5.0 if n == 1000 else 20.0)
-        ours, cpu, v, w = tick_cost(n, seconds)
-        law_wall, law_cpu = step_cost(*law_inputs(n, seconds))
+        steps: list = []
+        ours, cpu, v, w = tick_cost(n, seconds, steps)
+        law_cpu, law_wall = (np.array(steps[1:]) * 1e-3).T
         with all_pairs():
             base, base_cpu, vb, wb = tick_cost(n, seconds if n < 1000 else seconds / 2)
         k = min(len(v), len(vb))
