@@ -91,7 +91,9 @@ class SimWorld:
         self.t_ns = self.clock.now_ns()
         self.timeout_ns = round(SimLinkSettings().timeout_s(fleet.rate_hz) * 1e9)
         self.cmd_until_ns = np.full(len(self.ids), self.t_ns)  # each command holds until then
+        self._until_min = self.t_ns  # the soonest of them: none runs out before it
         self.timeouts = np.zeros(len(self.ids), dtype=np.int64)  # commands that ran out
+        self.expirations = 0  # advances in which some ran out
         keep = int(fleet.sim.latency_s * fleet.rate_hz) + 4
         self.history: deque[_Snapshot] = deque([_Snapshot(self.t_ns, self.pose.copy())], maxlen=max(keep, 4))
 
@@ -129,14 +131,15 @@ class SimWorld:
         if expired is not None:
             self.cmd[expired] = 0.0
             self.timeouts += expired
+            self.expirations += 1
         self.t_ns = now
         self.history.append(_Snapshot(now, pose))
 
     def _expiring(self, now: int) -> np.ndarray | None:
         """Which moving robots' commands run out before ``now`` (None: none, the usual case)."""
-        late = self.cmd_until_ns < now
-        if not np.count_nonzero(late):
+        if self._until_min >= now:
             return None
+        late = self.cmd_until_ns < now
         late &= self.cmd.any(axis=1)
         return late if np.count_nonzero(late) else None
 
@@ -145,13 +148,15 @@ class SimWorld:
         k = self.index[robot_id]
         self.cmd[k] = (v, w)
         self.cmd_until_ns[k] = self.t_ns + self.timeout_ns
+        self._until_min = int(self.cmd_until_ns.min())
 
     def command_many(self, rows: np.ndarray, v: np.ndarray, w: np.ndarray) -> None:
-        """Commands for the robots ``rows`` (world order), all at one instant."""
+        """Commands for the robots ``rows`` (indices in world order, or a slice), all at one instant."""
         self.advance()
         self.cmd[rows, 0] = v
         self.cmd[rows, 1] = w
         self.cmd_until_ns[rows] = self.t_ns + self.timeout_ns
+        self._until_min = int(self.cmd_until_ns.min())
 
     def snapshot_at(self, t_ns: int) -> _Snapshot:
         """The newest snapshot taken at or before t_ns (the oldest kept, if none)."""
@@ -176,6 +181,9 @@ class SimPoseSource(PoseSourceBase):
         self._context = context
         self._sim = context.fleet.sim
         self._rng = np.random.default_rng(self._sim.seed)
+        # without loss or noise no draw is ever used: skip the loss draw (with noise, the
+        # draws keep the noise's stream as it is)
+        self._draws = bool(self._sim.loss or self._sim.noise_m or self._sim.noise_rad)
         self._names = tuple(r.body_key for r in context.fleet.robots)  # world order
         self._name_index = {name: k for k, name in enumerate(self._names)}
         self._valid = np.ones(len(self._names), dtype=bool)
@@ -199,7 +207,7 @@ class SimPoseSource(PoseSourceBase):
         world = self._world
         world.advance()
         now = world.clock.now_ns()
-        if self._last is not None and self._rng.random() < self._sim.loss:
+        if self._last is not None and self._draws and self._rng.random() < self._sim.loss:
             self._lost += 1
             return self._last
         return self._sample(now, self._frames + 1)
@@ -233,7 +241,7 @@ class SimPoseSource(PoseSourceBase):
             clock.sleep_until(due)
             self._next_k = k + 1
             self._world.advance(due)  # a coalesced frame's time may be past: the world as it was then
-            if self._last is not None and self._rng.random() < self._sim.loss:
+            if self._last is not None and self._draws and self._rng.random() < self._sim.loss:
                 self._lost += 1
                 continue
             self._sample(due, k + 1)
@@ -270,6 +278,9 @@ class SimFleetLinks:
         self._never = _read_only(np.zeros(n, dtype=bool))
         self._no_battery = _read_only(np.full(n, np.nan))
         self._link_age = np.full(n, np.inf)  # 0 once opened (the loopback answers at once)
+        self._rows = np.arange(n)
+        self._every_rows: tuple = (None, False)  # the last read-only rows sent, and whether it is every robot
+        self._snapshots: dict | None = None  # statuses()'s read-only arrays, until a link or count changes
 
     def member(self, robot_id: str) -> SimRobotLink | None:
         return self._members.get(robot_id)
@@ -282,21 +293,41 @@ class SimFleetLinks:
         return links
 
     def send(self, rows: np.ndarray, v: np.ndarray, w: np.ndarray) -> np.ndarray:
-        failed = self.closed[rows]
+        every = self._every(rows)
+        failed = self.closed.copy() if every else self.closed[rows]
         if np.count_nonzero(failed):
             ok = ~failed
-            rows, v, w = rows[ok], v[ok], w[ok]
-        self.world.command_many(rows, v, w)
+            rows, v, w, every = rows[ok], v[ok], w[ok], False
+        self.world.command_many(slice(None) if every else rows, v, w)  # a slice: no gather or scatter
         return failed
 
+    def _every(self, rows: np.ndarray) -> bool:
+        """Whether ``rows`` is every robot in order; a read-only ``rows`` (the loop's, the same
+        each tick) is compared once."""
+        if rows is self._every_rows[0]:
+            return self._every_rows[1]
+        every = len(rows) == len(self.ids) and np.array_equal(rows, self._rows)
+        if not rows.flags.writeable:
+            self._every_rows = (rows, every)
+        return every
+
+    def linked(self) -> None:
+        """A link connected or closed: the statuses' snapshots are rebuilt at the next read."""
+        self._snapshots = None
+
     def statuses(self) -> dict[str, np.ndarray]:
-        up = self.opened & ~self.closed
-        return {
-            "connected": up, "lost": self._never, "link_age_s": self._link_age.copy(),
-            "battery_v": self._no_battery, "stalled": self._never, "motors_enabled": up,
-            "odometry": self.world.pose, "known": self.opened.copy(),
-            "command_timeouts": self.world.timeouts.copy(),
-        }
+        """Read-only arrays, shared by the reads between two changes (a link connects or
+        closes, a command runs out), so that a tick that changes nothing copies nothing."""
+        snap, world = self._snapshots, self.world
+        if snap is None or snap["expirations"] != world.expirations:
+            up = self.opened & ~self.closed
+            snap = self._snapshots = {name: _read_only(a) for name, a in (
+                ("connected", up), ("link_age_s", self._link_age.copy()), ("known", self.opened.copy()),
+                ("command_timeouts", world.timeouts.copy()))}
+            snap["expirations"] = world.expirations
+        return {"connected": snap["connected"], "lost": self._never, "link_age_s": snap["link_age_s"],
+                "battery_v": self._no_battery, "stalled": self._never, "motors_enabled": snap["connected"],
+                "odometry": self.world.pose, "known": snap["known"], "command_timeouts": snap["command_timeouts"]}
 
     @staticmethod
     def status(arrays: Mapping[str, np.ndarray], k: int) -> RobotStatus:
@@ -341,6 +372,7 @@ class SimRobotLink(RobotLinkBase):
         self._fleet.opened[k] = True
         self._fleet._link_age[k] = 0.0
         self._fleet._members[self.robot_id] = self
+        self._fleet.linked()
 
     def describe(self) -> LinkDescription:
         """Every command carried at once, exactly; the robot stops after the command timeout."""
@@ -360,6 +392,7 @@ class SimRobotLink(RobotLinkBase):
     def _close(self) -> None:
         if self._fleet is not None:
             self._fleet.closed[self._world.index[self.robot_id]] = True
+            self._fleet.linked()
 
     def _status(self) -> RobotStatus:
         if self._world is None:

@@ -146,6 +146,7 @@ class GuardedLaw:
     def __init__(self, law: Law):
         self.law = law
         self._n = len(law.ids)
+        self._shapes = [(self._n, 2)] * 3
         self._needs = [np.array([i, *law.listens_to(i)], dtype=np.intp) for i in range(self._n)]
 
     def __getattr__(self, name: str) -> Any:
@@ -163,11 +164,12 @@ class GuardedLaw:
         return out, sent
 
     def _check(self, t: float, heard: Any, out: Any, sent: Any, rows: Sequence[int] | None) -> None:
-        for what, value in (("u", getattr(out, "u", None)), ("nominal", getattr(out, "nominal", None)),
-                            ("broadcast nu", getattr(sent, "nu", None))):
-            shape = getattr(value, "shape", None)
-            if shape != (self._n, 2):
-                raise LawError(self.law.name, f"step returned {what} of shape {shape}, expected ({self._n}, 2)")
+        shapes = [getattr(getattr(out, "u", None), "shape", None), getattr(getattr(out, "nominal", None), "shape", None),
+                  getattr(getattr(sent, "nu", None), "shape", None)]
+        if shapes != self._shapes:
+            for what, shape in zip(("u", "nominal", "broadcast nu"), shapes):
+                if shape != (self._n, 2):
+                    raise LawError(self.law.name, f"step returned {what} of shape {shape}, expected ({self._n}, 2)")
         u = out.u if rows is None else out.u[list(rows)]
         if np.isfinite(u).all():
             return

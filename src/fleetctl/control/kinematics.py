@@ -68,7 +68,8 @@ def integrate_arc(
 
 
 def _arc(theta: np.ndarray, th1: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return v / w * (np.sin(th1) - np.sin(theta)), -v / w * (np.cos(th1) - np.cos(theta))
+    radius = v / w  # and −v / w = −(v / w), bit for bit: negation is exact
+    return radius * (np.sin(th1) - np.sin(theta)), -radius * (np.cos(th1) - np.cos(theta))
 
 
 def _segment(theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

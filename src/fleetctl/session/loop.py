@@ -68,6 +68,7 @@ class _LinkGroup:
         self.links = fleet_links
         self.rows = np.array(rows, dtype=np.intp)
         self.local = np.array(local, dtype=np.intp)
+        self.local.flags.writeable = False  # the same each tick: the links may check it once
         self.whole = rows == local == list(range(n))  # every robot, in the loop's order
 
 
@@ -228,8 +229,9 @@ class ControlLoop:
         if frame is None:
             frame = self.source.latest()
         fresh, age = self.poses.update(frame, start_ns)
-        x, y, th = self.poses.pose.T
-        z = front_point(x, y, th, self.limits.l)
+        pose = self.poses.pose
+        th = pose[:, 2]
+        z = front_point(pose[:, 0], pose[:, 1], th, self.limits.l)
         statuses, link_status = links_read or self._read_links()
         seen = self.poses.seen
         sensed = z if np.count_nonzero(seen) == len(seen) else np.where(seen[:, None], z, np.nan)
@@ -252,7 +254,7 @@ class ControlLoop:
                 lateness_s: float, frame: PoseFrame, fresh: np.ndarray, age: np.ndarray, statuses: LinkStatuses,
                 link_status: Mapping[str, RobotStatus]) -> TickRecord:
         """The tick's record; the all-pairs distances (n²/2) only if a sink wants them."""
-        out, z = done.law, self.broadcast.z
+        out, z, failed = done.law, self.broadcast.z, self._send_failed
         wanted = any(sink.needs_distances for sink in self.sinks)
         return TickRecord(
             tick=self.ticks, t=t, t_ns=deadline_ns, ref_p=out.reference.p, ref_v=out.reference.v,
@@ -261,7 +263,7 @@ class ControlLoop:
             repulsive=out.repulsive, u=done.u, v=done.v, w=done.w, saturated=done.saturated, stopped=done.stopped,
             lateness_s=lateness_s, compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns,
             frame=frame, link_status=link_status, link_arrays=statuses,
-            send_failed=tuple(self.ids[k] for k in self._send_failed.nonzero()[0]),
+            send_failed=tuple(self.ids[k] for k in failed.nonzero()[0]) if np.count_nonzero(failed) else (),
             source_status=dict(self.source.status()), holds=done.decision.holds,
         )
 
@@ -342,7 +344,7 @@ class ControlLoop:
             except FleetError as exc:
                 log.warning("send failed", robots=[self.ids[k] for k in g.rows], error=str(exc))
                 failed = np.ones(len(g.rows), dtype=bool)
-            if np.count_nonzero(failed) or np.count_nonzero(self._send_failed[g.rows]):
+            if np.count_nonzero(failed) or np.count_nonzero(self._send_failed if g.whole else self._send_failed[g.rows]):
                 for k in g.rows[failed & ~self._send_failed[g.rows]]:
                     log.warning("send failed", robot=self.ids[k], error="link closed")
                 self._send_failed[g.rows] = failed
