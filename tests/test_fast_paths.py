@@ -17,6 +17,7 @@ from fleetctl.control.kinematics import integrate_arc, unicycle_command
 from fleetctl.control.law import _Sums
 from fleetctl.session.gate import GateInput, SafetyGate
 from fleetctl.session.poses import FleetPoses
+from fleetctl.session.statuses import LinkStatuses
 from fleetctl.types import BodyArrays, BodyPose, PoseFrame
 
 seeds = st.integers(0, 2**32 - 1)
@@ -78,6 +79,7 @@ class _Unsettled(SafetyGate):
 
     def check(self, inp):
         self._poses_settled = self._motors_settled = False
+        self._settled_status = None
         return super().check(replace(inp, apart=0.0, pairs=None))
 
 
@@ -89,10 +91,17 @@ def _status(rng, healthy: bool) -> RobotStatus:
                        motors_enabled=bool(rng.random() < 0.6))
 
 
+def _read_only_statuses(statuses) -> LinkStatuses:
+    out = LinkStatuses.of(statuses)
+    for name in LinkStatuses.ARRAYS:
+        getattr(out, name).flags.writeable = False
+    return out
+
+
 def _gate_inputs(rng, n: int, ticks: int, radius: float):
     """Runs of healthy ticks broken by troubles (stale poses, links, batteries, motors,
     close pairs), with the law's search known: its pairs, and its distance when it found none."""
-    trouble = 0.0
+    trouble, healthy = 0.0, None
     for k in range(ticks):
         if rng.random() < 0.15:
             trouble = rng.choice([0.0, 0.3])
@@ -101,9 +110,13 @@ def _gate_inputs(rng, n: int, ticks: int, radius: float):
         if rng.random() < 0.2:
             z[1] = z[0] + rng.uniform(-0.2, 0.2, 2)
         r, s = close_pairs(z, radius)
+        statuses = [_status(rng, not b) for b in bad]
+        if not bad.any():  # healthy links: the same read-only arrays tick after tick, as the sim's
+            healthy = healthy or _read_only_statuses(statuses)
+            statuses = healthy
         yield GateInput(t=0.01 * k, z=z, theta=rng.uniform(-np.pi, np.pi, n), v=rng.normal(scale=0.3, size=n),
                         w=rng.normal(size=n), fresh=~bad | (rng.random(n) < 0.5),
-                        statuses=[_status(rng, not b) for b in bad], send_failed=bad & (rng.random(n) < 0.2),
+                        statuses=statuses, send_failed=bad & (rng.random(n) < 0.2),
                         lateness_s=float(rng.choice([0.0, 0.1], p=[0.9, 0.1])), apart=0.0 if len(r) else radius,
                         pairs=ClosePairs(r, s, pair_distances(z, r, s), radius))
 

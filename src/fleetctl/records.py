@@ -103,7 +103,7 @@ class TickRecord:
     link_status: dict = field(default_factory=dict)  # robot id -> RobotStatus
     send_failed: tuple[str, ...] = ()  # robots whose send raised this tick
     source_status: dict = field(default_factory=dict)  # the pose source's counters
-    link_arrays: Any = None  # the statuses the gate read, as arrays over the fleet (session.gate.LinkStatuses)
+    link_arrays: Any = None  # the statuses the gate read, as arrays over the fleet (session.statuses.LinkStatuses)
     holds: HoldState = NO_HOLDS  # who the gate holds after this tick, and why
 
 

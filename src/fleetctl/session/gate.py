@@ -36,6 +36,7 @@ from fleetctl.control.geometry import ClosePairs, close_pairs, inside_fence, pai
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.records import NO_HOLDS, Event, HoldState
+from fleetctl.session.statuses import LinkStatuses, read_only
 from fleetctl.types import RobotStatus
 
 #: The reasons that stop one robot, in the order events are listed.
@@ -83,40 +84,6 @@ class Decision:
     holds: HoldState = NO_HOLDS  # who is held after this tick, and why
 
 
-@dataclass(frozen=True)
-class LinkStatuses:
-    """The links' statuses as arrays over the fleet (what the gate reads of RobotStatus).
-
-    counters: per robot its ``RobotStatus.counters`` (None where it keeps none), or None
-    when no robot's link keeps any.
-    """
-
-    lost: np.ndarray  # as the link reports it
-    connected: np.ndarray
-    battery_v: np.ndarray  # NaN: not reported
-    stalled: np.ndarray
-    motors: np.ndarray
-    counters: Sequence[Mapping[str, int] | None] | None = None
-
-    @classmethod
-    def of(cls, statuses: Sequence[RobotStatus]) -> LinkStatuses:
-        n = len(statuses)
-        lost = np.fromiter((s.lost for s in statuses), bool, n)
-        connected = np.fromiter((s.connected for s in statuses), bool, n)
-        battery = np.fromiter((math.nan if s.battery_v is None else s.battery_v for s in statuses), float, n)
-        stalled = np.fromiter((s.stalled for s in statuses), bool, n)
-        motors = np.fromiter((s.motors_enabled for s in statuses), bool, n)
-        counters = [s.counters for s in statuses]
-        return cls(lost, connected, battery, stalled, motors,
-                   counters if any(c is not None for c in counters) else None)
-
-    @classmethod
-    def empty(cls, n: int) -> LinkStatuses:
-        """n robots whose links have not reported: not connected (filled in by the caller)."""
-        return cls(np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.full(n, math.nan),
-                   np.zeros(n, dtype=bool), np.zeros(n, dtype=bool))
-
-
 class SafetyGate:
     """Decides each tick which robots move. Robot order is the fleet's; l: front-point
     distances (m), for predicting where the commands take the front points."""
@@ -145,7 +112,10 @@ class SafetyGate:
         self._holds = NO_HOLDS
         # rules whose last tick saw every input healthy and left no robot held: while their
         # inputs stay healthy, they would change nothing
-        self._poses_settled = self._motors_settled = False
+        self._poses_settled = self._motors_settled = self._health_quiet = False
+        self._settled_status: LinkStatuses | None = None  # statuses that left the link rules settled
+        self._none_stopped = np.zeros(n, dtype=bool)  # the decision of a tick that holds no robot
+        self._none_stopped.flags.writeable = False
         self._battery_alarm_v = max((v for v in (self.cfg.battery_warn_v, self.cfg.battery_stop_v) if v is not None),
                                     default=-math.inf)  # below this, a battery rule may fire
 
@@ -189,15 +159,18 @@ class SafetyGate:
         status = inp.statuses if isinstance(inp.statuses, LinkStatuses) else LinkStatuses.of(inp.statuses)
         self._poses(inp)
         self._neighbours(inp)
-        self._links(inp, status)
-        events += self._health(inp, status)
+        if not self._links_unchanged(inp, status):
+            quiet = self._links(inp, status)
+            events += self._health(inp, status)
+            self._settled_status = status if quiet and self._health_quiet and read_only(status) else None
         if status.counters is not None:
             events += self._link_errors(inp.t, status.counters)
         estop = self._distance(inp)
         self._fence(inp)
         self._overrun(inp)
-        ending = self._policies(inp)
-        stopped = _any_row(self.active) | bool(self.holds)
+        held = np.count_nonzero(self.active)
+        ending = self._policies(inp, held)
+        stopped = self._none_stopped if not held and not self.holds else _any_row(self.active) | bool(self.holds)
         if self.active.tobytes() != before or self.holds != holds_before:
             events += self._changes(inp.t, np.frombuffer(before, bool).reshape(self.active.shape), holds_before)
         if events:
@@ -223,13 +196,24 @@ class SafetyGate:
         if inp.heard_fresh is not None:
             self.active[:, _COL[Hold.STALE_NEIGHBOUR]] = ~inp.heard_fresh
 
-    def _links(self, inp: GateInput, status: LinkStatuses) -> None:
-        """Lost links stop their robot; a recovered one resumes by the configured rule."""
+    def _links_unchanged(self, inp: GateInput, status: LinkStatuses) -> bool:
+        """Whether the link rules (links, health, motors) would change nothing: the statuses
+        are the very read-only arrays of a tick that left those rules settled (no link lost
+        or recovering, no battery alarm, no stall, every motor on and none held for it),
+        and no send failed since."""
+        last = self._settled_status
+        if last is None or np.count_nonzero(inp.send_failed):
+            return False
+        return all(getattr(last, name) is getattr(status, name) for name in LinkStatuses.ARRAYS)
+
+    def _links(self, inp: GateInput, status: LinkStatuses) -> bool:
+        """Lost links stop their robot; a recovered one resumes by the configured rule.
+        Whether none is lost or recovering."""
         lost, since = status.lost | inp.send_failed | ~status.connected, self._healthy_since
         col = _COL[Hold.LINK_LOST]
         was = self.active[:, col]
         if not np.count_nonzero(lost) and not np.count_nonzero(was):
-            return  # none lost, none recovering
+            return True  # none lost, none recovering
         since[lost] = math.nan
         self._confirmed[lost] = False
         recovering = ~lost & was
@@ -239,6 +223,7 @@ class SafetyGate:
         else:
             ok = inp.t - since >= self.cfg.link_resume_s
         self.active[:, col] = lost | (was & ~(recovering & ok))
+        return False
 
     def _health(self, inp: GateInput, status: LinkStatuses) -> list[Event]:
         """Battery (warning once, stop latched), stall (latched), motors switched off."""
@@ -254,9 +239,11 @@ class SafetyGate:
                             "warning", cause=Hold.BATTERY) for k in np.flatnonzero(low)]
         if stop is not None and np.count_nonzero(flat := b < stop):
             self.active[:, _COL[Hold.BATTERY]] |= flat  # a flat battery does not recover
-        if self.cfg.stop_on_stall and np.count_nonzero(status.stalled):
+        stall = self.cfg.stop_on_stall and np.count_nonzero(status.stalled)
+        if stall:
             self.active[:, _COL[Hold.STALL]] |= status.stalled  # the flag clears once it stops pushing
         self._motors(inp.t, status)
+        self._health_quiet = warn is None and stop is None and not stall and self._motors_settled
         return events
 
     def _motors(self, t: float, status: LinkStatuses) -> None:
@@ -357,11 +344,12 @@ class SafetyGate:
         elif not math.isnan(self._on_time_since) and inp.t - self._on_time_since >= self.cfg.overrun_release_s:
             self.holds.discard(Hold.OVERRUN)
 
-    def _policies(self, inp: GateInput) -> Ending | None:
+    def _policies(self, inp: GateInput, any_held: int) -> Ending | None:
+        """The configured policies; ``any_held``: how many (robot, reason) holds there are."""
         for hold, policy in ((Hold.STALE_POSE, self.cfg.on_stale_pose), (Hold.LINK_LOST, self.cfg.on_link_lost)):
             if policy == "continue":
                 continue
-            held = np.count_nonzero(self.held(hold))
+            held = any_held and np.count_nonzero(self.held(hold))
             if policy == "hold_all":
                 (self.holds.add if held else self.holds.discard)(hold)
             elif policy == "stop_all" and held:
@@ -369,7 +357,7 @@ class SafetyGate:
                 return Ending(End.SAFETY, f"{hold.value} ({affected}) with policy stop_all")
         # a pose source that delivers nothing has every robot stale: all are stopped already
         (self.holds.discard if np.count_nonzero(inp.fresh) else self.holds.add)(Hold.NO_POSES)
-        if self.cfg.on_hard_distance == "all" and np.count_nonzero(self.held(Hold.ESTOP)):
+        if self.cfg.on_hard_distance == "all" and any_held and np.count_nonzero(self.held(Hold.ESTOP)):
             return Ending(End.SAFETY, "hard distance e-stop with policy all")
         return None
 

@@ -41,9 +41,9 @@ from fleetctl.reasons import End, Ending, EventKind
 from fleetctl.clock import Clock
 from fleetctl.interfaces import ESTOP, FramePaced, PoseSource, RobotLink, frame_paced
 from fleetctl.session.commands import CommandPort
-from fleetctl.session.gate import LinkStatuses, SafetyGate
+from fleetctl.session.gate import SafetyGate
 from fleetctl.session.poses import FleetPoses
-from fleetctl.session.statuses import StatusView
+from fleetctl.session.statuses import LinkStatuses, StatusView
 from fleetctl.session.tick import LimitArrays, TickInput, TickOutput, run_tick
 from fleetctl.records import Event, TickRecord
 from fleetctl.sinks.base import Sink

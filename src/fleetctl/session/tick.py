@@ -32,7 +32,8 @@ import numpy as np
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import unicycle_command
 from fleetctl.control.law import Broadcast, ContainmentLaw, LawOutput
-from fleetctl.session.gate import Decision, GateInput, LinkStatuses, SafetyGate
+from fleetctl.session.gate import Decision, GateInput, SafetyGate
+from fleetctl.session.statuses import LinkStatuses
 from fleetctl.types import RobotStatus
 
 @dataclass(frozen=True, slots=True)
