@@ -155,8 +155,9 @@ class SimWorld:
         self.advance()
         self.cmd[rows, 0] = v
         self.cmd[rows, 1] = w
-        self.cmd_until_ns[rows] = self.t_ns + self.timeout_ns
-        self._until_min = int(self.cmd_until_ns.min())
+        until = self.t_ns + self.timeout_ns
+        self.cmd_until_ns[rows] = until
+        self._until_min = until if isinstance(rows, slice) and rows == slice(None) else int(self.cmd_until_ns.min())
 
     def snapshot_at(self, t_ns: int) -> _Snapshot:
         """The newest snapshot taken at or before t_ns (the oldest kept, if none)."""

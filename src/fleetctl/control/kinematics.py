@@ -36,7 +36,7 @@ def unicycle_command(
     v = c * u[:, 0] + s * u[:, 1]
     w = (c * u[:, 1] - s * u[:, 0]) / l  # = (−s u_x + c u_y) / l, bit for bit: negation is exact
     over = (np.abs(v) > v_max) | (np.abs(w) > w_max)
-    if not over.any():  # the usual tick: the scaling below would be k = 1, exactly
+    if not np.count_nonzero(over):  # the usual tick: the scaling below would be k = 1, exactly
         return v, w, u, over
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.minimum(1.0, np.minimum(v_max / np.abs(v), w_max / np.abs(w)))
@@ -58,12 +58,10 @@ def integrate_arc(
         dx, dy = _arc(theta, th1, v, w)
     elif straight == np.size(small):  # every robot straight, or still
         dx, dy = _segment(theta, v, w, dt)
-    else:  # arcs, then the straight robots' segments in their place (picking them costs less than np.where)
-        k = small.nonzero()[0]
-        w_safe = w.copy()
-        w_safe[k] = 1.0
-        dx, dy = _arc(theta, th1, v, w_safe)
-        dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt[k] if isinstance(dt, np.ndarray) else dt)
+    else:  # arcs and segments, each robot's picked (elementwise: each the bits it has alone)
+        ax, ay = _arc(theta, th1, v, np.where(small, 1.0, w))
+        sx, sy = _segment(theta, v, w, dt)
+        dx, dy = np.where(small, sx, ax), np.where(small, sy, ay)
     return x + dx, y + dy, th1
 
 

@@ -25,6 +25,10 @@ class FleetPoses:
         self._names: tuple | None = None  # the body names of the last array frame, and where they go
         self._rows = self._cols = np.zeros(0, dtype=np.intp)
         self._in_order = False  # the frame's bodies are the fleet's, in fleet order
+        self._every = False  # every robot tracked in the newest frame, and seen
+        self._fresh = np.ones(n, dtype=bool)  # every robot fresh: shared by the ticks, so read-only
+        self._fresh.flags.writeable = False
+        self._ones = np.ones(n)  # 1 × age = age, exactly
 
     def update(self, frame: PoseFrame, now_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(fresh, age s) per robot. Fresh: tracked and younger than the timeout; a body the
@@ -35,9 +39,10 @@ class FleetPoses:
             if arrays is not None:
                 if self._update_arrays(*arrays(), frame.capture_ns):  # every pose from this frame
                     age_s = (now_ns - frame.capture_ns) * 1e-9
-                    return np.full(len(self.bodies), age_s <= self.timeout_s), np.full(len(self.bodies), age_s)
+                    return self._fresh if age_s <= self.timeout_s else ~self._fresh, self._ones * age_s
                 age = (now_ns - self.pose_ns) * 1e-9
                 return self.seen & self.tracked & (age <= self.timeout_s), age
+            self._every = False
             for k, body in enumerate(self.bodies):
                 pose = frame.bodies.get(body)
                 if pose is None:
@@ -60,11 +65,14 @@ class FleetPoses:
             self._names = names
             self._in_order = list(names) == self.bodies
         if self._in_order and np.count_nonzero(valid) == len(valid):  # the usual frame: every body, tracked
-            self.tracked.fill(True)
+            if not self._every:
+                self.tracked.fill(True)
+                self.seen.fill(True)
+                self._every = True
             self.pose[:] = pose
             self.pose_ns.fill(capture_ns)
-            self.seen.fill(True)
             return True
+        self._every = False
         rows, cols = self._rows, self._cols
         ok = valid[cols]
         self.tracked[rows] = ok
