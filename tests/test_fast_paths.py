@@ -29,10 +29,11 @@ def _same(*pairs) -> bool:
 
 
 @settings(max_examples=200, deadline=None)
-@given(seeds, st.integers(2, 12))
+@given(seeds, st.integers(2, 40))
 def test_integrate_arc_of_a_fleet_is_each_robots_alone(seed, n):
     """Some robots straight (w = 0 or nearly), the others turning: the fleet's step is the
-    one each robot gets alone, where one branch serves the whole array."""
+    one each robot gets alone, where one branch serves the whole array (a small fleet's
+    and a large one's mixed steps alike)."""
     rng = np.random.default_rng(seed)
     x, y, theta, v = rng.normal(size=(4, n))
     w = np.where(rng.random(n) < 0.4, rng.choice([0.0, -0.0, 1e-8, -3e-9], n), rng.normal(size=n))

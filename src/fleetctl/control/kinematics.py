@@ -46,6 +46,11 @@ def unicycle_command(
     return np.clip(v * k, -v_max, v_max), np.clip(w * k, -w_max, w_max), u * k[:, None], saturated
 
 
+#: Up to this many robots an array operation costs its call, not its elements: fewer calls
+#: win over less arithmetic.
+FEW_ROBOTS = 16
+
+
 def integrate_arc(
     x: np.ndarray, y: np.ndarray, theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -58,10 +63,14 @@ def integrate_arc(
         dx, dy = _arc(theta, th1, v, w)
     elif straight == np.size(small):  # every robot straight, or still
         dx, dy = _segment(theta, v, w, dt)
-    else:  # arcs and segments, each robot's picked (elementwise: each the bits it has alone)
+    elif np.size(small) <= FEW_ROBOTS:  # arcs and segments for all, each robot's picked: fewest calls
         ax, ay = _arc(theta, th1, v, np.where(small, 1.0, w))
         sx, sy = _segment(theta, v, w, dt)
         dx, dy = np.where(small, sx, ax), np.where(small, sy, ay)
+    else:  # arcs, then the straight robots' segments in their place: fewest sines and cosines
+        k = small.nonzero()[0]
+        dx, dy = _arc(theta, th1, v, np.where(small, 1.0, w))
+        dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt[k] if isinstance(dt, np.ndarray) else dt)
     return x + dx, y + dy, th1
 
 
