@@ -182,9 +182,6 @@ class SimPoseSource(PoseSourceBase):
         self._context = context
         self._sim = context.fleet.sim
         self._rng = np.random.default_rng(self._sim.seed)
-        # without loss or noise no draw is ever used: skip the loss draw (with noise, the
-        # draws keep the noise's stream as it is)
-        self._draws = bool(self._sim.loss or self._sim.noise_m or self._sim.noise_rad)
         self._names = tuple(r.body_key for r in context.fleet.robots)  # world order
         self._name_index = {name: k for k, name in enumerate(self._names)}
         self._valid = np.ones(len(self._names), dtype=bool)
@@ -208,7 +205,7 @@ class SimPoseSource(PoseSourceBase):
         world = self._world
         world.advance()
         now = world.clock.now_ns()
-        if self._last is not None and self._draws and self._rng.random() < self._sim.loss:
+        if self._last is not None and self._rng.random() < self._sim.loss:
             self._lost += 1
             return self._last
         return self._sample(now, self._frames + 1)
@@ -242,7 +239,7 @@ class SimPoseSource(PoseSourceBase):
             clock.sleep_until(due)
             self._next_k = k + 1
             self._world.advance(due)  # a coalesced frame's time may be past: the world as it was then
-            if self._last is not None and self._draws and self._rng.random() < self._sim.loss:
+            if self._last is not None and self._rng.random() < self._sim.loss:
                 self._lost += 1
                 continue
             self._sample(due, k + 1)
@@ -281,7 +278,7 @@ class SimFleetLinks:
         self._link_age = np.full(n, np.inf)  # 0 once opened (the loopback answers at once)
         self._rows = np.arange(n)
         self._every_rows: tuple = (None, False)  # the last read-only rows sent, and whether it is every robot
-        self._snapshots: dict | None = None  # statuses()'s read-only arrays, until a link or count changes
+        self._snapshots: dict | None = None  # statuses()'s read-only arrays until a link or a count changes
 
     def member(self, robot_id: str) -> SimRobotLink | None:
         return self._members.get(robot_id)
@@ -303,8 +300,7 @@ class SimFleetLinks:
         return failed
 
     def _every(self, rows: np.ndarray) -> bool:
-        """Whether ``rows`` is every robot in order; a read-only ``rows`` (the loop's, the same
-        each tick) is compared once."""
+        """Whether ``rows`` is every robot in order (a read-only one, the loop's, compared once)."""
         if rows is self._every_rows[0]:
             return self._every_rows[1]
         every = len(rows) == len(self.ids) and np.array_equal(rows, self._rows)
@@ -312,13 +308,8 @@ class SimFleetLinks:
             self._every_rows = (rows, every)
         return every
 
-    def linked(self) -> None:
-        """A link connected or closed: the statuses' snapshots are rebuilt at the next read."""
-        self._snapshots = None
-
     def statuses(self) -> dict[str, np.ndarray]:
-        """Read-only arrays, shared by the reads between two changes (a link connects or
-        closes, a command runs out), so that a tick that changes nothing copies nothing."""
+        """Read-only arrays, shared by the reads until a link connects or closes or a command runs out."""
         snap, world = self._snapshots, self.world
         if snap is None or snap["expirations"] != world.expirations:
             up = self.opened & ~self.closed
@@ -373,7 +364,7 @@ class SimRobotLink(RobotLinkBase):
         self._fleet.opened[k] = True
         self._fleet._link_age[k] = 0.0
         self._fleet._members[self.robot_id] = self
-        self._fleet.linked()
+        self._fleet._snapshots = None  # the statuses change: rebuilt at the next read
 
     def describe(self) -> LinkDescription:
         """Every command carried at once, exactly; the robot stops after the command timeout."""
@@ -393,7 +384,7 @@ class SimRobotLink(RobotLinkBase):
     def _close(self) -> None:
         if self._fleet is not None:
             self._fleet.closed[self._world.index[self.robot_id]] = True
-            self._fleet.linked()
+            self._fleet._snapshots = None
 
     def _status(self) -> RobotStatus:
         if self._world is None:
