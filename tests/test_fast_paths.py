@@ -12,11 +12,12 @@ from hypothesis import strategies as st
 
 from fleetctl import RobotStatus
 from fleetctl.config import parse_fleet
-from fleetctl.control.geometry import close_pairs
+from fleetctl.control.geometry import ClosePairs, close_pairs, pair_distances
 from fleetctl.control.kinematics import integrate_arc, unicycle_command
 from fleetctl.control.law import _Sums
 from fleetctl.session.gate import GateInput, SafetyGate
 from fleetctl.session.poses import FleetPoses
+from fleetctl.session.statuses import LinkStatuses
 from fleetctl.types import BodyArrays, BodyPose, PoseFrame
 
 seeds = st.integers(0, 2**32 - 1)
@@ -28,10 +29,11 @@ def _same(*pairs) -> bool:
 
 
 @settings(max_examples=200, deadline=None)
-@given(seeds, st.integers(2, 12))
+@given(seeds, st.integers(2, 40))
 def test_integrate_arc_of_a_fleet_is_each_robots_alone(seed, n):
     """Some robots straight (w = 0 or nearly), the others turning: the fleet's step is the
-    one each robot gets alone, where one branch serves the whole array."""
+    one each robot gets alone, where one branch serves the whole array (a small fleet's
+    and a large one's mixed steps alike)."""
     rng = np.random.default_rng(seed)
     x, y, theta, v = rng.normal(size=(4, n))
     w = np.where(rng.random(n) < 0.4, rng.choice([0.0, -0.0, 1e-8, -3e-9], n), rng.normal(size=n))
@@ -74,11 +76,12 @@ def test_per_edge_sums_are_a_bincount_per_column(seed, n, edges):
 
 
 class _Unsettled(SafetyGate):
-    """The gate without its shortcuts: every rule computed every tick, no distance known."""
+    """The gate without its shortcuts: every rule computed every tick, no distance or pair known."""
 
     def check(self, inp):
         self._poses_settled = self._motors_settled = False
-        return super().check(replace(inp, apart=0.0))
+        self._settled_status = None
+        return super().check(replace(inp, apart=0.0, pairs=None))
 
 
 def _status(rng, healthy: bool) -> RobotStatus:
@@ -89,10 +92,17 @@ def _status(rng, healthy: bool) -> RobotStatus:
                        motors_enabled=bool(rng.random() < 0.6))
 
 
+def _read_only_statuses(statuses) -> LinkStatuses:
+    out = LinkStatuses.of(statuses)
+    for name in LinkStatuses.ARRAYS:
+        getattr(out, name).flags.writeable = False
+    return out
+
+
 def _gate_inputs(rng, n: int, ticks: int, radius: float):
     """Runs of healthy ticks broken by troubles (stale poses, links, batteries, motors,
-    close pairs), with the law's distance known when its search found no pair."""
-    trouble = 0.0
+    close pairs), with the law's search known: its pairs, and its distance when it found none."""
+    trouble, healthy = 0.0, None
     for k in range(ticks):
         if rng.random() < 0.15:
             trouble = rng.choice([0.0, 0.3])
@@ -100,11 +110,16 @@ def _gate_inputs(rng, n: int, ticks: int, radius: float):
         z = rng.uniform(-2.4, 2.4, (n, 2))
         if rng.random() < 0.2:
             z[1] = z[0] + rng.uniform(-0.2, 0.2, 2)
-        r, _ = close_pairs(z, radius)
+        r, s = close_pairs(z, radius)
+        statuses = [_status(rng, not b) for b in bad]
+        if not bad.any():  # healthy links: the same read-only arrays tick after tick, as the sim's
+            healthy = healthy or _read_only_statuses(statuses)
+            statuses = healthy
         yield GateInput(t=0.01 * k, z=z, theta=rng.uniform(-np.pi, np.pi, n), v=rng.normal(scale=0.3, size=n),
                         w=rng.normal(size=n), fresh=~bad | (rng.random(n) < 0.5),
-                        statuses=[_status(rng, not b) for b in bad], send_failed=bad & (rng.random(n) < 0.2),
-                        lateness_s=float(rng.choice([0.0, 0.1], p=[0.9, 0.1])), apart=0.0 if len(r) else radius)
+                        statuses=statuses, send_failed=bad & (rng.random(n) < 0.2),
+                        lateness_s=float(rng.choice([0.0, 0.1], p=[0.9, 0.1])), apart=0.0 if len(r) else radius,
+                        pairs=ClosePairs(r, s, pair_distances(z, r, s), radius))
 
 
 def _decision(d):

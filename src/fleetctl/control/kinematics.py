@@ -36,7 +36,7 @@ def unicycle_command(
     v = c * u[:, 0] + s * u[:, 1]
     w = (c * u[:, 1] - s * u[:, 0]) / l  # = (−s u_x + c u_y) / l, bit for bit: negation is exact
     over = (np.abs(v) > v_max) | (np.abs(w) > w_max)
-    if not over.any():  # the usual tick: the scaling below would be k = 1, exactly
+    if not np.count_nonzero(over):  # the usual tick: the scaling below would be k = 1, exactly
         return v, w, u, over
     with np.errstate(divide="ignore", invalid="ignore"):
         k = np.minimum(1.0, np.minimum(v_max / np.abs(v), w_max / np.abs(w)))
@@ -44,6 +44,11 @@ def unicycle_command(
     saturated = k < 1.0
     # k's rounding may overshoot a limit by an ulp: clip that, so no one downstream has to.
     return np.clip(v * k, -v_max, v_max), np.clip(w * k, -w_max, w_max), u * k[:, None], saturated
+
+
+#: Up to this many robots an array operation costs its call, not its elements: fewer calls
+#: win over less arithmetic.
+FEW_ROBOTS = 16
 
 
 def integrate_arc(
@@ -58,17 +63,20 @@ def integrate_arc(
         dx, dy = _arc(theta, th1, v, w)
     elif straight == np.size(small):  # every robot straight, or still
         dx, dy = _segment(theta, v, w, dt)
-    else:  # arcs, then the straight robots' segments in their place (picking them costs less than np.where)
+    elif np.size(small) <= FEW_ROBOTS:  # arcs and segments for all, each robot's picked: fewest calls
+        ax, ay = _arc(theta, th1, v, np.where(small, 1.0, w))
+        sx, sy = _segment(theta, v, w, dt)
+        dx, dy = np.where(small, sx, ax), np.where(small, sy, ay)
+    else:  # arcs, then the straight robots' segments in their place: fewest sines and cosines
         k = small.nonzero()[0]
-        w_safe = w.copy()
-        w_safe[k] = 1.0
-        dx, dy = _arc(theta, th1, v, w_safe)
+        dx, dy = _arc(theta, th1, v, np.where(small, 1.0, w))
         dx[k], dy[k] = _segment(theta[k], v[k], w[k], dt[k] if isinstance(dt, np.ndarray) else dt)
     return x + dx, y + dy, th1
 
 
 def _arc(theta: np.ndarray, th1: np.ndarray, v: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return v / w * (np.sin(th1) - np.sin(theta)), -v / w * (np.cos(th1) - np.cos(theta))
+    radius = v / w  # and −v / w = −(v / w), bit for bit: negation is exact
+    return radius * (np.sin(th1) - np.sin(theta)), -radius * (np.cos(th1) - np.cos(theta))
 
 
 def _segment(theta: np.ndarray, v: np.ndarray, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
