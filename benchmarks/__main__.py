@@ -76,10 +76,12 @@ class _Timing(Sink):
 
     def __init__(self):
         self.compute, self.late, self.now_ns, self.v, self.w, self.cpu = [], [], [], [], [], []
-        self.cpu_start = 0
+        self.world = []  # of each tick's CPU, what the simulated world's physics took
+        self.cpu_start = self.world_ns = 0
 
     def on_tick(self, rec):
         self.cpu.append(time.thread_time_ns() - self.cpu_start)
+        self.world.append(self.world_ns)
         self.compute.append(rec.compute_s)
         self.late.append(rec.lateness_s)
         self.now_ns.append(rec.now_ns)
@@ -92,11 +94,12 @@ def _fleet(n: int, rate_hz: float = 100.0):
 
 
 def _loop(fleet, clock, keep_commands: bool = True):
-    source, links, _, _ = open_adapters(fleet, clock, dry_run=True)
+    source, links, context, _ = open_adapters(fleet, clock, dry_run=True)
     source.start()
     for link in links.values():
         link.connect()
     timing = _Timing()
+    timing.sim_world = context.shared.get("sim.world")
     if not keep_commands:
         timing.v = timing.w = _Discard()
     return ControlLoop(fleet, source, links, clock, [timing], log_events=False), timing, source
@@ -148,12 +151,22 @@ def _cpu_timed(loop, timing, steps: list | None = None) -> None:
     before its next tick), so the tick pays only the keeping: one call and an assignment."""
     tick, law = loop._tick, loop.law
     inner, guarded, given = getattr(law, "law", law), law.step, []
+    world = timing.sim_world
+    advance = world.advance
+
+    def physics(*args):  # the simulated world moving its robots: a lab's world is real
+        c0 = time.thread_time_ns()
+        advance(*args)
+        timing.world_ns += time.thread_time_ns() - c0
+
+    world.advance = physics
 
     def keep(*args):
         given[:] = args
         return guarded(*args)
 
     def timed(deadline_ns):
+        timing.world_ns = 0
         timing.cpu_start = time.thread_time_ns()
         tick(deadline_ns)
         if steps is not None and given:
@@ -167,14 +180,16 @@ def _cpu_timed(loop, timing, steps: list | None = None) -> None:
         law.step = keep
 
 
-def tick_cost(n: int, seconds: float, steps: list | None = None) -> tuple[np.ndarray, np.ndarray, list, list]:
-    """Per tick after the first (which builds caches): wall µs, CPU µs, and the commands;
-    with ``steps``, the law's step alone after each tick (``_cpu_timed``)."""
+def tick_cost(n: int, seconds: float, steps: list | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, list, list]:
+    """Per tick after the first (which builds caches): wall µs, CPU µs, the simulated
+    world's physics within that CPU (µs), and the commands; with ``steps``, the law's step
+    alone after each tick (``_cpu_timed``)."""
     loop, timing, source = _loop(_fleet(n), SimClock())
     _cpu_timed(loop, timing, steps)
     loop.run(seconds)
     source.close()
-    return np.array(timing.compute[1:]) * 1e6, np.array(timing.cpu[1:]) * 1e-3, timing.v, timing.w
+    return (np.array(timing.compute[1:]) * 1e6, np.array(timing.cpu[1:]) * 1e-3, np.array(timing.world[1:]) * 1e-3,
+            timing.v, timing.w)
 
 
 def bench_tick(quick: bool) -> None:
@@ -182,10 +197,10 @@ def bench_tick(quick: bool) -> None:
     for n in (8, 100, 1000):
         seconds = (1.0 if n == 1000 else 3.0) if quick else (5.0 if n == 1000 else 20.0)
         steps: list = []
-        ours, cpu, v, w = tick_cost(n, seconds, steps)
+        ours, cpu, physics, v, w = tick_cost(n, seconds, steps)
         law_cpu, law_wall = (np.array(steps[1:]) * 1e-3).T
         with all_pairs():
-            base, base_cpu, vb, wb = tick_cost(n, seconds if n < 1000 else seconds / 2)
+            base, base_cpu, _, vb, wb = tick_cost(n, seconds if n < 1000 else seconds / 2)
         k = min(len(v), len(vb))
         same = all(np.allclose(a, b, rtol=1e-9, atol=1e-12) for a, b in zip(v[:k] + w[:k], vb[:k] + wb[:k]))
         med, p99 = float(np.median(ours)), float(np.percentile(ours, 99))
@@ -199,9 +214,13 @@ def bench_tick(quick: bool) -> None:
             base_name="all-pairs tick")
         row("tick", f"N = {n:4d} law step alone median", float(np.median(law_wall)), None, "µs",
             note=f"CPU {np.median(law_cpu):.1f} µs")
-        if n == 8:
-            ratio = float(np.median(cpu) / np.median(law_cpu))
-            row("tick", f"N = {n:4d} tick ÷ law step (CPU)", ratio, None, "×", "≤ 2×", ratio <= 2.0)
+        if n == 8:  # the runtime's tick, the simulated world's physics (a dry run's stand-in for a lab) left out
+            own = float(np.median(cpu - physics))
+            row("tick", f"N = {n:4d} CPU median, the sim world's physics left out", own, None, "µs",
+                note=f"the physics: {np.median(physics):.1f} µs")
+            ratio = own / float(np.median(law_cpu))
+            row("tick", f"N = {n:4d} tick ÷ law step (CPU)", ratio, None, "×", "≤ 2×", ratio <= 2.0,
+                note=f"{np.median(cpu) / np.median(law_cpu):.2f}× with the sim world's physics")
 
 
 # ------------------------------------------------------------------ pacing
