@@ -18,12 +18,18 @@ def test_the_all_pairs_repulsion_is_the_laws():
 
 
 def test_the_all_pairs_tick_commands_what_ours_commands():
-    _, _, v, w = tick_cost(30, 0.5)
+    *_, v, w = tick_cost(30, 0.5)
     with all_pairs():
-        _, _, vb, wb = tick_cost(30, 0.5)
+        *_, vb, wb = tick_cost(30, 0.5)
     assert len(v) == len(vb) == 51
     for a, b in zip(v + w, vb + wb):
         np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12)
+
+
+def test_the_simulated_worlds_physics_is_measured_within_each_tick():
+    _, cpu, physics, _, _ = tick_cost(8, 0.5)
+    assert len(physics) == len(cpu) == 50
+    assert (physics > 0).all() and (physics < cpu).all()  # timed inside each tick, and only a part of it
 
 
 def test_the_table_prints_each_figure_beside_its_baseline():
