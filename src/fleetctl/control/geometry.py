@@ -6,6 +6,7 @@ Points are rows of (n×2) arrays in metres, control frame.
 from __future__ import annotations
 
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -81,17 +82,22 @@ def _turn(o: tuple[float, float], a: tuple[float, float], b: tuple[float, float]
 def inside_fence(points: np.ndarray, fence: Any) -> np.ndarray:
     """Whether each point is inside the fence (``min``/``max`` box or convex ``polygon``)
     shrunk by its ``margin``."""
+    return fence_test(fence)(points)
+
+
+def fence_test(fence: Any) -> Callable[[np.ndarray], np.ndarray]:
+    """:func:`inside_fence` of one fence, its arrays built once (the gate asks every tick)."""
     m = fence.margin
     if fence.polygon is None:
         lo, hi = np.array(fence.min) + m, np.array(fence.max) - m
-        return np.all((points >= lo) & (points <= hi), axis=1)
+        return lambda points: np.all((points >= lo) & (points <= hi), axis=1)
     poly = np.array(fence.polygon)
     edges = np.roll(poly, -1, axis=0) - poly
     area2 = np.sum(poly[:, 0] * np.roll(poly[:, 1], -1) - np.roll(poly[:, 0], -1) * poly[:, 1])
     normals = np.stack([edges[:, 1], -edges[:, 0]], axis=-1) * (1 if area2 > 0 else -1)  # outward
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    depth = np.einsum("ek,pek->pe", normals, poly[None, :, :] - points[:, None, :])  # ≥ 0 inside
-    return np.all(depth >= m, axis=1)
+    # depth of each point below each edge: ≥ 0 inside
+    return lambda points: np.all(np.einsum("ek,pek->pe", normals, poly[None, :, :] - points[:, None, :]) >= m, axis=1)
 
 
 def pair_distances(z: np.ndarray, r: np.ndarray, s: np.ndarray) -> np.ndarray:

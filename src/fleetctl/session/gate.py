@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from fleetctl.config import Fleet
-from fleetctl.control.geometry import ClosePairs, close_pairs, inside_fence, pair_distances
+from fleetctl.control.geometry import ClosePairs, close_pairs, fence_test, pair_distances
 from fleetctl.control.kinematics import front_velocity
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.records import NO_HOLDS, Event, HoldState
@@ -116,6 +116,7 @@ class SafetyGate:
         self._settled_status: LinkStatuses | None = None  # statuses that left the link rules settled
         self._none_stopped = np.zeros(n, dtype=bool)  # the decision of a tick that holds no robot
         self._none_stopped.flags.writeable = False
+        self._inside_fence = None if self.cfg.geofence is None else fence_test(self.cfg.geofence)
         self._battery_alarm_v = max((v for v in (self.cfg.battery_warn_v, self.cfg.battery_stop_v) if v is not None),
                                     default=-math.inf)  # below this, a battery rule may fire
 
@@ -329,7 +330,7 @@ class SafetyGate:
     def _fence(self, inp: GateInput) -> None:
         fence = self.cfg.geofence
         if fence is not None:
-            self.active[:, _COL[Hold.GEOFENCE]] = ~inside_fence(self._ahead(inp, fence.lookahead_s), fence)
+            self.active[:, _COL[Hold.GEOFENCE]] = ~self._inside_fence(self._ahead(inp, fence.lookahead_s))
 
     def _overrun(self, inp: GateInput) -> None:
         """Repeated overruns hold every robot until the loop has kept time for overrun_release_s."""
