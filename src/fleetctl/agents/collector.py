@@ -1,16 +1,19 @@
 """Reassembles a distributed run into the central loop's ticks, for any sink (the recorder).
 
-Every agent publishes its row of tick k in its message on ``<prefix>/agent/<id>``. A tick is handed
-to the sinks once every robot's row has arrived, or once a row ``LATE_TICKS`` ticks newer
-has; the rows wait on Zenoh's threads, and the collector's thread is woken once per tick,
-then takes each row's numbers straight into the tick's arrays. A row that never came is recorded as missing: its command unknown (NaN), its agent
-``{"missing": true}``, and its pose the world's of that very tick in a dry run, unknown
-(NaN) in the lab; never another tick's or another source's position.
+Every agent publishes its row of tick k in its message on ``<prefix>/agent/<id>``. A tick
+is handed to the sinks once every robot's row has arrived, or once a row ``LATE_TICKS``
+ticks newer has; the rows wait on Zenoh's threads, and the collector's thread is woken once
+per tick, then takes each row's numbers straight into the tick's arrays. A row that never
+came is recorded as missing: its command unknown (NaN), its agent ``{"missing": true}``,
+and its pose the world's of that very tick in a dry run, unknown (NaN) in the lab; never
+another tick's or another source's position.
+
 In a dry run (frames from ``fleetctl world``, numbered by tick) the recorded poses and front
 points are the robots' true ones at each tick, so the verdict judges where the robots were;
-how far each agent's own view was from them is kept as ``seen_front_error_m``. The rows keep what each agent broadcast (front point, fed-forward velocity, heading, turn
-rate) and the delays it measured (pose age; every neighbour's broadcast age and tick lag,
-in the tick's ``source_status["agents"]``, which the recorder writes to ``/fleet/status``).
+how far each agent's own view was from them is kept as ``seen_front_error_m``. The rows
+keep what each agent broadcast (front point, fed-forward velocity, heading, turn rate) and
+the delays it measured (pose age; every neighbour's broadcast age and tick lag, in the
+tick's ``source_status["agents"]``, which the recorder writes to ``/fleet/status``).
 """
 
 from __future__ import annotations

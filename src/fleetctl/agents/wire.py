@@ -2,13 +2,14 @@
 
 What goes out every tick is binary, a fixed little-endian layout that starts with a
 version byte (:data:`VERSION`): the pose frame and each agent's one message (its broadcast
-and its row of the tick, whose (v, w) a dry run's world takes as the robot's command); the layouts are documented byte by
-byte in docs/distributed.md. The rare messages (start, events, stop, resume) are one JSON
-object each, UTF-8. Robots are named on the binary wire by their index in the fleet file,
-which every process reads. Times: ``stamp_ns`` is the sender's wall clock
-(``time.time_ns()``), used only to measure delays (exact on one machine; across machines
-as good as their clock sync); freshness is judged on the receiver's monotonic clock from
-the moment a message arrived plus the age the sender declared, so it needs no clock sync.
+and its row of the tick, whose (v, w) a dry run's world takes as the robot's command); the
+layouts are documented byte by byte in docs/distributed.md. The rare messages (start,
+events, stop, resume) are one JSON object each, UTF-8. Robots are named on the binary wire
+by their index in the fleet file, which every process reads. Times: ``stamp_ns`` is the
+sender's wall clock (``time.time_ns()``), used only to measure delays (exact on one
+machine; across machines as good as their clock sync); freshness is judged on the
+receiver's monotonic clock from the moment a message arrived plus the age the sender
+declared, so it needs no clock sync.
 """
 
 from __future__ import annotations
