@@ -12,8 +12,7 @@ from protobuf_schema import Schema
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End
 from fleetctl.session.run import run, run_fleet
-from fleetctl.sinks.schemas import STATE_TOPIC
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from fleetctl.sinks.schemas import FLEET_STATE_SCHEMA, STATE_TOPIC
 from fleetctl.sinks.verdict import ERROR_TOLERANCE
 
 # The reference figures of control-law.md §7: final errors, max after 10 s, the latest

@@ -28,8 +28,7 @@ from fleetctl.cli import main
 from fleetctl.reasons import End, Ending
 from fleetctl.cli.options import parse_address
 from fleetctl.sinks.recorder import Recorder
-from fleetctl.sinks.schemas import CHANNELS, JSON_CHANNELS, STATE_TOPIC, TF_TOPIC
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from fleetctl.sinks.schemas import CHANNELS, FLEET_STATE_SCHEMA, JSON_CHANNELS, STATE_TOPIC, TF_TOPIC
 
 ROOT = Path(__file__).resolve().parents[1]
 FLEETCTL = str(Path(sys.executable).with_name("fleetctl"))

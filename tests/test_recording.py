@@ -32,13 +32,18 @@ from fleetctl.records import Event
 from fleetctl.sinks import protobuf
 from fleetctl.sinks import schemas as recording
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.schemas import FOXGLOVE_CHANNELS, JSON_CHANNELS, PROTOBUF_CHANNELS
 from fleetctl.sinks.messages import StateEncoder
 from fleetctl.sinks.packed import TickBatch, pack, pack_status
 from fleetctl.sinks.reading import reader
 from fleetctl.sinks.recorder import Recorder
-from fleetctl.sinks.schemas import CHANNELS
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA, fleet_state
+from fleetctl.sinks.schemas import (
+    CHANNELS,
+    FLEET_STATE_SCHEMA,
+    FOXGLOVE_CHANNELS,
+    JSON_CHANNELS,
+    PROTOBUF_CHANNELS,
+    fleet_state,
+)
 
 DURATION_S = 72.0
 TICKS = 7201  # 72 s at 100 Hz, ticks 0..7200

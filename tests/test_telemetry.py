@@ -13,7 +13,7 @@ from conftest import CEILING_S
 from fleetctl.config import parse_fleet
 from fleetctl.reasons import End, Ending
 from fleetctl.session.run import run_fleet
-from fleetctl.sinks.state import FLEET_STATE_SCHEMA
+from fleetctl.sinks.schemas import FLEET_STATE_SCHEMA
 from fleetctl.sinks.telemetry import session_config
 
 

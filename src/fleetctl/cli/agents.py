@@ -263,7 +263,7 @@ def run_distributed(fleet_path: str, fleet, text: str, *, duration: float, recor
     from fleetctl.sinks.reading import RecordingError, read_recording
     from fleetctl.audit.report import verdict
     from fleetctl.cli.verdict import format_verdict
-    from fleetctl.sinks.state import json_value
+    from fleetctl.sinks.schemas import json_value
 
     if fleet.followers == "exact":
         raise click.UsageError("followers: exact couples every follower in one computation: it cannot run as agents")

@@ -16,7 +16,7 @@ from pathlib import Path
 import click
 
 from fleetctl.reasons import EXIT_CLAIM, EXIT_ERROR, EXIT_OK
-from fleetctl.sinks.state import json_value
+from fleetctl.sinks.schemas import json_value
 
 #: A recording cut short (no summary or footer): audited up to the break, never "ok".
 EXIT_INCOMPLETE = 6

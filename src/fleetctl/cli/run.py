@@ -26,7 +26,7 @@ from fleetctl.cli.verdict import format_verdict
 from fleetctl.config import Adapter, Fleet
 from fleetctl.reasons import EXIT_CLAIM, EXIT_OK, End
 from fleetctl.session.preflight import PreflightRefused, check_limits
-from fleetctl.sinks.state import json_value
+from fleetctl.sinks.schemas import json_value
 
 log = structlog.get_logger(__name__)
 

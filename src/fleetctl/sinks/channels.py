@@ -68,7 +68,7 @@ from fleetctl.sinks.schemas import (
     TF_TOPIC,
     TIMING_TOPIC,
 )
-from fleetctl.sinks.state import dumps
+from fleetctl.sinks.schemas import dumps
 
 #: The SDK's message type of each Foxglove schema: its schema goes in the file.
 SDK_TYPES = {cls.get_schema().name: cls for cls in (FrameTransforms, Log, PosesInFrame, SceneUpdate)}

@@ -14,7 +14,7 @@ import orjson
 from fleetctl.records import RunInfo
 from fleetctl.sinks.packed import TickBatch, row_width, unpack_row
 from fleetctl.sinks.protobuf import Template, message_class
-from fleetctl.sinks.state import fleet_state
+from fleetctl.sinks.schemas import fleet_state
 
 
 def _quote(text: str) -> bytes:
@@ -41,7 +41,7 @@ def _serialize(name: str, message: Callable[..., dict]) -> Callable[..., bytes]:
 
 class StateEncoder:
     """The ``fleetctl.FleetState`` protobuf of each tick of a :class:`TickBatch`: the
-    message :func:`~fleetctl.sinks.state.fleet_state` gives (what telemetry publishes),
+    message :func:`~fleetctl.sinks.schemas.fleet_state` gives (what telemetry publishes),
     as a template of the packed row built once per run."""
 
     def __init__(self, info: RunInfo):

@@ -37,7 +37,7 @@ from fleetctl.errors import FleetError
 from fleetctl.reasons import Ending, EventKind
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.state import dumps
+from fleetctl.sinks.schemas import dumps
 from fleetctl.sinks.packed import LENGTH, Decimation, pack, pack_status
 
 log = structlog.get_logger(__name__)

@@ -34,7 +34,7 @@ from fleetctl.operator import By, OperatorPort, OperatorStop
 from fleetctl.reasons import Ending
 from fleetctl.records import Event, RunInfo, TickRecord
 from fleetctl.sinks.base import Sink
-from fleetctl.sinks.state import fleet_state
+from fleetctl.sinks.schemas import fleet_state
 
 log = structlog.get_logger(__name__)
 
