@@ -48,27 +48,10 @@ from foxglove.messages import FrameTransforms, Log, PosesInFrame, SceneUpdate
 from fleetctl.control.reference import trajectory_point
 from fleetctl.records import RunInfo
 from fleetctl.sinks import foxglove as fox
+from fleetctl.sinks import schemas
 from fleetctl.sinks.messages import MetricsEncoder, PoseFrameEncoder, StateEncoder, TimingEncoder, status_message
 from fleetctl.sinks.packed import Decimation, TickBatch
 from fleetctl.sinks.protobuf import descriptor_set
-from fleetctl.sinks.schemas import (
-    EVENTS_TOPIC,
-    FOXGLOVE_CHANNELS,
-    FRONT_TOPIC,
-    JSON_CHANNELS,
-    LOG_TOPIC,
-    METRICS_TOPIC,
-    POSES_TOPIC,
-    PROTOBUF_CHANNELS,
-    REFERENCE_TOPIC,
-    ROBOTS_TOPIC,
-    SCENE_TOPIC,
-    STATE_TOPIC,
-    STATUS_TOPIC,
-    TF_TOPIC,
-    TIMING_TOPIC,
-)
-from fleetctl.sinks.schemas import dumps
 
 #: The SDK's message type of each Foxglove schema: its schema goes in the file.
 SDK_TYPES = {cls.get_schema().name: cls for cls in (FrameTransforms, Log, PosesInFrame, SceneUpdate)}
@@ -88,16 +71,14 @@ class FleetChannels:
                  only_subscribed: bool = False):
         self.info, self.only_subscribed = info, only_subscribed
         self.visual, self.reference = Decimation(visual_hz, info.period_s), Decimation(1.0, info.period_s)
-        self.channels: dict[str, Any] = {}
-        for topic, (_, schema) in JSON_CHANNELS.items():
-            self.channels[topic] = foxglove.Channel(topic, schema=schema, context=context)
         protobuf = descriptor_set()
-        for topic, name in PROTOBUF_CHANNELS.items():
-            self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
-                                                    schema=foxglove.Schema(name=name, encoding="protobuf", data=protobuf))
-        for topic, name in FOXGLOVE_CHANNELS.items():
-            self.channels[topic] = foxglove.Channel(topic, message_encoding="protobuf", context=context,
-                                                    schema=SDK_TYPES[name].get_schema())
+        by_topic = {topic: schema for topic, (_, schema) in schemas.JSON_CHANNELS.items()}
+        by_topic |= {topic: foxglove.Schema(name=name, encoding="protobuf", data=protobuf)
+                     for topic, name in schemas.PROTOBUF_CHANNELS.items()}
+        by_topic |= {topic: SDK_TYPES[name].get_schema() for topic, name in schemas.FOXGLOVE_CHANNELS.items()}
+        self.channels = {topic: foxglove.Channel(topic, schema=schema, context=context, message_encoding=None
+                                                 if topic in schemas.JSON_CHANNELS else "protobuf")
+                         for topic, schema in by_topic.items()}
         fleet = info.fleet
         self.l = np.array([fleet.limit(fleet.robot(rid), "l") for rid in info.ids])
         self.reference_path, self.arena = _reference_path(fleet), fox.arena_outline(fleet)
@@ -114,16 +95,20 @@ class FleetChannels:
         return not self.only_subscribed or self.channels[topic].has_sinks()
 
     def _log(self, topic: str, t_ns: int, message: Any) -> None:
-        """One message: bytes, or an SDK message (encoded here)."""
-        data = message if isinstance(message, bytes) else message.encode()
-        self.channels[topic].log(data, log_time=max(0, int(t_ns)))
-        self.written += 1
+        """One message, if a sink wants it: bytes, or an SDK message (encoded here)."""
+        if self._wants(topic):
+            data = message if isinstance(message, bytes) else message.encode()
+            self.channels[topic].log(data, log_time=max(0, int(t_ns)))
+            self.written += 1
 
-    def _log_each(self, topic: str, stamps: list[int], messages: Any) -> None:
-        """One encoded message per tick, each at its tick's time (straight to the SDK's
-        channel below its Python wrapper, which only checks the type: bytes)."""
+    def _log_each(self, topic: str, stamps: list[int], encode: Any, *args: Any) -> None:
+        """If a sink wants them, the messages ``encode(*args)`` gives, one per tick at its
+        tick's time (straight to the SDK's channel below its Python wrapper, which only
+        checks the type: bytes)."""
+        if not self._wants(topic):
+            return
         log = self.channels[topic].base.log
-        for t_ns, message in zip(stamps, messages, strict=True):
+        for t_ns, message in zip(stamps, encode(*args), strict=True):
             log(message, max(0, t_ns), None)
         self.written += len(stamps)
 
@@ -133,22 +118,18 @@ class FleetChannels:
         ints, visual = batch.ints, np.broadcast_to(visual, batch.k)
         if self.t0_ns is None:
             self.t0_ns = int(ints[0, 1])  # the loop's start: tick 0's deadline
-            for event in self.pending:
-                self._event(self.t0_ns, *event)
-            self.pending.clear()
+            self.flush_pending(self.t0_ns)
         stamps = ints[:, 1].tolist()
-        if self._wants(STATE_TOPIC):
-            self._log_each(STATE_TOPIC, stamps, self.state.many(batch))
-        if batch.heads[0] is not None and self._wants(POSES_TOPIC):
-            self._log_each(POSES_TOPIC, stamps, self.frame.many(batch))
-        if self._wants(TIMING_TOPIC):
-            self._log_each(TIMING_TOPIC, stamps, self.timing.many(batch))
+        self._log_each(schemas.STATE_TOPIC, stamps, self.state.many, batch)
+        if batch.heads[0] is not None:
+            self._log_each(schemas.POSES_TOPIC, stamps, self.frame.many, batch)
+        self._log_each(schemas.TIMING_TOPIC, stamps, self.timing.many, batch)
         stopped, t_s, views = batch.column("stopped"), batch.column("t").tolist(), []
         for i, (tick, t, dropped) in enumerate(ints[:, [0, 1, 3]].tolist()):
             if visual[i] and self.visual.take(t):
                 views.append(i)
-            if batch.statuses[i] is not None and self._wants(STATUS_TOPIC):
-                self._log(STATUS_TOPIC, t, dumps(status_message(t_s[i], tick, batch.statuses[i])))
+            if batch.statuses[i] is not None and self._wants(schemas.STATUS_TOPIC):
+                self._log(schemas.STATUS_TOPIC, t, schemas.dumps(status_message(t_s[i], tick, batch.statuses[i])))
             if visual[i]:
                 self._scene_constants(t, stopped[i])
             self._note_drops(t, dropped)
@@ -158,59 +139,49 @@ class FleetChannels:
     def _visual(self, batch: TickBatch) -> None:
         """The Foxglove view and the metrics of a batch's decimated ticks."""
         stamps, pose, front = batch.ints[:, 1].tolist(), batch.column("pose"), batch.column("front")
-        if self._wants(TF_TOPIC):
-            self._log_each(TF_TOPIC, stamps, self.view.frame_transforms(stamps, pose))
-        if self._wants(FRONT_TOPIC):
-            self._log_each(FRONT_TOPIC, stamps, self.view.poses_in_frame(stamps, front, pose[..., 2]))
-        if self._wants(SCENE_TOPIC):
-            scenes = self.view.scene_updates(stamps, front, batch.column("target"), batch.column("ref_p"))
-            self._log_each(SCENE_TOPIC, stamps, scenes)
-        if self._wants(METRICS_TOPIC):
-            self._log_each(METRICS_TOPIC, stamps, self.metrics.many(batch))
+        self._log_each(schemas.TF_TOPIC, stamps, self.view.frame_transforms, stamps, pose)
+        self._log_each(schemas.FRONT_TOPIC, stamps, self.view.poses_in_frame, stamps, front, pose[..., 2])
+        self._log_each(schemas.SCENE_TOPIC, stamps, self.view.scene_updates, stamps, front, batch.column("target"),
+                       batch.column("ref_p"))
+        self._log_each(schemas.METRICS_TOPIC, stamps, self.metrics.many, batch)
 
     def _scene_constants(self, t: int, stopped: np.ndarray) -> None:
         """The robots (frame-locked: redrawn when one stops or resumes) and the planned
         reference path, sent again every second so that a seek or a late viewer finds them."""
-        info = self.info
-        stopped = tuple(stopped.tolist())
-        scheduled = self.reference.take(t)
+        stopped, scheduled = tuple(stopped.tolist()), self.reference.take(t)
         if stopped != self.stopped:
             self.stopped = stopped
-            self.robots_msg = fox.robots_update(t, info.ids, info.roles, self.l, stopped)
-            if self._wants(ROBOTS_TOPIC):
-                self._log(ROBOTS_TOPIC, t, self.robots_msg)
-        elif scheduled and self._wants(ROBOTS_TOPIC):
-            self._log(ROBOTS_TOPIC, t, self.robots_msg)
-        if scheduled and len(self.reference_path) and self._wants(REFERENCE_TOPIC):
+            self.robots_msg = fox.robots_update(t, self.info.ids, self.info.roles, self.l, stopped)
+        elif not scheduled:
+            return
+        self._log(schemas.ROBOTS_TOPIC, t, self.robots_msg)
+        if scheduled and len(self.reference_path) and self._wants(schemas.REFERENCE_TOPIC):
             if self.reference_msg is None:
                 self.reference_msg = fox.reference_update(t, self.reference_path, self.arena)
-            self._log(REFERENCE_TOPIC, t, self.reference_msg)
+            self._log(schemas.REFERENCE_TOPIC, t, self.reference_msg)
 
     def _note_drops(self, t_ns: int, dropped: int) -> None:
-        if dropped > self.seen_dropped and self._wants(LOG_TOPIC):
+        if dropped > self.seen_dropped and self._wants(schemas.LOG_TOPIC):
             text = f"recorder: queue full, {dropped - self.seen_dropped} record(s) dropped ({dropped} in all)"
-            self._log(LOG_TOPIC, t_ns, fox.log(t_ns, "warning", text))
+            self._log(schemas.LOG_TOPIC, t_ns, fox.log(t_ns, "warning", text))
             self.seen_dropped = dropped
 
     def event(self, t_s: float, message: bytes, level: str, text: str) -> None:
         """An event (its ``fleetctl.Event`` JSON and its log line), at ``t_s`` after the first tick."""
-        if self.t0_ns is None:
-            self.pending.append((t_s, message, level, text))
-        else:
-            self._event(self.t0_ns, t_s, message, level, text)
+        self.pending.append((t_s, message, level, text))
+        if self.t0_ns is not None:
+            self.flush_pending(self.t0_ns)
 
-    def flush_pending(self) -> None:
-        """Log the events still waiting for a first tick (a run that never ticked)."""
-        for event in self.pending:
-            self._event(self.info.start_ns, *event)
+    def flush_pending(self, t0_ns: int | None = None) -> None:
+        """Log the events waiting for the first tick's time ``t0_ns`` (None, a run that
+        never ticked: its start)."""
+        t0_ns = self.info.start_ns if t0_ns is None else t0_ns
+        for t_s, message, level, text in self.pending:
+            t_ns = t0_ns + round(t_s * 1e9)
+            self._log(schemas.EVENTS_TOPIC, t_ns, message)
+            if self._wants(schemas.LOG_TOPIC):
+                self._log(schemas.LOG_TOPIC, t_ns, fox.log(t_ns, level, text))
         self.pending.clear()
-
-    def _event(self, t0_ns: int, t_s: float, message: bytes, level: str, text: str) -> None:
-        t_ns = t0_ns + round(t_s * 1e9)
-        if self._wants(EVENTS_TOPIC):
-            self._log(EVENTS_TOPIC, t_ns, message)
-        if self._wants(LOG_TOPIC):
-            self._log(LOG_TOPIC, t_ns, fox.log(t_ns, level, text))
 
 
 def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> np.ndarray:
@@ -220,4 +191,3 @@ def _reference_path(fleet: Any, step_s: float = 0.1, max_points: int = 2000) -> 
     horizon = fleet.duration_s or getattr(fleet.trajectory, "period", None) or 60.0
     ts = np.linspace(0.0, horizon, min(max_points, int(horizon / step_s) + 1))
     return np.array([trajectory_point(fleet.trajectory, float(t)).p for t in ts])
-
