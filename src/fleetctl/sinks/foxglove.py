@@ -104,9 +104,8 @@ def robot_entity(t_ns: int, robot_id: str, role: str, l: float, stopped: bool) -
                              head_length=0.3 * l, head_diameter=0.07, color=color(rgb))
     label = TextPrimitive(pose=pose(z=ROBOT_HEIGHT_M + 0.15), billboard=True, font_size=14.0, scale_invariant=True,
                           color=color((1.0, 1.0, 1.0)), text=robot_id)
-    out = entity(t_ns, f"robot/{robot_id}", robot_id, {"role": role, "stopped": str(stopped).lower()},
-                 cylinders=[body], arrows=[heading], texts=[label], frame_locked=True)
-    return out
+    return entity(t_ns, f"robot/{robot_id}", robot_id, {"role": role, "stopped": str(stopped).lower()},
+                  cylinders=[body], arrows=[heading], texts=[label], frame_locked=True)
 
 
 def robots_update(t_ns: int, ids: Sequence[str], roles: Sequence[str], l: Sequence[float],
@@ -153,22 +152,6 @@ def sphere(at: Sequence[float], size: float, rgb: Sequence[float], a: float) -> 
     return SpherePrimitive(pose=pose(at[0], at[1]), size=Vector3(x=size, y=size, z=size), color=color(rgb, a))
 
 
-def frame_transforms(t_ns: int, ids: Sequence[str], values: np.ndarray) -> FrameTransforms:
-    """world → each robot's frame; ``values``: n×4, its wheel-axis point (x, y, m) and the
-    (z, w) of its heading's quaternion."""
-    return FrameTransforms(transforms=[
-        FrameTransform(timestamp=timestamp(t_ns), parent_frame_id=WORLD_FRAME, child_frame_id=rid,
-                       translation=Vector3(x=x, y=y, z=0.0), rotation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
-        for rid, (x, y, qz, qw) in zip(ids, values.reshape(-1, 4))])
-
-
-def poses_in_frame(t_ns: int, values: np.ndarray) -> PosesInFrame:
-    """Every robot's front point with its heading, fleet order (``values`` as for
-    :func:`frame_transforms`)."""
-    return PosesInFrame(timestamp=timestamp(t_ns), frame_id=WORLD_FRAME,
-                        poses=[pose(x, y, zw=(qz, qw)) for x, y, qz, qw in values.reshape(-1, 4)])
-
-
 def scene_update(t_ns: int, roles: Sequence[str], hull: np.ndarray, loop: bool, target: np.ndarray,
                  ref_p: Sequence[float]) -> SceneUpdate:
     """The leaders' hull (a line through its vertices, closed if ``loop``), every robot's
@@ -182,7 +165,7 @@ def scene_update(t_ns: int, roles: Sequence[str], hull: np.ndarray, loop: bool, 
 
 
 class ViewEncoder:
-    """The per-tick Foxglove view of a fleet, encoded from templates of the messages above
+    """The per-tick Foxglove view of a fleet, encoded from templates of its SDK messages
     (:class:`~fleetctl.sinks.protobuf.Template`): one each, and for the scene one per hull
     shape (its vertex count varies with the formation)."""
 
@@ -194,14 +177,21 @@ class ViewEncoder:
 
     def frame_transforms(self, t_ns: Sequence[int], poses: np.ndarray) -> list[bytes]:
         """world → one frame per robot, for each tick of ``t_ns`` (``poses``: k×n×3)."""
-        values = _planar(poses[..., :2], poses[..., 2])
-        return self._encode("tf", t_ns, [()] * len(t_ns), values,
-                            lambda: lambda d, t: frame_transforms(t, self.ids, d))
+        def build(d: np.ndarray, t: int) -> FrameTransforms:
+            return FrameTransforms(transforms=[
+                FrameTransform(timestamp=timestamp(t), parent_frame_id=WORLD_FRAME, child_frame_id=rid,
+                               translation=Vector3(x=x, y=y, z=0.0), rotation=Quaternion(x=0.0, y=0.0, z=qz, w=qw))
+                for rid, (x, y, qz, qw) in zip(self.ids, d.reshape(-1, 4))])
+
+        return self._encode(t_ns, [("tf",)] * len(t_ns), _planar(poses[..., :2], poses[..., 2]), lambda _: build)
 
     def poses_in_frame(self, t_ns: Sequence[int], front: np.ndarray, theta: np.ndarray) -> list[bytes]:
-        """Every robot's front point (k×n×2, m) with its heading (k×n), for each tick."""
-        return self._encode("front", t_ns, [()] * len(t_ns), _planar(front, theta),
-                            lambda: lambda d, t: poses_in_frame(t, d))
+        """Every robot's front point (k×n×2, m) with its heading (k×n), fleet order, for each tick."""
+        def build(d: np.ndarray, t: int) -> PosesInFrame:
+            return PosesInFrame(timestamp=timestamp(t), frame_id=WORLD_FRAME,
+                                poses=[pose(x, y, zw=(qz, qw)) for x, y, qz, qw in d.reshape(-1, 4)])
+
+        return self._encode(t_ns, [("front",)] * len(t_ns), _planar(front, theta), lambda _: build)
 
     def scene_updates(self, t_ns: Sequence[int], front: np.ndarray, target: np.ndarray,
                       ref_p: np.ndarray) -> list[bytes]:
@@ -210,24 +200,24 @@ class ViewEncoder:
         values = [np.concatenate((np.ravel(h), np.ravel(target[i]), ref_p[i][:2])) for i, (h, _) in enumerate(hulls)]
         n = len(self.ids)
 
-        def make(vertices: int, loop: bool):
+        def make(key: tuple):
+            _, vertices, loop = key
             return lambda d, t: scene_update(t, self.roles, d[:2 * vertices].reshape(-1, 2), loop,
                                              d[2 * vertices:2 * (vertices + n)].reshape(-1, 2), d[-2:])
 
-        return self._encode("scene", t_ns, [(len(h), loop) for h, loop in hulls], values, make)
+        return self._encode(t_ns, [("scene", len(h), loop) for h, loop in hulls], values, make)
 
-    def _encode(self, name: str, t_ns: Sequence[int], shapes: list[tuple], values: Any, make: Any) -> list[bytes]:
-        """One message per tick, the ticks of one shape in one scatter: ``make(*shape)``
-        gives the shape's builder ``(doubles, t_ns) -> SDK message``."""
+    def _encode(self, t_ns: Sequence[int], keys: list[tuple], values: Any, make: Any) -> list[bytes]:
+        """One message per tick, the ticks of one shape (``keys``) in one scatter:
+        ``make(key)`` gives the shape's builder ``(doubles, t_ns) -> SDK message``."""
         if self._times[0] != list(t_ns):
             self._times = (list(t_ns), stamps(t_ns))
-        keys, times = [(name, *shape) for shape in shapes], self._times[1]
-        out: list[bytes] = [b""] * len(keys)
+        times, out = self._times[1], [b""] * len(keys)
         for key in dict.fromkeys(keys):
             rows = [i for i, k in enumerate(keys) if k == key]
             d = values[rows] if isinstance(values, np.ndarray) else np.stack([values[i] for i in rows])
             if key not in self.templates:
-                build = make(*key[1:])
+                build = make(key)
                 self.templates[key] = Template(lambda d, q, I, b, t: build(d, t).encode(),  # noqa: E741
                                                {"d": d.shape[1]}, stamped=True)
             for i, data in zip(rows, self.templates[key].rows(len(rows), d=d, stamps=times[rows])):
