@@ -12,7 +12,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from fleetctl.records import RunInfo
-from fleetctl.sinks.reading import FLEET_YAML, Recording
+from fleetctl.sinks.reading import Recording
+from fleetctl.sinks.schemas import FLEET_YAML
 
 
 @dataclass

@@ -27,15 +27,7 @@ from mcap.stream_reader import StreamReader
 from fleetctl.config import Fleet, parse_fleet
 from fleetctl.errors import FleetError
 from fleetctl.sinks.protobuf import message_class
-from fleetctl.sinks.schemas import (
-    EVENTS_TOPIC,
-    FLEET_RESOLVED,
-    FLEET_YAML,
-    POSES_TOPIC,
-    STATE_TOPIC,
-    STATUS_TOPIC,
-    TIMING_TOPIC,
-)
+from fleetctl.sinks import schemas
 
 #: What a torn tail can raise while it is parsed (lz4 raises RuntimeError).
 _TORN = (McapError, struct.error, ValueError, EOFError, RuntimeError)
@@ -49,15 +41,15 @@ except ImportError:  # pragma: no cover - mcap installs it
 #: The length a chunk has on disk while the SDK's writer still fills it.
 _OPEN_CHUNK = 2**64 - 1
 
-#: The channels read and decoded; the Foxglove ones are only counted.
-DECODED = frozenset((STATE_TOPIC, POSES_TOPIC, TIMING_TOPIC, STATUS_TOPIC, EVENTS_TOPIC))
+#: The channels read and decoded, each into its field of a :class:`Recording` (the
+#: per-tick ones keyed by tick); the Foxglove ones are only counted.
+_FIELDS = {schemas.STATE_TOPIC: "states", schemas.POSES_TOPIC: "frames", schemas.TIMING_TOPIC: "timing",
+           schemas.STATUS_TOPIC: "status", schemas.EVENTS_TOPIC: "events"}
+DECODED = frozenset(_FIELDS)
 
 
 class RecordingError(FleetError):
     """A file that is not a readable fleetctl recording."""
-
-
-# ------------------------------------------------------------------ reading
 
 
 @dataclass
@@ -90,20 +82,18 @@ class Recording:
     @cached_property
     def fleet(self) -> Fleet:
         """The fleet as run: the resolved config if recorded, else the fleet file."""
-        for name in (FLEET_RESOLVED, FLEET_YAML):
+        for name in (schemas.FLEET_RESOLVED, schemas.FLEET_YAML):
             if name in self.attachments:
                 return parse_fleet(self.attachments[name].decode(), f"{self.path}:{name}")[0]
         raise RecordingError(f"{self.path}: no fleet config attached (the file is torn before its config)")
 
     @property
     def ids(self) -> tuple[str, ...]:
-        first = self.states[self.ticks[0]]
-        return tuple(r["id"] for r in first["robots"])
+        return tuple(r["id"] for r in self.states[self.ticks[0]]["robots"])
 
     @property
     def roles(self) -> tuple[str, ...]:
-        first = self.states[self.ticks[0]]
-        return tuple(r["role"] for r in first["robots"])
+        return tuple(r["role"] for r in self.states[self.ticks[0]]["robots"])
 
     @property
     def run_metadata(self) -> dict[str, str]:
@@ -142,21 +132,25 @@ def _torn(at: int, size: int, exc: Exception) -> str:
 
 
 def _read_records(records, rec: Recording, topics: Collection[str]) -> None:
-    schemas: dict[int, Schema] = {}
+    declared: dict[int, Schema] = {}
     channels: dict[int, tuple[str, Any]] = {}  # id → (topic, decoder)
     data_end = False
     for record in records:
         if isinstance(record, Schema):
-            schemas[record.id] = record
+            declared[record.id] = record
         elif isinstance(record, Channel):
-            schema = schemas.get(record.schema_id)
+            schema = declared.get(record.schema_id)
             channels[record.id] = (record.topic, message_decoder(record.topic, record.message_encoding, schema))
             rec.channels[record.topic] = schema.name if schema else ""
         elif isinstance(record, Message):
             topic, decode = channels.get(record.channel_id, ("", None))
             rec.counts[topic] = rec.counts.get(topic, 0) + 1
             if topic in topics:
-                _take(rec, topic, decode(record.data))
+                msg, into = decode(record.data), getattr(rec, _FIELDS[topic])
+                if isinstance(into, list):
+                    into.append(msg)
+                else:
+                    into[msg["tick"]] = msg
         elif isinstance(record, Attachment):
             rec.attachments[record.name] = record.data
         elif isinstance(record, Metadata):
@@ -167,19 +161,6 @@ def _read_records(records, rec: Recording, topics: Collection[str]) -> None:
             rec.complete = data_end
     if not rec.complete:
         rec.truncation = "the file ends before its summary and footer (the recorder did not close it)"
-
-
-def _take(rec: Recording, topic: str, msg: dict) -> None:
-    if topic == STATE_TOPIC:
-        rec.states[msg["tick"]] = msg
-    elif topic == POSES_TOPIC:
-        rec.frames[msg["tick"]] = msg
-    elif topic == TIMING_TOPIC:
-        rec.timing[msg["tick"]] = msg
-    elif topic == STATUS_TOPIC:
-        rec.status.append(msg)
-    else:
-        rec.events.append(msg)
 
 
 def message_decoder(topic: str, encoding: str, schema: Schema | None):
@@ -206,11 +187,11 @@ def _nan_again(topic: str, msg: dict) -> dict:
     format held NaN (a robot never seen, a latency not measured), they are read back as
     NaN, so every reader sees the numbers the loop had. Where null has a meaning of its own
     (a link that never answered, a battery not reported, a coordinate of /fleet/poses), it stays."""
-    if topic in (STATE_TOPIC, TIMING_TOPIC):
+    if topic in (schemas.STATE_TOPIC, schemas.TIMING_TOPIC):
         return _nan(msg)
-    if topic == POSES_TOPIC and isinstance(msg.get("latency"), dict):
+    if topic == schemas.POSES_TOPIC and isinstance(msg.get("latency"), dict):
         msg["latency"] = _nan(msg["latency"])
-    for link in msg.get("links", ()) if topic == STATUS_TOPIC else ():
+    for link in msg.get("links", ()) if topic == schemas.STATUS_TOPIC else ():
         for key in ("odometry", "wheel_velocities"):
             if isinstance(link.get(key), dict):
                 link[key] = _nan(link[key])
@@ -232,39 +213,28 @@ def reader(schema_name: str, schema: bytes):
     repeated field as a list."""
     cls = message_class(schema_name, schema)
     convert = _converter(cls.DESCRIPTOR)
-
-    def decode(data: bytes) -> dict:
-        return convert(cls.FromString(data))
-
-    return decode
+    return lambda data: convert(cls.FromString(data))
 
 
 def _converter(descriptor):
-    """A function turning a message of ``descriptor`` into a dict (built once per type)."""
+    """A function turning a message of ``descriptor`` into a dict (built once per type):
+    each field's value as it is (None), or through its conversion."""
     plan = []
     for f in descriptor.fields:
-        sub = f.message_type
+        sub, repeated = f.message_type, _repeated(f)
         if sub is not None and sub.GetOptions().map_entry:
-            plan.append((f.name, "map", None))
+            plan.append((f.name, dict))
         elif sub is not None:
-            plan.append((f.name, "list" if _repeated(f) else "msg", _converter(sub)))
+            one = _converter(sub)
+            plan.append((f.name, (lambda values, one=one: [one(v) for v in values]) if repeated else one))
         else:
-            plan.append((f.name, "scalars" if _repeated(f) else "scalar", None))
+            plan.append((f.name, list if repeated else None))
 
     def convert(message) -> dict:
         out = {}
-        for name, how, sub in plan:
+        for name, how in plan:
             value = getattr(message, name)
-            if how == "scalar":
-                out[name] = value
-            elif how == "msg":
-                out[name] = sub(value)
-            elif how == "list":
-                out[name] = [sub(v) for v in value]
-            elif how == "map":
-                out[name] = dict(value)
-            else:
-                out[name] = list(value)
+            out[name] = value if how is None else how(value)
         return out
 
     return convert
