@@ -29,8 +29,7 @@ from fleetctl.sinks.schemas import JSON_MESSAGES
 LENGTH = struct.Struct("<I")
 _PLANAR = ("front", "target", "nominal", "repulsive", "u")
 #: The RobotStatus fields a ``/fleet/status`` link holds (after its id), in the order they are packed.
-LINK_FIELDS = tuple(name for name, _, _ in JSON_MESSAGES["Link"][1:])
-_LINK_VALUES = attrgetter(*LINK_FIELDS)
+_LINK_VALUES = attrgetter(*(name for name, _, _ in JSON_MESSAGES["Link"][1:]))
 
 
 def body_arrays(bodies: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -42,11 +41,6 @@ def body_arrays(bodies: Any) -> tuple[np.ndarray, np.ndarray]:
     values = list(bodies.values())
     pose = np.array([(b.x, b.y, b.theta) for b in values], dtype=float).reshape(len(values), 3)
     return pose, np.fromiter((b.valid for b in values), bool, len(values))
-
-
-def link_rows(statuses: Mapping[str, Any]) -> tuple[tuple, ...]:
-    """Each link's (id, LINK_FIELDS values): plain values, built here where the statuses are."""
-    return tuple(zip(statuses, map(_LINK_VALUES, statuses.values())))
 
 
 def pack(rec: TickRecord, dropped: int) -> bytes:
@@ -66,10 +60,12 @@ def pack(rec: TickRecord, dropped: int) -> bytes:
 
 
 def pack_status(links: Mapping[str, Any], source: Mapping[str, Any]) -> bytes:
-    """A ``("status", link rows, source counters)`` item: the statuses of the tick before it.
-    Built off the loop's thread (by the sender): a loop's status view builds its statuses
-    only when read, and reading them costs more than packing the whole tick."""
-    return pickle.dumps(("status", link_rows(links), dict(source)), protocol=pickle.HIGHEST_PROTOCOL)
+    """A ``("status", link rows, source counters)`` item: the statuses of the tick before it,
+    each link's (id, RobotStatus values) as plain values. Built off the loop's thread (by
+    the sender): a loop's status view builds its statuses only when read, and reading them
+    costs more than packing the whole tick."""
+    rows = tuple(zip(links, map(_LINK_VALUES, links.values())))
+    return pickle.dumps(("status", rows, dict(source)), protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def shape_key(item: tuple) -> tuple:

@@ -42,26 +42,6 @@ from fleetctl.sinks.packed import LENGTH, Decimation, pack, pack_status
 
 log = structlog.get_logger(__name__)
 
-class StatusSchedule:
-    """When a tick's link statuses go along: at ``status_hz`` of its clock time, and at
-    once when a field the safety gate reads changes, so a replay can rebuild every tick's
-    gate input from the decimated ``/fleet/status``."""
-
-    def __init__(self, period_s: float, status_hz: float):
-        self.decimation = Decimation(status_hz, period_s)
-        self.flags: tuple | None = None
-
-    def due(self, rec: TickRecord) -> bool:
-        a = rec.link_arrays  # what the gate read, as arrays when the loop gave them
-        if a is None:
-            flags = tuple((s.connected, s.lost, s.battery_v, s.stalled, s.motors_enabled)
-                          for s in rec.link_status.values())
-        else:
-            flags = tuple(np.ascontiguousarray(x).tobytes() for x in (a.connected, a.lost, a.battery_v, a.stalled,
-                                                                      a.motors))
-        changed, self.flags = flags != self.flags, flags
-        return changed or self.decimation.take(rec.t_ns)
-
 
 class Recorder(Sink):
     """Loop sink recording the run to an MCAP file and, with ``live``, serving it to
@@ -106,11 +86,12 @@ class Recorder(Sink):
         self._stopping = threading.Event()
         self._sender: threading.Thread | None = None
         self._ticks = 0
+        self._flags: tuple | None = None  # what the gate read at the last tick
 
     def on_start(self, info: RunInfo) -> None:
         """Start the writer process and wait until its file and server are open (it fails
         here, before any robot moves), then record the start."""
-        self._schedule = StatusSchedule(info.period_s, self.status_hz)
+        self._status = Decimation(self.status_hz, info.period_s)
         self._wait = self.when_full == "wait" or (self.when_full == "auto" and not info.realtime)
         port = self._spawn((self.path, self.live, info, self.options))
         if self.live is not None:
@@ -153,8 +134,21 @@ class Recorder(Sink):
             self.dropped += 1  # the writer is gone or behind: count, never block a real-time loop
             return
         tick = pack(record, self.dropped)
-        due = self._schedule.due(record)
-        self._items.append((tick, record.link_status, record.source_status) if due else tick)
+        self._items.append((tick, record.link_status, record.source_status) if self._status_due(record) else tick)
+
+    def _status_due(self, rec: TickRecord) -> bool:
+        """Whether a tick's link statuses go along: at ``status_hz`` of its clock time, and
+        at once when a field the safety gate reads changes, so a replay can rebuild every
+        tick's gate input from the decimated ``/fleet/status``."""
+        a = rec.link_arrays  # what the gate read, as arrays when the loop gave them
+        if a is None:
+            flags = tuple((s.connected, s.lost, s.battery_v, s.stalled, s.motors_enabled)
+                          for s in rec.link_status.values())
+        else:
+            flags = tuple(np.ascontiguousarray(x).tobytes() for x in (a.connected, a.lost, a.battery_v, a.stalled,
+                                                                      a.motors))
+        changed, self._flags = flags != self._flags, flags
+        return changed or self._status.take(rec.t_ns)
 
     def _wait_for_room(self, timeout_s: float = 10.0) -> bool:
         with self._room:

@@ -75,10 +75,6 @@ class Writer:
         if self.mcap is not None:
             self._write_config(visual_hz)
 
-    @property
-    def port(self) -> int | None:
-        return None if self.server is None else self.server.port
-
     def _write_config(self, visual_hz: float) -> None:
         info, w, wall_ns = self.info, self.mcap, time.time_ns()
         for name, media, data in ((FLEET_YAML, "application/yaml", info.fleet_text.encode()),
@@ -165,7 +161,7 @@ def serve(conn: Connection, replies: Connection) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the run's process, which raises it
         replies.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
-    replies.send(("ready", writer.port))
+    replies.send(("ready", None if writer.server is None else writer.server.port))
     cpu0, stop, last_flush = time.process_time(), None, time.monotonic()
     try:
         while stop is None:
