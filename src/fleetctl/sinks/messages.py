@@ -112,23 +112,16 @@ def _finite(x: float) -> float | None:
 
 
 def status_message(t: float, tick: int, statuses: tuple) -> dict:
-    """``fleetctl.Status`` of a tick from its packed statuses (:func:`~fleetctl.sinks.packed.pack`):
+    """``fleetctl.Status`` of a tick from its packed statuses (:func:`~fleetctl.sinks.packed.pack_status`):
     each link's RobotStatus and the pose source's counters."""
     rows, source = statuses
-    links = []
-    for rid, (connected, lost, age, odo, wheels, battery, stalled, motors, detail) in rows:
-        links.append({
-            "id": rid,
-            "connected": bool(connected),
-            "lost": bool(lost),
-            "link_age_s": _finite(age),
-            "odometry": None if odo is None else {"x": float(odo[0]), "y": float(odo[1]), "theta": float(odo[2])},
-            "wheel_velocities": None if wheels is None else {"left": float(wheels[0]), "right": float(wheels[1])},
-            "battery_v": None if battery is None else float(battery),
-            "stalled": bool(stalled),
-            "motors_enabled": bool(motors),
-            "detail": str(detail),
-        })
+    links = [{"id": rid, "connected": bool(connected), "lost": bool(lost),
+              "link_age_s": float(age) if math.isfinite(age) else None,
+              "odometry": None if odo is None else {"x": float(odo[0]), "y": float(odo[1]), "theta": float(odo[2])},
+              "wheel_velocities": None if wheels is None else {"left": float(wheels[0]), "right": float(wheels[1])},
+              "battery_v": None if battery is None else float(battery), "stalled": bool(stalled),
+              "motors_enabled": bool(motors), "detail": str(detail)}
+             for rid, (connected, lost, age, odo, wheels, battery, stalled, motors, detail) in rows]
     return {"t": t, "tick": tick, "links": links, "source": source}
 
 

@@ -19,6 +19,7 @@ with it and nothing else.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Mapping
 from functools import cache
 from typing import Any
@@ -216,12 +217,9 @@ class Template:
         """Every offset of the marker time's timestamp (a message may stamp several parts)."""
         if not self.stamped:
             return np.zeros(0, dtype=np.intp)
-        marker, found = stamps([stamp_marker()])[0].tobytes(), []
-        at = data.find(marker)
-        while at >= 0:
-            found += range(at, at + len(marker))
-            at = data.find(marker, at + len(marker))
-        return np.array(found, dtype=np.intp)
+        marker = stamps([stamp_marker()])[0].tobytes()
+        starts = [m.start() for m in re.finditer(re.escape(marker), data)]
+        return (np.array(starts, dtype=np.intp)[:, None] + np.arange(STAMP_WIDTH)).ravel()
 
     def rows(self, k: int, d: Any = (), q: Any = (), I: Any = (), b: Any = (),  # noqa: E741
              stamps: np.ndarray | None = None) -> list[bytes]:
