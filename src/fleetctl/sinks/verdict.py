@@ -231,10 +231,11 @@ class Metrics(Sink):
             lateness_max_ms=float(self.late.max),
             compute_p50_ms=float(self.compute.percentile(50)),
             compute_p99_ms=float(self.compute.percentile(99)),
+            events=list(self._events),
+            holds=self.holds,
+            recovery_excused_s=self.excused_s,
+            final_in_recovery=self.any_after and self.t_last < self.judge_from,
         )
-        v.events = list(self._events)
-        v.holds, v.recovery_excused_s = self.holds, self.excused_s
-        v.final_in_recovery = self.any_after and self.t_last < self.judge_from
         v.claims = self._claims(v, self.nu_ok)
         return v
 
