@@ -192,7 +192,7 @@ class Recorder(Sink):
                 self._room.notify_all()
             if batch:
                 try:
-                    self._conn.send_bytes(b"".join(LENGTH.pack(len(x)) + x for x in _framed(batch)))
+                    self._conn.send_bytes(b"".join(LENGTH.pack(len(x)) + x for x in _items(batch)))
                 except OSError as exc:  # the writer is gone: nothing more can be written
                     log.error("writer process lost", sink=self.name, error=str(exc))
                     return
@@ -209,12 +209,7 @@ class Recorder(Sink):
         self._replies.close()
 
 
-def _framed(batch: list) -> list[bytes]:
+def _items(batch: list):
     """The pipe's items of a batch: a tick queued with its statuses becomes two."""
-    out = []
     for item in batch:
-        if isinstance(item, bytes):
-            out.append(item)
-        else:
-            out += [item[0], pack_status(item[1], item[2])]
-    return out
+        yield from [item] if isinstance(item, bytes) else [item[0], pack_status(item[1], item[2])]

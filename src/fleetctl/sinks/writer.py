@@ -39,10 +39,10 @@ from fleetctl.sinks.schemas import FLEET_RESOLVED, FLEET_YAML
 
 log = structlog.get_logger(__name__)
 
-COMPRESSION = {"none": None, "lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd}
-#: zstd at level 1: on a run's messages a third of the CPU of the SDK's default level, and
-#: files no larger (1.13 vs 1.24 kB a tick at N = 8, benchmarks/bench_recorder.py).
-_LEVEL = {"zstd": 1}
+#: compression → the SDK's and its level. zstd at level 1: on a run's messages a third of
+#: the CPU of the SDK's default level, and files no larger (1.13 vs 1.24 kB a tick at N = 8,
+#: benchmarks/bench_recorder.py).
+COMPRESSION = {"none": (None, 0), "lz4": (MCAPCompression.Lz4, 0), "zstd": (MCAPCompression.Zstd, 1)}
 #: A real-time run's ticks older than this (wall s) are written without the Foxglove view:
 #: the writer is behind and catches up.
 BEHIND_S = 0.5
@@ -64,8 +64,8 @@ class Writer:
         self.mcap = self.server = None
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            options = MCAPWriteOptions(compression=COMPRESSION[compression], chunk_size=chunk_size, profile="",
-                                       compression_level=_LEVEL.get(compression, 0),
+            kind, level = COMPRESSION[compression]
+            options = MCAPWriteOptions(compression=kind, chunk_size=chunk_size, profile="", compression_level=level,
                                        compression_threads=0)  # compress on this thread: the loop keeps its core
             self.mcap = foxglove.open_mcap(path, allow_overwrite=True, context=self.context, writer_options=options)
         if live is not None:
