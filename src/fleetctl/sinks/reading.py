@@ -15,7 +15,7 @@ import math
 import struct
 from collections.abc import Collection
 from dataclasses import dataclass, field
-from functools import cached_property
+from functools import cached_property, partial
 from pathlib import Path
 from typing import Any
 
@@ -140,7 +140,10 @@ def _read_records(records, rec: Recording, topics: Collection[str]) -> None:
             declared[record.id] = record
         elif isinstance(record, Channel):
             schema = declared.get(record.schema_id)
-            channels[record.id] = (record.topic, message_decoder(record.topic, record.message_encoding, schema))
+            if record.message_encoding == "protobuf" and schema is not None:  # the per-tick channels
+                channels[record.id] = (record.topic, reader(schema.name, schema.data))
+            else:
+                channels[record.id] = (record.topic, partial(decode_message, record.topic))
             rec.channels[record.topic] = schema.name if schema else ""
         elif isinstance(record, Message):
             topic, decode = channels.get(record.channel_id, ("", None))
@@ -161,14 +164,6 @@ def _read_records(records, rec: Recording, topics: Collection[str]) -> None:
             rec.complete = data_end
     if not rec.complete:
         rec.truncation = "the file ends before its summary and footer (the recorder did not close it)"
-
-
-def message_decoder(topic: str, encoding: str, schema: Schema | None):
-    """``decode(data) -> dict`` for a fleetctl channel: protobuf with the schema the file
-    declares (the per-tick channels), else JSON (:func:`decode_message`)."""
-    if encoding == "protobuf" and schema is not None:
-        return reader(schema.name, schema.data)
-    return lambda data: decode_message(topic, data)
 
 
 def decode_message(topic: str, data: bytes) -> dict:
