@@ -46,9 +46,8 @@ class StateEncoder:
 
     def __init__(self, info: RunInfo):
         n, self.info = len(info.ids), info
-        self.doubles, self.flags = row_width(n), 3 * n  # the row's own fields, then the frame's bodies
-        self.template = Template(_serialize("fleetctl.FleetState", self._message),
-                                 {"d": self.doubles, "I": 1, "b": self.flags})
+        counts = {"d": row_width(n), "I": 1, "b": 3 * n}  # the row's own fields, then the frame's bodies
+        self.template = Template(_serialize("fleetctl.FleetState", self._message), counts)
 
     def _message(self, d, q, I, b) -> dict:  # noqa: E741
         fields = unpack_row(len(self.info.ids), d, b)
