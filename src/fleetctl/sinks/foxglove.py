@@ -92,28 +92,26 @@ def log(t_ns: int, level: str, message: str, name: str = "fleetctl") -> Log:
                name=name)
 
 
-def robot_entity(t_ns: int, robot_id: str, role: str, l: float, stopped: bool) -> SceneEntity:
-    """A robot drawn in its own frame (which ``frame_transforms`` moves): a cylinder (its
-    footprint), an arrow from the wheel axis to the front point (length l, m) and its
-    name. Grey when stopped."""
-    rgb = _STOPPED if stopped else ROLE_COLORS.get(role, _STOPPED)
-    body = CylinderPrimitive(pose=pose(z=0.5 * ROBOT_HEIGHT_M),
-                             size=Vector3(x=ROBOT_DIAMETER_M, y=ROBOT_DIAMETER_M, z=ROBOT_HEIGHT_M),
-                             bottom_scale=1.0, top_scale=1.0, color=color(rgb, 0.6))
-    heading = ArrowPrimitive(pose=pose(z=ROBOT_HEIGHT_M + 0.01), shaft_length=0.7 * l, shaft_diameter=0.03,
-                             head_length=0.3 * l, head_diameter=0.07, color=color(rgb))
-    label = TextPrimitive(pose=pose(z=ROBOT_HEIGHT_M + 0.15), billboard=True, font_size=14.0, scale_invariant=True,
-                          color=color((1.0, 1.0, 1.0)), text=robot_id)
-    return entity(t_ns, f"robot/{robot_id}", robot_id, {"role": role, "stopped": str(stopped).lower()},
-                  cylinders=[body], arrows=[heading], texts=[label], frame_locked=True)
-
-
 def robots_update(t_ns: int, ids: Sequence[str], roles: Sequence[str], l: Sequence[float],
                   stopped: Sequence[bool]) -> SceneUpdate:
-    """Every robot (frame-locked: sent again only when a robot stops or resumes, and now
-    and then so that a seek or a late viewer finds it)."""
-    return SceneUpdate(entities=[robot_entity(t_ns, i, r, float(lk), bool(s))
-                                 for i, r, lk, s in zip(ids, roles, l, stopped)])
+    """Every robot, drawn in its own frame (which the transforms move): a cylinder (its
+    footprint), an arrow from the wheel axis to the front point (length l, m) and its name,
+    grey when stopped. Frame-locked: sent again only when a robot stops or resumes, and now
+    and then so that a seek or a late viewer finds it."""
+    entities = []
+    for robot_id, role, length, still in zip(ids, roles, l, stopped):
+        length, still = float(length), bool(still)
+        rgb = _STOPPED if still else ROLE_COLORS.get(role, _STOPPED)
+        body = CylinderPrimitive(pose=pose(z=0.5 * ROBOT_HEIGHT_M),
+                                 size=Vector3(x=ROBOT_DIAMETER_M, y=ROBOT_DIAMETER_M, z=ROBOT_HEIGHT_M),
+                                 bottom_scale=1.0, top_scale=1.0, color=color(rgb, 0.6))
+        heading = ArrowPrimitive(pose=pose(z=ROBOT_HEIGHT_M + 0.01), shaft_length=0.7 * length, shaft_diameter=0.03,
+                                 head_length=0.3 * length, head_diameter=0.07, color=color(rgb))
+        label = TextPrimitive(pose=pose(z=ROBOT_HEIGHT_M + 0.15), billboard=True, font_size=14.0,
+                              scale_invariant=True, color=color((1.0, 1.0, 1.0)), text=robot_id)
+        entities.append(entity(t_ns, f"robot/{robot_id}", robot_id, {"role": role, "stopped": str(still).lower()},
+                               cylinders=[body], arrows=[heading], texts=[label], frame_locked=True))
+    return SceneUpdate(entities=entities)
 
 
 def leaders_outline(points: np.ndarray) -> tuple[np.ndarray, bool]:
