@@ -133,10 +133,6 @@ class Writer:
         if self.server is not None:
             self.server.broadcast_time(max(0, int(batch.ints[-1, 1])))  # the viewer's clock follows the loop's
 
-    def flush(self) -> None:
-        if self.mcap is not None:
-            self.mcap.flush()  # close the chunk: a crash now loses at most flush_s
-
     def finish(self, reason: str, cpu_s: float) -> None:
         try:
             self.channels.flush_pending()
@@ -171,7 +167,8 @@ def serve(conn: Connection, replies: Connection) -> None:
                 except EOFError:
                     break
             if time.monotonic() - last_flush >= writer.flush_s:
-                writer.flush()
+                if writer.mcap is not None:
+                    writer.mcap.flush()  # close the chunk: a crash now loses at most flush_s
                 last_flush = time.monotonic()
     except Exception:  # noqa: BLE001 - logged; the file is still closed below
         log.exception("writer failed")
