@@ -14,7 +14,7 @@ import orjson
 from fleetctl.records import RunInfo
 from fleetctl.sinks.packed import TickBatch, row_width, unpack_row
 from fleetctl.sinks.protobuf import Template, message_class
-from fleetctl.sinks.state import fleet_state
+from fleetctl.sinks.schemas import fleet_state
 
 
 def _quote(text: str) -> bytes:
@@ -41,14 +41,13 @@ def _serialize(name: str, message: Callable[..., dict]) -> Callable[..., bytes]:
 
 class StateEncoder:
     """The ``fleetctl.FleetState`` protobuf of each tick of a :class:`TickBatch`: the
-    message :func:`~fleetctl.sinks.state.fleet_state` gives (what telemetry publishes),
+    message :func:`~fleetctl.sinks.schemas.fleet_state` gives (what telemetry publishes),
     as a template of the packed row built once per run."""
 
     def __init__(self, info: RunInfo):
         n, self.info = len(info.ids), info
-        self.doubles, self.flags = row_width(n), 3 * n  # the row's own fields, then the frame's bodies
-        self.template = Template(_serialize("fleetctl.FleetState", self._message),
-                                 {"d": self.doubles, "I": 1, "b": self.flags})
+        counts = {"d": row_width(n), "I": 1, "b": 3 * n}  # the row's own fields, then the frame's bodies
+        self.template = Template(_serialize("fleetctl.FleetState", self._message), counts)
 
     def _message(self, d, q, I, b) -> dict:  # noqa: E741
         fields = unpack_row(len(self.info.ids), d, b)
@@ -112,23 +111,16 @@ def _finite(x: float) -> float | None:
 
 
 def status_message(t: float, tick: int, statuses: tuple) -> dict:
-    """``fleetctl.Status`` of a tick from its packed statuses (:func:`~fleetctl.sinks.packed.pack`):
+    """``fleetctl.Status`` of a tick from its packed statuses (:func:`~fleetctl.sinks.packed.pack_status`):
     each link's RobotStatus and the pose source's counters."""
     rows, source = statuses
-    links = []
-    for rid, (connected, lost, age, odo, wheels, battery, stalled, motors, detail) in rows:
-        links.append({
-            "id": rid,
-            "connected": bool(connected),
-            "lost": bool(lost),
-            "link_age_s": _finite(age),
-            "odometry": None if odo is None else {"x": float(odo[0]), "y": float(odo[1]), "theta": float(odo[2])},
-            "wheel_velocities": None if wheels is None else {"left": float(wheels[0]), "right": float(wheels[1])},
-            "battery_v": None if battery is None else float(battery),
-            "stalled": bool(stalled),
-            "motors_enabled": bool(motors),
-            "detail": str(detail),
-        })
+    links = [{"id": rid, "connected": bool(connected), "lost": bool(lost),
+              "link_age_s": float(age) if math.isfinite(age) else None,
+              "odometry": None if odo is None else {"x": float(odo[0]), "y": float(odo[1]), "theta": float(odo[2])},
+              "wheel_velocities": None if wheels is None else {"left": float(wheels[0]), "right": float(wheels[1])},
+              "battery_v": None if battery is None else float(battery), "stalled": bool(stalled),
+              "motors_enabled": bool(motors), "detail": str(detail)}
+             for rid, (connected, lost, age, odo, wheels, battery, stalled, motors, detail) in rows]
     return {"t": t, "tick": tick, "links": links, "source": source}
 
 

@@ -39,10 +39,10 @@ from fleetctl.sinks.schemas import FLEET_RESOLVED, FLEET_YAML
 
 log = structlog.get_logger(__name__)
 
-COMPRESSION = {"none": None, "lz4": MCAPCompression.Lz4, "zstd": MCAPCompression.Zstd}
-#: zstd at level 1: on a run's messages a third of the CPU of the SDK's default level, and
-#: files no larger (1.13 vs 1.24 kB a tick at N = 8, benchmarks/bench_recorder.py).
-_LEVEL = {"zstd": 1}
+#: compression → the SDK's and its level. zstd at level 1: on a run's messages a third of
+#: the CPU of the SDK's default level, and files no larger (1.13 vs 1.24 kB a tick at N = 8,
+#: benchmarks/bench_recorder.py).
+COMPRESSION = {"none": (None, 0), "lz4": (MCAPCompression.Lz4, 0), "zstd": (MCAPCompression.Zstd, 1)}
 #: A real-time run's ticks older than this (wall s) are written without the Foxglove view:
 #: the writer is behind and catches up.
 BEHIND_S = 0.5
@@ -64,8 +64,8 @@ class Writer:
         self.mcap = self.server = None
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            options = MCAPWriteOptions(compression=COMPRESSION[compression], chunk_size=chunk_size, profile="",
-                                       compression_level=_LEVEL.get(compression, 0),
+            kind, level = COMPRESSION[compression]
+            options = MCAPWriteOptions(compression=kind, chunk_size=chunk_size, profile="", compression_level=level,
                                        compression_threads=0)  # compress on this thread: the loop keeps its core
             self.mcap = foxglove.open_mcap(path, allow_overwrite=True, context=self.context, writer_options=options)
         if live is not None:
@@ -74,10 +74,6 @@ class Writer:
         self.channels = FleetChannels(self.context, info, visual_hz=visual_hz, only_subscribed=path is None)
         if self.mcap is not None:
             self._write_config(visual_hz)
-
-    @property
-    def port(self) -> int | None:
-        return None if self.server is None else self.server.port
 
     def _write_config(self, visual_hz: float) -> None:
         info, w, wall_ns = self.info, self.mcap, time.time_ns()
@@ -137,10 +133,6 @@ class Writer:
         if self.server is not None:
             self.server.broadcast_time(max(0, int(batch.ints[-1, 1])))  # the viewer's clock follows the loop's
 
-    def flush(self) -> None:
-        if self.mcap is not None:
-            self.mcap.flush()  # close the chunk: a crash now loses at most flush_s
-
     def finish(self, reason: str, cpu_s: float) -> None:
         try:
             self.channels.flush_pending()
@@ -165,7 +157,7 @@ def serve(conn: Connection, replies: Connection) -> None:
     except Exception as exc:  # noqa: BLE001 - reported to the run's process, which raises it
         replies.send(("failed", f"{type(exc).__name__}: {exc}"))
         return
-    replies.send(("ready", writer.port))
+    replies.send(("ready", None if writer.server is None else writer.server.port))
     cpu0, stop, last_flush = time.process_time(), None, time.monotonic()
     try:
         while stop is None:
@@ -175,7 +167,8 @@ def serve(conn: Connection, replies: Connection) -> None:
                 except EOFError:
                     break
             if time.monotonic() - last_flush >= writer.flush_s:
-                writer.flush()
+                if writer.mcap is not None:
+                    writer.mcap.flush()  # close the chunk: a crash now loses at most flush_s
                 last_flush = time.monotonic()
     except Exception:  # noqa: BLE001 - logged; the file is still closed below
         log.exception("writer failed")
