@@ -38,12 +38,17 @@ class HearingRule:
         self.neighbours = listens_to(law, i)
         stage = stage_of(law, i)
         self._earlier = {self.ids[j] for j in self.neighbours if stage_of(law, j) < stage}
+        # what every tick reads, built once: (row, id, of an earlier stage) per neighbour,
+        # the rows the frame fills in, and the law's input before anything is heard
+        self._who = [(j, self.ids[j], self.ids[j] in self._earlier) for j in self.neighbours]
+        self._mine = np.array([i, *self.neighbours], dtype=np.intp)
+        self._silent = Broadcast.silent(self.n)
 
     def needed(self, k: int) -> dict[str, tuple[int, ...]]:
         """Per neighbour, the ticks of the broadcasts tick k hears: an earlier stage's of
         this tick (its ν) and of the previous one (its turn rate); any other's of the previous."""
         before = (k - 1,) if k >= 1 else ()
-        return {self.ids[j]: ((k, *before) if self.ids[j] in self._earlier else before) for j in self.neighbours}
+        return {rid: ((k, *before) if earlier else before) for _, rid, earlier in self._who}
 
     def ready(self, inbox: Inbox, k: int) -> bool:
         """Lock-step: tick k's frame is in, and every broadcast it hears (or its agent is gone)."""
@@ -57,38 +62,38 @@ class HearingRule:
         """The law's input: positions and headings of this robot and its neighbours from the
         frame, the neighbours' ν and turn rates from their broadcasts (NaN for the rest of
         the fleet), and how old and how many ticks behind each broadcast is."""
-        n, heard = self.n, Heard()
-        out = Broadcast(np.full((n, 2), np.nan), np.zeros((n, 2)), np.full(n, np.nan), np.zeros(n))
-        mine = [self.i, *self.neighbours]
+        heard, silent, mine = Heard(), self._silent, self._mine
+        out = Broadcast(silent.z.copy(), silent.nu.copy(), silent.theta.copy(), silent.w.copy())
         out.z[mine], out.theta[mine] = z[mine], theta[mine]
         with inbox.cv:
-            got = {j: self._entries(inbox, k, self.ids[j]) for j in self.neighbours}
-            gone = set(inbox.gone)
-        for j, (nu_entry, w_entry) in got.items():
-            rid = self.ids[j]
-            if nu_entry is not None:
-                out.nu[j] = nu_entry[0].nu
-            if w_entry is not None:
-                out.w[j] = w_entry[0].w
-            if not ok[j]:
-                heard.stale.append(rid)  # its position is unknown
-            entry = nu_entry or w_entry
-            if entry is None:
-                if k > 0 or not self.lockstep:
+            got = [self._entries(inbox, k, rid, earlier) for _, rid, earlier in self._who]
+            gone = inbox.gone
+            for (j, rid, _), (nu_entry, w_entry) in zip(self._who, got):
+                if nu_entry is not None:
+                    out.nu[j] = nu_entry[0].nu
+                if w_entry is not None:
+                    out.w[j] = w_entry[0].w
+                if not ok[j]:
+                    heard.stale.append(rid)  # its position is unknown
+                entry = nu_entry or w_entry
+                if entry is None:
+                    if k > 0 or not self.lockstep:
+                        heard.stale.append(rid)
+                    continue
+                msg, rx = entry
+                age = heard.age_s[rid] = (k - msg.tick) * self.period_s if self.lockstep else (now_ns - rx) * 1e-9
+                heard.lag_ticks[rid] = k - msg.tick
+                if age > self.timeout_s or rid in gone:
                     heard.stale.append(rid)
-                continue
-            msg, rx = entry
-            heard.age_s[rid] = (k - msg.tick) * self.period_s if self.lockstep else (now_ns - rx) * 1e-9
-            heard.lag_ticks[rid] = k - msg.tick
-            if heard.age_s[rid] > self.timeout_s or rid in gone:
-                heard.stale.append(rid)
         return out, heard
 
-    def _entries(self, inbox: Inbox, k: int, rid: str) -> tuple[tuple | None, tuple | None]:
-        """The broadcasts whose ν and whose turn rate tick k hears of neighbour rid."""
+    def _entries(self, inbox: Inbox, k: int, rid: str, earlier: bool) -> tuple[tuple | None, tuple | None]:
+        """The broadcasts whose ν and whose turn rate tick k hears of neighbour rid (of an
+        earlier stage or not)."""
         if not self.lockstep:
             newest = inbox.newest(rid)
             return newest, newest
-        ticks = self.needed(k)[rid]
         mine = inbox.heard.get(rid, {})
-        return mine.get(ticks[0]) if ticks else None, mine.get(k - 1)
+        if earlier:
+            return mine.get(k), mine.get(k - 1)
+        return (mine.get(k - 1) if k >= 1 else None), mine.get(k - 1)  # nothing is fed forward before tick 0
