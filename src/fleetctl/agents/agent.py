@@ -42,18 +42,18 @@ from fleetctl.agents.inbox import Inbox
 from fleetctl.agents.links import (Faults, FaultyPublisher, WorldLink, delay_summary, event_payload, position_error_m,
                                    stage_of, wall_to_mono_ns)
 from fleetctl.agents.net import publisher
-from fleetctl.agents.wire import (LINK_CONNECTED, LINK_LOST, MOTORS_ENABLED, POSE_VALID, SATURATED, SEND_FAILED,
-                                  STOPPED, BroadcastMsg, FrameMsg, Keys, agent_payload, loads)
+from fleetctl.agents.message import Seen, TickMessage
+from fleetctl.agents.wire import STOPPED, BroadcastMsg, FrameMsg, Keys, agent_payload, loads
 from fleetctl.config import Fleet
 from fleetctl.control.kinematics import front_point
 from fleetctl.errors import ConfigError, FleetError
 from fleetctl.reasons import End, Ending, EventKind, Hold
 from fleetctl.clock import MonotonicClock
 from fleetctl.interfaces import ESTOP
-from fleetctl.records import Event, HoldState
+from fleetctl.records import Event
 from fleetctl.session.commands import CommandPort
 from fleetctl.session.gate import Decision, SafetyGate
-from fleetctl.session.tick import LimitArrays, TickInput, TickOutput, run_tick
+from fleetctl.session.tick import LimitArrays, Rows, TickInput, TickOutput, run_tick
 from fleetctl.sinks.telemetry import CommandPlane, fleet_prefix
 
 log = structlog.get_logger(__name__)
@@ -87,8 +87,12 @@ class Agent:
         self.file_ids = tuple(r.id for r in fleet.robots)
         self.wire_index = self.file_ids.index(robot_id)
         self._from_file = np.array([self.file_ids.index(rid) for rid in self.ids])
-        self._to_file = {rid: self.file_ids.index(rid) for rid in self.ids}
+        if self.ids == self.file_ids:  # the law's order is the file's: a frame is read as it is
+            self._from_file = None
+        self._message = TickMessage(robot_id, self.i, self.wire_index,
+                                    {rid: self.file_ids.index(rid) for rid in self.ids})
         self.limits = LimitArrays.of(fleet, self.ids)
+        self._rows = Rows([self.i], n, self.limits)  # this robot's row, and the others' stand-ins for its gate
         self.bodies = [fleet.robot(r).body_key for r in self.ids]
         self.radius = fleet.avoidance.d + fleet.avoidance.width
         self.period_ns = round(1e9 / fleet.rate_hz)
@@ -123,7 +127,6 @@ class Agent:
         self.commands = CommandPort(self.ids, self.request_stop, drives=(robot_id,))
         self._t0_mono: int | None = None
         self._tick_t = 0.0  # the law time of the current tick (lock-step time)
-        self._row = np.empty(24)  # the row's numbers on the wire, refilled every tick
         self._send_failed = False  # the last send raised: the gate holds the robot (link_lost)
         # one message a tick, its broadcast and its row: lossless, for it is the record
         self._pub = FaultyPublisher(publisher(session, self.keys.agent(robot_id), lossless=True), faults, self.period_ns)
@@ -311,8 +314,10 @@ class Agent:
         if entry is None:
             return np.full((n, 3), np.nan), np.zeros(n, dtype=bool), math.inf, -1
         msg, rx = entry
-        pose = msg.pose[self._from_file]
-        ok = msg.valid[self._from_file] & np.isfinite(pose).all(axis=1)
+        pose, valid = msg.pose, msg.valid
+        if self._from_file is not None:
+            pose, valid = pose[self._from_file], valid[self._from_file]
+        ok = valid & np.isfinite(pose).all(axis=1)
         age = msg.age_s if self.lockstep else msg.age_s + (now_ns - rx) * 1e-9
         return pose, ok, age, msg.frame
 
@@ -325,16 +330,17 @@ class Agent:
         pose, ok, age, frame = self._frame(start, k if self.lockstep else None)
         fresh = bool(ok[i]) and age <= self.max_frame_age_s
         z = front_point(pose[:, 0], pose[:, 1], pose[:, 2], self.limits.l)
-        near = ok & (np.hypot(*(z - z[i]).T) < self.radius)
+        apart = z - z[i]
+        near = ok & (np.hypot(apart[:, 0], apart[:, 1]) < self.radius)
         near[i] = True
         sensed = np.where(near[:, None], z, np.nan)
         heard, hearing = self.hearing.hear(self.inbox, k, start, z, pose[:, 2], ok)
         status = self.link.status()
         done = run_tick(self.law, self.gate, self.limits,
                         TickInput(t, heard, sensed, np.array([fresh]), [status], np.array([self._send_failed]),
-                                  lateness, np.array([not hearing.stale])), rows=[i])
+                                  lateness, np.array([not hearing.stale])), rows=self._rows)
         command = (float(done.v[0]), float(done.w[0]))
-        seen = (pose, z, fresh, age, lateness, status, hearing)
+        seen = Seen(pose, z, fresh, age, lateness, status, hearing)
         if isinstance(self.link, WorldLink):  # the message is the world's command: nothing to send before it
             self._publish(k, t, frame, done, seen, work)
             self._send_failed = self._send(k, done.decision, command)
@@ -344,28 +350,11 @@ class Agent:
         self._report(done.decision, hearing.stale)
         self.ticks += 1
 
-    def _publish(self, k: int, t: float, frame: int, done: TickOutput, seen: tuple, work_ns: int) -> None:
-        """This robot's one message of tick k: its broadcast as the tick made it (ν = 0 while
-        held), then its row. send_failed: this tick's send failed (a dry run's commands to
-        the world go after the message: there, the previous tick's)."""
-        pose, z, fresh, age, lateness, status, hearing = seen
-        b, i, law = done.broadcast, self.i, done.law
-        flags = ((STOPPED if done.stopped[0] else 0) | (POSE_VALID if fresh else 0)
-                 | (SATURATED if done.saturated[0] else 0) | (SEND_FAILED if self._send_failed else 0)
-                 | (LINK_CONNECTED if status.connected else 0) | (LINK_LOST if status.lost else 0)
-                 | (MOTORS_ENABLED if status.motors_enabled else 0))
-        row, ref = self._row, law.reference
-        row[0:3], row[3:5], row[5:7], row[7:9] = pose[i], z[i], law.target[i], law.nominal[i]
-        row[9:11], row[11:13], row[13], row[14] = law.repulsive[i], done.u[0], done.v[0], done.w[0]
-        row[15], row[16], row[17] = age, lateness, (time.perf_counter_ns() - work_ns) * 1e-9
-        row[18:20], row[20:22] = ref.p, ref.v
-        row[22] = status.link_age_s if math.isfinite(status.link_age_s) else math.nan
-        row[23] = math.nan if status.battery_v is None else status.battery_v
-        heard = [(self._to_file[rid], age_s, hearing.lag_ticks[rid]) for rid, age_s in hearing.age_s.items()]
-        self._pub.put(agent_payload(self.wire_index, k, frame, time.time_ns(), t, flags,
-                                    (*b.z[i].tolist(), *b.nu[i].tolist(), float(b.theta[i]), float(b.w[i])), row, heard,
-                                    ",".join(self._holds(done.decision.holds)), status.detail),
-                      self.clock.now_ns())
+    def _publish(self, k: int, t: float, frame: int, done: TickOutput, seen: Seen, work_ns: int) -> None:
+        """This robot's one message of tick k (``agents/message.py``). The send_failed flag
+        is this tick's send (a dry run's commands to the world go after the message: there,
+        the previous tick's)."""
+        self._pub.put(self._message.payload(k, t, frame, done, seen, self._send_failed, work_ns), self.clock.now_ns())
 
     def _send(self, k: int, decision: Decision, command: tuple[float, float]) -> bool:
         """Command the robot (an e-stop first if the gate says so); whether the link failed."""
@@ -391,7 +380,3 @@ class Agent:
                 self._emit(replace(event, robots=(self.robot_id,)))
         if decision.ending:
             self.request_stop(decision.ending)
-
-    def _holds(self, holds: HoldState) -> list[str]:
-        """Why this robot is held after the tick: its own holds, then the fleet's."""
-        return sorted(h.value for h in holds.robot.get(self.robot_id, ())) + sorted(h.value for h in holds.fleet)

@@ -93,6 +93,7 @@ class WorldLink(RobotLinkBase):
         super().__init__(robot_id)
         self._pub = publisher(session, keys.cmd_vel(robot_id), lossless)
         self._connected = False
+        self._said: RobotStatus | None = None
         self.tick = -1
 
     def _connect(self) -> None:
@@ -105,8 +106,10 @@ class WorldLink(RobotLinkBase):
         self._pub.put(cmd_vel(0.0, 0.0, self.tick, time.time_ns()))
 
     def _status(self) -> RobotStatus:
-        return RobotStatus(connected=self._connected and not self.closed, link_age_s=0.0,
-                           motors_enabled=self._connected and not self.closed, detail="world over zenoh")
+        up = self._connected and not self.closed
+        if self._said is None or self._said.connected != up:  # asked every tick, changed twice a run
+            self._said = RobotStatus(connected=up, link_age_s=0.0, motors_enabled=up, detail="world over zenoh")
+        return self._said
 
     def _close(self) -> None:
         self._pub.undeclare()
