@@ -1,9 +1,9 @@
 """An agent's one message of a tick (docs/distributed.md), from what its tick saw and
 computed: the broadcast as the tick made it (ν = 0 while held), then the row of the tick.
 
-Made every tick, so what does not change between ticks is kept: the row's buffer, the
-neighbours' indices on the wire, and the text of the holds (the gate keeps one
-``HoldState`` until a hold changes).
+Made every tick, so what does not change between ticks is kept: the neighbours' indices
+on the wire, and the text of the holds (the gate keeps one ``HoldState`` until a hold
+changes).
 """
 
 from __future__ import annotations
@@ -42,7 +42,6 @@ class TickMessage:
 
     def __init__(self, robot_id: str, i: int, wire_index: int, to_file: dict[str, int]):
         self.robot_id, self.i, self.wire_index, self._to_file = robot_id, i, wire_index, to_file
-        self._row = np.empty(24)  # the row's numbers on the wire, refilled every tick
         self._holds_of: HoldState | None = None
         self._holds_said = ""
 
@@ -55,13 +54,13 @@ class TickMessage:
                  | (SATURATED if done.saturated[0] else 0) | (SEND_FAILED if send_failed else 0)
                  | (LINK_CONNECTED if status.connected else 0) | (LINK_LOST if status.lost else 0)
                  | (MOTORS_ENABLED if status.motors_enabled else 0))
-        row, ref = self._row, law.reference
-        row[0:3], row[3:5], row[5:7], row[7:9] = seen.pose[i], seen.z[i], law.target[i], law.nominal[i]
-        row[9:11], row[11:13], row[13], row[14] = law.repulsive[i], done.u[0], done.v[0], done.w[0]
-        row[15], row[16], row[17] = seen.age_s, seen.lateness_s, (time.perf_counter_ns() - work_ns) * 1e-9
-        row[18:20], row[20:22] = ref.p, ref.v
-        row[22] = status.link_age_s if math.isfinite(status.link_age_s) else math.nan
-        row[23] = math.nan if status.battery_v is None else status.battery_v
+        ref, pose, z = law.reference, seen.pose[i], seen.z[i]
+        # the row's 24 numbers as floats, packed at once (numpy's element writes cost more)
+        row = (*pose.tolist(), *z.tolist(), *law.target[i].tolist(), *law.nominal[i].tolist(),
+               *law.repulsive[i].tolist(), *done.u[0].tolist(), float(done.v[0]), float(done.w[0]),
+               seen.age_s, seen.lateness_s, (time.perf_counter_ns() - work_ns) * 1e-9, *ref.p.tolist(), *ref.v.tolist(),
+               status.link_age_s if math.isfinite(status.link_age_s) else math.nan,
+               math.nan if status.battery_v is None else status.battery_v)
         lag = seen.hearing.lag_ticks
         heard = [(self._to_file[rid], age_s, lag[rid]) for rid, age_s in seen.hearing.age_s.items()]
         return agent_payload(self.wire_index, k, frame, time.time_ns(), t, flags,
