@@ -18,6 +18,7 @@ tick's ``source_status["agents"]``, which the recorder writes to ``/fleet/status
 
 from __future__ import annotations
 
+import functools
 import math
 import queue
 import threading
@@ -73,6 +74,7 @@ class Collector:
         self.missing = 0  # rows an agent did not send
         self._row_rx = time.monotonic()  # when the newest row arrived
         self._started = False
+        self._distances = any(getattr(sink, "needs_distances", True) for sink in self.sinks)  # a writer draws its own
 
     def open(self) -> None:
         s, k = self.session, self.keys
@@ -218,9 +220,10 @@ class Collector:
         if truth is not None:  # where the robots were, not where their agents saw them
             c.pose[:] = truth.pose
             c.front[:] = front_point(truth.pose[:, 0], truth.pose[:, 1], truth.pose[:, 2], self.l)
-            for j, rid in enumerate(self.ids):
+            off = seen_front - c.front
+            for j, error in enumerate(np.hypot(off[:, 0], off[:, 1]).tolist()):
                 if j in rows:
-                    c.agents[rid]["seen_front_error_m"] = float(np.hypot(*(seen_front[j] - c.front[j])))
+                    c.agents[self.ids[j]]["seen_front_error_m"] = error
         elif self.truth:  # the world's frame of this tick never came: only a row that saw it knows
             for j in range(len(self.ids)):
                 if j not in rows or rows[j].frame != k:
@@ -236,7 +239,8 @@ class Collector:
         bodies = {body: BodyPose(*p, ok) for body, p, ok in zip(self._bodies, c.pose.tolist(), known)}
         return TickRecord(
             tick=k, t=k * self.period_ns * 1e-9, t_ns=t_ns, ref_p=np.array(c.ref[:2]), ref_v=np.array(c.ref[2:]),
-            pose=c.pose, pose_valid=c.valid, pose_age_s=c.age, front=c.front, distances=pairwise_distances(c.front),
+            pose=c.pose, pose_valid=c.valid, pose_age_s=c.age, front=c.front,
+            distances=pairwise_distances(c.front) if self._distances else None,
             target=c.target, nominal=c.nominal, repulsive=c.repulsive, u=c.u, v=c.v, w=c.w, saturated=c.saturated,
             stopped=c.stopped, lateness_s=c.lateness, compute_s=c.compute, now_ns=t_ns,
             frame=PoseFrame(bodies, t_ns, t_ns, k), link_status=c.statuses, send_failed=tuple(c.failed),
@@ -290,12 +294,21 @@ class _Columns:
             self.ref = r[18:22]
         self.lateness, self.compute = max(self.lateness, r[16]), max(self.compute, r[17])
         f = row.flags
-        self.statuses[rid] = RobotStatus(connected=bool(f & LINK_CONNECTED), lost=bool(f & LINK_LOST),
-                                         link_age_s=r[22] if math.isfinite(r[22]) else math.inf,
-                                         battery_v=r[23] if math.isfinite(r[23]) else None,
-                                         motors_enabled=bool(f & MOTORS_ENABLED), detail=row.detail)
+        self.statuses[rid] = _status(f & _LINK_FLAGS, r[22] if math.isfinite(r[22]) else math.inf,
+                                     r[23] if math.isfinite(r[23]) else None, row.detail)
         if f & SEND_FAILED:
             self.failed.append(rid)
         self.agents[rid] = {"heard_age_s": {ids[j]: age for j, age, _ in row.heard},
                             "heard_lag_ticks": {ids[j]: lag for j, _, lag in row.heard},
                             "pose_age_s": r[15], "holds": row.holds.split(",") if row.holds else [], "lateness_s": r[16]}
+
+
+_LINK_FLAGS = LINK_CONNECTED | LINK_LOST | MOTORS_ENABLED
+
+
+@functools.lru_cache(maxsize=256)
+def _status(flags: int, link_age_s: float, battery_v: float | None, detail: str) -> RobotStatus:
+    """A row's link status: one frozen object per distinct value, for a link says the
+    same thing tick after tick."""
+    return RobotStatus(connected=bool(flags & LINK_CONNECTED), lost=bool(flags & LINK_LOST), link_age_s=link_age_s,
+                       battery_v=battery_v, motors_enabled=bool(flags & MOTORS_ENABLED), detail=detail)
