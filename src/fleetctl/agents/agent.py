@@ -60,6 +60,10 @@ log = structlog.get_logger(__name__)
 
 #: The row of a message that is not a tick's (the announcement before the start).
 _UNKNOWN_ROW = (math.nan,) * 24
+#: One row's flag, False or True (read-only: every tick hands the same two to its gate).
+_ONE = (np.zeros(1, dtype=bool), np.ones(1, dtype=bool))
+for _flag in _ONE:
+    _flag.flags.writeable = False
 #: A stage's tick runs this fraction of a period after the previous stage's (1.5 ms at 100 Hz), real time.
 STAGE_OFFSET = 0.15
 
@@ -337,8 +341,8 @@ class Agent:
         heard, hearing = self.hearing.hear(self.inbox, k, start, z, pose[:, 2], ok)
         status = self.link.status()
         done = run_tick(self.law, self.gate, self.limits,
-                        TickInput(t, heard, sensed, np.array([fresh]), [status], np.array([self._send_failed]),
-                                  lateness, np.array([not hearing.stale])), rows=self._rows)
+                        TickInput(t, heard, sensed, _ONE[bool(fresh)], [status], _ONE[self._send_failed], lateness,
+                                  _ONE[not hearing.stale]), rows=self._rows)
         command = (float(done.v[0]), float(done.w[0]))
         seen = Seen(pose, z, fresh, age, lateness, status, hearing)
         if isinstance(self.link, WorldLink):  # the message is the world's command: nothing to send before it

@@ -60,5 +60,8 @@ class Inbox:
 
 
 def _prune(by_number: dict, newest: int) -> None:
-    for old in [k for k in by_number if k < newest - KEEP_TICKS]:
-        del by_number[old]
+    """Drop the entries older than KEEP_TICKS before ``newest``; looked for only once there
+    are more than KEEP_TICKS + 1 of them (each arrival calls this, on Zenoh's thread)."""
+    if len(by_number) > KEEP_TICKS + 1:
+        for old in [k for k in by_number if k < newest - KEEP_TICKS]:
+            del by_number[old]
