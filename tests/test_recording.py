@@ -682,3 +682,21 @@ def test_a_tick_crosses_to_the_writer_process_as_the_loop_had_it(short_run):
             (rid, (s.connected, s.lost, s.link_age_s, s.odometry, s.wheel_velocities, s.battery_v, s.stalled,
                    s.motors_enabled, s.detail)) for rid, s in rec.link_status.items()]
     assert batch_of(records[:1]).statuses == (None,)  # not due: no status crosses
+
+
+def test_the_pose_sources_status_is_read_only_on_the_ticks_that_record_it(tmp_path, sim8_path):
+    """The loop hands the source's status on demand: read on the recorder's status ticks
+    (10 Hz of a 100 Hz run), not every tick, and recorded as it was at its tick."""
+    fleet = parse_fleet(sim8_path.read_text())[0]
+    reads = []
+
+    def count_reads(loop):
+        status = loop.source.status
+        loop.source.status = lambda: reads.append(loop.ticks) or {**status(), "read_at": loop.ticks}
+
+    path = tmp_path / "status.mcap"
+    run_fleet(fleet, duration_s=2.0, sinks=[Recorder(path)], on_loop=count_reads)
+    rec = read_recording(path)
+    assert len(rec.frames) == 201 and 20 <= len(rec.status) <= 25
+    assert reads[:len(rec.status)] == [s["tick"] for s in rec.status]
+    assert [s["source"]["read_at"] for s in rec.status] == [s["tick"] for s in rec.status]

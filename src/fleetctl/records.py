@@ -68,6 +68,32 @@ class HoldState:
 NO_HOLDS = HoldState()
 
 
+class OnDemand(Mapping):
+    """A mapping read from ``read()`` when first looked at, then kept. The loop hands the
+    pose source's status to its sinks this way: building it costs tens of µs (NatNet's
+    counters) and the recorder writes it only at its status rate. Read it within
+    ``on_tick``, on the loop's thread, for it to be that tick's."""
+
+    __slots__ = ("_read", "_value")
+
+    def __init__(self, read):
+        self._read, self._value = read, None
+
+    def _mapping(self) -> dict:
+        if self._value is None:
+            self._value = dict(self._read())
+        return self._value
+
+    def __getitem__(self, key):
+        return self._mapping()[key]
+
+    def __iter__(self):
+        return iter(self._mapping())
+
+    def __len__(self) -> int:
+        return len(self._mapping())
+
+
 @dataclass(frozen=True, slots=True)
 class TickRecord:
     """One control tick (rows in fleet order). SI units, control frame.
@@ -102,7 +128,7 @@ class TickRecord:
     frame: Any = None  # the PoseFrame the tick used, as the pose source delivered it
     link_status: dict = field(default_factory=dict)  # robot id -> RobotStatus
     send_failed: tuple[str, ...] = ()  # robots whose send raised this tick
-    source_status: dict = field(default_factory=dict)  # the pose source's counters
+    source_status: Mapping = field(default_factory=dict)  # the pose source's counters (see OnDemand)
     link_arrays: Any = None  # the statuses the gate read, as arrays over the fleet (session.statuses.LinkStatuses)
     holds: HoldState = NO_HOLDS  # who the gate holds after this tick, and why
 

@@ -45,7 +45,7 @@ from fleetctl.session.gate import SafetyGate
 from fleetctl.session.poses import FleetPoses
 from fleetctl.session.statuses import LinkStatuses, StatusView
 from fleetctl.session.tick import LimitArrays, TickInput, TickOutput, run_tick
-from fleetctl.records import Event, TickRecord
+from fleetctl.records import Event, OnDemand, TickRecord
 from fleetctl.sinks.base import Sink
 from fleetctl.types import PoseFrame, RobotStatus
 
@@ -264,7 +264,7 @@ class ControlLoop:
             lateness_s=lateness_s, compute_s=(time.perf_counter_ns() - work_start) * 1e-9, now_ns=start_ns,
             frame=frame, link_status=link_status, link_arrays=statuses,
             send_failed=tuple(self.ids[k] for k in failed.nonzero()[0]) if np.count_nonzero(failed) else (),
-            source_status=dict(self.source.status()), holds=done.decision.holds,
+            source_status=OnDemand(self.source.status), holds=done.decision.holds,
         )
 
     def _read_links(self) -> tuple[LinkStatuses, Mapping[str, RobotStatus]]:

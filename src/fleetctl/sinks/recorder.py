@@ -134,7 +134,8 @@ class Recorder(Sink):
             self.dropped += 1  # the writer is gone or behind: count, never block a real-time loop
             return
         tick = pack(record, self.dropped)
-        self._items.append((tick, record.link_status, record.source_status) if self._status_due(record) else tick)
+        due = self._status_due(record)
+        self._items.append((tick, record.link_status, dict(record.source_status)) if due else tick)
 
     def _status_due(self, rec: TickRecord) -> bool:
         """Whether a tick's link statuses go along: at ``status_hz`` of its clock time, and
