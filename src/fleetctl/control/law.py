@@ -153,20 +153,49 @@ def repulsion_pairs(z: np.ndarray, field: Repulsion,
     """:func:`repulsion`, and the pairs its search found (``LawOutput.pairs``; None: the
     field is off, or there is no pair to search)."""
     psi = np.zeros(z.shape)
+    pairs, diff = _search(z, field, active)
+    if diff is not None:
+        _push_apart(psi, pairs.r, pairs.s, diff, pairs.distance, field)
+    return psi, pairs
+
+
+def repulsion_pairs_of(i: int, z: np.ndarray, field: Repulsion,
+                       active: np.ndarray | None = None) -> tuple[np.ndarray, ClosePairs | None]:
+    """:func:`repulsion_pairs` for robot i alone: the same pairs (the gate's distance rule
+    reads them all) and ψ_i from those that include i (other rows: not meaningful), kept in
+    order, so ``np.add.at`` adds i's terms as for the fleet (i as r, then as s)."""
+    psi = np.zeros(z.shape)
+    pairs, diff = _search(z, field, active)
+    if diff is not None:
+        mine = ((pairs.r == i) | (pairs.s == i)).nonzero()[0]
+        if len(mine):
+            _push_apart(psi, pairs.r[mine], pairs.s[mine], diff[mine], pairs.distance[mine], field)
+    return psi, pairs
+
+
+def _search(z: np.ndarray, field: Repulsion,
+            active: np.ndarray | None) -> tuple[ClosePairs | None, np.ndarray | None]:
+    """The field's neighbour search: its pairs (None: the field is off, or there is no pair
+    to search), and z_r − z_s of each (None: no pair found)."""
     if not field.enabled or len(z) < 2:
-        return psi, None
+        return None, None
     r, s = close_pairs(z, field.radius, active)
     if len(r) == 0:
-        return psi, ClosePairs(r, s, np.zeros(0), field.radius)
+        return ClosePairs(r, s, np.zeros(0), field.radius), None
     diff = z[r] - z[s]
-    beta = np.hypot(diff[:, 0], diff[:, 1])
+    return ClosePairs(r, s, np.hypot(diff[:, 0], diff[:, 1]), field.radius), diff
+
+
+def _push_apart(psi: np.ndarray, r: np.ndarray, s: np.ndarray, diff: np.ndarray, beta: np.ndarray,
+                field: Repulsion) -> None:
+    """Adds to ψ the field of pairs (r, s), z_r − z_s = diff, β apart. P's entries are ±1:
+    a push is one rounded sum of two exact products, whatever the number of pairs."""
     gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)
     with np.errstate(divide="ignore", invalid="ignore"):
         unit = np.nan_to_num(diff / beta[:, None])
     push = (gain[:, None] * unit) @ P_FOCUS.T  # field on r from s; on s from r it is −push
     np.add.at(psi, r, push)
     np.add.at(psi, s, -push)
-    return psi, ClosePairs(r, s, beta, field.radius)
 
 
 class _Sums:
@@ -183,6 +212,24 @@ class _Sums:
 
     def __call__(self, values: np.ndarray) -> np.ndarray:
         return np.bincount(self._bins, values.ravel(), minlength=2 * self._k).reshape(self._k, 2)
+
+
+@dataclass(frozen=True, slots=True)
+class _Part:
+    """Rows of a stage that a step computes and the edges into them: all (``slice(None)``)
+    for the whole stage; one robot's own, in edge order, so that ``sums`` adds its terms as
+    the whole stage's does. div: per row, its leader edges or follower weights summed (k×1)."""
+
+    rows: np.ndarray
+    edges: np.ndarray | slice
+    sums: _Sums
+    div: np.ndarray
+
+    def alone(self, i: int, dst: np.ndarray, n: int) -> _Part:
+        """This stage's part of its robot i, whose edges' destinations are ``dst``."""
+        edges = (dst == i).nonzero()[0]
+        k = int((self.rows == i).nonzero()[0][0])
+        return _Part(self.rows[k:k + 1], edges, _Sums(dst[edges], self.rows[k:k + 1], n), self.div[k:k + 1])
 
 
 def _computes(stage: np.ndarray, mine: np.ndarray | None) -> bool:
@@ -203,8 +250,7 @@ class ContainmentLaw(Law):
 
     def __init__(self, spec: LawSpec):
         self.spec = spec
-        self.graph: Graph = spec.graph
-        g = self.graph
+        g = self.graph = spec.graph
         self.ids = tuple(g.ids)
         self.W = g.containment_matrix()
         self._lf, self._lfl = g.containment_laplacian()
@@ -212,11 +258,14 @@ class ContainmentLaw(Law):
         self._main = np.array([g.main])
         self._secondary = g.secondary
         leader_deg = np.bincount(g.leader_dst, minlength=g.n).astype(float)[:, None]
-        self._leader_div = np.where(leader_deg > 0, leader_deg, 1)[self._secondary]
-        self._follower_deg = np.bincount(g.follower_dst, weights=g.follower_a, minlength=g.n)[g.followers, None]
+        follower_deg = np.bincount(g.follower_dst, weights=g.follower_a, minlength=g.n)[g.followers, None]
         self._follower_a = g.follower_a[:, None]
-        self._leader_sums = _Sums(g.leader_dst, self._secondary, g.n)
-        self._follower_sums = _Sums(g.follower_dst, g.followers, g.n)
+        self._leaders_part = _Part(self._secondary, slice(None), _Sums(g.leader_dst, self._secondary, g.n),
+                                   np.where(leader_deg > 0, leader_deg, 1)[self._secondary])
+        self._followers_part = _Part(g.followers, slice(None), _Sums(g.follower_dst, g.followers, g.n), follower_deg)
+        # each robot's own part of its stage, to step it alone (the main leader's has no edges)
+        self._leader_alone = {int(i): self._leaders_part.alone(i, g.leader_dst, g.n) for i in self._secondary}
+        self._follower_alone = {int(i): self._followers_part.alone(i, g.follower_dst, g.n) for i in g.followers}
 
     @property
     def radius(self) -> float:
@@ -257,35 +306,53 @@ class ContainmentLaw(Law):
             front point and heading.
         sensed: positions each robot senses for avoidance (NaN: not sensed; default ``heard.z``).
         Returns the law's output (meaningful in ``rows``) and the broadcast table with the
-        computed rows' new broadcasts.
+        computed rows' new broadcasts. One robot (an agent's row) is computed alone: its
+        repulsion from its own pairs, its own stage's edges into it; the same bits.
         """
-        g, spec = self.graph, self.spec
-        z = heard.z
+        spec, z = self.spec, heard.z
         ref = trajectory_point(spec.trajectory, t)
         sensed = z if sensed is None else sensed
-        psi, pairs = repulsion_pairs(sensed, spec.repulsion, active=~np.isnan(sensed[:, 0]))
-        nu, target = np.zeros(z.shape), np.zeros(z.shape)
-        sent = heard.nu.copy()
-        mine = None if rows is None else _mask(g.n, rows)
+        active = ~np.isnan(sensed[:, 0])
+        nu, target, sent = np.zeros(z.shape), np.zeros(z.shape), heard.nu.copy()
+        # exact couples every follower: only the whole stage solves it
+        alone = None if rows is None or len(rows) != 1 or spec.exact else int(rows[0])
+        if alone is None:
+            psi, pairs = repulsion_pairs(sensed, spec.repulsion, active=active)
+            self._stages(t, ref, heard, sent, nu, target, psi, None if rows is None else _mask(self.graph.n, rows))
+        else:
+            psi, pairs = repulsion_pairs_of(alone, sensed, spec.repulsion, active)
+            self._stage_alone(alone, t, ref, heard, sent, nu, target, psi)
+        return (LawOutput(ref, target, nu, psi, nu + psi, _apart(pairs), pairs),
+                Broadcast(z, sent, heard.theta, heard.w))
 
-        m = self._main
-        nu[m] = ref.v - spec.k_m * np.tanh(z[m] - ref.p)
-        target[m] = ref.p
-        self._publish(sent, nu, psi, m, mine)
-
+    def _stages(self, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray, nu: np.ndarray,
+                target: np.ndarray, psi: np.ndarray, mine: np.ndarray | None) -> None:
+        """The stages in order, each publishing the rows of ``mine`` (None: all) it computed."""
+        g = self.graph
+        self._main_leader(ref, heard.z, nu, target)
+        self._publish(sent, nu, psi, self._main, mine)
         # a stage none of ``rows`` is in is skipped: it would publish nothing, and a later
         # stage reads the broadcasts heard of its robots, not their rows of this step
         if len(g.leader_dst) and _computes(self._secondary, mine):
-            self._secondary_leaders(t, ref, heard, sent, nu, target)
+            self._secondary_leaders(t, ref, heard, sent, nu, target, self._leaders_part)
             self._publish(sent, nu, psi, self._secondary, mine)
-
         if len(g.followers) and _computes(g.followers, mine):
-            self._followers(z, nu, sent, mine)
-            target[g.followers] = self.W @ z[g.leaders]
+            self._followers(heard.z, nu, target, sent, mine, self._followers_part)
             self._publish(sent, nu, psi, g.followers, mine)
 
-        return (LawOutput(ref, target, nu, psi, nu + psi, _apart(pairs), pairs),
-                Broadcast(z, sent, heard.theta, heard.w))
+    def _stage_alone(self, i: int, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray,
+                     nu: np.ndarray, target: np.ndarray, psi: np.ndarray) -> None:
+        """Robot i's own stage, for i alone; it publishes i's row."""
+        if i in self._leader_alone:
+            part = self._leader_alone[i]
+            self._secondary_leaders(t, ref, heard, sent, nu, target, part)
+        elif i in self._follower_alone:
+            part = self._follower_alone[i]
+            self._followers(heard.z, nu, target, sent, None, part)
+        else:
+            part = None
+            self._main_leader(ref, heard.z, nu, target)
+        self._publish(sent, nu, psi, self._main if part is None else part.rows, None)
 
     def _publish(self, sent: np.ndarray, nu: np.ndarray, psi: np.ndarray, k: np.ndarray,
                  mine: np.ndarray | None) -> None:
@@ -295,28 +362,37 @@ class ContainmentLaw(Law):
             k = k[mine[k]]
         sent[k] = nu[k] + (psi[k] if self.spec.measured else 0.0)
 
-    def _secondary_leaders(self, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray,
-                           nu: np.ndarray, target: np.ndarray) -> None:
-        g, k_f, z = self.graph, self.spec.k_f, heard.z
-        m = g.main
-        c, c_dot = self.formation_at(t, ref, float(heard.theta[m]), float(heard.w[m]))
-        dst, src = g.leader_dst, g.leader_src
-        goal = z[src] + c
-        terms = sent[src] + c_dot - k_f * np.tanh(z[dst] - goal)
-        sec = self._secondary
-        nu[sec] = self._leader_sums(terms) / self._leader_div
-        target[sec] = self._leader_sums(goal) / self._leader_div
+    def _main_leader(self, ref: TrajectoryPoint, z: np.ndarray, nu: np.ndarray, target: np.ndarray) -> None:
+        m = self._main
+        nu[m] = ref.v - self.spec.k_m * np.tanh(z[m] - ref.p)
+        target[m] = ref.p
 
-    def _followers(self, z: np.ndarray, nu: np.ndarray, sent: np.ndarray, mine: np.ndarray | None) -> None:
+    def _secondary_leaders(self, t: float, ref: TrajectoryPoint, heard: Broadcast, sent: np.ndarray,
+                           nu: np.ndarray, target: np.ndarray, part: _Part) -> None:
+        g, k_f, z = self.graph, self.spec.k_f, heard.z
+        # every edge's vectors, even for one robot: a matmul's bits may depend on its shape
+        c, c_dot = self.formation_at(t, ref, float(heard.theta[g.main]), float(heard.w[g.main]))
+        e = part.edges
+        dst, src = g.leader_dst[e], g.leader_src[e]
+        goal = z[src] + c[e]
+        terms = sent[src] + c_dot[e] - k_f * np.tanh(z[dst] - goal)
+        nu[part.rows] = part.sums(terms) / part.div
+        target[part.rows] = part.sums(goal) / part.div
+
+    def _followers(self, z: np.ndarray, nu: np.ndarray, target: np.ndarray, sent: np.ndarray,
+                   mine: np.ndarray | None, part: _Part) -> None:
         g, k_c = self.graph, self.spec.k_c
-        dst, src, a = g.follower_dst, g.follower_src, self._follower_a
-        e = self._follower_sums(a * (z[dst] - z[src]))
+        e = part.edges
+        dst, src, a = g.follower_dst[e], g.follower_src[e], self._follower_a[e]
+        err = part.sums(a * (z[dst] - z[src]))
         if self.spec.exact:
             if mine is not None and not mine[g.followers].all():
                 raise ValueError("followers: exact couples every follower; it cannot run for one robot")
             # (L_F ⊗ I) ν_F = −(L_FL ⊗ I) b_L − k_c tanh(e_F), all at this tick.
-            rhs = -self._lfl @ sent[g.leaders] - k_c * np.tanh(e)
+            rhs = -self._lfl @ sent[g.leaders] - k_c * np.tanh(err)
             nu[g.followers] = np.linalg.solve(self._lf, rhs)
         else:
-            fed = self._follower_sums(a * sent[src])
-            nu[g.followers] = (fed - k_c * np.tanh(e)) / self._follower_deg
+            fed = part.sums(a * sent[src])
+            nu[part.rows] = (fed - k_c * np.tanh(err)) / part.div
+        # every follower's, even for one robot: a matmul's bits may depend on its shape
+        target[g.followers] = self.W @ z[g.leaders]
