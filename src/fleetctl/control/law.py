@@ -191,8 +191,9 @@ def _push_apart(psi: np.ndarray, r: np.ndarray, s: np.ndarray, diff: np.ndarray,
     """Adds to ψ the field of pairs (r, s), z_r − z_s = diff, β apart. P's entries are ±1:
     a push is one rounded sum of two exact products, whatever the number of pairs."""
     gain = field.epsilon * rho(beta, field.d, field.width, field.rho_max)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        unit = np.nan_to_num(diff / beta[:, None])
+    # ẑ = 0 for coincident points (β = 0) or a NaN coordinate: the bits of nan_to_num(diff / β),
+    # as a pair's β is finite, at a quarter of its cost
+    unit = np.divide(diff, beta[:, None], out=np.zeros(diff.shape), where=beta[:, None] > 0)
     push = (gain[:, None] * unit) @ P_FOCUS.T  # field on r from s; on s from r it is −push
     np.add.at(psi, r, push)
     np.add.at(psi, s, -push)
