@@ -9,7 +9,7 @@ leaders, followers) and each stage publishes its broadcast before the next reads
 as in a fleet where leaders publish first: a secondary leader hears the main leader's
 velocity of this tick, a robot that listens to its own role hears last tick's. The
 central loop computes every row at once; one robot's agent passes ``rows=[i]`` and the
-broadcasts it heard, and the same code computes its row alone.
+broadcasts it heard, and the same stages compute its row alone, from its own edges and pairs.
 """
 
 from __future__ import annotations
