@@ -118,9 +118,7 @@ def _check_ticks(law: ContainmentLaw, rng: np.random.Generator, z0: np.ndarray, 
 
 @pytest.fixture(params=["sim8", "lab4"])
 def shipped(request):
-    from tests.conftest import CONFIG
-
-    return load_fleet_with_source(CONFIG / f"{request.param}.yaml")[0]
+    return load_fleet_with_source(request.getfixturevalue(f"{request.param}_path"))[0]
 
 
 @pytest.mark.parametrize("measured", [False, True])
