@@ -23,14 +23,8 @@ import numpy as np
 from fleetctl.control.geometry import ClosePairs, close_pairs
 from fleetctl.control.graph import Graph
 from fleetctl.control.laws.base import Law
-from fleetctl.control.reference import (
-    Rotation,
-    TrajectoryPoint,
-    formation_angle,
-    formation_vectors,
-    scale,
-    trajectory_point,
-)
+from fleetctl.control.reference import (Rotation, TrajectoryPoint, formation_angle, formation_vectors, scale,
+                                        trajectory_point)
 
 #: The unstable focus P: eigenvalues 1 ± i, trajectories leave counter-clockwise.
 P_FOCUS = np.array([[1.0, -1.0], [1.0, 1.0]])
@@ -182,7 +176,7 @@ def _search(z: np.ndarray, field: Repulsion,
     r, s = close_pairs(z, field.radius, active)
     if len(r) == 0:
         return ClosePairs(r, s, np.zeros(0), field.radius), None
-    diff = z[r] - z[s]
+    diff = _rows(z, r) - _rows(z, s)
     return ClosePairs(r, s, np.hypot(diff[:, 0], diff[:, 1]), field.radius), diff
 
 
@@ -197,6 +191,11 @@ def _push_apart(psi: np.ndarray, r: np.ndarray, s: np.ndarray, diff: np.ndarray,
     push = (gain[:, None] * unit) @ P_FOCUS.T  # field on r from s; on s from r it is −push
     np.add.at(psi, r, push)
     np.add.at(psi, s, -push)
+
+
+def _rows(a: np.ndarray, k: np.ndarray) -> np.ndarray:
+    """a[k], the same values, by ``np.take``: ~10× faster on the rows of a 2-D array."""
+    return np.take(a, k, axis=0)
 
 
 class _Sums:
@@ -375,8 +374,8 @@ class ContainmentLaw(Law):
         c, c_dot = self.formation_at(t, ref, float(heard.theta[g.main]), float(heard.w[g.main]))
         e = part.edges
         dst, src = g.leader_dst[e], g.leader_src[e]
-        goal = z[src] + c[e]
-        terms = sent[src] + c_dot[e] - k_f * np.tanh(z[dst] - goal)
+        goal = _rows(z, src) + c[e]
+        terms = _rows(sent, src) + c_dot[e] - k_f * np.tanh(_rows(z, dst) - goal)
         nu[part.rows] = part.sums(terms) / part.div
         target[part.rows] = part.sums(goal) / part.div
 
@@ -385,7 +384,7 @@ class ContainmentLaw(Law):
         g, k_c = self.graph, self.spec.k_c
         e = part.edges
         dst, src, a = g.follower_dst[e], g.follower_src[e], self._follower_a[e]
-        err = part.sums(a * (z[dst] - z[src]))
+        err = part.sums(a * (_rows(z, dst) - _rows(z, src)))
         if self.spec.exact:
             if mine is not None and not mine[g.followers].all():
                 raise ValueError("followers: exact couples every follower; it cannot run for one robot")
@@ -393,7 +392,7 @@ class ContainmentLaw(Law):
             rhs = -self._lfl @ sent[g.leaders] - k_c * np.tanh(err)
             nu[g.followers] = np.linalg.solve(self._lf, rhs)
         else:
-            fed = part.sums(a * sent[src])
+            fed = part.sums(a * _rows(sent, src))
             nu[part.rows] = (fed - k_c * np.tanh(err)) / part.div
         # every follower's, even for one robot: a matmul's bits may depend on its shape
         target[g.followers] = self.W @ z[g.leaders]
