@@ -360,7 +360,7 @@ class ContainmentLaw(Law):
         with measured feed-forward)."""
         if mine is not None:
             k = k[mine[k]]
-        sent[k] = nu[k] + (psi[k] if self.spec.measured else 0.0)
+        sent[k] = _rows(nu, k) + (_rows(psi, k) if self.spec.measured else 0.0)
 
     def _main_leader(self, ref: TrajectoryPoint, z: np.ndarray, nu: np.ndarray, target: np.ndarray) -> None:
         m = self._main
