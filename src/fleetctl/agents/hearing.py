@@ -47,8 +47,7 @@ class HearingRule:
     def needed(self, k: int) -> dict[str, tuple[int, ...]]:
         """Per neighbour, the ticks of the broadcasts tick k hears: an earlier stage's of
         this tick (its ν) and of the previous one (its turn rate); any other's of the previous."""
-        before = (k - 1,) if k >= 1 else ()
-        return {rid: ((k, *before) if earlier else before) for _, rid, earlier in self._who}
+        return {rid: _ticks_heard(k, earlier) for _, rid, earlier in self._who}
 
     def ready(self, inbox: Inbox, k: int) -> bool:
         """Lock-step: tick k's frame is in, and every broadcast it hears (or its agent is gone)."""
@@ -93,7 +92,13 @@ class HearingRule:
         if not self.lockstep:
             newest = inbox.newest(rid)
             return newest, newest
-        mine = inbox.heard.get(rid, {})
-        if earlier:
-            return mine.get(k), mine.get(k - 1)
-        return (mine.get(k - 1) if k >= 1 else None), mine.get(k - 1)  # nothing is fed forward before tick 0
+        ticks, mine = _ticks_heard(k, earlier), inbox.heard.get(rid, {})
+        return (mine.get(ticks[0]) if ticks else None), mine.get(k - 1)
+
+
+def _ticks_heard(k: int, earlier: bool) -> tuple[int, ...]:
+    """The ticks of a neighbour's broadcasts that tick k hears, the one whose ν it takes
+    first: this tick's and the previous one's of an earlier stage, else the previous one's
+    (none before tick 0)."""
+    before = (k - 1,) if k >= 1 else ()
+    return (k, *before) if earlier else before
